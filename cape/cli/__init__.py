@@ -1,0 +1,30 @@
+"""The `cape` command: `cape serve | train | data | eval | bench ...`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from cape.cli import bench, data, evaluate, serve, train
+from cape.errors import CapeError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="cape", description="CAPE world-model planning: train, evaluate, serve.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for module in (serve, train, data, evaluate, bench):
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (CapeError, ValueError, FileNotFoundError) as exc:
+        print(f"cape {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

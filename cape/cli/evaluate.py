@@ -1,0 +1,15 @@
+"""`cape eval retrieval | actions | mpc`: the paper's evaluations, as tables (and JSON with --json)."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+EVALS = {"retrieval": "cape.eval.retrieval_cli", "actions": "cape.eval.actions", "mpc": "cape.eval.mpc"}
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="evaluate a checkpoint")
+    esub = p.add_subparsers(dest="eval_command", required=True, metavar="EVAL")
+    for module in EVALS.values():
+        importlib.import_module(module).register(esub)

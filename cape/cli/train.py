@@ -1,0 +1,67 @@
+"""`cape train`: train a preset on a native dataset."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train CAPE with the goal-convergent contrastive objective")
+    p.add_argument("--preset", default="demo", help="paper | demo | tiny")
+    p.add_argument("--data", required=True, help="native dataset file")
+    p.add_argument("--out", required=True, help="run folder (model.safetensors, log.jsonl, curve.png)")
+    p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--n-group", type=int, default=8, help="groups of --group-size samples per batch")
+    p.add_argument("--group-size", type=int, default=16)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--weight-decay", type=float, default=1e-4)
+    p.add_argument("--warmup", type=int, default=100)
+    p.add_argument("--grad-clip", type=float, default=1.0)
+    p.add_argument("--bf16", action="store_true", help="bf16 autocast")
+    p.add_argument("--no-swap-negatives", action="store_true", help="ablation: no swapped-action negatives")
+    p.add_argument("--no-context-encoder", action="store_true", help="ablation: 0 context-encoder layers")
+    p.add_argument("--direct-alignment", action="store_true",
+                   help="ablation: align (o_t, a_{t:t+H-1}) with the state of o_{t+H} instead of goal-convergent pairs")
+    p.add_argument("--val-every", type=int, default=500)
+    p.add_argument("--ckpt-every", type=int, default=500)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--resume", action="store_true", help="continue from --out's checkpoint and optimizer state")
+    p.add_argument("--no-pretrained", action="store_true", help="random encoder weights (tests, benchmarks)")
+    p.set_defaults(func=_train)
+
+
+def _train(args: argparse.Namespace) -> int:
+    import torch
+
+    from cape.config import CapeConfig
+    from cape.train.trainer import Trainer, TrainConfig
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    model_cfg = CapeConfig.preset(args.preset)
+    if args.no_context_encoder:
+        model_cfg = model_cfg.replace(n_ctx_layers=0)
+    cfg = TrainConfig(steps=args.steps, n_group=args.n_group, group_size=args.group_size, lr=args.lr,
+                      weight_decay=args.weight_decay, warmup=args.warmup, grad_clip=args.grad_clip, bf16=args.bf16,
+                      swap_negatives=not args.no_swap_negatives,
+                      pairing="direct" if args.direct_alignment else "goal_convergent",
+                      val_every=args.val_every, ckpt_every=args.ckpt_every, seed=args.seed)
+    trainer = Trainer(model_cfg, args.data, args.out, cfg, resume=args.resume, pretrained=not args.no_pretrained,
+                      metadata={"preset": args.preset, "command": "cape train " + " ".join(_argv())})
+    history = trainer.run()
+    if trainer.rank == 0 and history:
+        last = history[-1]
+        extra = "  ".join(f"{k}={v:.1f}" for k, v in last.items() if k.startswith("val_"))
+        print(f"done: step {last['step']}  loss {last['loss']:.3f}  acc {last['accuracy']:.2f}  "
+              f"{last['samples_per_s']:.0f} samples/s  {extra}")
+        print(f"model: {trainer.out / 'model.safetensors'}")
+    if torch.distributed.is_initialized():
+        torch.distributed.destroy_process_group()
+    return 0
+
+
+def _argv() -> list[str]:
+    import sys
+
+    return sys.argv[2:] if len(sys.argv) > 2 else []

@@ -1,0 +1,146 @@
+"""Model configuration: one frozen, validated dataclass and its named presets.
+
+    >>> from cape import CapeConfig
+    >>> cfg = CapeConfig.preset("demo")
+    >>> cfg.replace(horizon=3).horizon
+    3
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+from dataclasses import dataclass
+from typing import Any, Literal
+
+EncoderKind = Literal["dinov2", "conv"]
+
+
+@dataclass(frozen=True)
+class CapeConfig:
+    """Every size and switch of a CAPE model (paper Section 3.2, Appendix A)."""
+
+    name: str = "custom"
+    # Observation encoder. "dinov2": frozen transformers.Dinov2Model; "conv": a small trainable stem.
+    encoder: EncoderKind = "conv"
+    # Hugging Face id or a local folder with config.json + weights; used only by the dinov2 encoder.
+    dinov2_source: str = "facebook/dinov2-small"
+    # Side of the square image the encoder sees; frames of any size are resized to it.
+    image_size: int = 64
+    # Width of the encoder's output tokens (DINOv2-S: 384).
+    encoder_dim: int = 128
+    # Conv encoder only: channels of its stages; each stage halves the resolution.
+    conv_channels: tuple[int, ...] = (32, 64, 128)
+    d_model: int = 128
+    n_heads: int = 4
+    n_ctx_layers: int = 2  # visual context encoder depth; 0 is the "no context encoder" ablation
+    n_dec_layers: int = 4  # parallel action-query decoder depth
+    mlp_ratio: int = 4
+    horizon: int = 5  # longest action sequence the decoder accepts (paper: H = 5)
+    action_dim: int = 2
+    # Projection head g: hidden width of its MLP and the width of the unit vectors it returns.
+    proj_hidden: int = 256
+    proj_dim: int = 128
+    temperature: float = 0.07  # InfoNCE temperature tau (paper: fixed at 0.07)
+    dropout: float = 0.0
+    action_names: tuple[str, ...] = ("dx", "dy")
+
+    def __post_init__(self) -> None:
+        _positive(self, "image_size", "encoder_dim", "d_model", "n_heads", "n_dec_layers",
+                  "mlp_ratio", "horizon", "action_dim", "proj_hidden", "proj_dim")
+        if self.encoder not in ("dinov2", "conv"):
+            raise ValueError(f"encoder={self.encoder!r}: expected 'dinov2' or 'conv'")
+        if self.n_ctx_layers < 0:
+            raise ValueError(f"n_ctx_layers={self.n_ctx_layers}: must be >= 0")
+        if self.d_model % self.n_heads:
+            raise ValueError(f"d_model={self.d_model} is not divisible by n_heads={self.n_heads}")
+        if not 0.0 < self.temperature <= 10.0:
+            raise ValueError(f"temperature={self.temperature}: must be in (0, 10]")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout={self.dropout}: must be in [0, 1)")
+        if len(self.action_names) != self.action_dim:
+            raise ValueError(f"action_names has {len(self.action_names)} names, action_dim={self.action_dim}")
+        if self.encoder == "conv":
+            self._check_conv()
+        elif self.image_size % 14:
+            raise ValueError(f"image_size={self.image_size}: DINOv2 needs a multiple of its patch size 14")
+
+    def _check_conv(self) -> None:
+        if not self.conv_channels or any(c <= 0 for c in self.conv_channels):
+            raise ValueError(f"conv_channels={self.conv_channels}: need one or more positive widths")
+        stride = 2 ** len(self.conv_channels)
+        if self.image_size % stride:
+            raise ValueError(f"image_size={self.image_size} is not divisible by the conv stride {stride}")
+        if self.conv_channels[-1] != self.encoder_dim:
+            raise ValueError(f"conv_channels[-1]={self.conv_channels[-1]} must equal encoder_dim={self.encoder_dim}")
+
+    @property
+    def head_dim(self) -> int:
+        return self.d_model // self.n_heads
+
+    @property
+    def num_tokens(self) -> int:
+        """Context tokens T per image."""
+        if self.encoder == "dinov2":
+            return (self.image_size // 14) ** 2 + 1  # patches + CLS
+        return (self.image_size // 2 ** len(self.conv_channels)) ** 2
+
+    def replace(self, **changes: Any) -> CapeConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["conv_channels"] = list(self.conv_channels)
+        out["action_names"] = list(self.action_names)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> CapeConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown config fields {unknown}; known: {sorted(known)}")
+        data = dict(data)
+        for key in ("conv_channels", "action_names"):
+            if key in data:
+                data[key] = tuple(data[key])
+        return cls(**data)
+
+    @classmethod
+    def preset(cls, name: str) -> CapeConfig:
+        """A named preset: `paper`, `demo` or `tiny`."""
+        if name not in PRESETS:
+            hint = difflib.get_close_matches(name, PRESETS, n=1)
+            extra = f"; did you mean {hint[0]!r}?" if hint else ""
+            raise ValueError(f"unknown preset {name!r} (choose from {sorted(PRESETS)}){extra}")
+        return PRESETS[name]
+
+
+def _positive(cfg: CapeConfig, *names: str) -> None:
+    for n in names:
+        value = getattr(cfg, n)
+        if not isinstance(value, int) or value <= 0:
+            raise ValueError(f"{n}={value!r}: must be a positive integer")
+
+
+PRESETS: dict[str, CapeConfig] = {
+    # Paper, Appendix A: frozen DINOv2 ViT-S/14 at 224 px, d = 384, 3 context + 6 decoder layers, 8 heads.
+    "paper": CapeConfig(
+        name="paper", encoder="dinov2", image_size=224, encoder_dim=384, d_model=384, n_heads=8,
+        n_ctx_layers=3, n_dec_layers=6, mlp_ratio=4, horizon=5, action_dim=7,
+        proj_hidden=2048, proj_dim=384,
+        action_names=("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"),
+    ),
+    # CPU demo: trainable conv stem at 64 px (8x8 tokens), sized to train and plan on 2 cores.
+    "demo": CapeConfig(
+        name="demo", encoder="conv", image_size=64, encoder_dim=128, conv_channels=(32, 64, 128),
+        d_model=128, n_heads=4, n_ctx_layers=2, n_dec_layers=4, horizon=5, action_dim=2,
+        proj_hidden=256, proj_dim=128,
+    ),
+    # Tests: seconds to build and run.
+    "tiny": CapeConfig(
+        name="tiny", encoder="conv", image_size=16, encoder_dim=16, conv_channels=(8, 16),
+        d_model=32, n_heads=2, n_ctx_layers=1, n_dec_layers=2, horizon=4, action_dim=2,
+        proj_hidden=32, proj_dim=16,
+    ),
+}

@@ -1,0 +1,57 @@
+"""The goal-convergent contrastive objective (paper Section 3.2): symmetric InfoNCE with cosine similarity.
+
+For anchor u1_i the positive is u2_i. Negatives:
+  * temporal neighbours — u2_j of other samples of the same group (other targets of the same episode);
+  * random states — u2_j of samples of other groups (other episodes);
+  * swapped actions — s2_j: branch 2's context of sample j with the actions of another sample of its group.
+The symmetric term swaps the roles of the branches. Pairs that share a target frame are masked out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    temperature: float = 0.07
+    swap_negatives: bool = True  # False: the "no swapped-action negatives" ablation
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.temperature <= 10.0:
+            raise ValueError(f"temperature={self.temperature}: must be in (0, 10]")
+
+
+@dataclass
+class LossOutput:
+    loss: torch.Tensor  # scalar
+    accuracy: torch.Tensor  # scalar: share of anchors whose positive scores highest
+
+
+def goal_convergent_loss(u1: torch.Tensor, u2: torch.Tensor, target: torch.Tensor, cfg: LossConfig,
+                         swap1: torch.Tensor | None = None, swap2: torch.Tensor | None = None,
+                         swap_valid: torch.Tensor | None = None) -> LossOutput:
+    """u1, u2: (B, p) unit vectors of the two branches; target: (B,) target frame ids.
+
+    swap1, swap2: (B, p) swapped-action predictions from branch 1's / 2's context; swap_valid: (2, B) bool,
+    False where the branch has no actions to swap (offset H) or the swap equals the original.
+    """
+    B = u1.shape[0]
+    same_target = target[:, None] == target[None, :]
+    off_diag = same_target & ~torch.eye(B, dtype=torch.bool, device=u1.device)
+    terms, hits = [], []
+    for anchor, positive, swap, valid in ((u1, u2, swap2, None if swap_valid is None else swap_valid[1]),
+                                          (u2, u1, swap1, None if swap_valid is None else swap_valid[0])):
+        logits = (anchor @ positive.T / cfg.temperature).masked_fill(off_diag, float("-inf"))
+        if cfg.swap_negatives and swap is not None:
+            swap_logits = anchor @ swap.T / cfg.temperature  # (B, B): every swapped prediction is a negative
+            if valid is not None:
+                swap_logits = swap_logits.masked_fill(~valid[None, :], float("-inf"))
+            logits = torch.cat([logits, swap_logits], dim=1)
+        labels = torch.arange(B, device=u1.device)
+        terms.append(F.cross_entropy(logits, labels))
+        hits.append((logits.argmax(dim=1) == labels).float().mean())
+    return LossOutput(loss=(terms[0] + terms[1]) / 2, accuracy=(hits[0] + hits[1]) / 2)

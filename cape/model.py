@@ -1,0 +1,287 @@
+"""The CAPE model (paper Section 3.2, Appendix A), in one file.
+
+Shapes: B batch, N candidates, H horizon, T context tokens, d width, A action dim.
+
+    images (B, h, w, 3) uint8 --encoder--> v_t (B, T, e) --in_proj, enc_ctx--> c_t (B, T, d)
+    actions (B, N, H, A) --Linear + pos--> q (B, N, H, d) --decoder(q, c_t)--> z_hat (B, N, H, d)
+    empty-action query (1, d) --decoder(., c_t)--> state token z (B, d)
+    z --projection head g--> u, unit vectors (.., proj_dim)
+
+Quick start:
+
+    >>> import torch
+    >>> from cape import CapeConfig, CapeModel
+    >>> model = CapeModel(CapeConfig.preset("tiny"))
+    >>> ctx = model.context(torch.zeros(2, 32, 32, 3, dtype=torch.uint8))
+    >>> model.predict(ctx, torch.zeros(2, 8, 3, 2)).shape          # 8 candidates, horizon 3
+    torch.Size([2, 8, 3, 32])
+    >>> model.project(model.encode_state(ctx)).shape
+    torch.Size([2, 16])
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from cape.config import CapeConfig
+from cape.encoders import build_encoder
+from cape.errors import CapeInputError
+
+KV = tuple[torch.Tensor, torch.Tensor]
+
+
+@dataclass
+class Context:
+    """What is computed once per image and shared by every candidate and CEM iteration."""
+
+    tokens: torch.Tensor  # c_t: (B, T, d)
+    # Per decoder layer, cross-attention keys and values (B, heads, T, head_dim); None = recompute per call.
+    kv: list[KV] | None = None
+
+    @property
+    def batch(self) -> int:
+        return self.tokens.shape[0]
+
+    def uncached(self) -> Context:
+        """The same context without K/V: `predict` then recomputes them for every candidate (the naive path)."""
+        return Context(self.tokens)
+
+    def select(self, index: torch.Tensor | slice) -> Context:
+        """Rows `index` of the batch, K/V included."""
+        kv = None if self.kv is None else [(k[index], v[index]) for k, v in self.kv]
+        return Context(self.tokens[index], kv)
+
+
+class MLP(nn.Module):
+    def __init__(self, d: int, ratio: int, dropout: float) -> None:
+        super().__init__()
+        self.fc = nn.Linear(d, ratio * d)
+        self.proj = nn.Linear(ratio * d, d)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.drop(self.proj(F.gelu(self.fc(x))))
+
+
+class SelfAttention(nn.Module):
+    def __init__(self, d: int, heads: int, causal: bool) -> None:
+        super().__init__()
+        self.heads, self.causal = heads, causal
+        self.qkv = nn.Linear(d, 3 * d)
+        self.proj = nn.Linear(d, d)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (M, L, d) -> (M, L, d)."""
+        M, L, d = x.shape
+        q, k, v = self.qkv(x).view(M, L, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        y = F.scaled_dot_product_attention(q, k, v, is_causal=self.causal and L > 1)  # (M, h, L, hd)
+        return self.proj(y.transpose(1, 2).reshape(M, L, d))
+
+
+class CrossAttention(nn.Module):
+    """Queries attend to the context tokens; keys/values can be computed once per image (`kv`)."""
+
+    def __init__(self, d: int, heads: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.q = nn.Linear(d, d)
+        self.kv_proj = nn.Linear(d, 2 * d)
+        self.proj = nn.Linear(d, d)
+
+    def kv(self, tokens: torch.Tensor) -> KV:
+        """tokens: (B, T, d) -> keys, values (B, heads, T, head_dim)."""
+        B, T, d = tokens.shape
+        k, v = self.kv_proj(tokens).view(B, T, 2, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        return k, v
+
+    def forward(self, x: torch.Tensor, kv: KV) -> torch.Tensor:
+        """x: (B, M, d) queries, kv: (B, heads, T, hd) -> (B, M, d).
+
+        With shared K/V, the N candidates of one image are folded into the query length M = N * H.
+        """
+        B, M, d = x.shape
+        q = self.q(x).view(B, M, self.heads, d // self.heads).transpose(1, 2)
+        y = F.scaled_dot_product_attention(q, *kv)  # (B, h, M, hd)
+        return self.proj(y.transpose(1, 2).reshape(B, M, d))
+
+
+class ContextBlock(nn.Module):
+    """Pre-norm self-attention block of the visual context encoder enc_ctx."""
+
+    def __init__(self, cfg: CapeConfig) -> None:
+        super().__init__()
+        self.ln1, self.ln2 = nn.LayerNorm(cfg.d_model), nn.LayerNorm(cfg.d_model)
+        self.attn = SelfAttention(cfg.d_model, cfg.n_heads, causal=False)
+        self.mlp = MLP(cfg.d_model, cfg.mlp_ratio, cfg.dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x + self.attn(self.ln1(x))
+        return x + self.mlp(self.ln2(x))
+
+
+class DecoderBlock(nn.Module):
+    """Causal self-attention over the action queries, cross-attention to c_t, MLP; all pre-norm."""
+
+    def __init__(self, cfg: CapeConfig) -> None:
+        super().__init__()
+        d = cfg.d_model
+        self.ln1, self.ln2, self.ln3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
+        self.self_attn = SelfAttention(d, cfg.n_heads, causal=True)
+        self.cross_attn = CrossAttention(d, cfg.n_heads)
+        self.mlp = MLP(d, cfg.mlp_ratio, cfg.dropout)
+
+    def forward(self, x: torch.Tensor, ctx: Context, layer: int) -> torch.Tensor:
+        """x: (B * N, L, d) queries of B images with N candidates each -> same shape."""
+        x = x + self.self_attn(self.ln1(x))
+        x = x + self._cross(self.ln2(x), ctx, layer)
+        return x + self.mlp(self.ln3(x))
+
+    def _cross(self, x: torch.Tensor, ctx: Context, layer: int) -> torch.Tensor:
+        BN, L, d = x.shape
+        B = ctx.batch
+        if ctx.kv is not None:  # shared K/V: fold candidates into the query length
+            return self.cross_attn(x.reshape(B, (BN // B) * L, d), ctx.kv[layer]).reshape(BN, L, d)
+        tokens = ctx.tokens.repeat_interleave(BN // B, dim=0)  # naive: (B * N, T, d)
+        return self.cross_attn(x, self.cross_attn.kv(tokens))
+
+
+class CapeModel(nn.Module):
+    """CAPE: `context(images)` once, then `predict(ctx, actions)` for any number of candidates.
+
+        model = CapeModel(CapeConfig.preset("demo"))          # random weights
+        model = load_checkpoint("demo.safetensors")            # trained weights and action statistics
+        ctx = model.context(frames)                            # frames: (B, h, w, 3) uint8, any size
+        z = model.predict(ctx, model.normalize_actions(raw))   # raw: (B, N, H, A) -> (B, N, H, d)
+        cost = 1 - (model.project(z[:, :, -1]) * model.project(model.encode_state(goal_ctx))[:, None]).sum(-1)
+    """
+
+    def __init__(self, config: CapeConfig, pretrained: bool = False) -> None:
+        super().__init__()
+        cfg = self.config = config
+        d = cfg.d_model
+        self.encoder = build_encoder(cfg, pretrained=pretrained)
+        self.in_proj = nn.Linear(cfg.encoder_dim, d)
+        self.ctx_blocks = nn.ModuleList(ContextBlock(cfg) for _ in range(cfg.n_ctx_layers))
+        self.ctx_ln = nn.LayerNorm(d)
+        self.action_proj = nn.Linear(cfg.action_dim, d)
+        self.empty_query = nn.Parameter(torch.zeros(1, d))
+        self.pos = nn.Parameter(torch.zeros(cfg.horizon + 1, d))  # index 0: the empty query, 1..H: actions
+        self.dec_blocks = nn.ModuleList(DecoderBlock(cfg) for _ in range(cfg.n_dec_layers))
+        self.dec_ln = nn.LayerNorm(d)
+        self.head = nn.Sequential(nn.Linear(d, cfg.proj_hidden), nn.GELU(), nn.Linear(cfg.proj_hidden, cfg.proj_dim))
+        self.register_buffer("action_mean", torch.zeros(cfg.action_dim))
+        self.register_buffer("action_std", torch.ones(cfg.action_dim))
+        self.register_buffer("pixel_mean", torch.tensor(self.encoder.mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("pixel_std", torch.tensor(self.encoder.std).view(1, 3, 1, 1), persistent=False)
+        nn.init.normal_(self.empty_query, std=0.02)
+        nn.init.normal_(self.pos, std=0.02)
+
+    # --- images -> context -------------------------------------------------------------------------------
+
+    def preprocess(self, images: torch.Tensor) -> torch.Tensor:
+        """images: (B, h, w, 3) uint8 camera frames -> (B, 3, S, S) normalised for the encoder."""
+        _check_images(images)
+        x = images.to(self.pixel_mean.device).permute(0, 3, 1, 2).float() / 255.0
+        size = self.config.image_size
+        if x.shape[-2:] != (size, size):
+            x = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+        return (x - self.pixel_mean) / self.pixel_std
+
+    def features(self, images: torch.Tensor) -> torch.Tensor:
+        """images: (B, h, w, 3) uint8 -> encoder tokens v_t (B, T, encoder_dim). Cacheable when frozen."""
+        return self.encoder(self.preprocess(images))
+
+    def context(self, images: torch.Tensor) -> Context:
+        """images: (B, h, w, 3) uint8 -> Context with c_t (B, T, d) and every decoder layer's K/V."""
+        return self.context_from_features(self.features(images))
+
+    def context_from_features(self, feats: torch.Tensor) -> Context:
+        """feats: (B, T, encoder_dim) encoder tokens -> Context."""
+        x = self.in_proj(feats)
+        for blk in self.ctx_blocks:
+            x = blk(x)
+        tokens = self.ctx_ln(x)
+        return Context(tokens, [blk.cross_attn.kv(tokens) for blk in self.dec_blocks])
+
+    # --- context + actions -> future state tokens -------------------------------------------------------
+
+    def predict(self, ctx: Context, actions: torch.Tensor) -> torch.Tensor:
+        """Normalised actions (B, H, A) or (B, N, H, A) -> z_hat (B, [N,] H, d), all H steps in one pass."""
+        single = actions.dim() == 3
+        acts = self._check_actions(ctx, actions)
+        B, N, H, _ = acts.shape
+        q = self.action_proj(acts) + self.pos[1 : H + 1]  # (B, N, H, d)
+        z = self._decode(q.reshape(B * N, H, -1), ctx).view(B, N, H, -1)
+        return z[:, 0] if single else z
+
+    def encode_state(self, ctx: Context) -> torch.Tensor:
+        """The empty-action query decoded against c_t: the state token (B, d)."""
+        q = (self.empty_query + self.pos[0]).expand(ctx.batch, 1, -1)  # (B, 1, d)
+        return self._decode(q, ctx)[:, 0]
+
+    def project(self, z: torch.Tensor) -> torch.Tensor:
+        """z: (..., d) -> u = g(z) / |g(z)|, unit vectors (..., proj_dim)."""
+        return F.normalize(self.head(z), dim=-1)
+
+    def _decode(self, x: torch.Tensor, ctx: Context) -> torch.Tensor:
+        """x: (B * N, L, d) queries -> (B * N, L, d) predicted state tokens."""
+        for i, blk in enumerate(self.dec_blocks):
+            x = blk(x, ctx, i)
+        return self.dec_ln(x)
+
+    # --- action normalisation (statistics stored in the checkpoint) --------------------------------------
+
+    def normalize_actions(self, raw: torch.Tensor) -> torch.Tensor:
+        """raw: (..., A) in the data's units -> (..., A) zero-mean, unit-variance."""
+        return (raw - self.action_mean) / self.action_std
+
+    def denormalize_actions(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (..., A) normalised -> (..., A) raw units."""
+        return x * self.action_std + self.action_mean
+
+    def set_action_stats(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """mean, std: (A,). std entries below 1e-6 are raised to 1 so constant dimensions stay finite."""
+        if mean.shape != (self.config.action_dim,) or std.shape != mean.shape:
+            raise CapeInputError(f"action stats must be ({self.config.action_dim},), got {tuple(mean.shape)} "
+                                 f"and {tuple(std.shape)}", field="action_stats")
+        self.action_mean.copy_(mean)
+        self.action_std.copy_(torch.where(std < 1e-6, torch.ones_like(std), std))
+
+    def dynamics_parameters(self) -> int:
+        """Parameters of everything but the observation encoder when it is frozen (paper: 21.3 M)."""
+        skip = {id(p) for p in self.encoder.parameters()} if self.encoder.frozen else set()
+        return sum(p.numel() for p in self.parameters() if id(p) not in skip)
+
+    def _check_actions(self, ctx: Context, actions: torch.Tensor) -> torch.Tensor:
+        cfg = self.config
+        if not isinstance(actions, torch.Tensor) or not actions.is_floating_point():
+            raise CapeInputError("actions must be a floating-point tensor (B, H, A) or (B, N, H, A)", "actions")
+        if actions.dim() not in (3, 4):
+            raise CapeInputError(f"actions must be (B, H, A) or (B, N, H, A), got shape {tuple(actions.shape)}",
+                                 "actions")
+        acts = actions if actions.dim() == 4 else actions[:, None]
+        B, _, H, A = acts.shape
+        if B != ctx.batch:
+            raise CapeInputError(f"actions batch {B} != context batch {ctx.batch}", "actions")
+        if A != cfg.action_dim:
+            raise CapeInputError(f"action dimension {A} != model's action_dim {cfg.action_dim}", "actions")
+        if not 1 <= H <= cfg.horizon:
+            raise CapeInputError(f"horizon {H} outside [1, {cfg.horizon}] (the model's max horizon)", "actions")
+        if not torch.isfinite(acts).all():
+            raise CapeInputError("actions contain NaN or Inf", "actions")
+        return acts
+
+
+def _check_images(images: torch.Tensor) -> None:
+    if not isinstance(images, torch.Tensor):
+        raise CapeInputError(f"images must be a torch.Tensor, got {type(images).__name__}", "images")
+    if images.dtype != torch.uint8:
+        raise CapeInputError(f"images must be uint8 (B, H, W, 3), got dtype {images.dtype}", "images")
+    if images.dim() != 4 or images.shape[-1] != 3:
+        raise CapeInputError(f"images must be (B, H, W, 3), got shape {tuple(images.shape)}", "images")
+    if images.shape[0] == 0 or min(images.shape[1:3]) < 1:
+        raise CapeInputError(f"images must be non-empty, got shape {tuple(images.shape)}", "images")

@@ -1,0 +1,92 @@
+"""The real gym-pusht simulator, wrapped at CAPE's model-step granularity.
+
+One model step = `stride` simulator steps with the pusher's target held at `pusher + action`
+(the action is a relative move in workspace pixels of the 512 x 512 arena).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+WORKSPACE = 512.0
+ACTION_NAMES = ("dx", "dy")
+ACTION_UNITS = "px of the 512x512 PushT workspace (relative pusher target)"
+SUCCESS_POS = 20.0  # DINO-WM: |(agent xy, block xy) - goal| < 20
+SUCCESS_ANGLE = np.pi / 9
+
+
+@dataclass(frozen=True)
+class PushTState:
+    """agent (x, y), block (x, y), block angle — the simulator's full pose (velocities are zeroed on reset)."""
+
+    vector: np.ndarray  # (5,) float64
+
+    @property
+    def agent(self) -> np.ndarray:
+        return self.vector[:2]
+
+    @property
+    def block(self) -> np.ndarray:
+        return self.vector[2:4]
+
+    @property
+    def angle(self) -> float:
+        return float(self.vector[4])
+
+
+def angle_diff(a: float, b: float) -> float:
+    """Smallest absolute difference of two angles, in [0, pi]."""
+    return float(abs((a - b + np.pi) % (2 * np.pi) - np.pi))
+
+
+def reached(state: PushTState, goal: PushTState) -> bool:
+    """DINO-WM's success test: position error (agent and block together) < 20 and block angle within pi/9."""
+    pos_err = float(np.linalg.norm(np.concatenate([state.agent - goal.agent, state.block - goal.block])))
+    return pos_err < SUCCESS_POS and angle_diff(state.angle, goal.angle) < SUCCESS_ANGLE
+
+
+class PushTSim:
+    """Headless gym-pusht at model-step granularity: `reset`, `set_state`, `step(action)`, `render()`."""
+
+    def __init__(self, image_size: int = 96, stride: int = 5) -> None:
+        from gym_pusht.envs import PushTEnv  # imports pygame and pymunk: only when a simulator is needed
+
+        if image_size < 8 or stride < 1:
+            raise ValueError(f"image_size={image_size} must be >= 8 and stride={stride} >= 1")
+        self.stride = stride
+        self.env = PushTEnv(obs_type="state", render_mode="rgb_array",
+                            observation_width=image_size, observation_height=image_size)
+        self.env.reset(seed=0)
+
+    def reset(self, rng: np.random.Generator) -> PushTState:
+        """A random start pose, drawn like gym-pusht's own reset but from `rng`."""
+        vec = np.array([rng.integers(50, 450), rng.integers(50, 450), rng.integers(100, 400),
+                        rng.integers(100, 400), rng.uniform(-np.pi, np.pi)], dtype=np.float64)
+        return self.set_state(PushTState(vec))
+
+    def set_state(self, state: PushTState) -> PushTState:
+        """Place the simulator exactly at `state`: angle first, then position (gym-pusht's own order drifts)."""
+        env = self.env
+        env._setup()
+        env.agent.position = state.agent.tolist()
+        env.block.angle = state.angle
+        env.block.position = state.block.tolist()
+        env.space.step(env.dt)
+        return self.state()
+
+    def state(self) -> PushTState:
+        env = self.env
+        return PushTState(np.array([*env.agent.position, *env.block.position, env.block.angle], dtype=np.float64))
+
+    def step(self, action: np.ndarray) -> PushTState:
+        """action: (2,) relative pusher move in workspace px; holds the target for `stride` sim steps."""
+        target = np.clip(np.asarray(self.env.agent.position) + np.asarray(action, dtype=np.float64), 0, WORKSPACE)
+        for _ in range(self.stride):
+            self.env.step(target)
+        return self.state()
+
+    def render(self) -> np.ndarray:
+        """Current frame (S, S, 3) uint8, the goal region drawn as gym-pusht draws it."""
+        return self.env._render()

@@ -1,0 +1,78 @@
+"""The training forward pass: both branches and their swapped-action twins, as one nn.Module for DDP."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from cape.model import CapeModel
+
+
+@dataclass
+class BranchInputs:
+    """Everything `BranchForward` needs; B samples, two branches each."""
+
+    context: torch.Tensor  # (2B, h, w, 3) uint8 frames, or (2B, T, e) float cached encoder features
+    actions: torch.Tensor  # (2, B, H, A) normalised, branch actions left-aligned, zero-padded
+    lengths: torch.Tensor  # (2, B) int64: actions in each branch (0 = empty-action state)
+    swapped: torch.Tensor  # (2, B, H, A) another same-group sample's actions at the same offsets
+    swap_valid: torch.Tensor  # (2, B) bool
+
+
+def shift_actions(window: torch.Tensor, offsets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """window: (B, H, A), offsets: (B,) in [0, H] -> window[b, k:] left-aligned, zero-padded (B, H, A); lengths."""
+    B, H, A = window.shape
+    idx = torch.arange(H)[None] + offsets[:, None]  # (B, H)
+    keep = idx < H
+    out = torch.gather(window, 1, idx.clamp(max=H - 1)[..., None].expand(B, H, A)) * keep[..., None]
+    return out, H - offsets
+
+
+def swap_partner(group: torch.Tensor) -> torch.Tensor:
+    """(B,) group ids, groups contiguous and equal-sized -> index of the next sample of the same group."""
+    B = group.shape[0]
+    size = int((group == group[0]).sum())
+    pos = torch.arange(B)
+    return (pos // size) * size + (pos % size + 1) % size
+
+
+def branch_inputs(context: torch.Tensor, window: torch.Tensor, offsets: torch.Tensor,
+                  group: torch.Tensor) -> BranchInputs:
+    """window: (B, H, A) normalised; offsets: (2, B); group: (B,)."""
+    partner = swap_partner(group)
+    acts, lens, swaps = [], [], []
+    for k in offsets:
+        a, n = shift_actions(window, k)
+        s, _ = shift_actions(window[partner], k)
+        acts.append(a)
+        lens.append(n)
+        swaps.append(s)
+    actions, swapped, lengths = torch.stack(acts), torch.stack(swaps), torch.stack(lens)
+    differs = (actions - swapped).abs().flatten(2).amax(dim=2) > 1e-6
+    return BranchInputs(context, actions, lengths, swapped, (lengths > 0) & differs)
+
+
+class BranchForward(nn.Module):
+    """(inputs) -> u (2, B, p) for both branches and swap (2, B, p) for their swapped-action twins."""
+
+    def __init__(self, model: CapeModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, x: BranchInputs) -> tuple[torch.Tensor, torch.Tensor]:
+        m = self.model
+        ctx = m.context(x.context) if x.context.dtype == torch.uint8 else m.context_from_features(x.context)
+        two, B, H, A = x.actions.shape
+        lengths = x.lengths.reshape(two * B)
+        state = m.encode_state(ctx)  # (2B, d)
+        u = self._final(m.predict(ctx, x.actions.reshape(two * B, H, A)), lengths, state)
+        s = self._final(m.predict(ctx, x.swapped.reshape(two * B, H, A)), lengths, state)
+        return m.project(u).view(two, B, -1), m.project(s).view(two, B, -1)
+
+    @staticmethod
+    def _final(z: torch.Tensor, lengths: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """z: (M, H, d) -> the prediction after each branch's last action, or its state if it has none."""
+        last = z[torch.arange(z.shape[0]), (lengths - 1).clamp(min=0)]
+        return torch.where((lengths > 0)[:, None], last, state)

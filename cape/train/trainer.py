@@ -1,0 +1,246 @@
+"""`cape train`: AdamW + cosine schedule on goal-convergent batches, with validation and exact resume.
+
+Runs on one process, or on several through `torchrun` (DistributedDataParallel; gloo on CPU, nccl on GPU).
+Files in `out`: model.safetensors (latest model), train_state.safetensors (optimizer + step),
+log.jsonl (one line per logged step), curve.png (loss and accuracy).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from cape.checkpoint import load_checkpoint, save_checkpoint
+from cape.config import CapeConfig
+from cape.data.format import Dataset, open_dataset
+from cape.data.sampler import GroupSampler, SamplerConfig
+from cape.data.split import Split, action_stats, split_episodes
+from cape.eval.retrieval import retrieval_eval
+from cape.loss import LossConfig, goal_convergent_loss
+from cape.model import CapeModel
+from cape.train.forward import BranchForward, BranchInputs, branch_inputs
+from cape.train.state import TRAIN_STATE, load_train_state, save_train_state
+
+MODEL_FILE = "model.safetensors"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 1000
+    n_group: int = 8  # groups per batch (per process); batch = n_group * group_size
+    group_size: int = 16
+    lr: float = 1e-4  # paper: AdamW, lr 1e-4, weight decay 1e-4, cosine schedule
+    weight_decay: float = 1e-4
+    warmup: int = 100  # linear warm-up steps before the cosine decay
+    min_lr_ratio: float = 0.05
+    grad_clip: float = 1.0
+    bf16: bool = False  # bf16 autocast for the forward pass
+    swap_negatives: bool = True
+    pairing: str = "goal_convergent"
+    val_every: int = 500
+    val_episodes: int = 20
+    ckpt_every: int = 500
+    log_every: int = 10
+    seed: int = 0
+    val_fraction: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.n_group < 1 or self.group_size < 2:
+            raise ValueError(f"steps={self.steps}, n_group={self.n_group} must be >= 1, "
+                             f"group_size={self.group_size} >= 2")
+        if self.lr <= 0 or self.weight_decay < 0 or self.grad_clip <= 0:
+            raise ValueError(f"lr={self.lr} and grad_clip={self.grad_clip} must be > 0, "
+                             f"weight_decay={self.weight_decay} >= 0")
+
+    def lr_at(self, step: int) -> float:
+        if step < self.warmup:
+            return self.lr * (step + 1) / self.warmup
+        progress = (step - self.warmup) / max(1, self.steps - self.warmup)
+        return self.lr * (self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+class FrameSource:
+    """Per-frame inputs of the whole dataset, prepared once: resized frames, or frozen-encoder features."""
+
+    def __init__(self, model: CapeModel, ds: Dataset, batch: int = 256) -> None:
+        frames = torch.from_numpy(ds.all_frames())
+        size = model.config.image_size
+        self.features = model.encoder.frozen
+        parts = []
+        with torch.no_grad():
+            for i in range(0, len(frames), batch):
+                chunk = frames[i:i + batch]
+                if self.features:  # frozen encoder: each frame encoded once, reused every epoch
+                    parts.append(model.features(chunk).half())
+                elif chunk.shape[1:3] != (size, size):
+                    x = F.interpolate(chunk.permute(0, 3, 1, 2).float(), size=(size, size), mode="bilinear",
+                                      antialias=True, align_corners=False)
+                    parts.append(x.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1))
+                else:
+                    parts.append(chunk)
+        self.data = torch.cat(parts)
+
+    def __getitem__(self, index: torch.Tensor) -> torch.Tensor:
+        x = self.data[index]
+        return x.float() if self.features else x
+
+
+class Trainer:
+    """Owns the model, optimizer, sampler and files of one training run."""
+
+    def __init__(self, model_cfg: CapeConfig, data: str | Path, out: str | Path, cfg: TrainConfig,
+                 resume: bool = False, pretrained: bool = True, metadata: dict | None = None) -> None:
+        self.cfg, self.out = cfg, Path(out)
+        self.rank, self.world = int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+        self.device = self._setup_device()
+        self.ds = open_dataset(data)
+        if self.ds.action_dim != model_cfg.action_dim:
+            model_cfg = model_cfg.replace(action_dim=self.ds.action_dim, action_names=self.ds.meta.action_names)
+        torch.manual_seed(cfg.seed)
+        self.split: Split = split_episodes(self.ds.num_episodes, cfg.val_fraction, seed=cfg.seed)
+        self.model = self._build_model(model_cfg, resume, pretrained)
+        self.frames = FrameSource(self.model, self.ds)
+        self.sampler = GroupSampler(self.ds, self.split.train, SamplerConfig(
+            model_cfg.horizon, cfg.n_group, cfg.group_size, cfg.pairing), seed=cfg.seed)
+        self.loss_cfg = LossConfig(model_cfg.temperature, cfg.swap_negatives)
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        self.opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.step, self.history = 0, []
+        if resume and (self.out / TRAIN_STATE).exists():
+            self.step, self.history = load_train_state(self.out / TRAIN_STATE, self.opt)
+        self.forward = self._wrap(BranchForward(self.model))
+        self.metadata = {"data": str(data), "data_info": self.ds.meta.info, "train": asdict(cfg),
+                         **(metadata or {})}
+
+    def _setup_device(self) -> torch.device:
+        if self.world > 1 and not torch.distributed.is_initialized():
+            backend = "nccl" if torch.cuda.is_available() else "gloo"
+            torch.distributed.init_process_group(backend)
+        if torch.cuda.is_available():
+            local = int(os.environ.get("LOCAL_RANK", 0))
+            torch.cuda.set_device(local)
+            return torch.device("cuda", local)
+        return torch.device("cpu")
+
+    def _build_model(self, model_cfg: CapeConfig, resume: bool, pretrained: bool) -> CapeModel:
+        path = self.out / MODEL_FILE
+        if resume and path.exists():
+            return load_checkpoint(path, pretrained_encoder=pretrained).train()
+        model = CapeModel(model_cfg, pretrained=pretrained)
+        mean, std = action_stats(self.ds, self.split.train)
+        model.set_action_stats(torch.from_numpy(mean), torch.from_numpy(std))
+        return model
+
+    def _wrap(self, module: BranchForward) -> torch.nn.Module:
+        module.to(self.device)
+        if self.world == 1:
+            return module
+        ids = [self.device.index] if self.device.type == "cuda" else None
+        return torch.nn.parallel.DistributedDataParallel(module, device_ids=ids)
+
+    def train_step(self) -> dict[str, float]:
+        """One optimisation step; returns loss, accuracy and learning rate."""
+        cfg = self.cfg
+        batch = self.sampler.batch(self.step, self.rank)
+        window = self.model.normalize_actions(batch.window)
+        inputs = branch_inputs(self.frames[batch.frame_index.reshape(-1)], window, batch.offsets, batch.group)
+        inputs = _to(inputs, self.device)
+        lr = cfg.lr_at(self.step)
+        for g in self.opt.param_groups:
+            g["lr"] = lr
+        self.model.train()
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
+            u, s = self.forward(inputs)
+        out = goal_convergent_loss(u[0].float(), u[1].float(), batch.target_index.to(self.device), self.loss_cfg,
+                                   s[0].float(), s[1].float(), inputs.swap_valid)
+        self.opt.zero_grad(set_to_none=True)
+        out.loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+        self.opt.step()
+        self.step += 1
+        return {"loss": out.loss.item(), "accuracy": out.accuracy.item(), "lr": lr}
+
+    def validate(self) -> dict[str, float]:
+        episodes = list(self.split.val[: self.cfg.val_episodes])
+        self.model.eval()
+        res = retrieval_eval(self.model, self.ds, episodes, horizons=(1, self.model.config.horizon), ks=(1,))
+        h = self.model.config.horizon
+        return {"val_hit1_h1": res.hits["cape"][1][1], f"val_hit1_h{h}": res.hits["cape"][h][1],
+                f"val_zero_hit1_h{h}": res.hits["zero_action"][h][1]}
+
+    def save(self) -> None:
+        if self.rank != 0:
+            return
+        self.out.mkdir(parents=True, exist_ok=True)
+        meta = {**self.metadata, "step": self.step, "history_tail": self.history[-3:]}
+        save_checkpoint(self.model, self.out / MODEL_FILE, metadata=meta)
+        save_train_state(self.out / TRAIN_STATE, self.opt, self.step, self.history)
+
+    def run(self, progress: bool = True) -> list[dict]:
+        """Train to `cfg.steps`, validating and checkpointing on the way; returns the history."""
+        from tqdm import tqdm
+
+        cfg = self.cfg
+        bar = tqdm(total=cfg.steps, initial=self.step, disable=not progress or self.rank != 0, desc="train")
+        t0, samples0 = time.perf_counter(), self.step
+        while self.step < cfg.steps:
+            rec = self.train_step()
+            bar.update(1)
+            if self.step % cfg.log_every == 0 or self.step == cfg.steps:
+                rate = (self.step - samples0) * cfg.n_group * cfg.group_size * self.world / (time.perf_counter() - t0)
+                rec.update(step=self.step, samples_per_s=rate)
+                if self.step % cfg.val_every == 0 or self.step == cfg.steps:
+                    rec.update(self.validate())
+                self.history.append(rec)
+                bar.set_postfix(loss=f"{rec['loss']:.3f}", acc=f"{rec['accuracy']:.2f}")
+                self._log(rec)
+            if self.step % cfg.ckpt_every == 0 or self.step == cfg.steps:
+                self.save()
+        bar.close()
+        if self.rank == 0:
+            plot_curve(self.history, self.out / "curve.png")
+        return self.history
+
+    def _log(self, rec: dict) -> None:
+        if self.rank == 0:
+            self.out.mkdir(parents=True, exist_ok=True)
+            with (self.out / "log.jsonl").open("a") as f:
+                f.write(json.dumps(rec) + "\n")
+
+
+def _to(x: BranchInputs, device: torch.device) -> BranchInputs:
+    for name, value in vars(x).items():
+        setattr(x, name, value.to(device))
+    return x
+
+
+def plot_curve(history: list[dict], path: Path) -> None:
+    """Loss and in-batch accuracy against step, validation Hit@1 where measured."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not history:
+        return
+    steps = np.array([r["step"] for r in history])
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
+    a.plot(steps, [r["loss"] for r in history])
+    a.set(xlabel="step", ylabel="loss", title="goal-convergent InfoNCE")
+    b.plot(steps, [r["accuracy"] for r in history], label="in-batch top-1")
+    for key in sorted({k for r in history for k in r if k.startswith("val_hit1")}):
+        pts = [(r["step"], r[key] / 100) for r in history if key in r]
+        b.plot(*zip(*pts, strict=True), marker="o", label=key)
+    b.set(xlabel="step", ylabel="accuracy", ylim=(0, 1))
+    b.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
