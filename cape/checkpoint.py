@@ -16,8 +16,8 @@ from typing import Any
 import torch
 from safetensors import SafetensorError, safe_open
 
-from cape.config import CapeConfig
 from cape.atomic import save_safetensors_atomic
+from cape.config import CapeConfig
 from cape.errors import CheckpointError
 from cape.model import CapeModel
 

@@ -265,9 +265,9 @@ class CapeModel(nn.Module):
                                  "actions")
         acts = actions if actions.dim() == 4 else actions[:, None]
         B, _, H, A = acts.shape
-        if B != ctx.batch:
+        if ctx.batch != B:
             raise CapeInputError(f"actions batch {B} != context batch {ctx.batch}", "actions")
-        if A != cfg.action_dim:
+        if cfg.action_dim != A:
             raise CapeInputError(f"action dimension {A} != model's action_dim {cfg.action_dim}", "actions")
         if not 1 <= H <= cfg.horizon:
             raise CapeInputError(f"horizon {H} outside [1, {cfg.horizon}] (the model's max horizon)", "actions")

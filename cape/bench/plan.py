@@ -1,7 +1,185 @@
-"""Not written yet."""
+"""`cape bench plan`: ms per CEM plan (image encoding excluded), cached vs naive, lockstep, GFLOP/s.
+
+Rows, all measured in one run so ratios are comparable on shared cores:
+
+- per preset, dtype (fp32 / bf16 autocast) and H: the cached plan (context and K/V once per plan) beside the
+  naive one (`Context.uncached()`: K/V recomputed for every candidate). The naive plan is slow (tens of
+  seconds), so it is timed on `--naive-iterations` CEM iterations and scaled by J / that count: every
+  iteration has the same shapes and work, so the scaling is exact up to timing noise.
+- FLOPs of one iteration counted with `FlopCounterMode` (plus CPU SDPA, which it does not count), times J;
+  the achieved GFLOP/s against a matrix product of the model's dominant shape, (N*H, d) @ (d, 4d), in the
+  same dtype: `x floor` = plan time / (FLOPs at the matmul rate).
+- B = 8 problems in lockstep (one forward for all) vs 8 sequential plans, as throughput.
+
+    cape bench plan --preset paper demo --repeats 5
+"""
+
+from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
+
+from cape.bench.predict import (
+    HORIZONS,
+    add_common,
+    bench_model,
+    environment,
+    median_ms,
+    print_table,
+    random_context,
+    setup,
+    write_json,
+)
+from cape.model import CapeModel, Context
+from cape.plan.cem import CEMConfig, candidate_costs, goal_tokens, plan
+
+DTYPES = {"fp32": False, "bf16": True}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    sub.add_parser("plan", help="(not written yet)")
+    p = sub.add_parser("plan", help="ms per CEM plan: cached vs naive, lockstep vs sequential, GFLOP/s")
+    p.add_argument("--preset", nargs="+", default=["paper", "demo"], help="presets to time (random weights)")
+    p.add_argument("--horizons", type=int, nargs="+", default=list(HORIZONS))
+    p.add_argument("--dtypes", nargs="+", default=list(DTYPES), choices=list(DTYPES))
+    p.add_argument("--samples", type=int, default=300, help="N")
+    p.add_argument("--elites", type=int, default=10, help="K")
+    p.add_argument("--iterations", type=int, default=15, help="J")
+    p.add_argument("--repeats", type=int, default=5, help="timed cached plans per cell (median)")
+    p.add_argument("--naive-repeats", type=int, default=3, help="timed naive runs per cell (median)")
+    p.add_argument("--naive-iterations", type=int, default=1, help="CEM iterations per naive run (scaled to J)")
+    p.add_argument("--lockstep-preset", default="demo")
+    p.add_argument("--lockstep-batch", type=int, default=8)
+    p.add_argument("--lockstep-horizons", type=int, nargs="+", default=[5])
+    p.add_argument("--quick", action="store_true", help="5 cached repeats, 1 naive run, H = 1 and 5 only")
+    add_common(p)
+    p.set_defaults(func=_run)
+
+
+# --- pieces ----------------------------------------------------------------------------------------------
+
+
+def cem_config(args: argparse.Namespace, horizon: int, bf16: bool, iterations: int | None = None) -> CEMConfig:
+    return CEMConfig(horizon=horizon, samples=args.samples, elites=args.elites,
+                     iterations=iterations or args.iterations, bf16=bf16)
+
+
+@torch.no_grad()
+def problems(model: CapeModel, batch: int, seed: int) -> tuple[Context, torch.Tensor]:
+    """`batch` random (current, goal) problems: contexts and goal tokens."""
+    return random_context(model, batch, seed), goal_tokens(model, random_context(model, batch, seed + 1))
+
+
+def time_plan(model: CapeModel, ctx: Context, goal: torch.Tensor, cfg: CEMConfig, repeats: int,
+              warmup: int = 1) -> float:
+    seeds = list(range(ctx.batch))
+    return median_ms(lambda: plan(model, ctx, goal, cfg, seeds=seeds), repeats, warmup)
+
+
+def _cpu_sdpa_flops(query_shape: Any, key_shape: Any, value_shape: Any, *args: Any, **kwargs: Any) -> int:
+    return sdpa_flop_count(query_shape, key_shape, value_shape)
+
+
+@torch.no_grad()
+def iteration_flops(model: CapeModel, ctx: Context, goal: torch.Tensor, cfg: CEMConfig) -> int:
+    """FLOPs of one CEM iteration's batched forward (the refit and sampling are negligible)."""
+    cand = torch.zeros(ctx.batch, cfg.samples, cfg.horizon, model.config.action_dim, device=ctx.tokens.device)
+    # FlopCounterMode has no formula for the CPU flash-attention op that SDPA dispatches to here.
+    extra = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_sdpa_flops}
+    with FlopCounterMode(display=False, custom_mapping=extra) as counter:
+        candidate_costs(model, ctx, goal, cand, cfg)
+    return counter.get_total_flops()
+
+
+def matmul_gflops(model: CapeModel, rows: int, bf16: bool, repeats: int) -> float:
+    """Rate of (rows, d) @ (d, 4d) — the MLP's shape, the model's largest matrix product — in GFLOP/s."""
+    d, dev = model.config.d_model, model.action_mean.device
+    dtype = torch.bfloat16 if bf16 else torch.float32
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(rows, d, generator=g).to(dev, dtype)
+    b = torch.randn(d, model.config.mlp_ratio * d, generator=g).to(dev, dtype)
+    ms = median_ms(lambda: a @ b, max(repeats, 10) * 4, warmup=3)
+    return 2 * rows * d * b.shape[1] / (ms * 1e6)
+
+
+# --- tables ----------------------------------------------------------------------------------------------
+
+
+def plan_row(args: argparse.Namespace, model: CapeModel, horizon: int, dtype: str) -> dict[str, Any]:
+    """One cell: cached vs naive ms per plan, FLOPs, achieved vs matmul GFLOP/s."""
+    ctx, goal = problems(model, 1, args.seed)
+    cfg = cem_config(args, horizon, DTYPES[dtype])
+    cached = time_plan(model, ctx, goal, cfg, args.repeats)
+    naive_cfg = cem_config(args, horizon, DTYPES[dtype], args.naive_iterations)
+    scale = args.iterations / args.naive_iterations
+    naive = scale * time_plan(model, ctx.uncached(), goal, naive_cfg, args.naive_repeats, warmup=args.naive_warmup)
+    flops = args.iterations * iteration_flops(model, ctx, goal, cfg)
+    rate = matmul_gflops(model, args.samples * horizon, DTYPES[dtype], args.repeats)
+    achieved = flops / (cached * 1e6)
+    return {"preset": model.config.name, "dtype": dtype, "horizon": horizon, "cached_ms": cached,
+            "naive_ms": naive, "naive_over_cached": naive / cached, "gflop_per_plan": flops / 1e9,
+            "gflops_achieved": achieved, "gflops_matmul": rate, "x_floor": rate / achieved}
+
+
+def lockstep_row(args: argparse.Namespace, model: CapeModel, horizon: int, dtype: str) -> dict[str, Any]:
+    """B problems in one lockstep plan vs the same B problems planned one after another."""
+    B = args.lockstep_batch
+    ctx, goal = problems(model, B, args.seed)
+    cfg = cem_config(args, horizon, DTYPES[dtype])
+    lockstep = time_plan(model, ctx, goal, cfg, args.repeats)
+    singles = [(ctx.select(slice(b, b + 1)), goal[b:b + 1]) for b in range(B)]
+    sequential = median_ms(lambda: [plan(model, c, g, cfg, seeds=[0]) for c, g in singles], args.repeats)
+    return {"preset": model.config.name, "dtype": dtype, "horizon": horizon, "batch": B,
+            "sequential_ms": sequential, "lockstep_ms": lockstep, "throughput_ratio": sequential / lockstep}
+
+
+def _print_plan_table(rows: Sequence[dict[str, Any]], args: argparse.Namespace) -> None:
+    print_table(f"plan: N = {args.samples}, K = {args.elites}, J = {args.iterations}; ms per plan, median of "
+                f"{args.repeats} (naive: {args.naive_repeats} runs of {args.naive_iterations} iteration(s) x J)",
+                ["preset", "dtype", "H", "cached ms", "naive ms", "naive/cached", "GFLOP", "GFLOP/s",
+                 "matmul GFLOP/s", "x floor"],
+                [[r["preset"], r["dtype"], r["horizon"], r["cached_ms"], r["naive_ms"], r["naive_over_cached"],
+                  r["gflop_per_plan"], r["gflops_achieved"], r["gflops_matmul"], r["x_floor"]] for r in rows])
+
+
+def _print_lockstep_table(rows: Sequence[dict[str, Any]], args: argparse.Namespace) -> None:
+    print_table(f"lockstep: B = {args.lockstep_batch} problems in one plan vs one after another "
+                f"(ms for all B, median of {args.repeats})",
+                ["preset", "dtype", "H", "sequential ms", "lockstep ms", "throughput x"],
+                [[r["preset"], r["dtype"], r["horizon"], r["sequential_ms"], r["lockstep_ms"],
+                  r["throughput_ratio"]] for r in rows])
+
+
+def _apply_quick(args: argparse.Namespace) -> None:
+    args.naive_warmup = 1
+    if args.quick:
+        args.repeats = min(args.repeats, 5)
+        args.naive_repeats, args.naive_warmup = 1, 0
+        args.horizons = [h for h in args.horizons if h in (1, 5)] or args.horizons
+
+
+def _run(args: argparse.Namespace) -> int:
+    setup(args)
+    _apply_quick(args)
+    plan_rows, lock_rows = [], []
+    for preset in args.preset:
+        model = bench_model(preset, args.device)
+        for dtype in args.dtypes:
+            plan_rows += [plan_row(args, model, h, dtype) for h in args.horizons if h <= model.config.horizon]
+        if preset == args.lockstep_preset:
+            lock_rows += [lockstep_row(args, model, h, dtype) for dtype in args.dtypes
+                          for h in args.lockstep_horizons if h <= model.config.horizon]
+    _print_plan_table(plan_rows, args)
+    if lock_rows:
+        _print_lockstep_table(lock_rows, args)
+    write_json(args.json, {"environment": environment(), "options": _options(args), "plan": plan_rows,
+                           "lockstep": lock_rows})
+    return 0
+
+
+def _options(args: argparse.Namespace) -> dict[str, Any]:
+    return {k: v for k, v in vars(args).items() if k != "func" and not k.endswith("_command")
+            and k not in ("command", "json")}

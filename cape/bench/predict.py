@@ -1,7 +1,152 @@
-"""Not written yet."""
+"""`cape bench predict`: one batched predict of N sequences, with the cached K/V context vs the plain one.
+
+The plain context (`Context.uncached()`) makes `predict` recompute every decoder layer's cross-attention
+keys/values for each of the N candidates; the cached one computes them once per image. Image encoding is
+excluded: random encoder features stand in for an encoded image. Random weights (`pretrained=False`):
+speed does not depend on the weights' values.
+
+    cape bench predict --preset paper --repeats 5
+"""
+
+from __future__ import annotations
 
 import argparse
+import json
+import statistics
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from cape.config import CapeConfig
+from cape.model import CapeModel, Context
+
+HORIZONS = (1, 3, 5)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    sub.add_parser("predict", help="(not written yet)")
+    p = sub.add_parser("predict", help="ms per batched predict, cached K/V vs plain context")
+    p.add_argument("--preset", default="paper", help="paper | demo | tiny (random weights)")
+    p.add_argument("--samples", type=int, default=300, help="N sequences per predict")
+    p.add_argument("--horizons", type=int, nargs="+", default=list(HORIZONS))
+    p.add_argument("--repeats", type=int, default=7, help="timed runs per cell (the median is reported)")
+    p.add_argument("--quick", action="store_true", help="5 repeats")
+    add_common(p)
+    p.set_defaults(func=_run)
+
+
+def add_common(p: argparse.ArgumentParser) -> None:
+    """Options every `cape bench` speed table shares."""
+    p.add_argument("--device", default="cpu", help="cpu | cuda")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", type=Path, default=None, help="also write the table as JSON here")
+
+
+# --- helpers shared with `cape bench plan` ---------------------------------------------------------------
+
+
+def bench_model(preset: str, device: str) -> CapeModel:
+    """A model of `preset` with random weights (no download), in eval mode on `device`."""
+    return CapeModel(CapeConfig.preset(preset), pretrained=False).eval().to(device)
+
+
+@torch.no_grad()
+def random_context(model: CapeModel, batch: int, seed: int) -> Context:
+    """Context of `batch` random encoder feature maps: the image encoder is not part of what we time."""
+    cfg = model.config
+    g = torch.Generator().manual_seed(seed)
+    feats = torch.randn(batch, cfg.num_tokens, cfg.encoder_dim, generator=g)
+    return model.context_from_features(feats.to(model.action_mean.device))
+
+
+def median_ms(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
+    """Median wall time of `fn` in ms over `repeats` runs after `warmup` untimed ones (shared cores swing)."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        _sync()
+        t0 = time.perf_counter()
+        fn()
+        _sync()
+        times.append(1000 * (time.perf_counter() - t0))
+    return statistics.median(times)
+
+
+def _sync() -> None:
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        torch.cuda.synchronize()
+
+
+def setup(args: argparse.Namespace) -> None:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+
+
+def print_table(title: str, headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
+    """A plain-text table, right-aligned numbers (it pastes into Markdown as a code block)."""
+    cells = [[_fmt(v) for v in row] for row in rows]
+    widths = [max(len(h), *(len(r[i]) for r in cells)) for i, h in enumerate(headers)]
+    print(f"\n{title}")
+    print("  ".join(h.rjust(w) for h, w in zip(headers, widths, strict=True)))
+    for r in cells:
+        print("  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)))
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.1f}" if abs(v) >= 10 else f"{v:.2f}"
+    return str(v)
+
+
+def write_json(path: Path | None, data: dict[str, Any]) -> None:
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(data, indent=2) + "\n")
+        print(f"\nwrote {path}")
+
+
+def environment() -> dict[str, Any]:
+    """What the numbers were measured on."""
+    dev = torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu"
+    return {"torch": torch.__version__, "threads": torch.get_num_threads(), "device_name": dev}
+
+
+# --- this benchmark --------------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def time_predict(model: CapeModel, ctx: Context, samples: int, horizon: int, repeats: int) -> float:
+    """Median ms of one predict of (1, samples, horizon, A) actions against `ctx`."""
+    g = torch.Generator().manual_seed(horizon)
+    acts = torch.randn(1, samples, horizon, model.config.action_dim, generator=g).to(ctx.tokens.device)
+    return median_ms(lambda: model.predict(ctx, acts), repeats)
+
+
+def predict_rows(model: CapeModel, samples: int, horizons: Sequence[int], repeats: int,
+                 seed: int) -> list[dict[str, float]]:
+    ctx = random_context(model, 1, seed)
+    rows = []
+    for h in horizons:
+        cached = time_predict(model, ctx, samples, h, repeats)
+        plain = time_predict(model, ctx.uncached(), samples, h, repeats)
+        rows.append({"horizon": h, "cached_ms": cached, "plain_ms": plain, "ratio": plain / cached})
+    return rows
+
+
+def _run(args: argparse.Namespace) -> int:
+    setup(args)
+    repeats = 5 if args.quick else args.repeats
+    model = bench_model(args.preset, args.device)
+    horizons = [h for h in args.horizons if h <= model.config.horizon]
+    rows = predict_rows(model, args.samples, horizons, repeats, args.seed)
+    print_table(f"predict: preset {args.preset}, N = {args.samples}, median of {repeats} runs (ms)",
+                ["H", "cached", "plain", "plain/cached"],
+                [[r["horizon"], r["cached_ms"], r["plain_ms"], r["ratio"]] for r in rows])
+    write_json(args.json, {"preset": args.preset, "samples": args.samples, "repeats": repeats,
+                           "environment": environment(), "rows": rows})
+    return 0

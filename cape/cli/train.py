@@ -35,7 +35,7 @@ def _train(args: argparse.Namespace) -> int:
     import torch
 
     from cape.config import CapeConfig
-    from cape.train.trainer import Trainer, TrainConfig
+    from cape.train.trainer import TrainConfig, Trainer
 
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -99,10 +99,10 @@ class Trainer:
     def __init__(self, model_cfg: CapeConfig, data: str | Path, out: str | Path, cfg: TrainConfig,
                  resume: bool = False, pretrained: bool = True, metadata: dict | None = None) -> None:
         self.cfg, self.out = cfg, Path(out)
-        self.rank, self.world = int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+        self.rank, self.world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
         self.device = self._setup_device()
         self.ds = open_dataset(data)
-        if self.ds.action_dim != model_cfg.action_dim:
+        if (model_cfg.action_dim, model_cfg.action_names) != (self.ds.action_dim, self.ds.meta.action_names):
             model_cfg = model_cfg.replace(action_dim=self.ds.action_dim, action_names=self.ds.meta.action_names)
         torch.manual_seed(cfg.seed)
         self.split: Split = split_episodes(self.ds.num_episodes, cfg.val_fraction, seed=cfg.seed)
@@ -125,7 +125,7 @@ class Trainer:
             backend = "nccl" if torch.cuda.is_available() else "gloo"
             torch.distributed.init_process_group(backend)
         if torch.cuda.is_available():
-            local = int(os.environ.get("LOCAL_RANK", 0))
+            local = int(os.environ.get("LOCAL_RANK", "0"))
             torch.cuda.set_device(local)
             return torch.device("cuda", local)
         return torch.device("cpu")

@@ -1,0 +1,113 @@
+"""What every `cape eval` command shares: options, the checkpoint, and held-out PushT episodes.
+
+Without `--data`, held-out episodes are generated from `--seed` with the PushT generator, so any seed
+is a fresh test set (the demo model trains on `cape data pusht --seed 0`: use another seed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from cape import DEMO_CHECKPOINT
+from cape.checkpoint import load_checkpoint
+from cape.data.format import Dataset, Episode, open_dataset
+from cape.data.pusht import Trajectory, episode_seeds, generate_episode
+from cape.errors import CheckpointError
+from cape.model import CapeModel
+
+DEFAULT_SEED = 1  # not the training data's seed 0
+PREVIEW_CHECKPOINT = Path("runs/demo/model.safetensors")
+
+
+def add_common_args(p: argparse.ArgumentParser, episodes: int) -> None:
+    p.add_argument("--checkpoint", type=Path, default=DEMO_CHECKPOINT, help="model (default: the bundled demo)")
+    p.add_argument("--data", type=Path, default=None,
+                   help="native dataset of held-out episodes (default: generate PushT episodes from --seed)")
+    p.add_argument("--episodes", type=int, default=episodes, help="held-out episodes to evaluate")
+    p.add_argument("--seed", type=int, default=DEFAULT_SEED, help="seed of the generated episodes and the planner")
+    p.add_argument("--json", type=Path, default=None, help="also write the results here")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (1 is fastest on a 2-core machine that is busy with another job)")
+    p.add_argument("--image-size", type=int, default=None,
+                   help="side of generated frames (default: the checkpoint's training data, else 96)")
+
+
+def load_model(path: Path, threads: int | None = None) -> CapeModel:
+    """The checkpoint in eval mode; a missing bundled demo gets a hint instead of a bare path error."""
+    if threads:
+        torch.set_num_threads(threads)
+    if not path.is_file() and path == DEMO_CHECKPOINT:
+        hint = f" (a preview may be at {PREVIEW_CHECKPOINT}: pass --checkpoint)" if PREVIEW_CHECKPOINT.is_file() else ""
+        raise CheckpointError(f"the bundled demo checkpoint {path} is not there yet{hint}")
+    return load_checkpoint(path).eval()
+
+
+def data_image_size(model: CapeModel, requested: int | None) -> int:
+    """Frame side the model was trained on (its checkpoint's data info), unless one is requested."""
+    if requested:
+        return requested
+    info = getattr(model, "checkpoint_info", None)
+    data_info = info.metadata.get("data_info", {}) if info is not None else {}
+    return int(data_info.get("image_size", 96))
+
+
+def generate_trajectories(seed: int, episodes: int, steps: int, image_size: int,
+                          stride: int = 5) -> list[Trajectory]:
+    """`episodes` PushT episodes of `steps` model steps, reproducible from `seed`."""
+    from cape.sim.pusht import PushTSim
+
+    sim = PushTSim(image_size=image_size, stride=stride)
+    return [generate_episode(s, steps, stride, image_size, sim=sim) for s in episode_seeds(seed, episodes)]
+
+
+@dataclass
+class EpisodeList:
+    """Generated episodes behind the same `episode(i)` / `num_episodes` interface as a native Dataset."""
+
+    trajectories: list[Trajectory]
+    action_units: str = "px of the 512x512 PushT workspace (relative pusher target)"
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.trajectories)
+
+    def episode(self, i: int) -> Episode:
+        t = self.trajectories[i]
+        return Episode(t.frames, t.actions, t.states)
+
+
+def held_out(args: argparse.Namespace, model: CapeModel, steps: int) -> tuple[Dataset | EpisodeList, list[int]]:
+    """The episodes to evaluate: the first `--episodes` of `--data` (a file of held-out episodes: not the
+    training file, whose validation split is random), or freshly generated ones."""
+    if args.data is not None:
+        ds = open_dataset(args.data)
+        return ds, list(range(min(args.episodes, ds.num_episodes)))
+    size = data_image_size(model, args.image_size)
+    return EpisodeList(generate_trajectories(args.seed, args.episodes, steps, size)), list(range(args.episodes))
+
+
+def action_units(source: Dataset | EpisodeList) -> str:
+    return source.meta.action_units if isinstance(source, Dataset) else source.action_units
+
+
+def write_json(path: Path | None, data: dict[str, Any]) -> None:
+    if path is None:
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2, default=_jsonable) + "\n")
+    print(f"wrote {path}")
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")

@@ -1,0 +1,159 @@
+"""The CAPE service wire contract: every request, answer and error body, as pydantic models.
+
+The server validates requests with these very classes, so the contract is written once (DESIGN.md §7).
+Field names are fixed by the service issue: add fields freely, rename none.
+
+- Images are base64 strings of PNG or JPEG bytes; a `data:image/...;base64,` prefix is accepted.
+- Actions are nested lists in the checkpoint's raw units (see `InfoResponse.action_names`).
+- Requests reject unknown fields (a typo must not be silently ignored); answers ignore unknown fields,
+  so an older client keeps working against a newer server that adds fields.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+# Non-finite numbers are client mistakes: JSON `NaN`/`Infinity` literals parse, then fail here (422).
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Image = Annotated[str, Field(min_length=1, description="base64 PNG or JPEG bytes; a data:image/...;base64, "
+                                                       "prefix is accepted")]
+Positive = Annotated[int, Field(ge=1)]
+
+# A real 4x4 grey PNG, so the /docs examples can be sent as they are.
+EXAMPLE_PNG = "iVBORw0KGgoAAAANSUhEUgAAAAQAAAAECAIAAAAmkwkpAAAAFElEQVR4nGNsaGhggAEmBiSAmwMATAQBiKsEou0AAAAASUVORK5CYII="
+
+
+class _Request(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class _Response(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+
+
+class ActionBounds(_Request):
+    """Per-dimension action limits in raw units; candidates are clipped to them."""
+
+    low: list[Finite] = Field(min_length=1, description="(A,) lower limits")
+    high: list[Finite] = Field(min_length=1, description="(A,) upper limits")
+
+
+class PlanRequest(_Request):
+    """Plan actions from the current image towards the goal image with CEM. Unset knobs take server defaults."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"image": EXAMPLE_PNG, "goal": EXAMPLE_PNG, "horizon": 5, "samples": 300, "iterations": 15,
+         "elites": 10, "steps": 1, "seed": 0},
+    ]})
+
+    image: Image
+    goal: Image
+    horizon: Positive | None = Field(None, description="H, planned steps; at most the model's horizon")
+    samples: Positive | None = Field(None, description="N candidate sequences per CEM iteration")
+    iterations: Positive | None = Field(None, description="J CEM iterations")
+    elites: Annotated[int, Field(ge=2)] | None = Field(None, description="K elites refitted per iteration")
+    steps: Positive | None = Field(None, description="m actions returned for execution (default: all H)")
+    seed: Annotated[int, Field(ge=0, lt=2**63)] | None = Field(None, description="same seed, same plan")
+    warm_start: list[list[Finite]] | None = Field(None, description="H x A initial mean in raw units, e.g. "
+                                                                    "the previous plan shifted by the executed steps")
+    bounds: ActionBounds | None = None
+    cost: Literal["final", "all"] | None = Field(None, description="'final': cost of the last predicted step "
+                                                                   "(paper); 'all': mean over every step")
+
+
+class PlanResponse(_Response):
+    actions: list[list[float]] = Field(description="steps x A, raw units: execute these")
+    plan: list[list[float]] = Field(description="H x A, the whole planned sequence (mu^J), raw units")
+    cost: float = Field(description="1 - cos(prediction, goal) of the plan")
+    costs: list[float] = Field(description="best candidate cost of each CEM iteration")
+    timing_ms: dict[str, float] = Field(description="decode, queue, encode, plan, total (server side)")
+    seed: int | None = Field(None, description="the seed used (drawn by the server when not given)")
+    horizon: int | None = None
+    batch_size: int | None = Field(None, description="requests planned together in lockstep with this one")
+
+
+class EncodeRequest(_Request):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"images": [EXAMPLE_PNG]}]})
+
+    images: list[Image] = Field(min_length=1)
+
+
+class EncodeResponse(_Response):
+    embeddings: list[list[float]] = Field(description="one projected state token (unit vector) per image")
+
+
+class PredictRequest(_Request):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"image": EXAMPLE_PNG, "actions": [[[10.0, 0.0], [10.0, 0.0]], [[0.0, -5.0], [0.0, -5.0]]],
+         "goal": EXAMPLE_PNG},
+    ]})
+
+    image: Image
+    actions: list[list[list[Finite]]] = Field(description="N x H x A action sequences, raw units")
+    goal: Image | None = None
+
+
+class PredictResponse(_Response):
+    predictions: list[list[list[float]]] = Field(description="N x H x D projected predictions (unit vectors)")
+    costs: list[float] | None = Field(None, description="N costs 1 - cos(final prediction, goal), with a goal")
+
+
+class RetrieveRequest(_Request):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"image": EXAMPLE_PNG, "actions": [[10.0, 0.0], [10.0, 0.0]], "candidates": [EXAMPLE_PNG, EXAMPLE_PNG],
+         "k": 1},
+    ]})
+
+    image: Image
+    actions: list[list[Finite]] = Field(description="H x A, raw units")
+    candidates: list[Image] = Field(min_length=1)
+    k: Positive = Field(5, description="how many ranked candidates to return (at most len(candidates))")
+
+
+class RetrieveResult(_Response):
+    index: int = Field(description="position in the request's candidates")
+    score: float = Field(description="cosine similarity of the prediction and the candidate's state token")
+
+
+class RetrieveResponse(_Response):
+    results: list[RetrieveResult]
+
+
+class InfoResponse(_Response):
+    encoder: str
+    image_size: int
+    action_dim: int
+    action_names: list[str]
+    horizon: int = Field(description="the model's max horizon")
+    checkpoint_sha256: str
+    model: str | None = None
+    embedding_dim: int | None = None
+    parameters: int | None = None
+    device: str | None = None
+    dtype: str | None = None
+    version: str | None = None
+    defaults: dict[str, int] = Field(default_factory=dict)
+    limits: dict[str, int | float] = Field(default_factory=dict)
+    batching: dict[str, int | float] = Field(default_factory=dict)
+
+
+class HealthResponse(_Response):
+    status: str
+
+
+class ReadyResponse(_Response):
+    status: str
+    detail: str | None = None
+
+
+class ErrorDetail(_Response):
+    code: str = Field(description="machine-readable: invalid_request, invalid_image, limit_exceeded, ...")
+    message: str = Field(description="what is wrong and the limit it broke")
+    field: str | None = Field(None, description="dotted path of the offending field, e.g. actions.0.1")
+    request_id: str | None = None
+
+
+class ErrorBody(_Response):
+    error: ErrorDetail

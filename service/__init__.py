@@ -1,0 +1,6 @@
+"""The CAPE HTTP planning service (DESIGN.md §7): `create_app(Settings())`, or `cape serve`."""
+
+from service.app import create_app
+from service.settings import Settings
+
+__all__ = ["Settings", "create_app"]

@@ -1,0 +1,29 @@
+"""Optional API keys: `Authorization: Bearer <key>`, compared in constant time. No keys = open server."""
+
+from __future__ import annotations
+
+import hmac
+
+from fastapi import Request
+
+from service.errors import ApiError
+
+
+def require_api_key(request: Request) -> None:
+    """FastAPI dependency of the /v1 routers; health and metrics routes do not use it."""
+    keys: list[str] = request.app.state.settings.api_keys
+    if not keys:
+        return
+    scheme, _, token = request.headers.get("authorization", "").partition(" ")
+    if scheme.lower() != "bearer" or not _matches(token.strip(), keys):
+        raise ApiError(401, "unauthorized", "missing or invalid API key (send Authorization: Bearer <key>)",
+                       "Authorization", headers={"WWW-Authenticate": "Bearer"})
+
+
+def _matches(token: str, keys: list[str]) -> bool:
+    # Compare against every key without stopping early, so timing does not reveal which one nearly matched.
+    given = token.encode()
+    found = False
+    for key in keys:
+        found |= hmac.compare_digest(given, key.encode())
+    return found

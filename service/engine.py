@@ -1,0 +1,198 @@
+"""The torch side of the service: batches of jobs -> results. Only the worker thread calls this module.
+
+- /plan: each request's context and goal token are computed on its own image (batch of one), so they are
+  bit-identical to an unbatched request; then all requests of the batch run CEM in lockstep in one
+  `plan()` call (B problems, each with its own seed, warm start and steps).
+- /encode, /predict, /retrieve: images of the same size are concatenated into one forward.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections import OrderedDict, defaultdict
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from cape.model import CapeModel, Context
+from cape.plan.cem import Bounds, CEMConfig, candidate_costs, goal_tokens, plan
+from service.images import Frame
+from service.jobs import EncodeJob, PlanJob, PredictJob, RetrieveJob
+from service.metrics import Metrics
+
+_CHUNK = 64  # images per encoder forward: bounds peak memory on large /retrieve requests
+Result = dict[str, Any]
+
+
+class Engine:
+    def __init__(self, model: CapeModel, *, bf16: bool, goal_cache_size: int, metrics: Metrics) -> None:
+        self.model, self.bf16, self.metrics = model, bf16, metrics
+        self.cache_size = goal_cache_size
+        self._goals: OrderedDict[str, torch.Tensor] = OrderedDict()  # digest -> (1, p); LRU
+        self.runners: dict[str, Callable[[list[Any]], list[Result]]] = {
+            "plan": self.plan_batch, "encode": self.encode_batch,
+            "predict": self.predict_batch, "retrieve": self.retrieve_batch}
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.model.parameters()).device
+
+    # --- /plan ------------------------------------------------------------------------------------------
+
+    def plan_batch(self, jobs: list[PlanJob]) -> list[Result]:
+        t0 = time.perf_counter()
+        ctxs = [self.model.context(_batch([j.image])) for j in jobs]
+        goals = [self.goal_token(j.goal) for j in jobs]
+        encode_ms = 1000 * (time.perf_counter() - t0)
+        cfg = jobs[0].cfg
+        _, info = plan(self.model, cat_contexts(ctxs), torch.cat(goals), cfg, bounds=_bounds(jobs[0]),
+                       warm_start=self._warm(jobs), seeds=[j.seed for j in jobs])
+        # plan()'s final cost of mu^J is one (B, 1) forward whose last bits depend on B; recompute it per
+        # request on its own context so the answer is bit-identical to the unbatched one (one cheap pass).
+        costs = [float(candidate_costs(self.model, c, g, info.mean[b : b + 1, None], cfg)[0, 0])
+                 for b, (c, g) in enumerate(zip(ctxs, goals, strict=True))]
+        self.metrics.plans.inc(len(jobs))
+        self.metrics.cem_iterations.inc(len(jobs) * cfg.iterations)
+        self.metrics.plan_forwards.inc(cfg.iterations + 1)
+        timing = {"encode": encode_ms, "plan": info.timing_ms["plan"]}
+        return [{"actions": info.plan[b, : j.steps].tolist(), "plan": info.plan[b].tolist(), "cost": costs[b],
+                 "costs": info.costs[b].tolist(), "timing_ms": dict(timing), "seed": j.seed,
+                 "horizon": cfg.horizon, "batch_size": len(jobs)} for b, j in enumerate(jobs)]
+
+    def _warm(self, jobs: list[PlanJob]) -> torch.Tensor | None:
+        """(B, H, A) normalised warm starts; zeros (= the default mu^0) for requests without one."""
+        if all(j.warm_start is None for j in jobs):
+            return None
+        cfg = jobs[0].cfg
+        warm = torch.zeros(len(jobs), cfg.horizon, self.model.config.action_dim, device=self.device)
+        for b, j in enumerate(jobs):
+            if j.warm_start is not None:
+                warm[b] = self.model.normalize_actions(torch.as_tensor(j.warm_start, device=self.device))
+        return warm
+
+    def goal_token(self, frame: Frame) -> torch.Tensor:
+        """(1, p) goal token, cached by the image's hash: an MPC loop sends the same goal every step."""
+        hit = self._goals.get(frame.digest)
+        self.metrics.goal_cache.labels(result="hit" if hit is not None else "miss").inc()
+        if hit is not None:
+            self._goals.move_to_end(frame.digest)
+            return hit
+        token = goal_tokens(self.model, self.model.context(_batch([frame])))
+        if self.cache_size > 0:
+            self._goals[frame.digest] = token
+            while len(self._goals) > self.cache_size:
+                self._goals.popitem(last=False)
+        return token
+
+    def clear_cache(self) -> None:
+        self._goals.clear()
+
+    # --- /encode, /predict, /retrieve ------------------------------------------------------------------
+
+    def encode_batch(self, jobs: list[EncodeJob]) -> list[Result]:
+        frames = [f for j in jobs for f in j.frames]
+        emb = self.embed(frames).tolist()
+        out, start = [], 0
+        for j in jobs:
+            out.append({"embeddings": emb[start : start + len(j.frames)]})
+            start += len(j.frames)
+        return out
+
+    def predict_batch(self, jobs: list[PredictJob]) -> list[Result]:
+        n_max = max(j.actions.shape[0] for j in jobs)
+        acts = torch.zeros(len(jobs), n_max, *jobs[0].actions.shape[1:], device=self.device)
+        for b, j in enumerate(jobs):  # padding candidates are independent of the real ones (per-candidate attn)
+            acts[b, : j.actions.shape[0]] = self._normalised(j.actions)
+        with self._autocast():
+            u = self.model.project(self.model.predict(self.contexts([j.image for j in jobs]), acts)).float()
+        return [self._prediction(u[b, : j.actions.shape[0]], j) for b, j in enumerate(jobs)]
+
+    def _prediction(self, u: torch.Tensor, job: PredictJob) -> Result:
+        """u: (N, H, p) -> predictions, and costs 1 - cos(final prediction, goal) when a goal is given."""
+        out: Result = {"predictions": u.tolist(), "costs": None}
+        if job.goal is not None:
+            goal = self.goal_token(job.goal).float()[0]
+            out["costs"] = (1.0 - (u[:, -1] * goal).sum(-1)).tolist()
+        return out
+
+    def retrieve_batch(self, jobs: list[RetrieveJob]) -> list[Result]:
+        acts = torch.stack([self._normalised(j.actions) for j in jobs])[:, None]  # (B, 1, H, A)
+        with self._autocast():
+            z = self.model.predict(self.contexts([j.image for j in jobs]), acts)[:, 0, -1]
+            queries = self.model.project(z).float()  # (B, p)
+        keys = self.embed([f for j in jobs for f in j.candidates])
+        out, start = [], 0
+        for b, j in enumerate(jobs):
+            scores = keys[start : start + len(j.candidates)] @ queries[b]
+            start += len(j.candidates)
+            top = scores.topk(min(j.k, scores.shape[0]))
+            out.append({"results": [{"index": int(i), "score": float(s)}
+                                    for s, i in zip(top.values, top.indices, strict=True)]})
+        return out
+
+    # --- shared ------------------------------------------------------------------------------------------
+
+    def embed(self, frames: Sequence[Frame]) -> torch.Tensor:
+        """Frames -> projected empty-action state tokens (n, p), fp32."""
+        with self._autocast():
+            ctx = self.contexts(frames)
+            return self.model.project(self.model.encode_state(ctx)).float()
+
+    def contexts(self, frames: Sequence[Frame]) -> Context:
+        """One Context for `frames`, in order; frames of equal size share a forward (chunks of 64)."""
+        groups: dict[tuple[int, ...], list[int]] = defaultdict(list)
+        for i, f in enumerate(frames):
+            groups[f.array.shape].append(i)
+        parts, order = [], []
+        for idx in groups.values():
+            for chunk in _chunks(idx, _CHUNK):
+                parts.append(self.model.context(_batch([frames[i] for i in chunk])))
+                order += chunk
+        ctx = cat_contexts(parts)
+        return ctx if order == sorted(order) else ctx.select(torch.as_tensor(np.argsort(order)))
+
+    def _normalised(self, raw: np.ndarray) -> torch.Tensor:
+        return self.model.normalize_actions(torch.as_tensor(raw, dtype=torch.float32, device=self.device))
+
+    def _autocast(self) -> contextlib.AbstractContextManager[Any]:
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16)
+
+
+def cat_contexts(parts: list[Context]) -> Context:
+    """Concatenate contexts along the batch, K/V included."""
+    if len(parts) == 1:
+        return parts[0]
+    tokens = torch.cat([c.tokens for c in parts])
+    if any(c.kv is None for c in parts):
+        return Context(tokens)
+    layers = len(parts[0].kv or [])
+    kv = [(torch.cat([c.kv[i][0] for c in parts]), torch.cat([c.kv[i][1] for c in parts]))  # type: ignore[index]
+          for i in range(layers)]
+    return Context(tokens, kv)
+
+
+def warmup_jobs(model: CapeModel, bf16: bool) -> tuple[PlanJob, EncodeJob]:
+    """A tiny plan and encode on a black frame: first-call allocations happen before /readyz says ready."""
+    size = model.config.image_size
+    frame = Frame(np.zeros((size, size, 3), dtype=np.uint8), "warmup")
+    cfg = CEMConfig(horizon=model.config.horizon, samples=8, elites=2, iterations=1, bf16=bf16)
+    return PlanJob(frame, frame, cfg, 0, 1, None, None), EncodeJob([frame])
+
+
+def _bounds(job: PlanJob) -> Bounds | None:
+    if job.bounds is None:
+        return None
+    low, high = job.bounds
+    return Bounds(torch.tensor(low, dtype=torch.float32), torch.tensor(high, dtype=torch.float32))
+
+
+def _batch(frames: Sequence[Frame]) -> torch.Tensor:
+    return torch.from_numpy(np.stack([f.array for f in frames]))
+
+
+def _chunks(items: list[int], size: int) -> Iterator[list[int]]:
+    for i in range(0, len(items), size):
+        yield items[i : i + size]

@@ -1,0 +1,89 @@
+"""Error answers: every client mistake is a 4xx `{"error": {"code", "message", "field"}}`.
+
+Unexpected exceptions never reach the wire as tracebacks: `service.middleware` logs them and answers a
+plain 500 (it sits outside every route, so it also catches what the handlers here do not).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import ValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from cape.errors import CapeInputError
+from cape_client.wire import ErrorBody, ErrorDetail
+
+_STATUS_CODES = {400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: "not_found",
+                 405: "method_not_allowed", 413: "body_too_large", 415: "unsupported_media_type",
+                 422: "invalid_request", 429: "too_many_requests", 503: "unavailable", 504: "timeout"}
+
+
+class ApiError(StarletteHTTPException):
+    """A deliberate error answer. An HTTPException subclass, so FastAPI re-raises it unchanged even from
+    inside body parsing (where the streamed body-size check fires)."""
+
+    def __init__(self, status: int, code: str, message: str, field: str | None = None,
+                 headers: dict[str, str] | None = None) -> None:
+        super().__init__(status_code=status, detail=message, headers=headers)
+        self.code, self.message, self.field = code, message, field
+
+
+def error_response(request: Request | None, status: int, code: str, message: str, field: str | None = None,
+                   headers: dict[str, str] | None = None) -> JSONResponse:
+    rid = _request_id(request)
+    body = ErrorBody(error=ErrorDetail(code=code, message=message, field=field, request_id=rid))
+    return JSONResponse(body.model_dump(), status_code=status, headers=headers)
+
+
+def field_path(loc: Sequence[Any]) -> str:
+    """("body", "actions", 0, 1) -> "actions.0.1"; the body itself (malformed JSON) -> "body"."""
+    parts = [str(p) for p in loc if p != "body"]
+    if not parts or (len(loc) == 2 and loc[0] == "body" and isinstance(loc[1], int)):
+        return "body"
+    return ".".join(parts)
+
+
+def body_validation_error(exc: ValidationError) -> RequestValidationError:
+    """A pydantic error from validating a hand-parsed body, shaped like FastAPI's own."""
+    return RequestValidationError([{**e, "loc": ("body", *e["loc"])} for e in exc.errors()])
+
+
+async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
+    return error_response(request, exc.status_code, exc.code, exc.message, exc.field, exc.headers)
+
+
+async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+    code = _STATUS_CODES.get(exc.status_code, "error")
+    return error_response(request, exc.status_code, code, str(exc.detail), None, exc.headers)
+
+
+async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+    first = exc.errors()[0] if exc.errors() else {"loc": ("body",), "msg": "invalid request", "type": ""}
+    field = field_path(first.get("loc", ("body",)))
+    if first.get("type") == "json_invalid":
+        reason = (first.get("ctx") or {}).get("error", "cannot parse")
+        return error_response(request, 400, "malformed_json", f"malformed JSON body: {reason}", "body")
+    message = f"{field}: {first.get('msg')}"
+    if len(exc.errors()) > 1:
+        message += f" (and {len(exc.errors()) - 1} more errors)"
+    return error_response(request, 422, "invalid_request", message, field)
+
+
+async def _cape_input_error(request: Request, exc: CapeInputError) -> JSONResponse:
+    return error_response(request, 422, "invalid_request", str(exc), exc.field)
+
+
+def install(app: FastAPI) -> None:
+    app.add_exception_handler(ApiError, _api_error)  # type: ignore[arg-type]
+    app.add_exception_handler(StarletteHTTPException, _http_error)  # type: ignore[arg-type]
+    app.add_exception_handler(RequestValidationError, _validation_error)  # type: ignore[arg-type]
+    app.add_exception_handler(CapeInputError, _cape_input_error)  # type: ignore[arg-type]
+
+
+def _request_id(request: Request | None) -> str | None:
+    return None if request is None else request.scope.get("state", {}).get("request_id")

@@ -1,0 +1,1 @@
+"""One router per endpoint group: plan, model (encode/predict/retrieve), info, health (+ metrics)."""

@@ -1,0 +1,33 @@
+"""GET /healthz (alive), /readyz (503 until loaded and warmed), /metrics (Prometheus). No API key needed."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request, Response
+from fastapi.responses import JSONResponse
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+from cape_client.wire import HealthResponse, ReadyResponse
+from service.deps import worker_of
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/healthz", response_model=HealthResponse, summary="Liveness: the process answers")
+async def healthz() -> HealthResponse:
+    return HealthResponse(status="ok")
+
+
+@router.get("/readyz", response_model=ReadyResponse, responses={503: {"model": ReadyResponse}},
+            summary="Readiness: 200 once the model is loaded and warmed up, 503 before")
+async def readyz(request: Request) -> Response:
+    worker = worker_of(request)
+    if worker.ready.is_set():
+        return JSONResponse(ReadyResponse(status="ready").model_dump())
+    status = "failed" if worker.load_error else "loading"
+    body = ReadyResponse(status=status, detail=worker.load_error)
+    return JSONResponse(body.model_dump(), status_code=503, headers={"Retry-After": "1"})
+
+
+@router.get("/metrics", summary="Prometheus metrics", response_class=Response)
+async def metrics(request: Request) -> Response:
+    return Response(generate_latest(worker_of(request).metrics.registry), media_type=CONTENT_TYPE_LATEST)

@@ -1,0 +1,65 @@
+"""Service settings from the environment (prefix CAPE_), through pydantic-settings.
+
+    CAPE_CHECKPOINT=model.safetensors CAPE_API_KEYS=key1,key2 CAPE_MAX_BATCH=8 cape serve --port 8000
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from cape import DEMO_CHECKPOINT
+
+MiB = 1024 * 1024
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="CAPE_", extra="ignore")
+
+    checkpoint: Path = DEMO_CHECKPOINT
+    device: str = "cpu"
+    dtype: Literal["fp32", "bf16"] = "fp32"
+    # torch intra-op threads of the worker; None = torch's default. On a shared CPU, fewer threads than cores
+    # avoids oversubscription (measured here: 2 threads beside a training job ran CEM ~100x slower than 1).
+    threads: int | None = Field(None, ge=1)
+    # Loopback by default: exposing the server is a deliberate choice (--host 0.0.0.0).
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    # Comma-separated in the environment; empty = open server. repr=False keeps keys out of logs.
+    api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list, repr=False)
+
+    # Batching: the worker waits up to max_wait_ms for more requests of the same kind, up to max_batch.
+    max_batch: int = Field(8, ge=1, le=256)
+    max_wait_ms: float = Field(5.0, ge=0, le=10_000)
+    queue_size: int = Field(64, ge=1)
+    request_timeout_s: float = Field(30.0, gt=0)
+
+    # Limits: every one is checked before any work is done, and answered 4xx naming the limit.
+    max_body_bytes: int = Field(32 * MiB, ge=1)
+    max_image_bytes: int = Field(4 * MiB, ge=1)
+    max_image_pixels: int = Field(2048 * 2048, ge=1)
+    max_samples: int = Field(2000, ge=2)
+    max_iterations: int = Field(100, ge=1)
+    max_candidates: int = Field(1024, ge=1)
+    max_images: int = Field(64, ge=1)
+    goal_cache_size: int = Field(256, ge=0)
+
+    # CEM defaults for knobs a request leaves out (paper: N = 300, K = 10, J = 15, H = 5).
+    default_horizon: int = Field(5, ge=1)
+    default_samples: int = Field(300, ge=2)
+    default_iterations: int = Field(15, ge=1)
+    default_elites: int = Field(10, ge=2)
+
+    access_log: bool = True
+    log_level: str = "info"
+
+    @field_validator("api_keys", mode="before")
+    @classmethod
+    def _split_keys(cls, value: object) -> object:
+        """"a, b,,c" -> ["a", "b", "c"]: the environment holds one comma-separated string."""
+        if isinstance(value, str):
+            return [k.strip() for k in value.split(",") if k.strip()]
+        return value

@@ -1,0 +1,193 @@
+"""One thread owns the model and the device and runs every torch call; routes only enqueue and await.
+
+The queue is bounded (full -> `QueueFull`, answered 503 with Retry-After). The batcher takes the oldest job,
+then gathers queued jobs with the same key (same kind and, for /plan, the same CEM config) for up to
+`max_wait_ms`, at most `max_batch` in all, and runs them as one batch. Jobs of other keys keep their place.
+Every job carries a deadline: one that expired while queued is dropped without running.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from cape.model import CapeModel
+from service.engine import Engine, warmup_jobs
+from service.jobs import Job
+from service.metrics import Metrics
+from service.settings import Settings
+
+log = logging.getLogger("cape.service")
+Loader = Callable[[Settings], CapeModel]
+
+
+class QueueFull(Exception):
+    """The bounded queue holds `queue_size` jobs already."""
+
+
+class NotReady(Exception):
+    """The model is not loaded and warmed up (yet, or its load failed)."""
+
+
+@dataclass(eq=False)
+class _Work:
+    kind: str
+    job: Job
+    deadline: float  # time.monotonic()
+    enqueued: float = field(default_factory=time.monotonic)
+    future: cf.Future = field(default_factory=cf.Future)
+
+
+class Worker:
+    def __init__(self, settings: Settings, loader: Loader, metrics: Metrics) -> None:
+        self.settings, self.loader, self.metrics = settings, loader, metrics
+        self.engine: Engine | None = None
+        self.ready = threading.Event()
+        self.load_error: str | None = None
+        self._queue: deque[_Work] = deque()
+        self._cond = threading.Condition()
+        self._stopping = False
+        self._thread = threading.Thread(target=self._main, name="cape-worker", daemon=True)
+
+    @property
+    def model(self) -> CapeModel:
+        if self.engine is None:
+            raise NotReady(self.load_error or "the model is still loading")
+        return self.engine.model
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, timeout: float = 10.0) -> None:
+        with self._cond:
+            self._stopping = True
+            self._cond.notify_all()
+        self._thread.join(timeout)
+
+    def submit(self, kind: str, job: Job, timeout_s: float) -> cf.Future:
+        """Enqueue `job`; the future resolves to its result (a dict) or raises its exception."""
+        if not self.ready.is_set():
+            raise NotReady(self.load_error or "the model is still loading")
+        work = _Work(kind, job, time.monotonic() + timeout_s)
+        with self._cond:
+            if len(self._queue) >= self.settings.queue_size:
+                self.metrics.rejected.inc()
+                raise QueueFull(f"the queue is full ({self.settings.queue_size} requests waiting)")
+            self._queue.append(work)
+            self.metrics.queue_depth.set(len(self._queue))
+            self._cond.notify()
+        return work.future
+
+    # --- the worker thread -------------------------------------------------------------------------------
+
+    def _main(self) -> None:
+        if not self._load():
+            return
+        with torch.inference_mode():
+            while (batch := self._next_batch()) is not None:
+                self._run(batch)
+
+    def _load(self) -> bool:
+        """Load the checkpoint and warm up, in this thread (it owns the model from here on)."""
+        try:
+            if self.settings.threads:
+                torch.set_num_threads(self.settings.threads)  # from this thread: it runs every forward
+            model = self.loader(self.settings)
+            bf16 = self.settings.dtype == "bf16"
+            engine = Engine(model, bf16=bf16, goal_cache_size=self.settings.goal_cache_size, metrics=Metrics())
+            plan_job, encode_job = warmup_jobs(model, bf16)
+            with torch.inference_mode():
+                engine.plan_batch([plan_job])
+                engine.encode_batch([encode_job])
+            engine.clear_cache()
+            engine.metrics = self.metrics  # warm-up does not count in the served metrics
+        except Exception as exc:
+            log.exception("loading the model failed")
+            self.load_error = f"loading the model failed: {exc}"
+            return False
+        self.engine = engine
+        self.ready.set()
+        self.metrics.ready.set(1)
+        log.info("model ready", extra={"checkpoint": str(self.settings.checkpoint)})
+        return True
+
+    def _next_batch(self) -> list[_Work] | None:
+        with self._cond:
+            while not self._queue and not self._stopping:
+                self._cond.wait()
+            if self._stopping:
+                return None
+            batch = [self._queue.popleft()]
+            until = time.monotonic() + self.settings.max_wait_ms / 1000
+            while len(batch) < self.settings.max_batch:
+                self._take_matching(batch)
+                remaining = until - time.monotonic()
+                if len(batch) >= self.settings.max_batch or remaining <= 0 or self._stopping:
+                    break
+                self._cond.wait(remaining)
+            self.metrics.queue_depth.set(len(self._queue))
+            return batch
+
+    def _take_matching(self, batch: list[_Work]) -> None:
+        """Move queued jobs with the batch's key into it, oldest first (caller holds the lock)."""
+        key = batch[0].job.key
+        for work in list(self._queue):
+            if len(batch) >= self.settings.max_batch:
+                return
+            if work.job.key == key:
+                self._queue.remove(work)
+                batch.append(work)
+
+    def _run(self, batch: list[_Work]) -> None:
+        live = [w for w in batch if self._claim(w)]
+        if not live:
+            return
+        self.metrics.batch_size.labels(kind=live[0].kind).observe(len(live))
+        self.metrics.batches.labels(kind=live[0].kind).inc()
+        started = time.monotonic()
+        try:
+            results = self._execute(live[0].kind, [w.job for w in live])
+        except Exception as exc:
+            if len(live) == 1:
+                live[0].future.set_exception(exc)
+                return
+            # One bad request must not fail the others: rerun each alone, each gets its own answer.
+            for w in live:
+                self._run_one(w)
+            return
+        for w, r in zip(live, results, strict=True):
+            _deliver(w, r, started)
+
+    def _run_one(self, work: _Work) -> None:
+        started = time.monotonic()
+        try:
+            _deliver(work, self._execute(work.kind, [work.job])[0], started)
+        except Exception as exc:
+            work.future.set_exception(exc)
+
+    def _execute(self, kind: str, jobs: list[Any]) -> list[dict[str, Any]]:
+        assert self.engine is not None  # the loop runs only after a successful load
+        return self.engine.runners[kind](jobs)
+
+    def _claim(self, work: _Work) -> bool:
+        """Mark `work` running; False when its caller gave up (cancelled) or its deadline passed in the queue."""
+        if not work.future.set_running_or_notify_cancel():
+            return False
+        if time.monotonic() > work.deadline:  # the route counts the timeout when this reaches it
+            work.future.set_exception(TimeoutError("the request's deadline passed while it was queued"))
+            return False
+        return True
+
+
+def _deliver(work: _Work, result: dict[str, Any], started: float) -> None:
+    if "timing_ms" in result:
+        result["timing_ms"]["queue"] = 1000 * (started - work.enqueued)
+    work.future.set_result(result)

@@ -1,0 +1,41 @@
+"""The curl one-liner of docs/service.md, run verbatim against a live server (only CAPE_URL is set)."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.integration
+
+DOC = Path(__file__).resolve().parents[2] / "docs" / "service.md"
+
+
+def documented_curl() -> str:
+    """The bash block between the curl-plan markers of docs/service.md."""
+    text = DOC.read_text()
+    section = re.search(r"<!-- curl-plan:start -->(.*?)<!-- curl-plan:end -->", text, re.S)
+    assert section, "docs/service.md lost its curl-plan markers"
+    block = re.search(r"```bash\n(.*?)```", section.group(1), re.S)
+    assert block, "no bash block between the curl-plan markers"
+    return block.group(1)
+
+
+@pytest.mark.skipif(shutil.which("curl") is None, reason="curl is not installed on this machine")
+def test_documented_curl_plans_from_two_image_files(server, pngs, tmp_path):
+    (tmp_path / "frame.png").write_bytes(pngs[0])
+    (tmp_path / "goal.png").write_bytes(pngs[5])
+    command = documented_curl()
+    assert command.lstrip().startswith("curl ") and "frame.png" in command and "goal.png" in command
+    env = {**os.environ, "CAPE_URL": server.url}
+    done = subprocess.run(["bash", "-c", command], cwd=tmp_path, env=env, capture_output=True, text=True,
+                          timeout=120, check=False)
+    assert done.returncode == 0, done.stderr + done.stdout
+    body = json.loads(done.stdout)
+    assert len(body["actions"]) >= 1 and all(len(a) == 2 for a in body["actions"])
+    assert len(body["costs"]) == server.app.state.settings.default_iterations

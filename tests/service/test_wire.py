@@ -1,0 +1,46 @@
+"""The wire contract lives in cape-client, which must never import torch or cape."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+from pydantic import ValidationError
+
+from cape_client import PlanRequest, PlanResponse
+
+CLIENT = Path(__file__).resolve().parents[2] / "clients" / "python"
+
+
+def test_client_package_imports_without_torch():
+    code = "import sys, cape_client, cape_client.wire; assert not {'torch', 'cape'} & set(sys.modules), sys.modules"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False, cwd="/")
+    assert done.returncode == 0, done.stderr
+
+
+def test_client_dependencies_are_light():
+    deps = tomllib.loads((CLIENT / "pyproject.toml").read_text())["project"]["dependencies"]
+    names = {d.split(">")[0].split("=")[0].split("<")[0].strip() for d in deps}
+    assert names == {"httpx", "numpy", "pillow", "pydantic"}
+
+
+def test_contract_field_names():
+    assert {"image", "goal", "horizon", "samples", "iterations", "elites", "steps", "seed", "warm_start",
+            "bounds"} <= set(PlanRequest.model_fields)
+    assert {"actions", "plan", "cost", "costs", "timing_ms"} <= set(PlanResponse.model_fields)
+
+
+def test_requests_forbid_unknown_fields_answers_tolerate_them():
+    with pytest.raises(ValidationError):
+        PlanRequest(image="a", goal="b", horizn=3)
+    answer = PlanResponse.model_validate({"actions": [], "plan": [], "cost": 0.0, "costs": [], "timing_ms": {},
+                                          "added_by_a_newer_server": 1})
+    assert answer.cost == 0.0
+
+
+def test_nan_is_rejected_by_the_model():
+    with pytest.raises(ValidationError):
+        PlanRequest(image="a", goal="b", warm_start=[[float("nan"), 0.0]])
