@@ -1,5 +1,5 @@
 # docker compose -f docker/compose.yaml up
-# One CAPE server with its healthcheck; scale out with `--scale cape=3` behind the `lb` profile (docs/deploy.md).
+# One CAPE server with its healthcheck. Several replicas behind nginx: docker/compose.replicas.yaml (docs/deploy.md).
 services:
   cape:
     build:

@@ -11,15 +11,15 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
+from cape_client.wire import PlanRequest
 from fastapi import FastAPI
 
 import cape
 from cape.checkpoint import load_checkpoint
 from cape.model import CapeModel
-from cape_client.wire import PlanRequest
 from service import errors, logs
 from service.metrics import Metrics
-from service.middleware import BodyLimit, RequestContext
+from service.middleware import Arrivals, BodyLimit, RequestContext
 from service.routers import health, info, model, plan
 from service.settings import Settings
 from service.worker import Loader, Worker
@@ -56,6 +56,7 @@ def create_app(settings: Settings | None = None, *, loader: Loader | None = None
     for r in (plan.router, model.router, info.router, health.router):
         app.include_router(r)
     errors.install(app)
+    app.add_middleware(Arrivals, worker=worker)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(RequestContext, metrics=metrics, enabled=settings.access_log)  # outermost
     _document_plan_body(app)

@@ -6,14 +6,14 @@ import asyncio
 import time
 from typing import Any
 
+from cape_client.wire import ErrorBody
 from fastapi import Request
 
 from cape.config import CapeConfig
-from cape_client.wire import ErrorBody
 from service.errors import ApiError
 from service.jobs import Job
 from service.settings import Settings
-from service.worker import NotReady, QueueFull, Worker
+from service.worker import NotReadyError, QueueFullError, Worker
 
 # The error answers every /v1 route can give, for the OpenAPI page.
 ERRORS: dict[int | str, dict[str, Any]] = {
@@ -52,11 +52,12 @@ async def run_job(request: Request, kind: str, job: Job) -> dict[str, Any]:
     """Queue `job` on the worker and await its result, within what is left of the request's deadline."""
     settings, worker = settings_of(request), worker_of(request)
     remaining = max(settings.request_timeout_s - elapsed_ms(request) / 1000, 0.001)
+    arrived = request.scope.get("state", {}).pop("arriving", False)  # set by the Arrivals middleware
     try:
-        future = worker.submit(kind, job, remaining)
-    except QueueFull as exc:
+        future = worker.submit(kind, job, remaining, arrived=arrived)
+    except QueueFullError as exc:
         raise ApiError(503, "queue_full", f"{exc}; retry shortly", None, {"Retry-After": "1"}) from exc
-    except NotReady as exc:
+    except NotReadyError as exc:
         raise ApiError(503, "not_ready", str(exc), None, {"Retry-After": "1"}) from exc
     try:
         return await asyncio.wait_for(asyncio.wrap_future(future), remaining)

@@ -31,6 +31,7 @@ class Engine:
     def __init__(self, model: CapeModel, *, bf16: bool, goal_cache_size: int, metrics: Metrics) -> None:
         self.model, self.bf16, self.metrics = model, bf16, metrics
         self.cache_size = goal_cache_size
+        self.parameters = model.dynamics_parameters()  # for /v1/info, so that route touches no torch object
         self._goals: OrderedDict[str, torch.Tensor] = OrderedDict()  # digest -> (1, p); LRU
         self.runners: dict[str, Callable[[list[Any]], list[Result]]] = {
             "plan": self.plan_batch, "encode": self.encode_batch,
@@ -50,10 +51,7 @@ class Engine:
         cfg = jobs[0].cfg
         _, info = plan(self.model, cat_contexts(ctxs), torch.cat(goals), cfg, bounds=_bounds(jobs[0]),
                        warm_start=self._warm(jobs), seeds=[j.seed for j in jobs])
-        # plan()'s final cost of mu^J is one (B, 1) forward whose last bits depend on B; recompute it per
-        # request on its own context so the answer is bit-identical to the unbatched one (one cheap pass).
-        costs = [float(candidate_costs(self.model, c, g, info.mean[b : b + 1, None], cfg)[0, 0])
-                 for b, (c, g) in enumerate(zip(ctxs, goals, strict=True))]
+        costs = self._final_costs(ctxs, goals, info.mean, cfg) if len(jobs) > 1 else info.cost.tolist()
         self.metrics.plans.inc(len(jobs))
         self.metrics.cem_iterations.inc(len(jobs) * cfg.iterations)
         self.metrics.plan_forwards.inc(cfg.iterations + 1)
@@ -61,6 +59,13 @@ class Engine:
         return [{"actions": info.plan[b, : j.steps].tolist(), "plan": info.plan[b].tolist(), "cost": costs[b],
                  "costs": info.costs[b].tolist(), "timing_ms": dict(timing), "seed": j.seed,
                  "horizon": cfg.horizon, "batch_size": len(jobs)} for b, j in enumerate(jobs)]
+
+    def _final_costs(self, ctxs: list[Context], goals: list[torch.Tensor], mean: torch.Tensor,
+                     cfg: CEMConfig) -> list[float]:
+        """plan()'s cost of mu^J is one (B, 1) forward whose last bits depend on B: recompute it per request on
+        its own context, so a batched answer is bit-identical to the unbatched one (one cheap pass each)."""
+        return [float(candidate_costs(self.model, c, g, mean[b : b + 1, None], cfg)[0, 0])
+                for b, (c, g) in enumerate(zip(ctxs, goals, strict=True))]
 
     def _warm(self, jobs: list[PlanJob]) -> torch.Tensor | None:
         """(B, H, A) normalised warm starts; zeros (= the default mu^0) for requests without one."""

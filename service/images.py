@@ -59,7 +59,9 @@ def decode_bytes(raw: bytes, field: str, limits: ImageLimits) -> Frame:
             return Frame(_pixels(raw, field, limits), hashlib.sha256(raw).hexdigest())
     except Image.DecompressionBombError as exc:
         raise _too_large(field, "a decompression bomb", f"max_image_pixels={limits.max_pixels}") from exc
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+    except UnidentifiedImageError as exc:
+        raise ApiError(422, "invalid_image", f"{field}: not a PNG or JPEG image", field) from exc
+    except (OSError, SyntaxError, ValueError) as exc:  # truncated or corrupt image data
         raise ApiError(422, "invalid_image", f"{field}: not a readable PNG or JPEG image ({exc})", field) from exc
 
 

@@ -11,10 +11,10 @@ import secrets
 from typing import Any
 
 import numpy as np
+from cape_client.wire import EncodeRequest, PlanRequest, PredictRequest, RetrieveRequest
 
 from cape.config import CapeConfig
 from cape.plan.cem import CEMConfig
-from cape_client.wire import EncodeRequest, PlanRequest, PredictRequest, RetrieveRequest
 from service.errors import ApiError
 from service.images import ImageLimits, decode_b64
 from service.jobs import BoundsTuple, EncodeJob, PlanJob, PredictJob, RetrieveJob
@@ -32,7 +32,7 @@ def check_limit(field: str, value: int, setting: str, limit: int) -> None:
 
 def plan_job(req: PlanRequest, cfg: CapeConfig, settings: Settings) -> PlanJob:
     H = req.horizon or min(settings.default_horizon, cfg.horizon)
-    if H > cfg.horizon:
+    if cfg.horizon < H:
         raise ApiError(422, "limit_exceeded", f"horizon={H} exceeds the model's max horizon {cfg.horizon}", "horizon")
     samples = req.samples or settings.default_samples
     iterations = req.iterations or settings.default_iterations
@@ -78,7 +78,8 @@ def retrieve_job(req: RetrieveRequest, cfg: CapeConfig, settings: Settings) -> R
 def array(rows: Any, field: str, shape: tuple[int | None, ...]) -> np.ndarray:
     """Nested lists -> float32 array of `shape` (None = any length >= 1); ragged or misshapen -> 422."""
     try:
-        out = np.asarray(rows, dtype=np.float32)
+        with np.errstate(over="ignore"):  # overflow to inf is reported just below
+            out = np.asarray(rows, dtype=np.float32)
     except ValueError as exc:  # ragged nesting
         raise ApiError(422, "invalid_shape", f"{field} is ragged: every row must have the same length",
                        field) from exc
@@ -92,9 +93,9 @@ def array(rows: Any, field: str, shape: tuple[int | None, ...]) -> np.ndarray:
     return out
 
 
-def _check_horizon(H: int, cfg: CapeConfig) -> None:
-    if H > cfg.horizon:
-        raise ApiError(422, "limit_exceeded", f"actions have horizon {H}, above the model's max horizon "
+def _check_horizon(horizon: int, cfg: CapeConfig) -> None:
+    if horizon > cfg.horizon:
+        raise ApiError(422, "limit_exceeded", f"actions have horizon {horizon}, above the model's max horizon "
                        f"{cfg.horizon}", "actions")
 
 

@@ -1,8 +1,10 @@
 """One thread owns the model and the device and runs every torch call; routes only enqueue and await.
 
-The queue is bounded (full -> `QueueFull`, answered 503 with Retry-After). The batcher takes the oldest job,
-then gathers queued jobs with the same key (same kind and, for /plan, the same CEM config) for up to
-`max_wait_ms`, at most `max_batch` in all, and runs them as one batch. Jobs of other keys keep their place.
+The queue is bounded (full -> `QueueFullError`, answered 503 with Retry-After). The batcher takes the oldest
+job, then gathers queued jobs with the same key (same kind and, for /plan, the same CEM config), at most
+`max_batch` in all, and runs them as one batch; jobs of other keys keep their place. It waits for more only
+while requests are still *arriving* (entered the app, not yet queued: `arrive`/`submit(arrived=True)`), and
+never longer than `max_wait_ms`: a lone request runs at once, and a burst runs as soon as all of it is queued.
 Every job carries a deadline: one that expired while queued is dropped without running.
 """
 
@@ -29,11 +31,11 @@ log = logging.getLogger("cape.service")
 Loader = Callable[[Settings], CapeModel]
 
 
-class QueueFull(Exception):
+class QueueFullError(Exception):
     """The bounded queue holds `queue_size` jobs already."""
 
 
-class NotReady(Exception):
+class NotReadyError(Exception):
     """The model is not loaded and warmed up (yet, or its load failed)."""
 
 
@@ -53,6 +55,7 @@ class Worker:
         self.ready = threading.Event()
         self.load_error: str | None = None
         self._queue: deque[_Work] = deque()
+        self._arriving = 0  # requests between entering the app and reaching the queue
         self._cond = threading.Condition()
         self._stopping = False
         self._thread = threading.Thread(target=self._main, name="cape-worker", daemon=True)
@@ -60,7 +63,7 @@ class Worker:
     @property
     def model(self) -> CapeModel:
         if self.engine is None:
-            raise NotReady(self.load_error or "the model is still loading")
+            raise NotReadyError(self.load_error or "the model is still loading")
         return self.engine.model
 
     def start(self) -> None:
@@ -71,16 +74,38 @@ class Worker:
             self._stopping = True
             self._cond.notify_all()
         self._thread.join(timeout)
+        with self._cond:  # whatever is still queued will never run: answer it now instead of at its deadline
+            while self._queue:
+                work = self._queue.popleft()
+                if work.future.set_running_or_notify_cancel():
+                    work.future.set_exception(NotReadyError("the server is shutting down"))
 
-    def submit(self, kind: str, job: Job, timeout_s: float) -> cf.Future:
-        """Enqueue `job`; the future resolves to its result (a dict) or raises its exception."""
-        if not self.ready.is_set():
-            raise NotReady(self.load_error or "the model is still loading")
+    def arrive(self) -> None:
+        """A request that may submit a job has entered the app: the batcher may wait for it."""
+        with self._cond:
+            self._arriving += 1
+
+    def depart(self) -> None:
+        """An arrived request finished without submitting (an error answer): stop waiting for it."""
+        with self._cond:
+            self._arriving -= 1
+            self._cond.notify_all()
+
+    def submit(self, kind: str, job: Job, timeout_s: float, *, arrived: bool = False) -> cf.Future:
+        """Enqueue `job`; the future resolves to its result (a dict) or raises its exception.
+
+        `arrived`: the request was counted by `arrive`; it stops counting here, atomically with queueing.
+        """
         work = _Work(kind, job, time.monotonic() + timeout_s)
         with self._cond:
+            if arrived:
+                self._arriving -= 1
+                self._cond.notify_all()
+            if not self.ready.is_set():
+                raise NotReadyError(self.load_error or "the model is still loading")
             if len(self._queue) >= self.settings.queue_size:
                 self.metrics.rejected.inc()
-                raise QueueFull(f"the queue is full ({self.settings.queue_size} requests waiting)")
+                raise QueueFullError(f"the queue is full ({self.settings.queue_size} requests waiting)")
             self._queue.append(work)
             self.metrics.queue_depth.set(len(self._queue))
             self._cond.notify()
@@ -93,7 +118,13 @@ class Worker:
             return
         with torch.inference_mode():
             while (batch := self._next_batch()) is not None:
-                self._run(batch)
+                try:
+                    self._run(batch)
+                except Exception as exc:  # a bug here must not kill the only thread that runs the model
+                    log.exception("worker batch failed")
+                    for w in batch:
+                        if not w.future.done():
+                            w.future.set_exception(exc)
 
     def _load(self) -> bool:
         """Load the checkpoint and warm up, in this thread (it owns the model from here on)."""
@@ -130,7 +161,8 @@ class Worker:
             while len(batch) < self.settings.max_batch:
                 self._take_matching(batch)
                 remaining = until - time.monotonic()
-                if len(batch) >= self.settings.max_batch or remaining <= 0 or self._stopping:
+                if len(batch) >= self.settings.max_batch or remaining <= 0 or self._stopping \
+                        or self._arriving <= 0:
                     break
                 self._cond.wait(remaining)
             self.metrics.queue_depth.set(len(self._queue))

@@ -17,7 +17,7 @@ Rows, all measured in one run so ratios are comparable on shared cores:
 from __future__ import annotations
 
 import argparse
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
@@ -87,10 +87,15 @@ def _cpu_sdpa_flops(query_shape: Any, key_shape: Any, value_shape: Any, *args: A
 def iteration_flops(model: CapeModel, ctx: Context, goal: torch.Tensor, cfg: CEMConfig) -> int:
     """FLOPs of one CEM iteration's batched forward (the refit and sampling are negligible)."""
     cand = torch.zeros(ctx.batch, cfg.samples, cfg.horizon, model.config.action_dim, device=ctx.tokens.device)
+    return count_flops(lambda: candidate_costs(model, ctx, goal, cand, cfg))
+
+
+def count_flops(fn: Callable[[], object]) -> int:
+    """FLOPs of `fn` by FlopCounterMode, CPU attention included."""
     # FlopCounterMode has no formula for the CPU flash-attention op that SDPA dispatches to here.
     extra = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_sdpa_flops}
     with FlopCounterMode(display=False, custom_mapping=extra) as counter:
-        candidate_costs(model, ctx, goal, cand, cfg)
+        fn()
     return counter.get_total_flops()
 
 

@@ -101,8 +101,19 @@ def write_json(path: Path | None, data: dict[str, Any]) -> None:
     if path is None:
         return
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=2, default=_jsonable) + "\n")
+    # NaN (e.g. a success rate over an empty subset) is not JSON: it is written as null.
+    path.write_text(json.dumps(_finite(data), indent=2, default=_jsonable, allow_nan=False) + "\n")
     print(f"wrote {path}")
+
+
+def _finite(value: Any) -> Any:
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
 
 
 def _jsonable(value: Any) -> Any:

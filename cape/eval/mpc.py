@@ -1,7 +1,350 @@
-"""Not written yet."""
+"""`cape eval mpc --env pusht`: closed-loop MPC in the real gym-pusht simulator, DINO-WM's protocol.
+
+Each episode: a held-out trajectory generated from `--seed` (PushT generator); start = its first state,
+goal = its state 5 model steps (25 env steps at stride 5) later, goal image = that state rendered.
+Success = `reached(state, goal)` (position error of agent and block together < 20 px, block angle within
+pi/9) at ANY model step within the budget, the episode ending there. DINO-WM tests the final state instead;
+"any step" is what a robot that stops at its goal sees, and the same rule applies to every method below.
+
+Methods, on the same episodes: CAPE (CEM MPC with receding horizon), do nothing, drive the pusher straight
+to the goal's pusher position (per-dimension moves clipped to the action scale, 80 px), and replay the 5
+recorded actions (a check of the protocol itself: must be ~100 %). The block-moving subset = goals where
+the block moves > 20 px or turns > pi/9 between start and goal.
+
+    cape eval mpc --env pusht --checkpoint runs/demo/model.safetensors --episodes 50 --gif episode.gif
+"""
+
+from __future__ import annotations
 
 import argparse
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+from cape.data.pusht import MAX_MOVE, episode_seeds, generate_episode
+from cape.eval.common import add_common_args, data_image_size, load_model, write_json
+from cape.model import CapeModel
+from cape.plan.cem import Bounds, CEMConfig, goal_tokens, plan
+from cape.sim.pusht import SUCCESS_ANGLE, SUCCESS_POS, PushTSim, PushTState, angle_diff, reached
+
+GOAL_STEPS = 5  # model steps from start to goal (DINO-WM: 25 env steps at frame stride 5)
+STRIDE = 5
+BASELINES = ("do_nothing", "straight_to_goal", "replay")
+
+
+@dataclass(frozen=True)
+class MPCOptions:
+    """Receding-horizon CEM: plan H actions, execute m of them, replan from the new frame."""
+
+    horizon: int = 5
+    execute: int = 5  # m: actions executed per plan
+    shrink: bool = True  # plan horizon = steps left to the goal's GOAL_STEPS (at least 1)
+    cost: str = "final"  # "final": last predicted step vs the goal; "all": mean over every step
+    samples: int = 300
+    elites: int = 10
+    iterations: int = 15
+    bf16: bool = False
+    warm_start: bool = True  # start each plan from the previous mean, shifted by the executed steps
+
+    def label(self) -> str:
+        return f"H={self.horizon} m={self.execute} shrink={'on' if self.shrink else 'off'} cost={self.cost}"
+
+
+@dataclass(frozen=True)
+class GoalEpisode:
+    start: PushTState
+    goal: PushTState
+    goal_frame: np.ndarray  # (S, S, 3) the goal state rendered
+    recorded: np.ndarray  # (GOAL_STEPS, 2) the actions that led from start to goal
+    block_moving: bool
+    frame_error: float  # max |rendered goal - recorded frame| in pixel levels (0 = identical)
+
+
+@dataclass
+class EpisodeResult:
+    success: bool
+    steps: int  # model steps executed (to success, or the budget)
+    plans: int = 0
+    plan_ms: float = 0.0  # planning time of the whole episode, current-frame encoding included
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    sub.add_parser("mpc", help="(not written yet)")
+    p = sub.add_parser("mpc", help="closed-loop MPC in gym-pusht (DINO-WM protocol) with baselines")
+    p.add_argument("--env", default="pusht", choices=["pusht"])
+    add_common_args(p, episodes=50)
+    d = MPCOptions()
+    p.add_argument("--horizon", type=int, default=d.horizon, help="H: planned actions")
+    p.add_argument("--execute", type=int, default=d.execute, help="m: actions executed before replanning")
+    p.add_argument("--shrink", action=argparse.BooleanOptionalAction, default=d.shrink,
+                   help="plan horizon = steps left to the goal's 5 (at least 1)")
+    p.add_argument("--cost", choices=["final", "all"], default=d.cost)
+    p.add_argument("--samples", type=int, default=d.samples)
+    p.add_argument("--elites", type=int, default=d.elites)
+    p.add_argument("--iterations", type=int, default=d.iterations)
+    p.add_argument("--bf16", action="store_true", help="bf16 autocast while planning")
+    p.add_argument("--no-warm-start", action="store_true")
+    p.add_argument("--max-steps", type=int, default=3 * GOAL_STEPS, help="budget in model steps (3x the goal's)")
+    p.add_argument("--gif", type=Path, default=None, help="save one CAPE episode: current frame | goal")
+    p.add_argument("--gif-episode", type=int, default=0)
+    p.add_argument("--variants", action="store_true",
+                   help="also run the receding-horizon variants (m, shrink, cost) on the same episodes")
+    p.set_defaults(func=run)
+
+
+def options_from(args: argparse.Namespace) -> MPCOptions:
+    return MPCOptions(horizon=args.horizon, execute=args.execute, shrink=args.shrink, cost=args.cost,
+                      samples=args.samples, elites=args.elites, iterations=args.iterations, bf16=args.bf16,
+                      warm_start=not args.no_warm_start)
+
+
+# --- episodes ------------------------------------------------------------------------------------------
+
+
+def make_episodes(sim: PushTSim, seed: int, episodes: int, image_size: int) -> list[GoalEpisode]:
+    """Held-out goal episodes: GOAL_STEPS model steps of a generated trajectory from `seed`."""
+    out = []
+    for s in episode_seeds(seed, episodes):
+        traj = generate_episode(s, GOAL_STEPS, sim.stride, image_size, sim=sim)
+        start, goal = PushTState(traj.states[0].astype(np.float64)), PushTState(traj.states[-1].astype(np.float64))
+        sim.set_state(goal)
+        goal_frame = sim.render()
+        error = float(np.abs(goal_frame.astype(np.int16) - traj.frames[-1].astype(np.int16)).max())
+        out.append(GoalEpisode(start, goal, goal_frame, traj.actions, is_block_moving(start, goal), error))
+    return out
+
+
+def is_block_moving(start: PushTState, goal: PushTState) -> bool:
+    return bool(np.linalg.norm(goal.block - start.block) > SUCCESS_POS
+                or angle_diff(goal.angle, start.angle) > SUCCESS_ANGLE)
+
+
+def run_episode(sim: PushTSim, ep: GoalEpisode, policy: Policy, max_steps: int,
+                frames: list[np.ndarray] | None = None) -> EpisodeResult:
+    """Play `policy` from the start state until the goal is reached or `max_steps` model steps are spent."""
+    state = sim.set_state(ep.start)
+    frame, t = sim.render(), 0
+    policy.reset(ep)
+    _record(frames, frame, ep)
+    while not reached(state, ep.goal) and t < max_steps:
+        for action in policy.act(frame, t)[:max_steps - t]:
+            state, t = sim.step(action), t + 1
+            frame = sim.render()
+            _record(frames, frame, ep)
+            if reached(state, ep.goal):
+                break
+    return EpisodeResult(reached(state, ep.goal), t, *policy.cost())
+
+
+def _record(frames: list[np.ndarray] | None, frame: np.ndarray, ep: GoalEpisode) -> None:
+    if frames is not None:
+        frames.append(np.concatenate([frame, ep.goal_frame], axis=1))
+
+
+# --- policies: each returns the next actions to execute (k, 2) in workspace px -------------------------
+
+
+class Policy(Protocol):
+    def reset(self, ep: GoalEpisode) -> None: ...
+
+    def act(self, frame: np.ndarray, t: int) -> np.ndarray: ...
+
+    def cost(self) -> tuple[int, float]: ...  # plans made and their total ms in this episode
+
+
+class _Baseline:
+    """Baselines see the true state through the simulator they are given; they cost no planning."""
+
+    def __init__(self, sim: PushTSim) -> None:
+        self.sim = sim
+        self.ep: GoalEpisode | None = None
+
+    def reset(self, ep: GoalEpisode) -> None:
+        self.ep = ep
+
+    def cost(self) -> tuple[int, float]:
+        return 0, 0.0
+
+
+class DoNothing(_Baseline):
+    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
+        return np.zeros((1, 2), np.float32)
+
+
+class StraightToGoal(_Baseline):
+    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
+        delta = self.ep.goal.agent - self.sim.state().agent
+        return np.clip(delta, -MAX_MOVE, MAX_MOVE)[None].astype(np.float32)
+
+
+class Replay(_Baseline):
+    """The recorded actions, then holding still."""
+
+    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
+        return self.ep.recorded[t:] if t < len(self.ep.recorded) else np.zeros((1, 2), np.float32)
+
+
+class CapeMPC:
+    """CEM on CAPE's predictions: plan from the current frame to the goal frame, execute m, replan."""
+
+    def __init__(self, model: CapeModel, opts: MPCOptions, seed: int) -> None:
+        self.model, self.opts, self.seed = model, opts, seed
+        self.bounds = Bounds.symmetric(MAX_MOVE, model.config.action_dim)
+        self.episode = -1
+
+    def reset(self, ep: GoalEpisode) -> None:
+        with torch.no_grad():
+            self.goal = goal_tokens(self.model, self.model.context(torch.from_numpy(ep.goal_frame[None])))
+        self.mean: torch.Tensor | None = None
+        self.plans, self.ms, self.episode = 0, 0.0, self.episode + 1
+
+    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
+        t0 = time.perf_counter()
+        cfg = self.config(t)
+        with torch.no_grad():
+            ctx = self.model.context(torch.from_numpy(frame[None]))
+        actions, info = plan(self.model, ctx, self.goal, cfg, bounds=self.bounds, seeds=[self._seed(t)],
+                             warm_start=self._warm_start(cfg.horizon))
+        self.mean, self.executed = info.mean[0], actions.shape[1]
+        self.plans, self.ms = self.plans + 1, self.ms + 1000 * (time.perf_counter() - t0)
+        return actions[0].numpy()
+
+    def config(self, t: int) -> CEMConfig:
+        o = self.opts
+        horizon = max(1, min(o.horizon, GOAL_STEPS - t)) if o.shrink else o.horizon
+        return CEMConfig(horizon=horizon, samples=o.samples, elites=o.elites, iterations=o.iterations,
+                         steps=min(o.execute, horizon), cost=o.cost, bf16=o.bf16)
+
+    def cost(self) -> tuple[int, float]:
+        return self.plans, self.ms
+
+    def _warm_start(self, horizon: int) -> torch.Tensor | None:
+        """The previous mean shifted by the executed steps, zero-padded (the prior's mean) to `horizon`."""
+        if self.mean is None or not self.opts.warm_start:
+            return None
+        rest = self.mean[self.executed:self.executed + horizon]
+        pad = torch.zeros(horizon - len(rest), rest.shape[1])
+        return torch.cat([rest, pad])[None]
+
+    def _seed(self, t: int) -> int:
+        return int(np.random.SeedSequence([self.seed, self.episode, t]).generate_state(1)[0])
+
+
+# --- evaluation ----------------------------------------------------------------------------------------
+
+
+@dataclass
+class MethodResult:
+    name: str
+    results: list[EpisodeResult] = field(default_factory=list)
+
+    def rate(self, mask: Sequence[bool] | None = None) -> float:
+        picked = [r.success for r, m in zip(self.results, mask or [True] * len(self.results), strict=True) if m]
+        return 100.0 * float(np.mean(picked)) if picked else float("nan")
+
+    def mean_steps(self) -> float:
+        """Mean model steps to success, over the successful episodes."""
+        steps = [r.steps for r in self.results if r.success]
+        return float(np.mean(steps)) if steps else float("nan")
+
+    def ms_per_step(self) -> float:
+        steps = sum(r.steps for r in self.results)
+        return sum(r.plan_ms for r in self.results) / steps if steps else 0.0
+
+    def ms_per_plan(self) -> float:
+        plans = sum(r.plans for r in self.results)
+        return sum(r.plan_ms for r in self.results) / plans if plans else 0.0
+
+
+def evaluate(sim: PushTSim, episodes: list[GoalEpisode], policy: Policy, name: str, max_steps: int,
+             gif: tuple[int, list[np.ndarray]] | None = None) -> MethodResult:
+    out = MethodResult(name)
+    for i, ep in enumerate(episodes):
+        frames = gif[1] if gif is not None and gif[0] == i else None
+        out.results.append(run_episode(sim, ep, policy, max_steps, frames))
+    return out
+
+
+def baselines(sim: PushTSim, episodes: list[GoalEpisode], max_steps: int) -> dict[str, MethodResult]:
+    policies = {"do_nothing": DoNothing(sim), "straight_to_goal": StraightToGoal(sim), "replay": Replay(sim)}
+    return {name: evaluate(sim, episodes, p, name, max_steps) for name, p in policies.items()}
+
+
+def variant_grid(base: MPCOptions) -> list[MPCOptions]:
+    """The receding-horizon choices the default was picked from: m in {1, H}, shrink on/off, cost final/all."""
+    grid = [replace(base, execute=m, shrink=s, cost=c)
+            for m in sorted({1, base.horizon}) for s in (True, False) for c in ("final", "all")]
+    return [v for v in grid if v != base]
+
+
+def run(args: argparse.Namespace) -> int:
+    model = load_model(args.checkpoint, args.threads)
+    opts = options_from(args)
+    size = data_image_size(model, args.image_size)
+    sim = PushTSim(image_size=size, stride=STRIDE)
+    episodes = make_episodes(sim, args.seed, args.episodes, size)
+    gif_frames: list[np.ndarray] = []
+    cape = evaluate(sim, episodes, CapeMPC(model, opts, args.seed), "cape", args.max_steps,
+                    (args.gif_episode, gif_frames) if args.gif else None)
+    base = baselines(sim, episodes, args.max_steps)
+    variants = [(v, evaluate(sim, episodes, CapeMPC(model, v, args.seed), v.label(), args.max_steps))
+                for v in (variant_grid(opts) if args.variants else [])]
+    print_report(episodes, opts, cape, base, variants, args)
+    write_json(args.json, report(episodes, opts, cape, base, variants, args))
+    if args.gif and gif_frames:
+        print(f"wrote {save_gif(args.gif, gif_frames)}")
+    return 0
+
+
+# --- output ------------------------------------------------------------------------------------------
+
+
+def print_report(episodes: list[GoalEpisode], opts: MPCOptions, cape: MethodResult,
+                 base: dict[str, MethodResult], variants: list[tuple[MPCOptions, MethodResult]],
+                 args: argparse.Namespace) -> None:
+    moving = [e.block_moving for e in episodes]
+    print(f"PushT closed-loop MPC: {len(episodes)} episodes (seed {args.seed}), goal {GOAL_STEPS} model steps "
+          f"({GOAL_STEPS * STRIDE} env steps) along a held-out trajectory, budget {args.max_steps} model steps; "
+          f"success = reached at any step")
+    print(f"{'method':<44} {'success %':>9} {f'block-moving % (n={sum(moving)})':>24} {'mean steps':>10} "
+          f"{'plan ms/step':>12} {'ms/plan':>8}")
+    rows = [(f"CAPE ({opts.label()})", cape)] + [(n.replace("_", " "), r) for n, r in base.items()]
+    rows += [(f"  variant {v.label()}", r) for v, r in variants]
+    for label, r in rows:
+        print(f"{label:<44} {r.rate():>9.1f} {r.rate(moving):>24.1f} {r.mean_steps():>10.2f} "
+              f"{r.ms_per_step():>12.1f} {r.ms_per_plan():>8.1f}")
+
+
+def report(episodes: list[GoalEpisode], opts: MPCOptions, cape: MethodResult, base: dict[str, MethodResult],
+           variants: list[tuple[MPCOptions, MethodResult]], args: argparse.Namespace) -> dict[str, Any]:
+    moving = [e.block_moving for e in episodes]
+    return {
+        "success_rate": cape.rate(), "episodes": len(episodes),
+        "block_moving": {"episodes": sum(moving), "success_rate": cape.rate(moving)},
+        "baselines": {n: r.rate() for n, r in base.items()},
+        "baselines_block_moving": {n: r.rate(moving) for n, r in base.items()},
+        "mean_steps": cape.mean_steps(), "plan_ms_per_step": cape.ms_per_step(),
+        "plan_ms_per_plan": cape.ms_per_plan(), "options": asdict(opts),
+        "protocol": {"seed": args.seed, "goal_steps": GOAL_STEPS, "stride": STRIDE, "max_steps": args.max_steps,
+                     "success": "reached at any model step", "checkpoint": str(args.checkpoint),
+                     "max_goal_frame_error": max((e.frame_error for e in episodes), default=0.0)},
+        "variants": [{"options": asdict(v), "success_rate": r.rate(), "block_moving_success_rate": r.rate(moving),
+                      "mean_steps": r.mean_steps(), "plan_ms_per_step": r.ms_per_step()} for v, r in variants],
+        "per_episode": [{"block_moving": e.block_moving, "cape": asdict(c),
+                         **{n: base[n].results[i].success for n in base}}
+                        for i, (e, c) in enumerate(zip(episodes, cape.results, strict=True))],
+    }
+
+
+def save_gif(path: Path, frames: list[np.ndarray], scale: int = 2, ms: int = 300) -> Path:
+    """Frames (current | goal) as an animated GIF, upscaled for viewing."""
+    from PIL import Image
+
+    images = [Image.fromarray(f).resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST) for f in frames]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    images[0].save(path, save_all=True, append_images=images[1:], duration=ms, loop=0)
+    return path

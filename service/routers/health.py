@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
+from cape_client.wire import HealthResponse, ReadyResponse
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from cape_client.wire import HealthResponse, ReadyResponse
 from service.deps import worker_of
 
 router = APIRouter(tags=["health"])

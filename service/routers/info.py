@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+from cape_client.wire import InfoResponse
 from fastapi import APIRouter, Depends, Request
 
 import cape
-from cape_client.wire import InfoResponse
 from service.auth import require_api_key
 from service.deps import ERRORS, require_ready, settings_of, worker_of
 
@@ -18,15 +18,17 @@ _LIMITS = ("max_body_bytes", "max_image_bytes", "max_image_pixels", "max_samples
 
 @router.get("/info", response_model=InfoResponse, summary="Model card and server limits")
 async def info(request: Request) -> InfoResponse:
-    model, s = worker_of(request).model, settings_of(request)
-    cfg = model.config
-    checkpoint = getattr(model, "checkpoint_info", None)
+    engine, s = worker_of(request).engine, settings_of(request)
+    assert engine is not None  # require_ready ran first
+    cfg = engine.model.config
+    checkpoint = getattr(engine.model, "checkpoint_info", None)
     return InfoResponse(
         encoder=cfg.encoder, image_size=cfg.image_size, action_dim=cfg.action_dim,
         action_names=list(cfg.action_names), horizon=cfg.horizon,
         checkpoint_sha256=checkpoint.sha256 if checkpoint else "", model=cfg.name, embedding_dim=cfg.proj_dim,
-        parameters=model.dynamics_parameters(), device=s.device, dtype=s.dtype, version=cape.__version__,
+        parameters=engine.parameters, device=s.device, dtype=s.dtype, version=cape.__version__,
         defaults={"horizon": min(s.default_horizon, cfg.horizon), "samples": s.default_samples,
                   "iterations": s.default_iterations, "elites": s.default_elites},
         limits={k: getattr(s, k) for k in _LIMITS},
-        batching={"max_batch": s.max_batch, "max_wait_ms": s.max_wait_ms, "queue_size": s.queue_size})
+        batching={"max_batch": s.max_batch, "max_wait_ms": s.max_wait_ms, "queue_size": s.queue_size},
+        action_mean=engine.model.action_mean.tolist(), action_std=engine.model.action_std.tolist())

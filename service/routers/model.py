@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Request
-from fastapi.concurrency import run_in_threadpool
-
 from cape_client.wire import (
     EncodeRequest,
     EncodeResponse,
@@ -13,6 +10,9 @@ from cape_client.wire import (
     RetrieveRequest,
     RetrieveResponse,
 )
+from fastapi import APIRouter, Depends, Request
+from fastapi.concurrency import run_in_threadpool
+
 from service.auth import require_api_key
 from service.deps import ERRORS, model_config, require_ready, run_job, settings_of
 from service.validation import encode_job, predict_job, retrieve_job

@@ -6,12 +6,12 @@ import base64
 import json
 from typing import Any
 
+from cape_client.wire import PlanRequest, PlanResponse
 from fastapi import APIRouter, Depends, Request
 from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
-from cape_client.wire import PlanRequest, PlanResponse
 from service.auth import require_api_key
 from service.deps import ERRORS, elapsed_ms, model_config, require_ready, run_job, settings_of
 from service.errors import ApiError, body_validation_error

@@ -37,11 +37,11 @@ class IsolatedSettings(Settings):
 
 def server_settings(checkpoint: Path, **overrides: Any) -> Settings:
     """Small limits so every limit can be hit cheaply; one torch thread (the CPU is shared)."""
-    base: dict[str, Any] = dict(
-        checkpoint=checkpoint, threads=1, max_batch=8, max_wait_ms=20, queue_size=16, request_timeout_s=60,
-        max_body_bytes=1 * MiB, max_image_bytes=256 * 1024, max_image_pixels=512 * 512, max_samples=256,
-        max_iterations=10, max_candidates=8, max_images=4, default_samples=32, default_iterations=3,
-        default_elites=8)
+    base: dict[str, Any] = {
+        "checkpoint": checkpoint, "threads": 1, "max_batch": 8, "max_wait_ms": 20, "queue_size": 16,
+        "request_timeout_s": 60, "max_body_bytes": 1 * MiB, "max_image_bytes": 256 * 1024,
+        "max_image_pixels": 512 * 512, "max_samples": 256, "max_iterations": 10, "max_candidates": 8,
+        "max_images": 4, "default_samples": 32, "default_iterations": 3, "default_elites": 8}
     return IsolatedSettings(**{**base, **overrides})
 
 

@@ -159,6 +159,7 @@ def test_server_still_serves_after_the_bad_requests(server, b64):
                                              "elites": 4, "seed": 0})
     assert r.status_code == 200, r.text
     assert server.metric("cape_requests_total", status="500") == 0
+    assert server.worker._arriving == 0  # every refused request stopped counting as on its way to the queue
 
 
 def test_limit_messages_name_the_limit(server, b64):

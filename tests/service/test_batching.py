@@ -19,6 +19,12 @@ def batching(make_server):
     return make_server(max_batch=8, max_wait_ms=1500)
 
 
+@pytest.fixture
+def unbatched(make_server):
+    """The same checkpoint with batching off: every request runs alone, at once."""
+    return make_server(max_batch=1, max_wait_ms=0)
+
+
 def _concurrent(url: str, path: str, bodies: list[dict]) -> list[httpx.Response]:
     def send(body: dict) -> httpx.Response:
         with httpx.Client(base_url=url, timeout=60) as c:
@@ -28,7 +34,7 @@ def _concurrent(url: str, path: str, bodies: list[dict]) -> list[httpx.Response]
         return list(pool.map(send, bodies))
 
 
-def test_eight_concurrent_plans_batch_and_match_unbatched(batching, b64):
+def test_eight_concurrent_plans_batch_and_match_unbatched(batching, unbatched, b64):
     bodies = [{"image": b64[i], "goal": b64[9 - i], "seed": 100 + i, "steps": 1 + i % 3, **CEM} for i in range(8)]
     bodies[3]["warm_start"] = [[5.0, -5.0]] * 3  # a warm start in one row must not disturb the others
     passes0, batches0 = batching.metric("cape_plan_forward_passes_total"), batching.metric("cape_batches_total")
@@ -44,7 +50,7 @@ def test_eight_concurrent_plans_batch_and_match_unbatched(batching, b64):
     assert sizes_sum > sizes_count, "no batch held more than one request"
     assert max(r.json()["batch_size"] for r in together) > 1
 
-    alone = [batching.client.post("/v1/plan", json=b) for b in bodies]  # sequential: batches of one
+    alone = [unbatched.client.post("/v1/plan", json=b) for b in bodies]
     assert [r.json()["batch_size"] for r in alone] == [1] * 8
     for t, a in zip(together, alone, strict=True):
         for key in ("actions", "plan", "cost", "costs"):
@@ -58,13 +64,13 @@ def test_different_configs_are_not_mixed(batching, b64):
     assert all(r.json()["batch_size"] <= 2 for r in results)  # two configs, two requests each
 
 
-def test_concurrent_predicts_are_concatenated(batching, b64):
+def test_concurrent_predicts_are_concatenated(batching, unbatched, b64):
     acts = [[[10.0, 0.0], [0.0, 10.0]], [[-10.0, 0.0], [0.0, 0.0]]]
     bodies = [{"image": b64[i], "actions": acts[: 1 + i % 2], "goal": b64[8]} for i in range(4)]
     before = batching.metric("cape_batches_total", kind="predict")
     together = _concurrent(batching.url, "/v1/predict", bodies)
     assert batching.metric("cape_batches_total", kind="predict") - before < 4
     for body, r in zip(bodies, together, strict=True):
-        alone = batching.client.post("/v1/predict", json=body).json()
+        alone = unbatched.client.post("/v1/predict", json=body).json()
         np.testing.assert_allclose(r.json()["predictions"], alone["predictions"], atol=1e-5)
         np.testing.assert_allclose(r.json()["costs"], alone["costs"], atol=1e-5)

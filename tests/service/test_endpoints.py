@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from cape_client.wire import EncodeResponse, InfoResponse, PlanResponse, PredictResponse, RetrieveResponse
 
 pytestmark = pytest.mark.integration

@@ -8,9 +8,8 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from pydantic import ValidationError
-
 from cape_client import PlanRequest, PlanResponse
+from pydantic import ValidationError
 
 CLIENT = Path(__file__).resolve().parents[2] / "clients" / "python"
 

@@ -3,6 +3,12 @@
 This package never imports torch or cape, so a robot needs only httpx, numpy, pillow and pydantic.
 """
 
+from cape_client.client import AsyncCapeClient, CapeClient
+from cape_client.errors import CapeAPIError, CapeConnectionError, CapeError, CapeRequestError, CapeTimeoutError
+from cape_client.images import image_b64, image_bytes
+from cape_client.mpc import AsyncMPCController, MPCController, shift_plan
+from cape_client.results import PlanResult, PredictResult, RetrievalResult
+from cape_client.transport import RetryPolicy
 from cape_client.wire import (
     ActionBounds,
     EncodeRequest,
@@ -23,19 +29,35 @@ from cape_client.wire import (
 
 __all__ = [
     "ActionBounds",
+    "AsyncCapeClient",
+    "AsyncMPCController",
+    "CapeAPIError",
+    "CapeClient",
+    "CapeConnectionError",
+    "CapeError",
+    "CapeRequestError",
+    "CapeTimeoutError",
     "EncodeRequest",
     "EncodeResponse",
     "ErrorBody",
     "ErrorDetail",
     "HealthResponse",
     "InfoResponse",
+    "MPCController",
     "PlanRequest",
     "PlanResponse",
+    "PlanResult",
     "PredictRequest",
     "PredictResponse",
+    "PredictResult",
     "ReadyResponse",
+    "RetrievalResult",
     "RetrieveRequest",
     "RetrieveResponse",
     "RetrieveResult",
+    "RetryPolicy",
+    "image_b64",
+    "image_bytes",
+    "shift_plan",
 ]
 __version__ = "0.1.0"

@@ -137,6 +137,9 @@ class InfoResponse(_Response):
     defaults: dict[str, int] = Field(default_factory=dict)
     limits: dict[str, int | float] = Field(default_factory=dict)
     batching: dict[str, int | float] = Field(default_factory=dict)
+    action_mean: list[float] | None = Field(default=None, description="raw-unit mean of the training actions "
+                                            "(the CEM prior's centre; pad warm starts with it)")
+    action_std: list[float] | None = Field(default=None, description="raw-unit std of the training actions")
 
 
 class HealthResponse(_Response):

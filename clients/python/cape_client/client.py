@@ -1,0 +1,209 @@
+"""`CapeClient` (blocking) and `AsyncCapeClient` (asyncio): the same methods, the same results.
+
+    client = CapeClient("http://127.0.0.1:8000")
+    result = client.plan(frame, goal_frame, horizon=5, steps=1, seed=0)
+    robot.send(result.actions[0])          # raw units, (A,)
+
+Images: numpy (H, W, 3) uint8, PIL images, paths or PNG/JPEG bytes (see `cape_client.images`).
+Option names are the wire contract's (`horizon`, `samples`, `iterations`, `elites`, `steps`, `seed`,
+`warm_start`, `bounds`, `cost`); left out, the server's defaults apply (see `info().defaults`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Mapping
+from typing import Any, TypeVar
+
+import httpx
+import numpy as np
+
+from cape_client import calls
+from cape_client.calls import Bounds, Call, Images
+from cape_client.errors import CapeError
+from cape_client.images import ImageFormat, ImageLike
+from cape_client.results import PlanResult, PredictResult, RetrievalResult
+from cape_client.transport import RetryPolicy, result_bytes
+from cape_client.wire import HealthResponse, InfoResponse
+
+T = TypeVar("T")
+__version__ = "0.1.0"
+DEFAULT_TIMEOUT = 30.0  # seconds per attempt; a paper-sized plan takes ~1-3 s on a 2-core CPU
+
+
+class _Base:
+    """Settings and request building shared by both clients."""
+
+    def __init__(self, base_url: str, api_key: str | None = None, *, timeout: float | httpx.Timeout = DEFAULT_TIMEOUT,
+                 retries: int = 3, backoff: float = 0.25, max_backoff: float = 8.0,
+                 image_format: ImageFormat = "png", jpeg_quality: int = 90,
+                 headers: Mapping[str, str] | None = None) -> None:
+        if image_format not in ("png", "jpeg"):
+            raise ValueError(f"image_format must be 'png' or 'jpeg', got {image_format!r}")
+        self.base_url = base_url.rstrip("/")
+        self.retry = RetryPolicy(retries=retries, backoff=backoff, max_backoff=max_backoff)
+        self.encoder = calls.Encoder(image_format, jpeg_quality)
+        self._http_args: dict[str, Any] = {"base_url": self.base_url, "timeout": timeout,
+                                           "headers": self._headers(api_key, headers)}
+
+    @staticmethod
+    def _headers(api_key: str | None, extra: Mapping[str, str] | None) -> dict[str, str]:
+        headers = {"User-Agent": f"cape-client/{__version__}", "Accept": "application/json"}
+        if api_key:
+            headers["Authorization"] = f"Bearer {api_key}"
+        return {**headers, **(extra or {})}
+
+    def _plan_call(self, image: ImageLike, goal: ImageLike, options: dict[str, Any]) -> Call[PlanResult]:
+        return calls.plan(self.encoder, image, goal, options)
+
+    def __repr__(self) -> str:  # never the API key
+        return f"{type(self).__name__}({self.base_url!r})"
+
+
+class CapeClient(_Base):
+    """Blocking client over one httpx connection pool (keep-alive); use as a context manager or call close()."""
+
+    def __init__(self, base_url: str, api_key: str | None = None, **kwargs: Any) -> None:
+        super().__init__(base_url, api_key, **kwargs)
+        self._http = httpx.Client(**self._http_args)
+
+    def info(self) -> InfoResponse:
+        """The model card: encoder, image size, action dim and names, max horizon, checkpoint sha256, defaults."""
+        return self._run(calls.info())
+
+    def health(self) -> HealthResponse:
+        return self._run(calls.health())
+
+    def ready(self) -> bool:
+        """One /readyz probe, no retries: True when the model is loaded and warmed."""
+        try:
+            return self._http.get("/readyz").status_code == 200
+        except httpx.TransportError:
+            return False
+
+    def wait_ready(self, timeout: float = 60.0, interval: float = 0.25) -> None:
+        """Block until /readyz says ready; CapeError after `timeout` seconds."""
+        end = time.monotonic() + timeout
+        while not self.ready():
+            if time.monotonic() > end:
+                raise CapeError(f"{self.base_url} not ready after {timeout:.0f} s")
+            time.sleep(interval)
+
+    def encode(self, images: Images) -> np.ndarray:
+        """Images -> (n, D) projected state tokens (unit vectors)."""
+        return self._run(calls.encode(self.encoder, images))
+
+    def predict(self, image: ImageLike, actions: Any, goal: ImageLike | None = None) -> PredictResult:
+        """actions (N, H, A) or one (H, A) sequence, raw units -> predictions (N, H, D) and, with a goal, costs (N,)."""
+        return self._run(calls.predict(self.encoder, image, actions, goal))
+
+    def retrieve(self, image: ImageLike, actions: Any, candidates: Images, k: int = 5) -> RetrievalResult:
+        """Rank `candidates` by how well they match the predicted outcome of `actions` (H, A) from `image`."""
+        return self._run(calls.retrieve(self.encoder, image, actions, candidates, k))
+
+    def plan(self, image: ImageLike, goal: ImageLike, *, horizon: int | None = None, samples: int | None = None,
+             iterations: int | None = None, elites: int | None = None, steps: int | None = None,
+             seed: int | None = None, warm_start: Any = None, bounds: Bounds | None = None,
+             cost: str | None = None) -> PlanResult:
+        """CEM from `image` towards `goal`. `.actions` (steps, A) raw units; `.plan` (H, A); `.cost`, `.costs`."""
+        return self._run(self._plan_call(image, goal, {
+            "horizon": horizon, "samples": samples, "iterations": iterations, "elites": elites, "steps": steps,
+            "seed": seed, "warm_start": warm_start, "bounds": bounds, "cost": cost}))
+
+    def _run(self, call: Call[T]) -> T:
+        t0, attempt = time.perf_counter(), 0
+        while True:
+            outcome = self._send(call)
+            delay = self.retry.delay(attempt, outcome)
+            if delay is None:
+                raw = result_bytes(outcome, f"{call.method} {self.base_url}{call.path}", attempt + 1)
+                return call.parse(raw, 1000 * (time.perf_counter() - t0))
+            time.sleep(delay)
+            attempt += 1
+
+    def _send(self, call: Call[Any]) -> httpx.Response | httpx.TransportError:
+        try:
+            return self._http.request(call.method, call.path, json=call.body)
+        except httpx.TransportError as exc:
+            return exc
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> CapeClient:
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.close()
+
+
+class AsyncCapeClient(_Base):
+    """asyncio client with CapeClient's methods as coroutines; `async with AsyncCapeClient(url) as client:`."""
+
+    def __init__(self, base_url: str, api_key: str | None = None, **kwargs: Any) -> None:
+        super().__init__(base_url, api_key, **kwargs)
+        self._http = httpx.AsyncClient(**self._http_args)
+
+    async def info(self) -> InfoResponse:
+        return await self._run(calls.info())
+
+    async def health(self) -> HealthResponse:
+        return await self._run(calls.health())
+
+    async def ready(self) -> bool:
+        try:
+            return (await self._http.get("/readyz")).status_code == 200
+        except httpx.TransportError:
+            return False
+
+    async def wait_ready(self, timeout: float = 60.0, interval: float = 0.25) -> None:
+        end = time.monotonic() + timeout
+        while not await self.ready():
+            if time.monotonic() > end:
+                raise CapeError(f"{self.base_url} not ready after {timeout:.0f} s")
+            await asyncio.sleep(interval)
+
+    async def encode(self, images: Images) -> np.ndarray:
+        return await self._run(calls.encode(self.encoder, images))
+
+    async def predict(self, image: ImageLike, actions: Any, goal: ImageLike | None = None) -> PredictResult:
+        return await self._run(calls.predict(self.encoder, image, actions, goal))
+
+    async def retrieve(self, image: ImageLike, actions: Any, candidates: Images, k: int = 5) -> RetrievalResult:
+        return await self._run(calls.retrieve(self.encoder, image, actions, candidates, k))
+
+    async def plan(self, image: ImageLike, goal: ImageLike, *, horizon: int | None = None,
+                   samples: int | None = None, iterations: int | None = None, elites: int | None = None,
+                   steps: int | None = None, seed: int | None = None, warm_start: Any = None,
+                   bounds: Bounds | None = None, cost: str | None = None) -> PlanResult:
+        return await self._run(self._plan_call(image, goal, {
+            "horizon": horizon, "samples": samples, "iterations": iterations, "elites": elites, "steps": steps,
+            "seed": seed, "warm_start": warm_start, "bounds": bounds, "cost": cost}))
+
+    async def _run(self, call: Call[T]) -> T:
+        t0, attempt = time.perf_counter(), 0
+        while True:
+            outcome = await self._send(call)
+            delay = self.retry.delay(attempt, outcome)
+            if delay is None:
+                raw = result_bytes(outcome, f"{call.method} {self.base_url}{call.path}", attempt + 1)
+                return call.parse(raw, 1000 * (time.perf_counter() - t0))
+            await asyncio.sleep(delay)
+            attempt += 1
+
+    async def _send(self, call: Call[Any]) -> httpx.Response | httpx.TransportError:
+        try:
+            return await self._http.request(call.method, call.path, json=call.body)
+        except httpx.TransportError as exc:
+            return exc
+
+    async def aclose(self) -> None:
+        await self._http.aclose()
+
+    async def __aenter__(self) -> AsyncCapeClient:
+        return self
+
+    async def __aexit__(self, *_: object) -> None:
+        await self.aclose()
+

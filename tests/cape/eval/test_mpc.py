@@ -1,0 +1,72 @@
+"""`cape eval mpc` on gym-pusht: the protocol (replay must succeed everywhere), options, JSON, GIF."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+pytest.importorskip("gym_pusht")
+
+from cape import load_checkpoint
+from cape.cli import main
+from cape.eval.mpc import GOAL_STEPS, STRIDE, CapeMPC, MPCOptions, baselines, is_block_moving, make_episodes
+from cape.sim.pusht import PushTSim, PushTState
+
+pytestmark = pytest.mark.integration
+
+
+@pytest.fixture(scope="module")
+def sim() -> PushTSim:
+    return PushTSim(image_size=32, stride=STRIDE)
+
+
+def test_replay_reaches_every_goal_and_goal_frames_match(sim: PushTSim) -> None:
+    episodes = make_episodes(sim, seed=5, episodes=8, image_size=32)
+    assert all(e.frame_error == 0.0 for e in episodes)  # rendering the goal state gives the recorded frame
+    assert all(e.recorded.shape == (GOAL_STEPS, 2) for e in episodes)
+    results = baselines(sim, episodes, max_steps=3 * GOAL_STEPS)
+    assert all(r.success for r in results["replay"].results)
+    assert all(r.steps <= GOAL_STEPS for r in results["replay"].results)
+    assert results["do_nothing"].rate() <= results["replay"].rate()
+
+
+def test_block_moving() -> None:
+    start = PushTState(np.array([100.0, 100.0, 200.0, 200.0, 0.0]))
+    assert not is_block_moving(start, PushTState(np.array([300.0, 300.0, 210.0, 200.0, 0.1])))  # pusher only
+    assert is_block_moving(start, PushTState(np.array([100.0, 100.0, 230.0, 200.0, 0.0])))  # moved 30 px
+    assert is_block_moving(start, PushTState(np.array([100.0, 100.0, 200.0, 200.0, 0.5])))  # turned > pi/9
+
+
+def test_shrinking_horizon_and_warm_start_shift(tiny_checkpoint: Path) -> None:
+    model = load_checkpoint(tiny_checkpoint)
+    mpc = CapeMPC(model, MPCOptions(horizon=5, execute=2, shrink=True), seed=0)
+    assert [mpc.config(t).horizon for t in range(8)] == [5, 4, 3, 2, 1, 1, 1, 1]
+    assert [mpc.config(t).steps for t in range(6)] == [2, 2, 2, 2, 1, 1]
+    assert CapeMPC(model, MPCOptions(shrink=False), 0).config(7).horizon == 5
+    mpc.mean, mpc.executed = torch.arange(10.0).view(5, 2), 2
+    warm = mpc._warm_start(4)
+    assert warm.shape == (1, 4, 2)
+    assert warm[0, :3].flatten().tolist() == [4.0, 5.0, 6.0, 7.0, 8.0, 9.0] and warm[0, 3].tolist() == [0, 0]
+
+
+def test_end_to_end_json_and_gif(tiny_checkpoint: Path, tmp_path: Path, capsys) -> None:
+    out, gif = tmp_path / "m.json", tmp_path / "m.gif"
+    argv = ["eval", "mpc", "--env", "pusht", "--checkpoint", str(tiny_checkpoint), "--episodes", "2",
+            "--samples", "12", "--iterations", "2", "--elites", "3", "--max-steps", "6", "--execute", "3",
+            "--json", str(out), "--gif", str(gif), "--threads", "1"]
+    assert main(argv) == 0
+    assert "straight to goal" in capsys.readouterr().out
+    data = json.loads(out.read_text())
+    assert data["episodes"] == 2 and 0.0 <= data["success_rate"] <= 100.0
+    assert set(data["block_moving"]) == {"episodes", "success_rate"}
+    assert set(data["baselines"]) == {"do_nothing", "straight_to_goal", "replay"}
+    assert data["baselines"]["replay"] == 100.0
+    assert data["options"]["execute"] == 3 and data["plan_ms_per_step"] > 0
+    assert {"mean_steps", "plan_ms_per_plan", "protocol", "per_episode"} <= set(data)
+    frames = Image.open(gif)
+    assert frames.size == (2 * 2 * 32, 2 * 32) and frames.n_frames >= 2  # current | goal, upscaled 2x

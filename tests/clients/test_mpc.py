@@ -1,0 +1,78 @@
+"""MPCController: queues the planned actions, replans every m steps, warm-starts from the shifted plan."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from cape_client import CapeClient, MPCController, shift_plan
+
+PLAN = np.arange(8, dtype=np.float32).reshape(4, 2)  # rows [0 1] [2 3] [4 5] [6 7]
+
+
+@pytest.mark.parametrize(("executed", "horizon", "pad", "expected"), [
+    (0, None, "zero", PLAN),
+    (1, None, "zero", [[2, 3], [4, 5], [6, 7], [0, 0]]),
+    (2, None, "last", [[4, 5], [6, 7], [6, 7], [6, 7]]),
+    (3, 2, "zero", [[6, 7], [0, 0]]),  # a shrinking horizon cuts or pads to the new length
+    (1, 2, "zero", [[2, 3], [4, 5]]),
+    (5, 3, [9, 9], [[9, 9], [9, 9], [9, 9]]),  # everything executed: all padding (here the action mean)
+])
+def test_shift_plan(executed, horizon, pad, expected) -> None:
+    out = shift_plan(PLAN, executed, horizon, pad)
+    np.testing.assert_array_equal(out, np.asarray(expected, np.float32))
+    assert out.dtype == np.float32
+
+
+def test_shift_plan_rejects_bad_input() -> None:
+    with pytest.raises(ValueError, match="pad"):
+        shift_plan(PLAN, 1, pad="mean")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="pad vector"):
+        shift_plan(PLAN, 1, pad=[1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match="executed"):
+        shift_plan(PLAN, -1)
+
+
+def test_controller_arguments(server, frames) -> None:
+    with CapeClient(server.url) as c:
+        with pytest.raises(ValueError, match="replan_every"):
+            MPCController(c, frames[1], replan_every=5, horizon=3)
+        with pytest.raises(TypeError, match="steps"):
+            MPCController(c, frames[1], steps=2)
+        with pytest.raises(ValueError, match="pad"):
+            MPCController(c, frames[1], pad="mean")  # type: ignore[arg-type]
+
+
+@pytest.mark.integration
+def test_controller_replans_every_m_steps_with_a_shifted_warm_start(server, frames) -> None:
+    with CapeClient(server.url) as client:
+        ctl = MPCController(client, frames[3], replan_every=2, horizon=3, samples=24, iterations=2, seed=4)
+        first = ctl.act(frames[0])
+        assert ctl.replanned and ctl.plans == 1 and first.shape == (2,)
+        plan1 = ctl.last
+        np.testing.assert_array_equal(first, plan1.actions[0])
+        second = ctl.act(frames[1])
+        assert not ctl.replanned
+        np.testing.assert_array_equal(second, plan1.actions[1])
+        warm = ctl.warm_start()
+        np.testing.assert_array_equal(warm, shift_plan(plan1.plan, 2, 3))
+        third = ctl.act(frames[2])
+        assert ctl.replanned and ctl.plans == 2
+        # The server is stateless: the same request with that warm start gives the controller's plan.
+        again = client.plan(frames[2], frames[3], horizon=3, steps=2, samples=24, iterations=2, seed=4,
+                            warm_start=warm)
+        np.testing.assert_array_equal(ctl.last.plan, again.plan)
+        np.testing.assert_array_equal(third, again.actions[0])
+        ctl.reset()
+        assert ctl.last is None and ctl.warm_start() is None and not ctl.queue
+        ctl.act(frames[0])
+        assert ctl.plans == 1
+
+
+@pytest.mark.integration
+def test_controller_without_warm_start_and_default_horizon(server, frames) -> None:
+    with CapeClient(server.url) as client:
+        ctl = MPCController(client, frames[2], warm_start=False, seed=1)
+        for f in frames[:3]:
+            assert ctl.act(f).shape == (2,)
+        assert ctl.plans == 3 and ctl.warm_start() is None
+        assert ctl.last.plan.shape == (client.info().horizon, 2)  # the server's default horizon
