@@ -24,7 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     le.add_argument("--action-key", default="action")
     le.add_argument("--state-key", default=None)
     le.add_argument("--image-size", type=int, default=96)
-    le.add_argument("--stride", type=int, default=1, help="keep every k-th frame and the action of the first frame of each window")
+    le.add_argument("--stride", type=int, default=1,
+                    help="keep every k-th frame and the action of the first frame of each window")
     le.add_argument("--max-episodes", type=int, default=None)
     le.set_defaults(func=_lerobot)
 
