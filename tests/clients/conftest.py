@@ -1,9 +1,7 @@
 """Fixtures for the client tests: a tiny checkpoint, PushT frames, REAL uvicorn servers on loopback, and two
 misbehaving peers (a socket that never answers, a scripted HTTP stub).
 
-Servers run in a thread of the test process, like tests/service's (a copy, not an import: that conftest
-belongs to the service tests and may change shape). The socket is bound before the server starts, so a
-client can be pointed at a server that starts later: until uvicorn listens, connections are refused.
+Servers come from tests/support/live.py, shared with the service tests.
 """
 
 from __future__ import annotations
@@ -16,22 +14,12 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-import httpx
 import numpy as np
 import pytest
-import torch
-import uvicorn
 
-from cape import CapeConfig, CapeModel, save_checkpoint
-from service import Settings, create_app
-
-
-class IsolatedSettings(Settings):
-    """Settings from init arguments only: a developer's CAPE_* environment must not change what is tested."""
-
-    @classmethod
-    def settings_customise_sources(cls, settings_cls: Any, init_settings: Any, *_: Any, **__: Any) -> tuple:
-        return (init_settings,)
+from cape import CapeModel
+from service import Settings
+from tests.support.live import IsolatedSettings, LiveServer, tiny_checkpoint_at
 
 
 def server_settings(checkpoint: Path, **overrides: Any) -> Settings:
@@ -42,48 +30,9 @@ def server_settings(checkpoint: Path, **overrides: Any) -> Settings:
     return IsolatedSettings(**{**base, **overrides})
 
 
-class LiveServer:
-    """uvicorn serving `create_app(settings)` on 127.0.0.1 in a background thread."""
-
-    def __init__(self, settings: Settings, loader: Callable[[Settings], CapeModel] | None = None) -> None:
-        self.app = create_app(settings, loader=loader)
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        self.sock.bind(("127.0.0.1", 0))  # bound, not listening: connections are refused until start()
-        self.url = f"http://127.0.0.1:{self.sock.getsockname()[1]}"
-        config = uvicorn.Config(self.app, log_config=None, access_log=False, loop="asyncio", lifespan="on")
-        self.server = uvicorn.Server(config)
-        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
-
-    def start(self, wait_ready: bool = True, timeout: float = 60) -> LiveServer:
-        self.thread.start()
-        until(lambda: self.server.started, timeout, "uvicorn did not start")
-        if wait_ready:
-            until(lambda: httpx.get(f"{self.url}/readyz").status_code == 200, timeout, "server never ready")
-        return self
-
-    def stop(self) -> None:
-        if self.thread.is_alive():
-            self.server.should_exit = True
-            self.thread.join(20)
-        self.sock.close()
-
-
-def until(check: Callable[[], bool], timeout: float, message: str) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        try:
-            if check():
-                return
-        except httpx.TransportError:
-            pass
-        time.sleep(0.02)
-    raise AssertionError(message)
-
-
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    torch.manual_seed(0)
-    return save_checkpoint(CapeModel(CapeConfig.preset("tiny")), tmp_path_factory.mktemp("ckpt") / "tiny.safetensors")
+    return tiny_checkpoint_at(tmp_path_factory.mktemp("ckpt") / "tiny.safetensors")
 
 
 @pytest.fixture(scope="session")

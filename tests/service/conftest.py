@@ -6,33 +6,19 @@ settings from init arguments only, so a developer's CAPE_* environment cannot ch
 
 from __future__ import annotations
 
-import threading
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-import httpx
 import numpy as np
 import pytest
-import torch
-import uvicorn
-from prometheus_client.parser import text_string_to_metric_families
 
-from cape import CapeConfig, CapeModel, save_checkpoint
-from service import Settings, create_app
+from service import Settings
 from service.images import encode_png, to_b64
 from service.worker import Loader
+from tests.support.live import IsolatedSettings, LiveServer, tiny_checkpoint_at
 
 MiB = 1024 * 1024
-
-
-class IsolatedSettings(Settings):
-    """Settings from init arguments only (no environment, no .env)."""
-
-    @classmethod
-    def settings_customise_sources(cls, settings_cls: Any, init_settings: Any, *_: Any, **__: Any) -> tuple:
-        return (init_settings,)
 
 
 def server_settings(checkpoint: Path, **overrides: Any) -> Settings:
@@ -47,60 +33,9 @@ def server_settings(checkpoint: Path, **overrides: Any) -> Settings:
 
 
 
-class LiveServer:
-    """uvicorn serving `create_app(settings)` on 127.0.0.1 in a background thread."""
-
-    def __init__(self, settings: Settings, loader: Loader | None = None) -> None:
-        import socket
-
-        self.app = create_app(settings, loader=loader)
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.url = f"http://127.0.0.1:{self.sock.getsockname()[1]}"
-        config = uvicorn.Config(self.app, log_config=None, access_log=False, loop="asyncio", lifespan="on")
-        self.server = uvicorn.Server(config)
-        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
-        self.client = httpx.Client(base_url=self.url, timeout=60)
-
-    @property
-    def worker(self) -> Any:
-        return self.app.state.worker
-
-    def start(self, wait_ready: bool = True, timeout: float = 60) -> LiveServer:
-        self.thread.start()
-        _until(lambda: self.server.started, timeout, "uvicorn did not start")
-        if wait_ready:
-            _until(lambda: self.client.get("/readyz").status_code == 200, timeout, "server never became ready")
-        return self
-
-    def stop(self) -> None:
-        self.client.close()
-        self.server.should_exit = True
-        self.thread.join(20)
-
-    def metric(self, name: str, **labels: str) -> float:
-        """Sum of the samples called `name` whose labels include `labels`."""
-        text = self.client.get("/metrics").text
-        return sum(s.value for fam in text_string_to_metric_families(text) for s in fam.samples
-                   if s.name == name and all(s.labels.get(k) == v for k, v in labels.items()))
-
-
-def _until(check: Callable[[], bool], timeout: float, message: str) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        try:
-            if check():
-                return
-        except httpx.TransportError:
-            pass
-        time.sleep(0.02)
-    raise AssertionError(message)
-
-
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    torch.manual_seed(0)
-    return save_checkpoint(CapeModel(CapeConfig.preset("tiny")), tmp_path_factory.mktemp("ckpt") / "tiny.safetensors")
+    return tiny_checkpoint_at(tmp_path_factory.mktemp("ckpt") / "tiny.safetensors")
 
 
 @pytest.fixture(scope="session")
