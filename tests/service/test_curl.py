@@ -1,4 +1,4 @@
-"""The curl one-liner of docs/service.md, run verbatim against a live server (only CAPE_URL is set)."""
+"""The curl one-liner of README.md and docs/service.md, run verbatim against a live server (only CAPE_URL set)."""
 
 from __future__ import annotations
 
@@ -13,24 +13,26 @@ import pytest
 
 pytestmark = pytest.mark.integration
 
-DOC = Path(__file__).resolve().parents[2] / "docs" / "service.md"
+ROOT = Path(__file__).resolve().parents[2]
+DOCS = ("README.md", "docs/service.md")
 
 
-def documented_curl() -> str:
-    """The bash block between the curl-plan markers of docs/service.md."""
-    text = DOC.read_text()
+def documented_curl(doc: str) -> str:
+    """The bash block between the curl-plan markers of `doc`."""
+    text = (ROOT / doc).read_text()
     section = re.search(r"<!-- curl-plan:start -->(.*?)<!-- curl-plan:end -->", text, re.S)
-    assert section, "docs/service.md lost its curl-plan markers"
+    assert section, f"{doc} lost its curl-plan markers"
     block = re.search(r"```bash\n(.*?)```", section.group(1), re.S)
     assert block, "no bash block between the curl-plan markers"
     return block.group(1)
 
 
 @pytest.mark.skipif(shutil.which("curl") is None, reason="curl is not installed on this machine")
-def test_documented_curl_plans_from_two_image_files(server, pngs, tmp_path):
+@pytest.mark.parametrize("doc", DOCS)
+def test_documented_curl_plans_from_two_image_files(server, pngs, tmp_path, doc):
     (tmp_path / "frame.png").write_bytes(pngs[0])
     (tmp_path / "goal.png").write_bytes(pngs[5])
-    command = documented_curl()
+    command = documented_curl(doc)
     assert command.lstrip().startswith("curl ") and "frame.png" in command and "goal.png" in command
     env = {**os.environ, "CAPE_URL": server.url}
     done = subprocess.run(["bash", "-c", command], cwd=tmp_path, env=env, capture_output=True, text=True,

@@ -1,0 +1,46 @@
+"""Every ```python block of README.md runs as written; client blocks against a real server on loopback."""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from tests.support.live import IsolatedSettings, LiveServer, tiny_checkpoint_at
+
+ROOT = Path(__file__).resolve().parents[1]
+BLOCKS = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), flags=re.S)
+URL = "http://127.0.0.1:8000"
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
+    ckpt = tiny_checkpoint_at(tmp_path_factory.mktemp("readme") / "tiny.safetensors")
+    server = LiveServer(IsolatedSettings(checkpoint=ckpt, threads=1, default_samples=32, default_iterations=3,
+                                         default_elites=8)).start()
+    yield server
+    server.stop()
+
+
+def test_readme_has_python_blocks() -> None:
+    assert len(BLOCKS) >= 2
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("index", range(len(BLOCKS)))
+def test_readme_python_block_runs(index: int, live: LiveServer, tmp_path: Path,
+                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    code = BLOCKS[index]
+    from cape.sim.pusht import PushTSim
+
+    sim = PushTSim(image_size=96)
+    sim.reset(np.random.default_rng(0))
+    Image.fromarray(sim.render()).save(tmp_path / "frame.png")  # the files the README's blocks name
+    sim.step(np.array([30.0, 0.0]))
+    Image.fromarray(sim.render()).save(tmp_path / "goal.png")
+    monkeypatch.chdir(tmp_path)
+    exec(compile(code.replace(URL, live.url), f"README.md block {index}", "exec"), {})
