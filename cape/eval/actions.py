@@ -41,6 +41,10 @@ class Score:
     l1_raw: float  # mean L1 error in the data's units
     l1_normalised: float  # the same divided by the scale (PushT: px / 512)
     action_score: float  # max(0, 800 * (0.1 - l1_normalised))
+    # Diagnostic, not JEPA-WM's metric: L1 of the net move (sum over the H steps), raw units. Many
+    # sequences reach the same frame (PushT moves that miss the block commute), so a planner can get the
+    # net move right and still differ from the recorded steps.
+    net_l1_raw: float
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -55,6 +59,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--position-dims", type=int, default=3, help="the first this-many dims are positions")
     p.add_argument("--scale", type=float, default=None,
                    help="divisor to normalised units (default: 512 for PushT px, else 1)")
+    p.add_argument("--cost", choices=["final", "all"], default="final",
+                   help="CEM cost on the last predicted step (paper) or the mean over all steps")
     p.add_argument("--bf16", action="store_true")
     p.set_defaults(func=run)
 
@@ -103,8 +109,9 @@ def plan_pairs(model: CapeModel, pairs: list[Pair], cfg: CEMConfig, bounds: Boun
 def score(planned: np.ndarray, truth: np.ndarray, dims: int, scale: float) -> Score:
     """Mean L1 over the first `dims` action dims and every step, and JEPA-WM's Action Score."""
     err = float(np.abs(planned[..., :dims] - truth[..., :dims]).mean())
+    net = float(np.abs(planned[..., :dims].sum(axis=-2) - truth[..., :dims].sum(axis=-2)).mean())
     norm = err / scale
-    return Score(err, norm, max(0.0, 800.0 * (0.1 - norm)))
+    return Score(err, norm, max(0.0, 800.0 * (0.1 - norm)), net)
 
 
 def print_table(scores: dict[str, Score], pairs: int, episodes: int, units: str, scale: float,
@@ -113,14 +120,14 @@ def print_table(scores: dict[str, Score], pairs: int, episodes: int, units: str,
           f"N={args.samples} J={args.iterations} K={args.elites}")
     print(f"E = mean L1 over the position dims, in {units}; normalised = E / {scale:g}; "
           "Action Score = max(0, 800 (0.1 - normalised E))")
-    print(f"{'method':<14} {'E (raw)':>9} {'E (normalised)':>15} {'Action Score':>13}")
+    print(f"{'method':<14} {'E (raw)':>9} {'E (normalised)':>15} {'Action Score':>13} {'net-move L1 (raw)':>18}")
     for name, s in scores.items():
-        print(f"{name:<14} {s.l1_raw:>9.2f} {s.l1_normalised:>15.4f} {s.action_score:>13.1f}")
+        print(f"{name:<14} {s.l1_raw:>9.2f} {s.l1_normalised:>15.4f} {s.action_score:>13.1f} {s.net_l1_raw:>18.2f}")
 
 
 def _config(args: argparse.Namespace) -> CEMConfig:
     return CEMConfig(horizon=args.horizon, samples=args.samples, elites=args.elites,
-                     iterations=args.iterations, bf16=args.bf16)
+                     iterations=args.iterations, cost=args.cost, bf16=args.bf16)
 
 
 def _bounds(model: CapeModel, units: str) -> Bounds | None:
@@ -129,6 +136,6 @@ def _bounds(model: CapeModel, units: str) -> Bounds | None:
 
 
 def _options(args: argparse.Namespace) -> dict[str, Any]:
-    keep = ("checkpoint", "data", "seed", "horizon", "samples", "iterations", "elites", "steps", "bf16")
+    keep = ("checkpoint", "data", "seed", "horizon", "samples", "iterations", "elites", "steps", "cost", "bf16")
     return {k: str(v) if k in ("checkpoint", "data") and v is not None else v
             for k, v in vars(args).items() if k in keep}

@@ -17,6 +17,7 @@ the block moves > 20 px or turns > pi/9 between start and goal.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -266,6 +267,7 @@ def evaluate(sim: PushTSim, episodes: list[GoalEpisode], policy: Policy, name: s
     for i, ep in enumerate(episodes):
         frames = gif[1] if gif is not None and gif[0] == i else None
         out.results.append(run_episode(sim, ep, policy, max_steps, frames))
+    print(f"  {name}: {out.rate():.1f} % of {len(episodes)} episodes", file=sys.stderr)  # progress of long runs
     return out
 
 

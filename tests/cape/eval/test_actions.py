@@ -24,6 +24,9 @@ def test_score_hand_computed() -> None:
     assert score(truth + 100.0, truth, 2, 512.0).action_score == 0.0  # E above 0.1: floored at 0
     assert score(truth, truth, 2, 512.0).action_score == pytest.approx(80.0)  # perfect: the maximum
     assert score(truth * 0, truth, 1, 1.0).l1_raw == pytest.approx(5.0)  # first dim only
+    assert s.net_l1_raw == pytest.approx((10.0 + 10.0) / 2)  # net moves (10, 10) vs 0
+    swapped = truth[:, ::-1]  # the same steps in another order: per-step error, no net error
+    assert score(swapped, truth, 2, 512.0).net_l1_raw == 0.0 < score(swapped, truth, 2, 512.0).l1_raw
 
 
 @pytest.mark.integration
@@ -47,6 +50,6 @@ def test_end_to_end_json(tiny_checkpoint: Path, tmp_path: Path, capsys) -> None:
     assert "Action Score" in capsys.readouterr().out
     data = json.loads(out.read_text())
     for method in ("cape", "zero_action"):
-        assert set(data[method]) == {"l1_raw", "l1_normalised", "action_score"}
+        assert set(data[method]) == {"l1_raw", "l1_normalised", "action_score", "net_l1_raw"}
         assert data[method]["l1_normalised"] == pytest.approx(data[method]["l1_raw"] / 512)
     assert data["pairs"] == 3 and data["scale"] == 512.0 and "px" in data["units"]
