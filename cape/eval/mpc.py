@@ -49,6 +49,7 @@ class MPCOptions:
     samples: int = 300
     elites: int = 10
     iterations: int = 15
+    init_std: float = 1.0  # sigma^0 in normalised action units
     bf16: bool = False
     warm_start: bool = True  # start each plan from the previous mean, shifted by the executed steps
 
@@ -87,6 +88,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--samples", type=int, default=d.samples)
     p.add_argument("--elites", type=int, default=d.elites)
     p.add_argument("--iterations", type=int, default=d.iterations)
+    p.add_argument("--init-std", type=float, default=d.init_std, help="CEM's sigma^0 (normalised units)")
     p.add_argument("--bf16", action="store_true", help="bf16 autocast while planning")
     p.add_argument("--no-warm-start", action="store_true")
     p.add_argument("--max-steps", type=int, default=3 * GOAL_STEPS, help="budget in model steps (3x the goal's)")
@@ -99,8 +101,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def options_from(args: argparse.Namespace) -> MPCOptions:
     return MPCOptions(horizon=args.horizon, execute=args.execute, shrink=args.shrink, cost=args.cost,
-                      samples=args.samples, elites=args.elites, iterations=args.iterations, bf16=args.bf16,
-                      warm_start=not args.no_warm_start)
+                      samples=args.samples, elites=args.elites, iterations=args.iterations,
+                      init_std=args.init_std, bf16=args.bf16, warm_start=not args.no_warm_start)
 
 
 # --- episodes ------------------------------------------------------------------------------------------
@@ -218,7 +220,7 @@ class CapeMPC:
         o = self.opts
         horizon = max(1, min(o.horizon, GOAL_STEPS - t)) if o.shrink else o.horizon
         return CEMConfig(horizon=horizon, samples=o.samples, elites=o.elites, iterations=o.iterations,
-                         steps=min(o.execute, horizon), cost=o.cost, bf16=o.bf16)
+                         steps=min(o.execute, horizon), init_std=o.init_std, cost=o.cost, bf16=o.bf16)
 
     def cost(self) -> tuple[int, float]:
         return self.plans, self.ms
