@@ -6,7 +6,7 @@ from cape.checkpoint import load_checkpoint, save_checkpoint
 from cape.config import CapeConfig
 from cape.model import CapeModel, Context
 
-# The bundled demo checkpoint (trained on generated PushT data; see docs/demo_model.md).
+# The bundled demo checkpoint (trained on generated PushT data; see docs/training.md).
 DEMO_CHECKPOINT = Path(__file__).resolve().parent / "assets" / "demo.safetensors"
 
 __all__ = ["DEMO_CHECKPOINT", "CapeConfig", "CapeModel", "Context", "load_checkpoint", "save_checkpoint"]
