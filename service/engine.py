@@ -32,7 +32,7 @@ class Engine:
         self.model, self.bf16, self.metrics = model, bf16, metrics
         self.cache_size = goal_cache_size
         self.parameters = model.dynamics_parameters()  # for /v1/info, so that route touches no torch object
-        self._goals: OrderedDict[str, torch.Tensor] = OrderedDict()  # digest -> (1, p); LRU
+        self._goals: OrderedDict[tuple[str, str], torch.Tensor] = OrderedDict()  # (digest, space) -> (1, p); LRU
         self.runners: dict[str, Callable[[list[Any]], list[Result]]] = {
             "plan": self.plan_batch, "encode": self.encode_batch,
             "predict": self.predict_batch, "retrieve": self.retrieve_batch}
@@ -46,7 +46,7 @@ class Engine:
     def plan_batch(self, jobs: list[PlanJob]) -> list[Result]:
         t0 = time.perf_counter()
         ctxs = [self.model.context(_batch([j.image])) for j in jobs]
-        goals = [self.goal_token(j.goal) for j in jobs]
+        goals = [self.goal_token(j.goal, jobs[0].cfg.space) for j in jobs]
         encode_ms = 1000 * (time.perf_counter() - t0)
         cfg = jobs[0].cfg
         _, info = plan(self.model, cat_contexts(ctxs), torch.cat(goals), cfg, bounds=_bounds(jobs[0]),
@@ -78,16 +78,18 @@ class Engine:
                 warm[b] = self.model.normalize_actions(torch.as_tensor(j.warm_start, device=self.device))
         return warm
 
-    def goal_token(self, frame: Frame) -> torch.Tensor:
-        """(1, p) goal token, cached by the image's hash: an MPC loop sends the same goal every step."""
-        hit = self._goals.get(frame.digest)
+    def goal_token(self, frame: Frame, space: str) -> torch.Tensor:
+        """(1, p) goal token in the cost `space`, cached by the image's hash: an MPC loop sends the same goal
+        every step."""
+        key = (frame.digest, space)
+        hit = self._goals.get(key)
         self.metrics.goal_cache.labels(result="hit" if hit is not None else "miss").inc()
         if hit is not None:
-            self._goals.move_to_end(frame.digest)
+            self._goals.move_to_end(key)
             return hit
-        token = goal_tokens(self.model, self.model.context(_batch([frame])))
+        token = goal_tokens(self.model, self.model.context(_batch([frame])), space)
         if self.cache_size > 0:
-            self._goals[frame.digest] = token
+            self._goals[key] = token
             while len(self._goals) > self.cache_size:
                 self._goals.popitem(last=False)
         return token
@@ -119,7 +121,7 @@ class Engine:
         """u: (N, H, p) -> predictions, and costs 1 - cos(final prediction, goal) when a goal is given."""
         out: Result = {"predictions": u.tolist(), "costs": None}
         if job.goal is not None:
-            goal = self.goal_token(job.goal).float()[0]
+            goal = self.goal_token(job.goal, "projected").float()[0]
             out["costs"] = (1.0 - (u[:, -1] * goal).sum(-1)).tolist()
         return out
 

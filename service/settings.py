@@ -52,6 +52,9 @@ class Settings(BaseSettings):
     default_samples: int = Field(300, ge=2)
     default_iterations: int = Field(15, ge=1)
     default_elites: int = Field(10, ge=2)
+    # Where /plan measures the cosine: "latent" (decoder outputs, best measured in closed loop) or "projected"
+    # (the paper's projection-head space). A request's `space` overrides it.
+    default_space: Literal["latent", "projected"] = "latent"
 
     access_log: bool = True
     log_level: str = "info"

@@ -30,7 +30,7 @@ import torch
 from cape.data.pusht import MAX_MOVE, episode_seeds, generate_episode
 from cape.eval.common import add_common_args, data_image_size, load_model, write_json
 from cape.model import CapeModel
-from cape.plan.cem import Bounds, CEMConfig, goal_tokens, plan
+from cape.plan.cem import COST_SPACES, Bounds, CEMConfig, goal_tokens, plan
 from cape.sim.pusht import SUCCESS_ANGLE, SUCCESS_POS, PushTSim, PushTState, angle_diff, reached
 
 GOAL_STEPS = 5  # model steps from start to goal (DINO-WM: 25 env steps at frame stride 5)
@@ -52,9 +52,12 @@ class MPCOptions:
     init_std: float = 1.0  # sigma^0 in normalised action units
     bf16: bool = False
     warm_start: bool = True  # start each plan from the previous mean, shifted by the executed steps
+    # cosine before the projection head ("latent") or in its space ("projected", the paper's): see cape.plan.cem
+    space: str = "latent"
 
     def label(self) -> str:
-        return f"H={self.horizon} m={self.execute} shrink={'on' if self.shrink else 'off'} cost={self.cost}"
+        return (f"H={self.horizon} m={self.execute} shrink={'on' if self.shrink else 'off'} cost={self.cost} "
+                f"space={self.space}")
 
 
 @dataclass(frozen=True)
@@ -85,6 +88,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--shrink", action=argparse.BooleanOptionalAction, default=d.shrink,
                    help="plan horizon = steps left to the goal's 5 (at least 1)")
     p.add_argument("--cost", choices=["final", "all"], default=d.cost)
+    p.add_argument("--space", choices=list(COST_SPACES), default=d.space,
+                   help="cost space: latent (decoder output, default) or projected (the paper's g space)")
     p.add_argument("--samples", type=int, default=d.samples)
     p.add_argument("--elites", type=int, default=d.elites)
     p.add_argument("--iterations", type=int, default=d.iterations)
@@ -102,7 +107,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def options_from(args: argparse.Namespace) -> MPCOptions:
     return MPCOptions(horizon=args.horizon, execute=args.execute, shrink=args.shrink, cost=args.cost,
                       samples=args.samples, elites=args.elites, iterations=args.iterations,
-                      init_std=args.init_std, bf16=args.bf16, warm_start=not args.no_warm_start)
+                      init_std=args.init_std, bf16=args.bf16, warm_start=not args.no_warm_start,
+                      space=args.space)
 
 
 # --- episodes ------------------------------------------------------------------------------------------
@@ -201,7 +207,8 @@ class CapeMPC:
 
     def reset(self, ep: GoalEpisode) -> None:
         with torch.no_grad():
-            self.goal = goal_tokens(self.model, self.model.context(torch.from_numpy(ep.goal_frame[None])))
+            goal_ctx = self.model.context(torch.from_numpy(ep.goal_frame[None]))
+            self.goal = goal_tokens(self.model, goal_ctx, self.opts.space)
         self.mean: torch.Tensor | None = None
         self.plans, self.ms, self.episode = 0, 0.0, self.episode + 1
 
@@ -220,7 +227,8 @@ class CapeMPC:
         o = self.opts
         horizon = max(1, min(o.horizon, GOAL_STEPS - t)) if o.shrink else o.horizon
         return CEMConfig(horizon=horizon, samples=o.samples, elites=o.elites, iterations=o.iterations,
-                         steps=min(o.execute, horizon), init_std=o.init_std, cost=o.cost, bf16=o.bf16)
+                         steps=min(o.execute, horizon), init_std=o.init_std, cost=o.cost, bf16=o.bf16,
+                         space=o.space)
 
     def cost(self) -> tuple[int, float]:
         return self.plans, self.ms
@@ -279,9 +287,11 @@ def baselines(sim: PushTSim, episodes: list[GoalEpisode], max_steps: int) -> dic
 
 
 def variant_grid(base: MPCOptions) -> list[MPCOptions]:
-    """The receding-horizon choices the default was picked from: m in {1, H}, shrink on/off, cost final/all."""
+    """The choices the default was picked from: m in {1, H} x shrink on/off x cost final/all, then the
+    other cost space with the default receding-horizon options."""
     grid = [replace(base, execute=m, shrink=s, cost=c)
             for m in sorted({1, base.horizon}) for s in (True, False) for c in ("final", "all")]
+    grid += [replace(base, space=s) for s in COST_SPACES]
     return [v for v in grid if v != base]
 
 

@@ -3,6 +3,9 @@
 In normalised action space: mu^0 = 0 (or a warm start), sigma^0 = 1; each of J iterations samples N
 sequences (B, N, H, A), predicts all of them in one forward pass against contexts computed once per plan,
 costs them by 1 - cos(g(z_hat_{t+H}), g(z_goal)), keeps the K lowest and refits mu, sigma.
+`CEMConfig(space="latent")` measures the cosine before the projection head instead, 1 - cos(z_hat, z_goal):
+the paper's cost lives in g's space, but on the demo model the latent cost plans far better in closed loop
+(docs/evaluation.md), so the MPC evaluation and the server use it by default.
 Returns the first m actions of mu^J in raw units, and a `PlanInfo`.
 
     >>> actions, info = plan_images(model, frame, goal_frame, CEMConfig(horizon=3))  # doctest: +SKIP
@@ -24,6 +27,7 @@ from cape.errors import CapeInputError
 from cape.model import CapeModel, Context
 
 COST_MODES = ("final", "all")
+COST_SPACES = ("projected", "latent")
 
 # A cost over normalised candidates (B, N, H, A) -> (B, N); `plan` uses the model's unless one is given.
 CostFn = Callable[[torch.Tensor], torch.Tensor]
@@ -40,6 +44,9 @@ class CEMConfig:
     # "final": cost on the last predicted step (paper); "all": mean cost over every predicted step
     cost: str = "final"
     bf16: bool = False  # bf16 autocast for the forward passes; costs and the refit stay fp32
+    # "projected": cosine in the projection head's space, g(z) (paper); "latent": cosine of the decoder's
+    # outputs z before g. Goal tokens must come from `goal_tokens(..., space=<the same>)`.
+    space: str = "projected"
 
     def __post_init__(self) -> None:
         for name in ("horizon", "samples", "elites", "iterations"):
@@ -54,6 +61,8 @@ class CEMConfig:
             raise CapeInputError(f"init_std={self.init_std}: must be > 0", "init_std")
         if self.cost not in COST_MODES:
             raise CapeInputError(f"cost={self.cost!r}: expected one of {COST_MODES}", "cost")
+        if self.space not in COST_SPACES:
+            raise CapeInputError(f"space={self.space!r}: expected one of {COST_SPACES}", "space")
 
 
 @dataclass
@@ -94,9 +103,16 @@ class Bounds:
         return cls(torch.full((dims,), -float(limit)), torch.full((dims,), float(limit)))
 
 
-def goal_tokens(model: CapeModel, goal_ctx: Context) -> torch.Tensor:
-    """Goal contexts -> projected empty-action goal tokens u_g (B, p)."""
-    return model.project(model.encode_state(goal_ctx))
+def goal_tokens(model: CapeModel, goal_ctx: Context, space: str = "projected") -> torch.Tensor:
+    """Goal contexts -> empty-action goal tokens as unit vectors: u_g = g(z_g) (B, p), or z_g / |z_g| (B, d)."""
+    return state_tokens(model, model.encode_state(goal_ctx), space)
+
+
+def state_tokens(model: CapeModel, z: torch.Tensor, space: str) -> torch.Tensor:
+    """Decoder outputs z (..., d) -> unit vectors in the cost space: g(z) (..., p) or z / |z| (..., d)."""
+    if space not in COST_SPACES:
+        raise CapeInputError(f"space={space!r}: expected one of {COST_SPACES}", "space")
+    return model.project(z) if space == "projected" else torch.nn.functional.normalize(z, dim=-1)
 
 
 @torch.no_grad()
@@ -159,7 +175,7 @@ def candidate_costs(model: CapeModel, ctx: Context, goal: torch.Tensor, cand: to
     with torch.autocast(ctx.tokens.device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
         z = model.predict(ctx, cand)  # (B, N, H, d)
         z = z[:, :, -1] if cfg.cost == "final" else z
-        u = model.project(z).float()
+        u = state_tokens(model, z, cfg.space).float()
     g = goal.float()[:, None] if cfg.cost == "final" else goal.float()[:, None, None]
     cos = (u * g).sum(-1)
     return 1.0 - (cos if cfg.cost == "final" else cos.mean(-1))
@@ -171,7 +187,7 @@ def plan_images(model: CapeModel, images: torch.Tensor, goals: torch.Tensor, cfg
     """images, goals: (B, h, w, 3) uint8 camera frames -> `plan` (encoding time in info.timing_ms)."""
     t0 = time.perf_counter()
     ctx = model.context(images)
-    goal = goal_tokens(model, model.context(goals))
+    goal = goal_tokens(model, model.context(goals), cfg.space)
     encode_ms = 1000 * (time.perf_counter() - t0)
     actions, info = plan(model, ctx, goal, cfg, **kwargs)  # type: ignore[arg-type]
     info.timing_ms["encode"] = encode_ms
@@ -212,9 +228,10 @@ def _check(model: CapeModel, ctx: Context, goal: torch.Tensor, cfg: CEMConfig, *
     if horizon > model.config.horizon:
         raise CapeInputError(f"horizon={horizon} exceeds the model's max horizon {model.config.horizon}",
                              "horizon")
-    if goal.dim() != 2 or goal.shape[0] != batch or goal.shape[1] != model.config.proj_dim:
-        raise CapeInputError(f"goal tokens must be (B, proj_dim) = {(batch, model.config.proj_dim)}, "
-                             f"got {tuple(goal.shape)}", "goal")
+    dim, name = (model.config.proj_dim, "proj_dim") if cfg.space == "projected" else (model.config.d_model, "d")
+    if goal.dim() != 2 or goal.shape[0] != batch or goal.shape[1] != dim:
+        raise CapeInputError(f"goal tokens must be (B, {name}) = {(batch, dim)} for space={cfg.space!r}, "
+                             f"got {tuple(goal.shape)}; make them with goal_tokens(model, ctx, space)", "goal")
     if warm_start is not None:
         _check_warm_start(warm_start, (batch, horizon, model.config.action_dim))
     if seeds is not None and len(seeds) != batch:

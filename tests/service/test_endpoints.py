@@ -36,6 +36,16 @@ def test_plan_json(server, b64):
     assert r.headers["x-request-id"]
 
 
+def test_plan_cost_spaces(server, b64):
+    """`space` picks where the cosine is measured; the server's default (latent) is reported by /v1/info."""
+    assert server.client.get("/v1/info").json()["defaults"]["space"] == "latent"
+    req = {"image": b64[0], "goal": b64[3], "seed": 5, **PLAN}
+    default, latent, projected = (server.client.post("/v1/plan", json={**req, **extra}).json()
+                                  for extra in ({}, {"space": "latent"}, {"space": "projected"}))
+    assert default["plan"] == latent["plan"] and default["cost"] == latent["cost"]
+    assert projected["cost"] != latent["cost"]
+
+
 def test_plan_same_seed_same_answer_and_drawn_seed_reproduces(server, b64):
     req = {"image": b64[0], "goal": b64[4], **PLAN}
     drawn = server.client.post("/v1/plan", json=req).json()

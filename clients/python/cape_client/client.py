@@ -6,7 +6,7 @@
 
 Images: numpy (H, W, 3) uint8, PIL images, paths or PNG/JPEG bytes (see `cape_client.images`).
 Option names are the wire contract's (`horizon`, `samples`, `iterations`, `elites`, `steps`, `seed`,
-`warm_start`, `bounds`, `cost`); left out, the server's defaults apply (see `info().defaults`).
+`warm_start`, `bounds`, `cost`, `space`); left out, the server's defaults apply (see `info().defaults`).
 """
 
 from __future__ import annotations
@@ -105,11 +105,12 @@ class CapeClient(_Base):
     def plan(self, image: ImageLike, goal: ImageLike, *, horizon: int | None = None, samples: int | None = None,
              iterations: int | None = None, elites: int | None = None, steps: int | None = None,
              seed: int | None = None, warm_start: Any = None, bounds: Bounds | None = None,
-             cost: str | None = None) -> PlanResult:
+             cost: str | None = None, space: str | None = None) -> PlanResult:
         """CEM from `image` towards `goal`. `.actions` (steps, A) raw units; `.plan` (H, A); `.cost`, `.costs`."""
         return self._run(self._plan_call(image, goal, {
             "horizon": horizon, "samples": samples, "iterations": iterations, "elites": elites, "steps": steps,
-            "seed": seed, "warm_start": warm_start, "bounds": bounds, "cost": cost}))
+            "seed": seed, "warm_start": warm_start, "bounds": bounds, "cost": cost,
+            "space": space}))
 
     def _run(self, call: Call[T]) -> T:
         t0, attempt = time.perf_counter(), 0
@@ -176,10 +177,12 @@ class AsyncCapeClient(_Base):
     async def plan(self, image: ImageLike, goal: ImageLike, *, horizon: int | None = None,
                    samples: int | None = None, iterations: int | None = None, elites: int | None = None,
                    steps: int | None = None, seed: int | None = None, warm_start: Any = None,
-                   bounds: Bounds | None = None, cost: str | None = None) -> PlanResult:
+                   bounds: Bounds | None = None, cost: str | None = None,
+                   space: str | None = None) -> PlanResult:
         return await self._run(self._plan_call(image, goal, {
             "horizon": horizon, "samples": samples, "iterations": iterations, "elites": elites, "steps": steps,
-            "seed": seed, "warm_start": warm_start, "bounds": bounds, "cost": cost}))
+            "seed": seed, "warm_start": warm_start, "bounds": bounds, "cost": cost,
+            "space": space}))
 
     async def _run(self, call: Call[T]) -> T:
         t0, attempt = time.perf_counter(), 0

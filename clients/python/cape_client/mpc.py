@@ -105,7 +105,7 @@ class _MPCState:
 class MPCController(_MPCState):
     """Closed-loop MPC through a `CapeClient`: `act(frame) -> (A,)` raw units; `reset()` between episodes.
 
-    `plan_options` are the wire's plan knobs (samples, iterations, elites, seed, bounds, cost).
+    `plan_options` are the wire's plan knobs (samples, iterations, elites, seed, bounds, cost, space).
     """
 
     client: CapeClient

@@ -61,6 +61,9 @@ class PlanRequest(_Request):
     bounds: ActionBounds | None = None
     cost: Literal["final", "all"] | None = Field(None, description="'final': cost of the last predicted step "
                                                                    "(paper); 'all': mean over every step")
+    space: Literal["latent", "projected"] | None = Field(
+        None, description="cosine of the decoder's outputs ('latent') or in the projection head's space "
+                          "('projected', the paper's); default: the server's CAPE_DEFAULT_SPACE")
 
 
 class PlanResponse(_Response):
@@ -134,7 +137,7 @@ class InfoResponse(_Response):
     device: str | None = None
     dtype: str | None = None
     version: str | None = None
-    defaults: dict[str, int] = Field(default_factory=dict)
+    defaults: dict[str, int | str] = Field(default_factory=dict)
     limits: dict[str, int | float] = Field(default_factory=dict)
     batching: dict[str, int | float] = Field(default_factory=dict)
     action_mean: list[float] | None = Field(default=None, description="raw-unit mean of the training actions "

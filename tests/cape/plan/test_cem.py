@@ -7,7 +7,7 @@ import torch
 
 from cape import CapeConfig, CapeModel, Context
 from cape.errors import CapeInputError
-from cape.plan.cem import Bounds, CEMConfig, goal_tokens, plan, plan_images, refit, select_elites
+from cape.plan.cem import Bounds, CEMConfig, candidate_costs, goal_tokens, plan, plan_images, refit, select_elites
 
 TINY = CapeConfig.preset("tiny")  # horizon 4, action_dim 2, proj_dim 16
 
@@ -183,6 +183,7 @@ def _field(exc: pytest.ExceptionInfo) -> str | None:
     ({"steps": 6, "horizon": 5}, "steps"),
     ({"cost": "mean"}, "cost"),
     ({"init_std": 0.0}, "init_std"),
+    ({"space": "pixels"}, "space"),
 ])
 def test_bad_config_rejected(kwargs, field):
     with pytest.raises(CapeInputError) as exc:
@@ -227,3 +228,34 @@ def test_bad_bounds_rejected(low, high, match):
     with pytest.raises(CapeInputError, match=match) as exc:
         Bounds(low, high)
     assert _field(exc) == "bounds"
+
+
+# --- the cost space -----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("cost", ["final", "all"])
+def test_latent_cost_is_the_cosine_before_the_projection_head(model, cost):
+    with torch.no_grad():
+        ctx, goal_ctx = model.context(_images(2, 3)), model.context(_images(2, 4))
+        goal = goal_tokens(model, goal_ctx, "latent")
+        cand = torch.randn(2, 7, 3, 2, generator=torch.Generator().manual_seed(0))
+        got = candidate_costs(model, ctx, goal, cand, CEMConfig(horizon=3, cost=cost, space="latent"))
+        z, zg = model.predict(ctx, cand), model.encode_state(goal_ctx)  # (2, 7, 3, d), (2, d)
+        cos = torch.nn.functional.cosine_similarity(z, zg[:, None, None], dim=-1)  # (2, 7, 3)
+        want = 1 - (cos[..., -1] if cost == "final" else cos.mean(-1))
+        projected = candidate_costs(model, ctx, goal_tokens(model, goal_ctx), cand, CEMConfig(horizon=3, cost=cost))
+    assert goal.shape == (2, TINY.d_model)
+    assert torch.allclose(got, want, atol=1e-5)
+    assert not torch.allclose(got, projected, atol=1e-3)  # a different cost, not the paper's under another name
+
+
+def test_latent_plan_and_a_goal_from_the_other_space_rejected(model, problems):
+    ctx, _ = problems
+    with torch.no_grad():
+        goal_ctx = model.context(_images(8, 2))
+    cfg = CEMConfig(horizon=2, samples=20, elites=4, iterations=2, space="latent")
+    actions, info = plan(model, ctx, goal_tokens(model, goal_ctx, "latent"), cfg, seeds=list(range(8)))
+    assert actions.shape == (8, 2, 2) and torch.isfinite(info.costs).all()
+    with pytest.raises(CapeInputError, match="space='latent'") as exc:
+        plan(model, ctx, goal_tokens(model, goal_ctx), cfg)  # projected tokens (B, p) for a latent plan
+    assert _field(exc) == "goal"
