@@ -82,6 +82,27 @@ class SelfAttention(nn.Module):
         return self.proj(y.transpose(1, 2).reshape(M, L, d))
 
 
+class ActionSelfAttention(SelfAttention):
+    """Causal self-attention over one candidate's H + 1 action queries, written out as two small matmuls.
+
+    With L <= 6 tokens per candidate and N * B candidates, the fused CPU kernel's per-problem overhead
+    dominates; the explicit form is ~20 % faster per predict in bf16 (docs/benchmarks.md). Same parameters
+    and (up to rounding) the same result as `SelfAttention(causal=True)`.
+    """
+
+    def __init__(self, d: int, heads: int) -> None:
+        super().__init__(d, heads, causal=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (M, L, d) -> (M, L, d)."""
+        M, L, d = x.shape
+        q, k, v = self.qkv(x).view(M, L, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        att = (q * q.shape[-1] ** -0.5) @ k.transpose(-1, -2)  # (M, h, L, L)
+        future = torch.ones(L, L, dtype=torch.bool, device=x.device).triu(1)
+        y = att.masked_fill(future, float("-inf")).softmax(-1) @ v  # (M, h, L, hd)
+        return self.proj(y.transpose(1, 2).reshape(M, L, d))
+
+
 class CrossAttention(nn.Module):
     """Queries attend to the context tokens; keys/values can be computed once per image (`kv`)."""
 
@@ -130,7 +151,7 @@ class DecoderBlock(nn.Module):
         super().__init__()
         d = cfg.d_model
         self.ln1, self.ln2, self.ln3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
-        self.self_attn = SelfAttention(d, cfg.n_heads, causal=True)
+        self.self_attn = ActionSelfAttention(d, cfg.n_heads)
         self.cross_attn = CrossAttention(d, cfg.n_heads)
         self.mlp = MLP(d, cfg.mlp_ratio, cfg.dropout)
 

@@ -310,3 +310,15 @@ def test_dinov2_imagenet_normalisation(dino_model):
     x = dino_model.preprocess(torch.zeros(1, 28, 28, 3, dtype=torch.uint8))
     expected = -torch.tensor([0.485, 0.456, 0.406]) / torch.tensor([0.229, 0.224, 0.225])
     torch.testing.assert_close(x[0, :, 0, 0], expected)
+
+
+@pytest.mark.parametrize("length", [1, 2, 6])
+def test_action_self_attention_equals_the_fused_causal_kernel(length):
+    from cape.model import ActionSelfAttention, SelfAttention
+
+    torch.manual_seed(0)
+    fused = SelfAttention(32, 4, causal=True)
+    explicit = ActionSelfAttention(32, 4)
+    explicit.load_state_dict(fused.state_dict())  # same parameters, same checkpoint keys
+    x = torch.randn(50, length, 32)
+    torch.testing.assert_close(explicit(x), fused(x), atol=1e-5, rtol=1e-5)
