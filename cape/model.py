@@ -102,6 +102,13 @@ class ActionSelfAttention(SelfAttention):
         y = att.masked_fill(future, float("-inf")).softmax(-1) @ v  # (M, h, L, hd)
         return self.proj(y.transpose(1, 2).reshape(M, L, d))
 
+    def last(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (M, L, d) -> the last query's output only (M, 1, d); it sees every key, so no mask."""
+        M, L, d = x.shape
+        q, k, v = self.qkv(x).view(M, L, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        att = (q[:, :, -1:] * q.shape[-1] ** -0.5) @ k.transpose(-1, -2)  # (M, h, 1, L)
+        return self.proj((att.softmax(-1) @ v).transpose(1, 2).reshape(M, 1, d))
+
 
 class CrossAttention(nn.Module):
     """Queries attend to the context tokens; keys/values can be computed once per image (`kv`)."""
@@ -158,6 +165,12 @@ class DecoderBlock(nn.Module):
     def forward(self, x: torch.Tensor, ctx: Context, layer: int) -> torch.Tensor:
         """x: (B * N, L, d) queries of B images with N candidates each -> same shape."""
         x = x + self.self_attn(self.ln1(x))
+        x = x + self._cross(self.ln2(x), ctx, layer)
+        return x + self.mlp(self.ln3(x))
+
+    def forward_last(self, x: torch.Tensor, ctx: Context, layer: int) -> torch.Tensor:
+        """x: (B * N, L, d) -> the last query's output only (B * N, 1, d), as `forward(...)[:, -1:]`."""
+        x = x[:, -1:] + self.self_attn.last(self.ln1(x))
         x = x + self._cross(self.ln2(x), ctx, layer)
         return x + self.mlp(self.ln3(x))
 
@@ -232,12 +245,30 @@ class CapeModel(nn.Module):
 
     def predict(self, ctx: Context, actions: torch.Tensor) -> torch.Tensor:
         """Normalised actions (B, H, A) or (B, N, H, A) -> z_hat (B, [N,] H, d), all H steps in one pass."""
-        single = actions.dim() == 3
+        q = self._action_queries(ctx, actions)  # (B, N, H, d)
+        B, N, H, d = q.shape
+        z = self._decode(q.reshape(B * N, H, d), ctx).view(B, N, H, d)
+        return z[:, 0] if actions.dim() == 3 else z
+
+    def predict_final(self, ctx: Context, actions: torch.Tensor) -> torch.Tensor:
+        """Only the last step: actions (B, H, A) or (B, N, H, A) -> z_hat_{t+H} (B, [N,] d).
+
+        Equals `predict(ctx, actions)[..., -1, :]`; the last decoder layer computes the final query alone
+        (the causal earlier steps never read it), ~10 % less work for a cost on the final step.
+        """
+        q = self._action_queries(ctx, actions)
+        B, N, H, d = q.shape
+        x = q.reshape(B * N, H, d)
+        *body, last = self.dec_blocks
+        for i, blk in enumerate(body):
+            x = blk(x, ctx, i)
+        z = self.dec_ln(last.forward_last(x, ctx, len(body))).view(B, N, d)
+        return z[:, 0] if actions.dim() == 3 else z
+
+    def _action_queries(self, ctx: Context, actions: torch.Tensor) -> torch.Tensor:
+        """Validated normalised actions (B, [N,] H, A) -> action queries plus temporal position (B, N, H, d)."""
         acts = self._check_actions(ctx, actions)
-        B, N, H, _ = acts.shape
-        q = self.action_proj(acts) + self.pos[1 : H + 1]  # (B, N, H, d)
-        z = self._decode(q.reshape(B * N, H, -1), ctx).view(B, N, H, -1)
-        return z[:, 0] if single else z
+        return self.action_proj(acts) + self.pos[1 : acts.shape[2] + 1]
 
     def encode_state(self, ctx: Context) -> torch.Tensor:
         """The empty-action query decoded against c_t: the state token (B, d)."""

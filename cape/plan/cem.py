@@ -173,8 +173,8 @@ def candidate_costs(model: CapeModel, ctx: Context, goal: torch.Tensor, cand: to
                     cfg: CEMConfig) -> torch.Tensor:
     """cand: (B, N, H, A) normalised -> costs (B, N), one batched forward pass."""
     with torch.autocast(ctx.tokens.device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
-        z = model.predict(ctx, cand)  # (B, N, H, d)
-        z = z[:, :, -1] if cfg.cost == "final" else z
+        # (B, N, d) for a cost on the final step, (B, N, H, d) for one on every step
+        z = model.predict_final(ctx, cand) if cfg.cost == "final" else model.predict(ctx, cand)
         u = state_tokens(model, z, cfg.space).float()
     g = goal.float()[:, None] if cfg.cost == "final" else goal.float()[:, None, None]
     cos = (u * g).sum(-1)

@@ -226,9 +226,10 @@ def test_non_tensor_images_raise(model):
         (lambda: torch.zeros(3, 1, 1, 2, 2), "shape"),
     ],
 )
-def test_bad_actions_raise(model, ctx, make, needle):
+@pytest.mark.parametrize("entry", ["predict", "predict_final"])
+def test_bad_actions_raise(model, ctx, make, needle, entry):
     with pytest.raises(CapeInputError) as info:
-        model.predict(ctx, make())
+        getattr(model, entry)(ctx, make())
     assert info.value.field == "actions"
     assert needle in str(info.value)
 
@@ -322,3 +323,16 @@ def test_action_self_attention_equals_the_fused_causal_kernel(length):
     explicit.load_state_dict(fused.state_dict())  # same parameters, same checkpoint keys
     x = torch.randn(50, length, 32)
     torch.testing.assert_close(explicit(x), fused(x), atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("horizon", [1, 3, 4])
+@pytest.mark.parametrize("cached", [True, False])
+def test_predict_final_is_the_last_step_of_predict(model, ctx, horizon, cached):
+    c = ctx if cached else ctx.uncached()
+    acts = torch.randn(3, 7, horizon, 2, generator=torch.Generator().manual_seed(horizon))
+    with torch.no_grad():
+        final, full = model.predict_final(c, acts), model.predict(c, acts)
+        single = model.predict_final(c, acts[:, 0])
+    assert final.shape == (3, 7, TINY.d_model) and single.shape == (3, TINY.d_model)
+    torch.testing.assert_close(final, full[:, :, -1], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(single, full[:, 0, -1], atol=1e-5, rtol=1e-5)
