@@ -79,7 +79,7 @@ class RemoteMPC:
         horizon, steps = plan_schedule(self.opts, t)
         result = self.client.plan(frame, self.goal, horizon=horizon, steps=steps, samples=self.opts.samples,
                                   elites=self.opts.elites, iterations=self.opts.iterations, cost=self.opts.cost,
-                                  seed=plan_seed(self.seed, self.episode, t), bounds=self.bounds,
+                                  space=self.opts.space, seed=plan_seed(self.seed, self.episode, t), bounds=self.bounds,
                                   warm_start=self._warm_start(horizon))
         self.last, self.executed = result, len(result.actions)
         self.latencies.append(Latency(result.latency_ms, result.timing_ms.get("total", 0.0),
@@ -164,7 +164,7 @@ def options(args: argparse.Namespace, info: InfoResponse) -> MPCOptions:
     horizon = args.horizon or min(MPCOptions().horizon, info.horizon)  # the demo default, within the model's
     return MPCOptions(horizon=horizon, execute=args.execute, shrink=args.shrink, cost=args.cost,
                       samples=args.samples, elites=args.elites, iterations=args.iterations,
-                      warm_start=not args.no_warm_start)
+                      warm_start=not args.no_warm_start, space=args.space)
 
 
 def warm_pad(info: InfoResponse) -> Pad:
@@ -187,6 +187,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--execute", type=int, default=d.execute, help="m: actions executed per plan (at most H)")
     p.add_argument("--shrink", action=argparse.BooleanOptionalAction, default=d.shrink)
     p.add_argument("--cost", choices=["final", "all"], default=d.cost)
+    p.add_argument("--space", choices=["latent", "projected"], default=d.space, help="cost space (as cape eval mpc)")
     p.add_argument("--samples", type=int, default=d.samples)
     p.add_argument("--elites", type=int, default=d.elites)
     p.add_argument("--iterations", type=int, default=d.iterations)
