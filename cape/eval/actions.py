@@ -25,7 +25,7 @@ import torch
 from cape.data.pusht import MAX_MOVE
 from cape.eval.common import action_units, add_common_args, held_out, load_model, write_json
 from cape.model import CapeModel
-from cape.plan.cem import Bounds, CEMConfig, plan_images
+from cape.plan.cem import COST_SPACES, Bounds, CEMConfig, plan_images
 from cape.sim.pusht import ACTION_UNITS, WORKSPACE
 
 
@@ -61,6 +61,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="divisor to normalised units (default: 512 for PushT px, else 1)")
     p.add_argument("--cost", choices=["final", "all"], default="final",
                    help="CEM cost on the last predicted step (paper) or the mean over all steps")
+    p.add_argument("--space", choices=list(COST_SPACES), default="latent",
+                   help="cost space: latent (decoder output) or projected (the paper's g space); cape.plan.cem")
     p.add_argument("--bf16", action="store_true")
     p.set_defaults(func=run)
 
@@ -127,7 +129,7 @@ def print_table(scores: dict[str, Score], pairs: int, episodes: int, units: str,
 
 def _config(args: argparse.Namespace) -> CEMConfig:
     return CEMConfig(horizon=args.horizon, samples=args.samples, elites=args.elites,
-                     iterations=args.iterations, cost=args.cost, bf16=args.bf16)
+                     iterations=args.iterations, cost=args.cost, bf16=args.bf16, space=args.space)
 
 
 def _bounds(model: CapeModel, units: str) -> Bounds | None:
@@ -136,6 +138,7 @@ def _bounds(model: CapeModel, units: str) -> Bounds | None:
 
 
 def _options(args: argparse.Namespace) -> dict[str, Any]:
-    keep = ("checkpoint", "data", "seed", "horizon", "samples", "iterations", "elites", "steps", "cost", "bf16")
+    keep = ("checkpoint", "data", "seed", "horizon", "samples", "iterations", "elites", "steps", "cost", "space",
+            "bf16")
     return {k: str(v) if k in ("checkpoint", "data") and v is not None else v
             for k, v in vars(args).items() if k in keep}
