@@ -53,3 +53,16 @@ def test_end_to_end_json(tiny_checkpoint: Path, tmp_path: Path, capsys) -> None:
         assert set(data[method]) == {"l1_raw", "l1_normalised", "action_score", "net_l1_raw"}
         assert data[method]["l1_normalised"] == pytest.approx(data[method]["l1_raw"] / 512)
     assert data["pairs"] == 3 and data["scale"] == 512.0 and "px" in data["units"]
+    assert data["options"]["space"] == "latent"
+
+
+def test_projected_space_plans_differently(tiny_checkpoint: Path, tmp_path: Path) -> None:
+    base = ["eval", "actions", "--checkpoint", str(tiny_checkpoint), "--episodes", "2", "--pairs", "3",
+            "--steps", "5", "--samples", "16", "--iterations", "2", "--elites", "4"]
+    runs = {}
+    for space in ("latent", "projected"):
+        assert main([*base, "--space", space, "--json", str(tmp_path / f"{space}.json")]) == 0
+        runs[space] = json.loads((tmp_path / f"{space}.json").read_text())
+    assert runs["projected"]["options"]["space"] == "projected"
+    assert runs["projected"]["cape"]["l1_raw"] != runs["latent"]["cape"]["l1_raw"]
+    assert runs["projected"]["zero_action"] == runs["latent"]["zero_action"]  # same pairs

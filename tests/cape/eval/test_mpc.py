@@ -70,3 +70,17 @@ def test_end_to_end_json_and_gif(tiny_checkpoint: Path, tmp_path: Path, capsys) 
     assert {"mean_steps", "plan_ms_per_plan", "protocol", "per_episode"} <= set(data)
     frames = Image.open(gif)
     assert frames.size == (2 * 2 * 32, 2 * 32) and frames.n_frames >= 2  # current | goal, upscaled 2x
+
+
+def test_variant_grid_and_cost_space(tiny_checkpoint: Path) -> None:
+    from cape.eval.mpc import variant_grid
+
+    base = MPCOptions()
+    grid = variant_grid(base)
+    assert base.space == "latent" and base not in grid and len(grid) == len(set(grid)) == 8
+    assert [v for v in grid if v.space != base.space] == [MPCOptions(space="projected")]  # the paper's cost
+    model = load_checkpoint(tiny_checkpoint)
+    for space, dim in (("latent", model.config.d_model), ("projected", model.config.proj_dim)):
+        mpc = CapeMPC(model, MPCOptions(space=space), seed=0)
+        mpc.reset(make_episodes(PushTSim(image_size=32, stride=STRIDE), 3, 1, 32)[0])
+        assert mpc.goal.shape == (1, dim) and mpc.config(0).space == space
