@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import httpx
@@ -11,6 +12,7 @@ import pytest
 pytestmark = pytest.mark.integration
 
 CEM = {"samples": 32, "iterations": 3, "elites": 8, "horizon": 3}
+SLOW_PLAN = {"samples": 2000, "iterations": 40, "elites": 10}  # ~1 s on the tiny model, one thread
 
 
 @pytest.fixture
@@ -64,12 +66,20 @@ def test_different_configs_are_not_mixed(batching, b64):
     assert all(r.json()["batch_size"] <= 2 for r in results)  # two configs, two requests each
 
 
-def test_concurrent_predicts_are_concatenated(batching, unbatched, b64):
+def test_concurrent_predicts_are_concatenated(make_server, unbatched, b64):
+    # A slow plan occupies the worker first, so the burst of predicts is certainly queued together behind it
+    # (sent bare, the four could trickle in one by one on a loaded CPU and each run alone).
+    live = make_server(max_batch=8, max_wait_ms=1500, max_samples=2000, max_iterations=40)
     acts = [[[10.0, 0.0], [0.0, 10.0]], [[-10.0, 0.0], [0.0, 0.0]]]
     bodies = [{"image": b64[i], "actions": acts[: 1 + i % 2], "goal": b64[8]} for i in range(4)]
-    before = batching.metric("cape_batches_total", kind="predict")
-    together = _concurrent(batching.url, "/v1/predict", bodies)
-    assert batching.metric("cape_batches_total", kind="predict") - before < 4
+    before = live.metric("cape_batches_total", kind="predict")
+    with ThreadPoolExecutor(1) as pool:
+        slow = pool.submit(_concurrent, live.url, "/v1/plan", [{"image": b64[0], "goal": b64[1], **SLOW_PLAN}])
+        time.sleep(0.3)
+        together = _concurrent(live.url, "/v1/predict", bodies)
+        assert slow.result()[0].status_code == 200
+    assert all(r.status_code == 200 for r in together), [r.text for r in together]
+    assert live.metric("cape_batches_total", kind="predict") - before < 4
     for body, r in zip(bodies, together, strict=True):
         alone = unbatched.client.post("/v1/predict", json=body).json()
         np.testing.assert_allclose(r.json()["predictions"], alone["predictions"], atol=1e-5)
