@@ -324,12 +324,13 @@ def print_report(episodes: list[GoalEpisode], opts: MPCOptions, cape: MethodResu
     print(f"PushT closed-loop MPC: {len(episodes)} episodes (seed {args.seed}), goal {GOAL_STEPS} model steps "
           f"({GOAL_STEPS * STRIDE} env steps) along a held-out trajectory, budget {args.max_steps} model steps; "
           f"success = reached at any step")
-    print(f"{'method':<44} {'success %':>9} {f'block-moving % (n={sum(moving)})':>24} {'mean steps':>10} "
-          f"{'plan ms/step':>12} {'ms/plan':>8}")
     rows = [(f"CAPE ({opts.label()})", cape)] + [(n.replace("_", " "), r) for n, r in base.items()]
     rows += [(f"  variant {v.label()}", r) for v, r in variants]
+    w = max(len(label) for label, _ in rows)
+    print(f"{'method':<{w}} {'success %':>9} {f'block-moving % (n={sum(moving)})':>24} {'mean steps':>10} "
+          f"{'plan ms/step':>12} {'ms/plan':>8}")
     for label, r in rows:
-        print(f"{label:<44} {r.rate():>9.1f} {r.rate(moving):>24.1f} {r.mean_steps():>10.2f} "
+        print(f"{label:<{w}} {r.rate():>9.1f} {r.rate(moving):>24.1f} {r.mean_steps():>10.2f} "
               f"{r.ms_per_step():>12.1f} {r.ms_per_plan():>8.1f}")
 
 
