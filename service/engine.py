@@ -181,11 +181,11 @@ def cat_contexts(parts: list[Context]) -> Context:
     return Context(tokens, kv)
 
 
-def warmup_jobs(model: CapeModel, bf16: bool) -> tuple[PlanJob, EncodeJob]:
+def warmup_jobs(model: CapeModel, bf16: bool, space: str) -> tuple[PlanJob, EncodeJob]:
     """A tiny plan and encode on a black frame: first-call allocations happen before /readyz says ready."""
     size = model.config.image_size
     frame = Frame(np.zeros((size, size, 3), dtype=np.uint8), "warmup")
-    cfg = CEMConfig(horizon=model.config.horizon, samples=8, elites=2, iterations=1, bf16=bf16)
+    cfg = CEMConfig(horizon=model.config.horizon, samples=8, elites=2, iterations=1, bf16=bf16, space=space)
     return PlanJob(frame, frame, cfg, 0, 1, None, None), EncodeJob([frame])
 
 

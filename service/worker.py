@@ -134,7 +134,7 @@ class Worker:
             model = self.loader(self.settings)
             bf16 = self.settings.dtype == "bf16"
             engine = Engine(model, bf16=bf16, goal_cache_size=self.settings.goal_cache_size, metrics=Metrics())
-            plan_job, encode_job = warmup_jobs(model, bf16)
+            plan_job, encode_job = warmup_jobs(model, bf16, self.settings.default_space)
             with torch.inference_mode():
                 engine.plan_batch([plan_job])
                 engine.encode_batch([encode_job])

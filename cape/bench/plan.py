@@ -35,7 +35,7 @@ from cape.bench.predict import (
     write_json,
 )
 from cape.model import CapeModel, Context
-from cape.plan.cem import CEMConfig, candidate_costs, goal_tokens, plan
+from cape.plan.cem import COST_SPACES, CEMConfig, candidate_costs, goal_tokens, plan
 
 DTYPES = {"fp32": False, "bf16": True}
 
@@ -54,6 +54,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lockstep-preset", default="demo")
     p.add_argument("--lockstep-batch", type=int, default=8)
     p.add_argument("--lockstep-horizons", type=int, nargs="+", default=[5])
+    p.add_argument("--space", choices=list(COST_SPACES), default="projected",
+                   help="CEM cost space (the paper's projected one by default; latent skips the projection head)")
     p.add_argument("--quick", action="store_true", help="5 cached repeats, 1 naive run, H = 1 and 5 only")
     add_common(p)
     p.set_defaults(func=_run)
@@ -64,13 +66,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def cem_config(args: argparse.Namespace, horizon: int, bf16: bool, iterations: int | None = None) -> CEMConfig:
     return CEMConfig(horizon=horizon, samples=args.samples, elites=args.elites,
-                     iterations=iterations or args.iterations, bf16=bf16)
+                     iterations=iterations or args.iterations, bf16=bf16, space=args.space)
 
 
 @torch.no_grad()
-def problems(model: CapeModel, batch: int, seed: int) -> tuple[Context, torch.Tensor]:
-    """`batch` random (current, goal) problems: contexts and goal tokens."""
-    return random_context(model, batch, seed), goal_tokens(model, random_context(model, batch, seed + 1))
+def problems(model: CapeModel, batch: int, seed: int, space: str) -> tuple[Context, torch.Tensor]:
+    """`batch` random (current, goal) problems: contexts and goal tokens in the cost `space`."""
+    return random_context(model, batch, seed), goal_tokens(model, random_context(model, batch, seed + 1), space)
 
 
 def time_plan(model: CapeModel, ctx: Context, goal: torch.Tensor, cfg: CEMConfig, repeats: int,
@@ -115,7 +117,7 @@ def matmul_gflops(model: CapeModel, rows: int, bf16: bool, repeats: int) -> floa
 
 def plan_row(args: argparse.Namespace, model: CapeModel, horizon: int, dtype: str) -> dict[str, Any]:
     """One cell: cached vs naive ms per plan, FLOPs, achieved vs matmul GFLOP/s."""
-    ctx, goal = problems(model, 1, args.seed)
+    ctx, goal = problems(model, 1, args.seed, args.space)
     cfg = cem_config(args, horizon, DTYPES[dtype])
     cached = time_plan(model, ctx, goal, cfg, args.repeats)
     naive_cfg = cem_config(args, horizon, DTYPES[dtype], args.naive_iterations)
@@ -132,7 +134,7 @@ def plan_row(args: argparse.Namespace, model: CapeModel, horizon: int, dtype: st
 def lockstep_row(args: argparse.Namespace, model: CapeModel, horizon: int, dtype: str) -> dict[str, Any]:
     """B problems in one lockstep plan vs the same B problems planned one after another."""
     B = args.lockstep_batch
-    ctx, goal = problems(model, B, args.seed)
+    ctx, goal = problems(model, B, args.seed, args.space)
     cfg = cem_config(args, horizon, DTYPES[dtype])
     lockstep = time_plan(model, ctx, goal, cfg, args.repeats)
     singles = [(ctx.select(slice(b, b + 1)), goal[b:b + 1]) for b in range(B)]

@@ -136,11 +136,13 @@ def _in_process(checkpoint: Path, images: tuple[np.ndarray, np.ndarray],
 
     model = load_checkpoint(checkpoint)
     horizon = min(args.horizon, model.config.horizon)
-    cfg = CEMConfig(horizon=horizon, samples=args.samples, elites=args.elites, iterations=args.iterations)
+    # The request names its cost space, so the in-process baseline does exactly the server's work.
+    cfg = CEMConfig(horizon=horizon, samples=args.samples, elites=args.elites, iterations=args.iterations,
+                    space="latent")
     frame, goal = (torch.from_numpy(x)[None] for x in images)
     with torch.inference_mode():
         # The server caches the goal's encoding (an MPC loop repeats it), so the baseline precomputes it too.
-        goal_token = goal_tokens(model, model.context(goal))
+        goal_token = goal_tokens(model, model.context(goal), cfg.space)
 
     @torch.inference_mode()
     def run(seed: int) -> float:
@@ -149,7 +151,7 @@ def _in_process(checkpoint: Path, images: tuple[np.ndarray, np.ndarray],
         return 1000 * (time.perf_counter() - t0)
 
     body = {"image": _png_b64(images[0]), "goal": _png_b64(images[1]), "horizon": horizon,
-            "samples": args.samples, "iterations": args.iterations, "elites": args.elites}
+            "samples": args.samples, "iterations": args.iterations, "elites": args.elites, "space": cfg.space}
     return body, run
 
 

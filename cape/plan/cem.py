@@ -103,8 +103,12 @@ class Bounds:
         return cls(torch.full((dims,), -float(limit)), torch.full((dims,), float(limit)))
 
 
-def goal_tokens(model: CapeModel, goal_ctx: Context, space: str = "projected") -> torch.Tensor:
-    """Goal contexts -> empty-action goal tokens as unit vectors: u_g = g(z_g) (B, p), or z_g / |z_g| (B, d)."""
+def goal_tokens(model: CapeModel, goal_ctx: Context, space: str) -> torch.Tensor:
+    """Goal contexts -> empty-action goal tokens as unit vectors: u_g = g(z_g) (B, p), or z_g / |z_g| (B, d).
+
+    `space` is required, and must be the plan's `CEMConfig.space`: where proj_dim == d (the demo and paper
+    presets) a goal from the other space has the right shape and cannot be caught by `plan`.
+    """
     return state_tokens(model, model.encode_state(goal_ctx), space)
 
 

@@ -187,7 +187,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--execute", type=int, default=d.execute, help="m: actions executed per plan (at most H)")
     p.add_argument("--shrink", action=argparse.BooleanOptionalAction, default=d.shrink)
     p.add_argument("--cost", choices=["final", "all"], default=d.cost)
-    p.add_argument("--space", choices=["latent", "projected"], default=d.space, help="cost space (as cape eval mpc)")
+    p.add_argument("--space", choices=["latent", "projected"], default=d.space,
+                   help="cost space, sent with every plan (overrides the server default; as cape eval mpc)")
     p.add_argument("--samples", type=int, default=d.samples)
     p.add_argument("--elites", type=int, default=d.elites)
     p.add_argument("--iterations", type=int, default=d.iterations)

@@ -28,8 +28,8 @@ async def info(request: Request) -> InfoResponse:
         checkpoint_sha256=checkpoint.sha256 if checkpoint else "", model=cfg.name, embedding_dim=cfg.proj_dim,
         parameters=engine.parameters, device=s.device, dtype=s.dtype, version=cape.__version__,
         defaults={"horizon": min(s.default_horizon, cfg.horizon), "samples": s.default_samples,
-                  "iterations": s.default_iterations, "elites": s.default_elites,
-                  "space": s.default_space},
+                  "iterations": s.default_iterations, "elites": s.default_elites},
+        default_space=s.default_space,
         limits={k: getattr(s, k) for k in _LIMITS},
         batching={"max_batch": s.max_batch, "max_wait_ms": s.max_wait_ms, "queue_size": s.queue_size},
         action_mean=engine.model.action_mean.tolist(), action_std=engine.model.action_std.tolist())

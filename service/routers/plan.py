@@ -27,7 +27,8 @@ _FORM_SCHEMA = {"type": "object", "required": ["image", "goal"], "properties": {
     **{k: {"type": "integer"} for k in ("horizon", "samples", "iterations", "elites", "steps", "seed")},
     "warm_start": {"type": "string", "description": "JSON text: H x A raw units"},
     "bounds": {"type": "string", "description": 'JSON text: {"low": [...], "high": [...]}'},
-    "cost": {"type": "string", "enum": ["final", "all"]}}}
+    "cost": {"type": "string", "enum": ["final", "all"]},
+    "space": {"type": "string", "enum": ["latent", "projected"]}}}
 OPENAPI = {"requestBody": {"required": True, "content": {
     "application/json": {"schema": {"$ref": "#/components/schemas/PlanRequest"}},
     "multipart/form-data": {"schema": _FORM_SCHEMA}}}}

@@ -84,3 +84,13 @@ def test_concurrent_predicts_are_concatenated(make_server, unbatched, b64):
         alone = unbatched.client.post("/v1/predict", json=body).json()
         np.testing.assert_allclose(r.json()["predictions"], alone["predictions"], atol=1e-5)
         np.testing.assert_allclose(r.json()["costs"], alone["costs"], atol=1e-5)
+
+
+def test_plans_in_different_cost_spaces_are_not_mixed(batching, unbatched, b64):
+    bodies = [{"image": b64[i], "goal": b64[6], "seed": i, **CEM, "space": ("latent", "projected")[i % 2]}
+              for i in range(4)]
+    results = _concurrent(batching.url, "/v1/plan", bodies)
+    assert all(r.status_code == 200 for r in results)
+    assert all(r.json()["batch_size"] <= 2 for r in results)
+    for body, r in zip(bodies, results, strict=True):
+        assert r.json()["plan"] == unbatched.client.post("/v1/plan", json=body).json()["plan"]

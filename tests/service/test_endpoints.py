@@ -38,7 +38,7 @@ def test_plan_json(server, b64):
 
 def test_plan_cost_spaces(server, b64):
     """`space` picks where the cosine is measured; the server's default (latent) is reported by /v1/info."""
-    assert server.client.get("/v1/info").json()["defaults"]["space"] == "latent"
+    assert server.client.get("/v1/info").json()["default_space"] == "latent"
     req = {"image": b64[0], "goal": b64[3], "seed": 5, **PLAN}
     default, latent, projected = (server.client.post("/v1/plan", json={**req, **extra}).json()
                                   for extra in ({}, {"space": "latent"}, {"space": "projected"}))

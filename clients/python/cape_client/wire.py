@@ -137,7 +137,9 @@ class InfoResponse(_Response):
     device: str | None = None
     dtype: str | None = None
     version: str | None = None
-    defaults: dict[str, int | str] = Field(default_factory=dict)
+    defaults: dict[str, int] = Field(default_factory=dict)
+    default_space: str | None = Field(None, description="the CEM cost space /v1/plan uses when a request "
+                                                        "names none: 'latent' or 'projected'")
     limits: dict[str, int | float] = Field(default_factory=dict)
     batching: dict[str, int | float] = Field(default_factory=dict)
     action_mean: list[float] | None = Field(default=None, description="raw-unit mean of the training actions "

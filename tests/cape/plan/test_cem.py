@@ -27,7 +27,7 @@ def model() -> CapeModel:
 def problems(model) -> tuple[Context, torch.Tensor]:
     """Eight (image, goal) problems: contexts and goal tokens."""
     with torch.no_grad():
-        return model.context(_images(8, 1)), goal_tokens(model, model.context(_images(8, 2)))
+        return model.context(_images(8, 1)), goal_tokens(model, model.context(_images(8, 2)), "projected")
 
 
 def _quadratic(target: torch.Tensor):
@@ -243,7 +243,8 @@ def test_latent_cost_is_the_cosine_before_the_projection_head(model, cost):
         z, zg = model.predict(ctx, cand), model.encode_state(goal_ctx)  # (2, 7, 3, d), (2, d)
         cos = torch.nn.functional.cosine_similarity(z, zg[:, None, None], dim=-1)  # (2, 7, 3)
         want = 1 - (cos[..., -1] if cost == "final" else cos.mean(-1))
-        projected = candidate_costs(model, ctx, goal_tokens(model, goal_ctx), cand, CEMConfig(horizon=3, cost=cost))
+        projected = candidate_costs(model, ctx, goal_tokens(model, goal_ctx, "projected"), cand,
+                                    CEMConfig(horizon=3, cost=cost))
     assert goal.shape == (2, TINY.d_model)
     assert torch.allclose(got, want, atol=1e-5)
     assert not torch.allclose(got, projected, atol=1e-3)  # a different cost, not the paper's under another name
@@ -257,5 +258,5 @@ def test_latent_plan_and_a_goal_from_the_other_space_rejected(model, problems):
     actions, info = plan(model, ctx, goal_tokens(model, goal_ctx, "latent"), cfg, seeds=list(range(8)))
     assert actions.shape == (8, 2, 2) and torch.isfinite(info.costs).all()
     with pytest.raises(CapeInputError, match="space='latent'") as exc:
-        plan(model, ctx, goal_tokens(model, goal_ctx), cfg)  # projected tokens (B, p) for a latent plan
+        plan(model, ctx, goal_tokens(model, goal_ctx, "projected"), cfg)  # projected tokens (B, p) for a latent plan
     assert _field(exc) == "goal"
