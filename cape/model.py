@@ -227,7 +227,7 @@ class CapeModel(nn.Module):
 
     def features(self, images: torch.Tensor) -> torch.Tensor:
         """images: (B, h, w, 3) uint8 -> encoder tokens v_t (B, T, encoder_dim). Cacheable when frozen."""
-        return self.encoder(self.preprocess(images))
+        return self.encoder(self.preprocess(images).to(self.dtype))
 
     def context(self, images: torch.Tensor) -> Context:
         """images: (B, h, w, 3) uint8 -> Context with c_t (B, T, d) and every decoder layer's K/V."""
@@ -235,7 +235,7 @@ class CapeModel(nn.Module):
 
     def context_from_features(self, feats: torch.Tensor) -> Context:
         """feats: (B, T, encoder_dim) encoder tokens -> Context."""
-        x = self.in_proj(feats)
+        x = self.in_proj(feats.to(self.dtype))
         for blk in self.ctx_blocks:
             x = blk(x)
         tokens = self.ctx_ln(x)
@@ -268,7 +268,7 @@ class CapeModel(nn.Module):
     def _action_queries(self, ctx: Context, actions: torch.Tensor) -> torch.Tensor:
         """Validated normalised actions (B, [N,] H, A) -> action queries plus temporal position (B, N, H, d)."""
         acts = self._check_actions(ctx, actions)
-        return self.action_proj(acts) + self.pos[1 : acts.shape[2] + 1]
+        return self.action_proj(acts.to(self.dtype)) + self.pos[1 : acts.shape[2] + 1]
 
     def encode_state(self, ctx: Context) -> torch.Tensor:
         """The empty-action query decoded against c_t: the state token (B, d)."""
@@ -302,6 +302,21 @@ class CapeModel(nn.Module):
                                  f"and {tuple(std.shape)}", field="action_stats")
         self.action_mean.copy_(mean)
         self.action_std.copy_(torch.where(std < 1e-6, torch.ones_like(std), std))
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The weights' dtype: images, features and actions are cast to it; outputs come in it."""
+        return self.in_proj.weight.dtype
+
+    def cast(self, dtype: torch.dtype) -> CapeModel:
+        """Weights to `dtype` in place (e.g. bf16 for inference: no per-call autocast casts); returns self.
+
+        The action statistics stay fp32, so raw <-> normalised conversions and CEM's refit keep full precision.
+        """
+        self.to(dtype)
+        for name in ("action_mean", "action_std"):
+            setattr(self, name, getattr(self, name).float())  # a registered buffer stays registered
+        return self
 
     def dynamics_parameters(self) -> int:
         """Parameters of everything but the observation encoder when it is frozen (paper: 21.3 M)."""

@@ -8,7 +8,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import time
 from collections import OrderedDict, defaultdict
 from collections.abc import Callable, Iterator, Sequence
@@ -28,8 +27,9 @@ Result = dict[str, Any]
 
 
 class Engine:
-    def __init__(self, model: CapeModel, *, bf16: bool, goal_cache_size: int, metrics: Metrics) -> None:
-        self.model, self.bf16, self.metrics = model, bf16, metrics
+    def __init__(self, model: CapeModel, *, goal_cache_size: int, metrics: Metrics) -> None:
+        # The model's own dtype decides the precision (CAPE_DTYPE=bf16 casts its weights at load time).
+        self.model, self.metrics = model, metrics
         self.cache_size = goal_cache_size
         self.parameters = model.dynamics_parameters()  # for /v1/info, so that route touches no torch object
         self._goals: OrderedDict[tuple[str, str], torch.Tensor] = OrderedDict()  # (digest, space) -> (1, p); LRU
@@ -113,8 +113,7 @@ class Engine:
         acts = torch.zeros(len(jobs), n_max, *jobs[0].actions.shape[1:], device=self.device)
         for b, j in enumerate(jobs):  # padding candidates are independent of the real ones (per-candidate attn)
             acts[b, : j.actions.shape[0]] = self._normalised(j.actions)
-        with self._autocast():
-            u = self.model.project(self.model.predict(self.contexts([j.image for j in jobs]), acts)).float()
+        u = self.model.project(self.model.predict(self.contexts([j.image for j in jobs]), acts)).float()
         return [self._prediction(u[b, : j.actions.shape[0]], j) for b, j in enumerate(jobs)]
 
     def _prediction(self, u: torch.Tensor, job: PredictJob) -> Result:
@@ -127,9 +126,8 @@ class Engine:
 
     def retrieve_batch(self, jobs: list[RetrieveJob]) -> list[Result]:
         acts = torch.stack([self._normalised(j.actions) for j in jobs])[:, None]  # (B, 1, H, A)
-        with self._autocast():
-            z = self.model.predict(self.contexts([j.image for j in jobs]), acts)[:, 0, -1]
-            queries = self.model.project(z).float()  # (B, p)
+        z = self.model.predict(self.contexts([j.image for j in jobs]), acts)[:, 0, -1]
+        queries = self.model.project(z).float()  # (B, p)
         keys = self.embed([f for j in jobs for f in j.candidates])
         out, start = [], 0
         for b, j in enumerate(jobs):
@@ -144,9 +142,7 @@ class Engine:
 
     def embed(self, frames: Sequence[Frame]) -> torch.Tensor:
         """Frames -> projected empty-action state tokens (n, p), fp32."""
-        with self._autocast():
-            ctx = self.contexts(frames)
-            return self.model.project(self.model.encode_state(ctx)).float()
+        return self.model.project(self.model.encode_state(self.contexts(frames))).float()
 
     def contexts(self, frames: Sequence[Frame]) -> Context:
         """One Context for `frames`, in order; frames of equal size share a forward (chunks of 64)."""
@@ -164,9 +160,6 @@ class Engine:
     def _normalised(self, raw: np.ndarray) -> torch.Tensor:
         return self.model.normalize_actions(torch.as_tensor(raw, dtype=torch.float32, device=self.device))
 
-    def _autocast(self) -> contextlib.AbstractContextManager[Any]:
-        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16)
-
 
 def cat_contexts(parts: list[Context]) -> Context:
     """Concatenate contexts along the batch, K/V included."""
@@ -181,11 +174,11 @@ def cat_contexts(parts: list[Context]) -> Context:
     return Context(tokens, kv)
 
 
-def warmup_jobs(model: CapeModel, bf16: bool, space: str) -> tuple[PlanJob, EncodeJob]:
+def warmup_jobs(model: CapeModel, space: str) -> tuple[PlanJob, EncodeJob]:
     """A tiny plan and encode on a black frame: first-call allocations happen before /readyz says ready."""
     size = model.config.image_size
     frame = Frame(np.zeros((size, size, 3), dtype=np.uint8), "warmup")
-    cfg = CEMConfig(horizon=model.config.horizon, samples=8, elites=2, iterations=1, bf16=bf16, space=space)
+    cfg = CEMConfig(horizon=model.config.horizon, samples=8, elites=2, iterations=1, space=space)
     return PlanJob(frame, frame, cfg, 0, 1, None, None), EncodeJob([frame])
 
 

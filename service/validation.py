@@ -41,8 +41,7 @@ def plan_job(req: PlanRequest, cfg: CapeConfig, settings: Settings) -> PlanJob:
     elites = req.elites or min(settings.default_elites, samples)
     # CEMConfig checks elites <= samples and steps <= horizon itself (CapeInputError with the field -> 422).
     cem = CEMConfig(horizon=H, samples=samples, elites=elites, iterations=iterations, steps=req.steps,
-                    cost=req.cost or "final", bf16=settings.dtype == "bf16",
-                    space=req.space or settings.default_space)
+                    cost=req.cost or "final", space=req.space or settings.default_space)
     warm = None if req.warm_start is None else array(req.warm_start, "warm_start", (H, cfg.action_dim))
     lim = limits(settings)
     return PlanJob(image=decode_b64(req.image, "image", lim), goal=decode_b64(req.goal, "goal", lim),

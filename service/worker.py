@@ -132,9 +132,10 @@ class Worker:
             if self.settings.threads:
                 torch.set_num_threads(self.settings.threads)  # from this thread: it runs every forward
             model = self.loader(self.settings)
-            bf16 = self.settings.dtype == "bf16"
-            engine = Engine(model, bf16=bf16, goal_cache_size=self.settings.goal_cache_size, metrics=Metrics())
-            plan_job, encode_job = warmup_jobs(model, bf16, self.settings.default_space)
+            if self.settings.dtype == "bf16":
+                model.cast(torch.bfloat16)  # bf16 weights: faster than autocast, which re-casts on every call
+            engine = Engine(model, goal_cache_size=self.settings.goal_cache_size, metrics=Metrics())
+            plan_job, encode_job = warmup_jobs(model, self.settings.default_space)
             with torch.inference_mode():
                 engine.plan_batch([plan_job])
                 engine.encode_batch([encode_job])

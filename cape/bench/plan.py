@@ -2,10 +2,11 @@
 
 Rows, all measured in one run so ratios are comparable on shared cores:
 
-- per preset, dtype (fp32 / bf16 autocast) and H: the cached plan (context and K/V once per plan) beside the
-  naive one (`Context.uncached()`: K/V recomputed for every candidate). The naive plan is slow (tens of
-  seconds), so it is timed on `--naive-iterations` CEM iterations and scaled by J / that count: every
-  iteration has the same shapes and work, so the scaling is exact up to timing noise.
+- per preset, dtype (fp32, or bf16 weights via `CapeModel.cast`, as the server's CAPE_DTYPE=bf16) and H:
+  the cached plan (context and K/V once per plan) beside the naive one (`Context.uncached()`: K/V
+  recomputed for every candidate). The naive plan is slow (tens of seconds), so it is timed on
+  `--naive-iterations` CEM iterations and scaled by J / that count: every iteration has the same shapes
+  and work, so the scaling is exact up to timing noise.
 - FLOPs of one iteration counted with `FlopCounterMode` (plus CPU SDPA, which it does not count), times J;
   the achieved GFLOP/s against a matrix product of the model's dominant shape, (N*H, d) @ (d, 4d), in the
   same dtype: `x floor` = plan time / (FLOPs at the matmul rate).
@@ -37,7 +38,7 @@ from cape.bench.predict import (
 from cape.model import CapeModel, Context
 from cape.plan.cem import COST_SPACES, CEMConfig, candidate_costs, goal_tokens, plan
 
-DTYPES = {"fp32": False, "bf16": True}
+DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -64,9 +65,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 # --- pieces ----------------------------------------------------------------------------------------------
 
 
-def cem_config(args: argparse.Namespace, horizon: int, bf16: bool, iterations: int | None = None) -> CEMConfig:
+def cem_config(args: argparse.Namespace, horizon: int, iterations: int | None = None) -> CEMConfig:
+    """The model's weights carry the dtype, so no autocast here."""
     return CEMConfig(horizon=horizon, samples=args.samples, elites=args.elites,
-                     iterations=iterations or args.iterations, bf16=bf16, space=args.space)
+                     iterations=iterations or args.iterations, space=args.space)
 
 
 @torch.no_grad()
@@ -101,10 +103,10 @@ def count_flops(fn: Callable[[], object]) -> int:
     return counter.get_total_flops()
 
 
-def matmul_gflops(model: CapeModel, rows: int, bf16: bool, repeats: int) -> float:
+def matmul_gflops(model: CapeModel, rows: int, repeats: int) -> float:
     """Rate of (rows, d) @ (d, 4d) — the MLP's shape, the model's largest matrix product — in GFLOP/s."""
     d, dev = model.config.d_model, model.action_mean.device
-    dtype = torch.bfloat16 if bf16 else torch.float32
+    dtype = model.dtype
     g = torch.Generator().manual_seed(0)
     a = torch.randn(rows, d, generator=g).to(dev, dtype)
     b = torch.randn(d, model.config.mlp_ratio * d, generator=g).to(dev, dtype)
@@ -118,13 +120,13 @@ def matmul_gflops(model: CapeModel, rows: int, bf16: bool, repeats: int) -> floa
 def plan_row(args: argparse.Namespace, model: CapeModel, horizon: int, dtype: str) -> dict[str, Any]:
     """One cell: cached vs naive ms per plan, FLOPs, achieved vs matmul GFLOP/s."""
     ctx, goal = problems(model, 1, args.seed, args.space)
-    cfg = cem_config(args, horizon, DTYPES[dtype])
+    cfg = cem_config(args, horizon)
     cached = time_plan(model, ctx, goal, cfg, args.repeats)
-    naive_cfg = cem_config(args, horizon, DTYPES[dtype], args.naive_iterations)
+    naive_cfg = cem_config(args, horizon, args.naive_iterations)
     scale = args.iterations / args.naive_iterations
     naive = scale * time_plan(model, ctx.uncached(), goal, naive_cfg, args.naive_repeats, warmup=args.naive_warmup)
     flops = args.iterations * iteration_flops(model, ctx, goal, cfg)
-    rate = matmul_gflops(model, args.samples * horizon, DTYPES[dtype], args.repeats)
+    rate = matmul_gflops(model, args.samples * horizon, args.repeats)
     achieved = flops / (cached * 1e6)
     return {"preset": model.config.name, "dtype": dtype, "horizon": horizon, "cached_ms": cached,
             "naive_ms": naive, "naive_over_cached": naive / cached, "gflop_per_plan": flops / 1e9,
@@ -135,7 +137,7 @@ def lockstep_row(args: argparse.Namespace, model: CapeModel, horizon: int, dtype
     """B problems in one lockstep plan vs the same B problems planned one after another."""
     B = args.lockstep_batch
     ctx, goal = problems(model, B, args.seed, args.space)
-    cfg = cem_config(args, horizon, DTYPES[dtype])
+    cfg = cem_config(args, horizon)
     lockstep = time_plan(model, ctx, goal, cfg, args.repeats)
     singles = [(ctx.select(slice(b, b + 1)), goal[b:b + 1]) for b in range(B)]
     sequential = median_ms(lambda: [plan(model, c, g, cfg, seeds=[0]) for c, g in singles], args.repeats)
@@ -173,12 +175,12 @@ def _run(args: argparse.Namespace) -> int:
     _apply_quick(args)
     plan_rows, lock_rows = [], []
     for preset in args.preset:
-        model = bench_model(preset, args.device)
         for dtype in args.dtypes:
+            model = bench_model(preset, args.device).cast(DTYPES[dtype])
             plan_rows += [plan_row(args, model, h, dtype) for h in args.horizons if h <= model.config.horizon]
-        if preset == args.lockstep_preset:
-            lock_rows += [lockstep_row(args, model, h, dtype) for dtype in args.dtypes
-                          for h in args.lockstep_horizons if h <= model.config.horizon]
+            if preset == args.lockstep_preset:
+                lock_rows += [lockstep_row(args, model, h, dtype) for h in args.lockstep_horizons
+                              if h <= model.config.horizon]
     _print_plan_table(plan_rows, args)
     if lock_rows:
         _print_lockstep_table(lock_rows, args)

@@ -336,3 +336,23 @@ def test_predict_final_is_the_last_step_of_predict(model, ctx, horizon, cached):
     assert final.shape == (3, 7, TINY.d_model) and single.shape == (3, TINY.d_model)
     torch.testing.assert_close(final, full[:, :, -1], atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(single, full[:, 0, -1], atol=1e-5, rtol=1e-5)
+
+
+def test_cast_to_bf16_keeps_action_stats_fp32_and_follows_fp32(model):
+    import copy
+
+    m = copy.deepcopy(model)
+    m.set_action_stats(torch.tensor([3.0, -1.0]), torch.tensor([30.0, 5.0]))
+    ref = copy.deepcopy(m)
+    assert m.cast(torch.bfloat16) is m and m.dtype == torch.bfloat16
+    assert m.action_mean.dtype == torch.float32 and "action_mean" in dict(m.named_buffers())
+    raw = torch.tensor([[10.0, 2.0]])
+    assert torch.equal(m.normalize_actions(raw), ref.normalize_actions(raw))  # full-precision statistics
+    images, acts = _images(2), torch.randn(2, 5, 3, 2, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        ctx, ref_ctx = m.context(images), ref.context(images)  # uint8 frames; fp32 actions cast inside
+        z, want = m.predict_final(ctx, acts), ref.predict_final(ref_ctx, acts)
+        u = m.project(m.encode_state(ctx))
+    assert ctx.tokens.dtype == z.dtype == u.dtype == torch.bfloat16
+    cos = torch.nn.functional.cosine_similarity(z.float(), want, dim=-1)
+    assert cos.min() > 0.99  # the same function, in bf16

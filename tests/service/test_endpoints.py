@@ -158,3 +158,13 @@ def test_unexpected_error_is_plain_500_and_server_keeps_serving(server, b64, mon
     assert "secret" not in r.text and "Traceback" not in r.text
     monkeypatch.undo()
     assert server.client.post("/v1/encode", json={"images": [b64[0]]}).status_code == 200
+
+
+def test_bf16_server_casts_the_weights_and_serves(make_server, b64):
+    live = make_server(dtype="bf16")
+    assert live.client.get("/v1/info").json()["dtype"] == "bf16"
+    r = live.client.post("/v1/plan", json={"image": b64[0], "goal": b64[3], "seed": 2, **PLAN})
+    assert r.status_code == 200, r.text
+    assert np.isfinite(r.json()["cost"]) and np.shape(r.json()["plan"]) == (4, 2)
+    emb = np.array(live.client.post("/v1/encode", json={"images": [b64[0]]}).json()["embeddings"])
+    np.testing.assert_allclose(np.linalg.norm(emb, axis=1), 1.0, atol=1e-2)  # bf16 unit vectors

@@ -260,3 +260,18 @@ def test_latent_plan_and_a_goal_from_the_other_space_rejected(model, problems):
     with pytest.raises(CapeInputError, match="space='latent'") as exc:
         plan(model, ctx, goal_tokens(model, goal_ctx, "projected"), cfg)  # projected tokens (B, p) for a latent plan
     assert _field(exc) == "goal"
+
+
+def test_plan_with_a_bf16_model(model):
+    import copy
+
+    m = copy.deepcopy(model).cast(torch.bfloat16)
+    with torch.no_grad():
+        ctx, goal = m.context(_images(2, 1)), goal_tokens(m, m.context(_images(2, 2)), "latent")
+    bounds = Bounds([-0.5, -0.5], [0.5, 0.5])
+    cfg = CEMConfig(horizon=3, samples=32, elites=4, iterations=3, space="latent")
+    actions, info = plan(m, ctx, goal, cfg, bounds=bounds, seeds=[0, 1])
+    assert actions.dtype == info.cost.dtype == info.mean.dtype == torch.float32  # the refit stays fp32
+    assert (actions >= bounds.low).all() and (actions <= bounds.high).all() and torch.isfinite(info.costs).all()
+    again, _ = plan(m, ctx, goal, cfg, bounds=bounds, seeds=[0, 1])
+    assert torch.equal(actions, again)
