@@ -63,12 +63,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="CEM cost on the last predicted step (paper) or the mean over all steps")
     p.add_argument("--space", choices=list(COST_SPACES), default="latent",
                    help="cost space: latent (decoder output) or projected (the paper's g space); cape.plan.cem")
-    p.add_argument("--bf16", action="store_true")
+    p.add_argument("--bf16", action="store_true", help="plan with the weights cast to bf16")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    model = load_model(args.checkpoint, args.threads)
+    model = load_model(args.checkpoint, args.threads, args.bf16)
     source, episodes = held_out(args, model, args.steps)
     pairs = draw_pairs(source, episodes, args.horizon, args.pairs, args.seed)
     units = action_units(source)
@@ -129,7 +129,7 @@ def print_table(scores: dict[str, Score], pairs: int, episodes: int, units: str,
 
 def _config(args: argparse.Namespace) -> CEMConfig:
     return CEMConfig(horizon=args.horizon, samples=args.samples, elites=args.elites,
-                     iterations=args.iterations, cost=args.cost, bf16=args.bf16, space=args.space)
+                     iterations=args.iterations, cost=args.cost, space=args.space)
 
 
 def _bounds(model: CapeModel, units: str) -> Bounds | None:

@@ -39,14 +39,15 @@ def add_common_args(p: argparse.ArgumentParser, episodes: int) -> None:
                    help="side of generated frames (default: the checkpoint's training data, else 96)")
 
 
-def load_model(path: Path, threads: int | None = None) -> CapeModel:
-    """The checkpoint in eval mode; a missing bundled demo gets a hint instead of a bare path error."""
+def load_model(path: Path, threads: int | None = None, bf16: bool = False) -> CapeModel:
+    """The checkpoint in eval mode (weights cast to bf16 with `bf16`); a missing bundled demo gets a hint."""
     if threads:
         torch.set_num_threads(threads)
     if not path.is_file() and path == DEMO_CHECKPOINT:
         hint = f" (a preview may be at {PREVIEW_CHECKPOINT}: pass --checkpoint)" if PREVIEW_CHECKPOINT.is_file() else ""
         raise CheckpointError(f"the bundled demo checkpoint {path} is not there yet{hint}")
-    return load_checkpoint(path).eval()
+    model = load_checkpoint(path).eval()
+    return model.cast(torch.bfloat16) if bf16 else model
 
 
 def data_image_size(model: CapeModel, requested: int | None) -> int:

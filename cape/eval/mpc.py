@@ -50,7 +50,7 @@ class MPCOptions:
     elites: int = 10
     iterations: int = 15
     init_std: float = 1.0  # sigma^0 in normalised action units
-    bf16: bool = False
+    bf16: bool = False  # the model's weights in bf16 (`CapeModel.cast`, done by `run` at load time)
     warm_start: bool = True  # start each plan from the previous mean, shifted by the executed steps
     # cosine before the projection head ("latent") or in its space ("projected", the paper's): see cape.plan.cem
     space: str = "latent"
@@ -94,7 +94,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--elites", type=int, default=d.elites)
     p.add_argument("--iterations", type=int, default=d.iterations)
     p.add_argument("--init-std", type=float, default=d.init_std, help="CEM's sigma^0 (normalised units)")
-    p.add_argument("--bf16", action="store_true", help="bf16 autocast while planning")
+    p.add_argument("--bf16", action="store_true", help="plan with the weights cast to bf16")
     p.add_argument("--no-warm-start", action="store_true")
     p.add_argument("--max-steps", type=int, default=3 * GOAL_STEPS, help="budget in model steps (3x the goal's)")
     p.add_argument("--gif", type=Path, default=None, help="save one CAPE episode: current frame | goal")
@@ -227,7 +227,7 @@ class CapeMPC:
         o = self.opts
         horizon = max(1, min(o.horizon, GOAL_STEPS - t)) if o.shrink else o.horizon
         return CEMConfig(horizon=horizon, samples=o.samples, elites=o.elites, iterations=o.iterations,
-                         steps=min(o.execute, horizon), init_std=o.init_std, cost=o.cost, bf16=o.bf16,
+                         steps=min(o.execute, horizon), init_std=o.init_std, cost=o.cost,
                          space=o.space)
 
     def cost(self) -> tuple[int, float]:
@@ -296,7 +296,7 @@ def variant_grid(base: MPCOptions) -> list[MPCOptions]:
 
 
 def run(args: argparse.Namespace) -> int:
-    model = load_model(args.checkpoint, args.threads)
+    model = load_model(args.checkpoint, args.threads, args.bf16)
     opts = options_from(args)
     size = data_image_size(model, args.image_size)
     sim = PushTSim(image_size=size, stride=STRIDE)

@@ -66,3 +66,12 @@ def test_projected_space_plans_differently(tiny_checkpoint: Path, tmp_path: Path
     assert runs["projected"]["options"]["space"] == "projected"
     assert runs["projected"]["cape"]["l1_raw"] != runs["latent"]["cape"]["l1_raw"]
     assert runs["projected"]["zero_action"] == runs["latent"]["zero_action"]  # same pairs
+
+
+def test_bf16_plans_with_cast_weights(tiny_checkpoint: Path, tmp_path: Path) -> None:
+    out = tmp_path / "bf16.json"
+    argv = ["eval", "actions", "--checkpoint", str(tiny_checkpoint), "--episodes", "2", "--pairs", "3",
+            "--steps", "5", "--samples", "16", "--iterations", "2", "--elites", "4", "--bf16", "--json", str(out)]
+    assert main(argv) == 0
+    data = json.loads(out.read_text())
+    assert data["options"]["bf16"] is True and data["cape"]["l1_raw"] > 0
