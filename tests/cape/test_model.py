@@ -356,3 +356,15 @@ def test_cast_to_bf16_keeps_action_stats_fp32_and_follows_fp32(model):
     assert ctx.tokens.dtype == z.dtype == u.dtype == torch.bfloat16
     cos = torch.nn.functional.cosine_similarity(z.float(), want, dim=-1)
     assert cos.min() > 0.99  # the same function, in bf16
+
+
+def test_dinov2_model_cast_to_bf16(dino_model):
+    import copy
+
+    m = copy.deepcopy(dino_model).cast(torch.bfloat16)
+    imgs = _images(2, 37, 51)
+    with torch.no_grad():
+        ctx, ref = m.context(imgs), dino_model.context(imgs)
+        z = m.predict_final(ctx, torch.randn(2, 4, 3, 2))
+    assert ctx.tokens.dtype == z.dtype == torch.bfloat16 and z.shape == (2, 4, 32)
+    assert torch.nn.functional.cosine_similarity(ctx.tokens.float(), ref.tokens, dim=-1).min() > 0.98
