@@ -76,10 +76,20 @@ class SelfAttention(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (M, L, d) -> (M, L, d)."""
+        q, k, v = self.heads_qkv(x)
+        y = F.scaled_dot_product_attention(q, k, v, is_causal=self.causal and x.shape[1] > 1)  # (M, h, L, hd)
+        return self.merge(y)
+
+    def heads_qkv(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """x: (M, L, d) -> q, k, v, each (M, heads, L, head_dim)."""
         M, L, d = x.shape
         q, k, v = self.qkv(x).view(M, L, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
-        y = F.scaled_dot_product_attention(q, k, v, is_causal=self.causal and L > 1)  # (M, h, L, hd)
-        return self.proj(y.transpose(1, 2).reshape(M, L, d))
+        return q, k, v
+
+    def merge(self, y: torch.Tensor) -> torch.Tensor:
+        """y: (M, heads, L, head_dim) -> the output projection of the heads side by side (M, L, d)."""
+        M, h, L, hd = y.shape
+        return self.proj(y.transpose(1, 2).reshape(M, L, h * hd))
 
 
 class ActionSelfAttention(SelfAttention):
@@ -95,19 +105,17 @@ class ActionSelfAttention(SelfAttention):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (M, L, d) -> (M, L, d)."""
-        M, L, d = x.shape
-        q, k, v = self.qkv(x).view(M, L, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        q, k, v = self.heads_qkv(x)
+        L = x.shape[1]
         att = (q * q.shape[-1] ** -0.5) @ k.transpose(-1, -2)  # (M, h, L, L)
         future = torch.ones(L, L, dtype=torch.bool, device=x.device).triu(1)
-        y = att.masked_fill(future, float("-inf")).softmax(-1) @ v  # (M, h, L, hd)
-        return self.proj(y.transpose(1, 2).reshape(M, L, d))
+        return self.merge(att.masked_fill(future, float("-inf")).softmax(-1) @ v)
 
     def last(self, x: torch.Tensor) -> torch.Tensor:
         """x: (M, L, d) -> the last query's output only (M, 1, d); it sees every key, so no mask."""
-        M, L, d = x.shape
-        q, k, v = self.qkv(x).view(M, L, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        q, k, v = self.heads_qkv(x)
         att = (q[:, :, -1:] * q.shape[-1] ** -0.5) @ k.transpose(-1, -2)  # (M, h, 1, L)
-        return self.proj((att.softmax(-1) @ v).transpose(1, 2).reshape(M, 1, d))
+        return self.merge(att.softmax(-1) @ v)
 
 
 class CrossAttention(nn.Module):
@@ -258,11 +266,9 @@ class CapeModel(nn.Module):
         """
         q = self._action_queries(ctx, actions)
         B, N, H, d = q.shape
-        x = q.reshape(B * N, H, d)
-        *body, last = self.dec_blocks
-        for i, blk in enumerate(body):
-            x = blk(x, ctx, i)
-        z = self.dec_ln(last.forward_last(x, ctx, len(body))).view(B, N, d)
+        last = len(self.dec_blocks) - 1
+        x = self._through(q.reshape(B * N, H, d), ctx, last)
+        z = self.dec_ln(self.dec_blocks[last].forward_last(x, ctx, last)).view(B, N, d)
         return z[:, 0] if actions.dim() == 3 else z
 
     def _action_queries(self, ctx: Context, actions: torch.Tensor) -> torch.Tensor:
@@ -281,9 +287,13 @@ class CapeModel(nn.Module):
 
     def _decode(self, x: torch.Tensor, ctx: Context) -> torch.Tensor:
         """x: (B * N, L, d) queries -> (B * N, L, d) predicted state tokens."""
-        for i, blk in enumerate(self.dec_blocks):
-            x = blk(x, ctx, i)
-        return self.dec_ln(x)
+        return self.dec_ln(self._through(x, ctx, len(self.dec_blocks)))
+
+    def _through(self, x: torch.Tensor, ctx: Context, layers: int) -> torch.Tensor:
+        """x: (B * N, L, d) through the first `layers` decoder blocks -> same shape."""
+        for i in range(layers):
+            x = self.dec_blocks[i](x, ctx, i)
+        return x
 
     # --- action normalisation (statistics stored in the checkpoint) --------------------------------------
 

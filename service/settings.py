@@ -8,6 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal
 
+from cape_client.wire import CostSpace
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
@@ -54,7 +55,7 @@ class Settings(BaseSettings):
     default_elites: int = Field(10, ge=2)
     # Where /plan measures the cosine: "latent" (decoder outputs, best measured in closed loop) or "projected"
     # (the paper's projection-head space). A request's `space` overrides it.
-    default_space: Literal["latent", "projected"] = "latent"
+    default_space: CostSpace = "latent"
 
     access_log: bool = True
     log_level: str = "info"

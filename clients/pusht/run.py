@@ -37,6 +37,7 @@ from cape.eval.mpc import (
     run_episode,
     save_gif,
 )
+from cape.plan.cem import COST_SPACES
 from cape.sim.pusht import PushTSim
 
 
@@ -187,7 +188,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--execute", type=int, default=d.execute, help="m: actions executed per plan (at most H)")
     p.add_argument("--shrink", action=argparse.BooleanOptionalAction, default=d.shrink)
     p.add_argument("--cost", choices=["final", "all"], default=d.cost)
-    p.add_argument("--space", choices=["latent", "projected"], default=d.space,
+    p.add_argument("--space", choices=list(COST_SPACES), default=d.space,
                    help="cost space, sent with every plan (overrides the server default; as cape eval mpc)")
     p.add_argument("--samples", type=int, default=d.samples)
     p.add_argument("--elites", type=int, default=d.elites)

@@ -20,6 +20,7 @@ Finite = Annotated[float, Field(allow_inf_nan=False)]
 Image = Annotated[str, Field(min_length=1, description="base64 PNG or JPEG bytes; a data:image/...;base64, "
                                                        "prefix is accepted")]
 Positive = Annotated[int, Field(ge=1)]
+CostSpace = Literal["latent", "projected"]  # where /v1/plan measures the cosine (cape.plan.cem.COST_SPACES)
 
 # A real 4x4 grey PNG, so the /docs examples can be sent as they are.
 EXAMPLE_PNG = "iVBORw0KGgoAAAANSUhEUgAAAAQAAAAECAIAAAAmkwkpAAAAFElEQVR4nGNsaGhggAEmBiSAmwMATAQBiKsEou0AAAAASUVORK5CYII="
@@ -61,7 +62,7 @@ class PlanRequest(_Request):
     bounds: ActionBounds | None = None
     cost: Literal["final", "all"] | None = Field(None, description="'final': cost of the last predicted step "
                                                                    "(paper); 'all': mean over every step")
-    space: Literal["latent", "projected"] | None = Field(
+    space: CostSpace | None = Field(
         None, description="cosine of the decoder's outputs ('latent') or in the projection head's space "
                           "('projected', the paper's); default: the server's CAPE_DEFAULT_SPACE")
 
