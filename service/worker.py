@@ -21,6 +21,7 @@ from typing import Any
 
 import torch
 
+from cape.allocator import keep_freed_memory
 from cape.model import CapeModel
 from service.engine import Engine, warmup_jobs
 from service.jobs import Job
@@ -129,6 +130,7 @@ class Worker:
     def _load(self) -> bool:
         """Load the checkpoint and warm up, in this thread (it owns the model from here on)."""
         try:
+            keep_freed_memory()  # also when the app is served without the `cape` command
             if self.settings.threads:
                 torch.set_num_threads(self.settings.threads)  # from this thread: it runs every forward
             model = self.loader(self.settings)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from cape.allocator import keep_freed_memory
 from cape.cli import bench, data, evaluate, serve, train
 from cape.errors import CapeError
 
@@ -19,6 +20,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    keep_freed_memory()  # every command runs forwards in a loop (cape/allocator.py)
     try:
         return int(args.func(args) or 0)
     except (CapeError, ValueError, FileNotFoundError) as exc:

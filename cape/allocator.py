@@ -1,0 +1,56 @@
+"""Keep freed tensor buffers in the process (glibc malloc), so each forward does not page-fault them back in.
+
+A CEM iteration allocates and frees the same multi-megabyte activations (N * H rows of the MLP's hidden
+layer: 4.6 MB at the paper preset, 12 MB for 8 demo problems in lockstep) over and over. glibc serves
+blocks that large with mmap and hands them back on free, or trims them off the heap top, so the next
+forward touches fresh zeroed pages: measured here, a bf16 Linear + GELU pair ran 4.1 ms instead of
+1.9 ms, and a paper-preset plan 20 % slower (docs/benchmarks.md). Raising the mmap and trim thresholds
+keeps those blocks on the heap for reuse; it is the CPU half of what PyTorch's CUDA caching allocator does.
+
+Every `cape` command calls `keep_freed_memory()` at start; library users may call it themselves.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+
+# glibc's mallopt parameter numbers (malloc.h).
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_THRESHOLD = -3
+# The largest mmap threshold glibc accepts on 64-bit (HEAP_MAX_SIZE / 2); bigger blocks still use mmap.
+MAX_MMAP_THRESHOLD = 32 * 1024 * 1024
+# Free memory kept at the heap top before it is returned to the OS.
+DEFAULT_TRIM_THRESHOLD = 1024 * 1024 * 1024
+# Set either to tune glibc yourself; then this module leaves it alone.
+_USER_VARIABLES = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")
+
+
+def keep_freed_memory(trim_threshold: int = DEFAULT_TRIM_THRESHOLD) -> bool:
+    """Raise glibc's mmap threshold to its maximum and the trim threshold to `trim_threshold` bytes.
+
+    Returns True when applied; False where there is no glibc (macOS, musl) or the user set the
+    MALLOC_*_ environment variables. Idempotent; affects the whole process from the next allocation on.
+    """
+    if trim_threshold < MAX_MMAP_THRESHOLD:
+        raise ValueError(f"trim_threshold={trim_threshold}: must be >= {MAX_MMAP_THRESHOLD} (the mmap threshold), "
+                         "or freed blocks are trimmed as soon as they are kept")
+    if any(v in os.environ for v in _USER_VARIABLES):
+        return False
+    mallopt = _mallopt()
+    if mallopt is None:
+        return False
+    return bool(mallopt(_M_MMAP_THRESHOLD, MAX_MMAP_THRESHOLD) and mallopt(_M_TRIM_THRESHOLD, trim_threshold))
+
+
+def _mallopt() -> ctypes._CFuncPtr | None:  # type: ignore[name-defined]
+    name = ctypes.util.find_library("c")
+    if name is None:
+        return None
+    try:
+        func = ctypes.CDLL(name).mallopt
+    except (OSError, AttributeError):  # not glibc
+        return None
+    func.argtypes, func.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return func

@@ -1,0 +1,54 @@
+"""keep_freed_memory: large freed buffers are reused instead of page-faulted back in (glibc only)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from cape.allocator import MAX_MMAP_THRESHOLD, keep_freed_memory
+
+# Five demo-preset forwards of 300 candidates in a fresh process; print the minor page faults they caused.
+_FAULTS = """
+import resource, sys, torch
+from cape import CapeConfig, CapeModel, keep_freed_memory
+applied = keep_freed_memory() if sys.argv[1] == "tuned" else False
+torch.set_grad_enabled(False)
+model = CapeModel(CapeConfig.preset("demo")).eval()
+ctx = model.context(torch.zeros(1, 64, 64, 3, dtype=torch.uint8))
+actions = torch.zeros(1, 300, 5, 2)
+model.predict(ctx, actions)
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(5):
+    model.predict(ctx, actions)
+print(applied, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+def _faults(mode: str) -> tuple[bool, int]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    out = subprocess.run([sys.executable, "-c", _FAULTS, mode], capture_output=True, text=True, env=env,
+                         check=True).stdout.split()
+    return out[0] == "True", int(out[1])
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_freed_buffers_are_reused_without_page_faults() -> None:
+    applied, tuned = _faults("tuned")
+    _, default = _faults("default")
+    assert applied
+    # measured: ~12 000 faults by default (freed activations trimmed and faulted back in), 0 tuned
+    assert default > 2_000
+    assert tuned < default / 10
+
+
+def test_user_malloc_variables_are_respected(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "0")
+    assert keep_freed_memory() is False
+
+
+def test_trim_threshold_below_the_mmap_threshold_is_rejected() -> None:
+    with pytest.raises(ValueError, match="trim_threshold"):
+        keep_freed_memory(MAX_MMAP_THRESHOLD - 1)
