@@ -27,6 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--resume", action="store_true", help="continue from --out's checkpoint and optimizer state")
+    p.add_argument("--init", default=None, metavar="CHECKPOINT",
+                   help="fine-tune from this checkpoint (its preset and action statistics; --preset is ignored) "
+                        "with a fresh optimizer and schedule, e.g. the bundled demo on your own PushT data")
     p.add_argument("--no-pretrained", action="store_true", help="random encoder weights (tests, benchmarks)")
     p.set_defaults(func=_train)
 
@@ -48,7 +51,8 @@ def _train(args: argparse.Namespace) -> int:
                       pairing="direct" if args.direct_alignment else "goal_convergent",
                       val_every=args.val_every, ckpt_every=args.ckpt_every, seed=args.seed)
     trainer = Trainer(model_cfg, args.data, args.out, cfg, resume=args.resume, pretrained=not args.no_pretrained,
-                      metadata={"preset": args.preset, "command": "cape train " + " ".join(_argv())})
+                      metadata={"preset": args.preset, "command": "cape train " + " ".join(_argv())},
+                      init=args.init)
     history = trainer.run()
     if trainer.rank == 0 and history:
         last = history[-1]

@@ -23,6 +23,7 @@ from cape.config import CapeConfig
 from cape.data.format import Dataset, open_dataset
 from cape.data.sampler import GroupSampler, SamplerConfig
 from cape.data.split import Split, action_stats, split_episodes
+from cape.errors import CapeInputError
 from cape.eval.retrieval import retrieval_eval
 from cape.loss import LossConfig, goal_convergent_loss
 from cape.model import CapeModel
@@ -97,7 +98,10 @@ class Trainer:
     """Owns the model, optimizer, sampler and files of one training run."""
 
     def __init__(self, model_cfg: CapeConfig, data: str | Path, out: str | Path, cfg: TrainConfig,
-                 resume: bool = False, pretrained: bool = True, metadata: dict | None = None) -> None:
+                 resume: bool = False, pretrained: bool = True, metadata: dict | None = None,
+                 init: str | Path | None = None) -> None:
+        """`init`: fine-tune from this checkpoint (its config and action statistics; `model_cfg` is ignored)
+        instead of starting from random weights; `resume` of an existing run takes precedence."""
         self.cfg, self.out = cfg, Path(out)
         self.rank, self.world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
         self.device = self._setup_device()
@@ -106,7 +110,8 @@ class Trainer:
             model_cfg = model_cfg.replace(action_dim=self.ds.action_dim, action_names=self.ds.meta.action_names)
         torch.manual_seed(cfg.seed)
         self.split: Split = split_episodes(self.ds.num_episodes, cfg.val_fraction, seed=cfg.seed)
-        self.model = self._build_model(model_cfg, resume, pretrained)
+        self.model = self._build_model(model_cfg, resume, pretrained, init)
+        model_cfg = self.model.config  # a resumed or fine-tuned model brings its own
         self.frames = FrameSource(self.model, self.ds)
         self.sampler = GroupSampler(self.ds, self.split.train, SamplerConfig(
             model_cfg.horizon, cfg.n_group, cfg.group_size, cfg.pairing), seed=cfg.seed)
@@ -130,13 +135,24 @@ class Trainer:
             return torch.device("cuda", local)
         return torch.device("cpu")
 
-    def _build_model(self, model_cfg: CapeConfig, resume: bool, pretrained: bool) -> CapeModel:
+    def _build_model(self, model_cfg: CapeConfig, resume: bool, pretrained: bool,
+                     init: str | Path | None) -> CapeModel:
         path = self.out / MODEL_FILE
         if resume and path.exists():
             return load_checkpoint(path, pretrained_encoder=pretrained).train()
+        if init is not None:
+            return self._fine_tune_from(Path(init), pretrained)
         model = CapeModel(model_cfg, pretrained=pretrained)
         mean, std = action_stats(self.ds, self.split.train)
         model.set_action_stats(torch.from_numpy(mean), torch.from_numpy(std))
+        return model
+
+    def _fine_tune_from(self, path: Path, pretrained: bool) -> CapeModel:
+        """The checkpoint's weights and action statistics: its action embedding was learned in those units."""
+        model = load_checkpoint(path, pretrained_encoder=pretrained).train()
+        if model.config.action_dim != self.ds.action_dim:
+            raise CapeInputError(f"--init {path} takes {model.config.action_dim}-dim actions, the dataset has "
+                                 f"{self.ds.action_dim}: fine-tune on data with the same action space", "init")
         return model
 
     def _wrap(self, module: BranchForward) -> torch.nn.Module:

@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 import torch
 
-from cape import load_checkpoint
+from cape import CapeModel, load_checkpoint, save_checkpoint
 from cape.cli import main
 from cape.config import CapeConfig
+from cape.errors import CapeInputError
 from cape.train.trainer import FrameSource, TrainConfig, Trainer
 
 TINY = CapeConfig.preset("tiny")
@@ -70,6 +71,35 @@ def test_resume_continues_with_the_same_loss(dot_data: Path, tmp_path: Path, mon
     want = np.array([r["loss"] for r in straight[n:]])
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)
     np.testing.assert_allclose([r["lr"] for r in log[n:]], [r["lr"] for r in straight[n:]], rtol=1e-12)
+
+
+def test_init_fine_tunes_from_a_checkpoint(dot_data: Path, tmp_path: Path) -> None:
+    """--init: the run starts from the checkpoint's weights, config and action statistics, not fresh ones."""
+    cfg = TrainConfig(steps=3, n_group=2, group_size=4, lr=3e-3, warmup=1, log_every=1, val_every=10_000,
+                      ckpt_every=10_000)
+    base = Trainer(TINY, dot_data, tmp_path / "base", cfg, pretrained=False)
+    base.run(progress=False)
+    src = load_checkpoint(tmp_path / "base" / "model.safetensors")
+    src.set_action_stats(torch.tensor([0.5, -0.5]), torch.tensor([2.0, 3.0]))  # not the data's statistics
+    init = tmp_path / "init.safetensors"
+    save_checkpoint(src, init)
+    other = TINY.replace(d_model=64, n_heads=4)  # ignored: the checkpoint brings its own config
+    tuned = Trainer(other, dot_data, tmp_path / "tuned", cfg, pretrained=False, init=init)
+    assert tuned.model.config == src.config
+    for (name, p), q in zip(tuned.model.state_dict().items(), src.state_dict().values(), strict=True):
+        torch.testing.assert_close(p, q, rtol=0, atol=0, msg=name)
+    history = tuned.run(progress=False)
+    assert len(history) == 3 and tuned.step == 3  # a fresh schedule from step 0
+    after = load_checkpoint(tmp_path / "tuned" / "model.safetensors")
+    torch.testing.assert_close(after.action_std, torch.tensor([2.0, 3.0]))
+    assert not torch.equal(after.action_proj.weight, src.action_proj.weight)  # it trained
+
+
+def test_init_with_another_action_space_is_rejected(dot_data: Path, tmp_path: Path) -> None:
+    init = tmp_path / "init.safetensors"
+    save_checkpoint(CapeModel(TINY.replace(action_dim=3, action_names=("a", "b", "c"))), init)
+    with pytest.raises(CapeInputError, match="3-dim actions, the dataset has 2"):
+        Trainer(TINY, dot_data, tmp_path / "run", TrainConfig(steps=1), pretrained=False, init=init)
 
 
 DINO_TINY = CapeConfig(encoder="dinov2", image_size=28, encoder_dim=32, d_model=32, n_heads=2, n_ctx_layers=1,
