@@ -23,20 +23,23 @@ _M_MMAP_THRESHOLD = -3
 MAX_MMAP_THRESHOLD = 32 * 1024 * 1024
 # Free memory kept at the heap top before it is returned to the OS.
 DEFAULT_TRIM_THRESHOLD = 1024 * 1024 * 1024
-# Set either to tune glibc yourself; then this module leaves it alone.
+# Set either to tune glibc yourself, or CAPE_MALLOC=system to keep its defaults (e.g. to measure the
+# difference); then this module leaves malloc alone.
 _USER_VARIABLES = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")
+OPT_OUT = "CAPE_MALLOC"
+
 
 
 def keep_freed_memory(trim_threshold: int = DEFAULT_TRIM_THRESHOLD) -> bool:
     """Raise glibc's mmap threshold to its maximum and the trim threshold to `trim_threshold` bytes.
 
-    Returns True when applied; False where there is no glibc (macOS, musl) or the user set the
-    MALLOC_*_ environment variables. Idempotent; affects the whole process from the next allocation on.
+    Returns True when applied; False where there is no glibc (macOS, musl), the user set the
+    MALLOC_*_ environment variables, or CAPE_MALLOC=system. Idempotent; affects the whole process from the next allocation on.
     """
     if trim_threshold < MAX_MMAP_THRESHOLD:
         raise ValueError(f"trim_threshold={trim_threshold}: must be >= {MAX_MMAP_THRESHOLD} (the mmap threshold), "
                          "or freed blocks are trimmed as soon as they are kept")
-    if any(v in os.environ for v in _USER_VARIABLES):
+    if any(v in os.environ for v in _USER_VARIABLES) or os.environ.get(OPT_OUT) == "system":
         return False
     mallopt = _mallopt()
     if mallopt is None:

@@ -28,7 +28,7 @@ print(applied, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 
 
 def _faults(mode: str) -> tuple[bool, int]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "CAPE_MALLOC"}
     out = subprocess.run([sys.executable, "-c", _FAULTS, mode], capture_output=True, text=True, env=env,
                          check=True).stdout.split()
     return out[0] == "True", int(out[1])
@@ -44,8 +44,9 @@ def test_freed_buffers_are_reused_without_page_faults() -> None:
     assert tuned < default / 10
 
 
-def test_user_malloc_variables_are_respected(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "0")
+@pytest.mark.parametrize(("name", "value"), [("MALLOC_TRIM_THRESHOLD_", "0"), ("CAPE_MALLOC", "system")])
+def test_user_malloc_settings_are_respected(monkeypatch: pytest.MonkeyPatch, name: str, value: str) -> None:
+    monkeypatch.setenv(name, value)
     assert keep_freed_memory() is False
 
 
