@@ -76,6 +76,10 @@ class EpisodeResult:
     steps: int  # model steps executed (to success, or the budget)
     plans: int = 0
     plan_ms: float = 0.0  # planning time of the whole episode, current-frame encoding included
+    # the last state's distance to the goal: pusher and block position in px, block angle in rad
+    agent_px: float = float("nan")
+    block_px: float = float("nan")
+    angle_rad: float = float("nan")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -146,7 +150,14 @@ def run_episode(sim: PushTSim, ep: GoalEpisode, policy: Policy, max_steps: int,
             _record(frames, frame, ep)
             if reached(state, ep.goal):
                 break
-    return EpisodeResult(reached(state, ep.goal), t, *policy.cost())
+    errors = goal_errors(state, ep.goal)
+    return EpisodeResult(reached(state, ep.goal), t, *policy.cost(), *errors)
+
+
+def goal_errors(state: PushTState, goal: PushTState) -> tuple[float, float, float]:
+    """Pusher and block position errors (px) and the block's angle error (rad) of `state` against `goal`."""
+    return (float(np.linalg.norm(state.agent - goal.agent)), float(np.linalg.norm(state.block - goal.block)),
+            angle_diff(state.angle, goal.angle))
 
 
 def _record(frames: list[np.ndarray] | None, frame: np.ndarray, ep: GoalEpisode) -> None:
@@ -266,6 +277,12 @@ class MethodResult:
         steps = sum(r.steps for r in self.results)
         return sum(r.plan_ms for r in self.results) / steps if steps else 0.0
 
+    def median_errors(self, mask: Sequence[bool]) -> dict[str, float]:
+        """Median final errors over the episodes in `mask`: where a method leaves the pusher and the block."""
+        picked = [r for r, m in zip(self.results, mask, strict=True) if m]
+        names = ("agent_px", "block_px", "angle_rad")
+        return {n: float(np.median([getattr(r, n) for r in picked])) if picked else float("nan") for n in names}
+
     def ms_per_plan(self) -> float:
         plans = sum(r.plans for r in self.results)
         return sum(r.plan_ms for r in self.results) / plans if plans else 0.0
@@ -328,10 +345,10 @@ def print_report(episodes: list[GoalEpisode], opts: MPCOptions, cape: MethodResu
     rows += [(f"  variant {v.label()}", r) for v, r in variants]
     w = max(len(label) for label, _ in rows)
     print(f"{'method':<{w}} {'success %':>9} {f'block-moving % (n={sum(moving)})':>24} {'mean steps':>10} "
-          f"{'plan ms/step':>12} {'ms/plan':>8}")
+          f"{'plan ms/step':>12} {'ms/plan':>8} {'moving: final block px':>22}")
     for label, r in rows:
         print(f"{label:<{w}} {r.rate():>9.1f} {r.rate(moving):>24.1f} {r.mean_steps():>10.2f} "
-              f"{r.ms_per_step():>12.1f} {r.ms_per_plan():>8.1f}")
+              f"{r.ms_per_step():>12.1f} {r.ms_per_plan():>8.1f} {r.median_errors(moving)['block_px']:>22.1f}")
 
 
 def report(episodes: list[GoalEpisode], opts: MPCOptions, cape: MethodResult, base: dict[str, MethodResult],
@@ -342,6 +359,7 @@ def report(episodes: list[GoalEpisode], opts: MPCOptions, cape: MethodResult, ba
         "block_moving": {"episodes": sum(moving), "success_rate": cape.rate(moving)},
         "baselines": {n: r.rate() for n, r in base.items()},
         "baselines_block_moving": {n: r.rate(moving) for n, r in base.items()},
+        "final_errors_block_moving": {n: r.median_errors(moving) for n, r in {"cape": cape, **base}.items()},
         "mean_steps": cape.mean_steps(), "plan_ms_per_step": cape.ms_per_step(),
         "plan_ms_per_plan": cape.ms_per_plan(), "options": asdict(opts),
         "protocol": {"seed": args.seed, "goal_steps": GOAL_STEPS, "stride": STRIDE, "max_steps": args.max_steps,

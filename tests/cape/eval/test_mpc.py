@@ -14,8 +14,17 @@ pytest.importorskip("gym_pusht")
 
 from cape import load_checkpoint
 from cape.cli import main
-from cape.eval.mpc import GOAL_STEPS, STRIDE, CapeMPC, MPCOptions, baselines, is_block_moving, make_episodes
-from cape.sim.pusht import PushTSim, PushTState
+from cape.eval.mpc import (
+    GOAL_STEPS,
+    STRIDE,
+    CapeMPC,
+    MPCOptions,
+    baselines,
+    goal_errors,
+    is_block_moving,
+    make_episodes,
+)
+from cape.sim.pusht import SUCCESS_ANGLE, SUCCESS_POS, PushTSim, PushTState
 
 pytestmark = pytest.mark.integration
 
@@ -32,7 +41,15 @@ def test_replay_reaches_every_goal_and_goal_frames_match(sim: PushTSim) -> None:
     results = baselines(sim, episodes, max_steps=3 * GOAL_STEPS)
     assert all(r.success for r in results["replay"].results)
     assert all(r.steps <= GOAL_STEPS for r in results["replay"].results)
+    for r in results["replay"].results:  # the final errors are those of a reached goal
+        assert np.hypot(r.agent_px, r.block_px) < SUCCESS_POS and r.angle_rad < SUCCESS_ANGLE
     assert results["do_nothing"].rate() <= results["replay"].rate()
+
+
+def test_goal_errors() -> None:
+    state = PushTState(np.array([100.0, 100.0, 200.0, 200.0, 0.1]))
+    goal = PushTState(np.array([103.0, 104.0, 200.0, 188.0, 2 * np.pi - 0.1]))
+    assert goal_errors(state, goal) == pytest.approx((5.0, 12.0, 0.2))  # the angle error wraps around
 
 
 def test_block_moving() -> None:
@@ -65,6 +82,8 @@ def test_end_to_end_json_and_gif(tiny_checkpoint: Path, tmp_path: Path, capsys) 
     assert data["episodes"] == 2 and 0.0 <= data["success_rate"] <= 100.0
     assert set(data["block_moving"]) == {"episodes", "success_rate"}
     assert set(data["baselines"]) == {"do_nothing", "straight_to_goal", "replay"}
+    assert set(data["final_errors_block_moving"]) == {"cape", "do_nothing", "straight_to_goal", "replay"}
+    assert set(data["per_episode"][0]["cape"]) >= {"success", "agent_px", "block_px", "angle_rad"}
     assert data["baselines"]["replay"] == 100.0
     assert data["options"]["execute"] == 3 and data["plan_ms_per_step"] > 0
     assert {"mean_steps", "plan_ms_per_plan", "protocol", "per_episode"} <= set(data)
