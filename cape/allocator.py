@@ -34,7 +34,8 @@ def keep_freed_memory(trim_threshold: int = DEFAULT_TRIM_THRESHOLD) -> bool:
     """Raise glibc's mmap threshold to its maximum and the trim threshold to `trim_threshold` bytes.
 
     Returns True when applied; False where there is no glibc (macOS, musl), the user set the
-    MALLOC_*_ environment variables, or CAPE_MALLOC=system. Idempotent; affects the whole process from the next allocation on.
+    MALLOC_*_ environment variables, or CAPE_MALLOC=system. Idempotent; affects the whole process
+    from the next allocation on.
     """
     if trim_threshold < MAX_MMAP_THRESHOLD:
         raise ValueError(f"trim_threshold={trim_threshold}: must be >= {MAX_MMAP_THRESHOLD} (the mmap threshold), "
