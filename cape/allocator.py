@@ -4,8 +4,9 @@ A CEM iteration allocates and frees the same multi-megabyte activations (N * H r
 layer: 4.6 MB at the paper preset, 12 MB for 8 demo problems in lockstep) over and over. glibc serves
 blocks that large with mmap and hands them back on free, or trims them off the heap top, so the next
 forward touches fresh zeroed pages: measured here, a bf16 Linear + GELU pair ran 4.1 ms instead of
-1.9 ms, and a paper-preset plan 20 % slower (docs/benchmarks.md). Raising the mmap and trim thresholds
-keeps those blocks on the heap for reuse; it is the CPU half of what PyTorch's CUDA caching allocator does.
+1.9 ms, and whole plans 0-23 % slower depending on preset and dtype (docs/benchmarks.md). Raising the
+mmap and trim thresholds keeps those blocks on the heap for reuse, as PyTorch's CUDA caching allocator
+does for GPU memory.
 
 Every `cape` command calls `keep_freed_memory()` at start; library users may call it themselves.
 """
