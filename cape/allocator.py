@@ -30,7 +30,6 @@ _USER_VARIABLES = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")
 OPT_OUT = "CAPE_MALLOC"
 
 
-
 def keep_freed_memory(trim_threshold: int = DEFAULT_TRIM_THRESHOLD) -> bool:
     """Raise glibc's mmap threshold to its maximum and the trim threshold to `trim_threshold` bytes.
 
