@@ -22,8 +22,9 @@ _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
 # The largest mmap threshold glibc accepts on 64-bit (HEAP_MAX_SIZE / 2); bigger blocks still use mmap.
 MAX_MMAP_THRESHOLD = 32 * 1024 * 1024
-# Free memory kept at the heap top before it is returned to the OS.
+# Free memory kept at the heap top before it is returned to the OS; mallopt takes a C int.
 DEFAULT_TRIM_THRESHOLD = 1024 * 1024 * 1024
+_INT_MAX = 2**31 - 1
 # Set either to tune glibc yourself, or CAPE_MALLOC=system to keep its defaults (e.g. to measure the
 # difference); then this module leaves malloc alone.
 _USER_VARIABLES = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")
@@ -37,9 +38,9 @@ def keep_freed_memory(trim_threshold: int = DEFAULT_TRIM_THRESHOLD) -> bool:
     MALLOC_*_ environment variables, or CAPE_MALLOC=system. Idempotent; affects the whole process
     from the next allocation on.
     """
-    if trim_threshold < MAX_MMAP_THRESHOLD:
-        raise ValueError(f"trim_threshold={trim_threshold}: must be >= {MAX_MMAP_THRESHOLD} (the mmap threshold), "
-                         "or freed blocks are trimmed as soon as they are kept")
+    if not MAX_MMAP_THRESHOLD <= trim_threshold <= _INT_MAX:
+        raise ValueError(f"trim_threshold={trim_threshold}: must be in [{MAX_MMAP_THRESHOLD}, {_INT_MAX}] (at least "
+                         "the mmap threshold, or kept blocks are trimmed at once; at most a C int)")
     if any(v in os.environ for v in _USER_VARIABLES) or os.environ.get(OPT_OUT) == "system":
         return False
     mallopt = _mallopt()
@@ -49,9 +50,8 @@ def keep_freed_memory(trim_threshold: int = DEFAULT_TRIM_THRESHOLD) -> bool:
 
 
 def _mallopt() -> ctypes._CFuncPtr | None:  # type: ignore[name-defined]
-    name = ctypes.util.find_library("c")
-    if name is None:
-        return None
+    # find_library needs ldconfig or a compiler, which slim images lack; glibc's soname is stable
+    name = ctypes.util.find_library("c") or "libc.so.6"
     try:
         func = ctypes.CDLL(name).mallopt
     except (OSError, AttributeError):  # not glibc

@@ -42,6 +42,8 @@ def _train(args: argparse.Namespace) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.init and args.no_context_encoder:
+        raise ValueError("--no-context-encoder changes the architecture: it cannot be combined with --init")
     model_cfg = CapeConfig.preset(args.preset)
     if args.no_context_encoder:
         model_cfg = model_cfg.replace(n_ctx_layers=0)
@@ -51,8 +53,8 @@ def _train(args: argparse.Namespace) -> int:
                       pairing="direct" if args.direct_alignment else "goal_convergent",
                       val_every=args.val_every, ckpt_every=args.ckpt_every, seed=args.seed)
     trainer = Trainer(model_cfg, args.data, args.out, cfg, resume=args.resume, pretrained=not args.no_pretrained,
-                      metadata={"preset": args.preset, "command": "cape train " + " ".join(_argv())},
-                      init=args.init)
+                      metadata={"preset": args.preset, "init": args.init,
+                                "command": "cape train " + " ".join(_argv())}, init=args.init)
     history = trainer.run()
     if trainer.rank == 0 and history:
         last = history[-1]

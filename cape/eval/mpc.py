@@ -150,8 +150,10 @@ def run_episode(sim: PushTSim, ep: GoalEpisode, policy: Policy, max_steps: int,
             _record(frames, frame, ep)
             if reached(state, ep.goal):
                 break
-    errors = goal_errors(state, ep.goal)
-    return EpisodeResult(reached(state, ep.goal), t, *policy.cost(), *errors)
+    plans, ms = policy.cost()
+    agent, block, angle = goal_errors(state, ep.goal)
+    return EpisodeResult(reached(state, ep.goal), t, plans=plans, plan_ms=ms, agent_px=agent, block_px=block,
+                         angle_rad=angle)
 
 
 def goal_errors(state: PushTState, goal: PushTState) -> tuple[float, float, float]:

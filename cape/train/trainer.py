@@ -123,7 +123,7 @@ class Trainer:
             self.step, self.history = load_train_state(self.out / TRAIN_STATE, self.opt)
         self.forward = self._wrap(BranchForward(self.model))
         self.metadata = {"data": str(data), "data_info": self.ds.meta.info, "train": asdict(cfg),
-                         **(metadata or {})}
+                         **(metadata or {}), "preset": self.model.config.name}  # the fine-tuned one's, too
 
     def _setup_device(self) -> torch.device:
         if self.world > 1 and not torch.distributed.is_initialized():
@@ -149,6 +149,8 @@ class Trainer:
 
     def _fine_tune_from(self, path: Path, pretrained: bool) -> CapeModel:
         """The checkpoint's weights and action statistics: its action embedding was learned in those units."""
+        if not path.is_file():
+            raise CapeInputError(f"--init {path}: no such checkpoint file", "init")
         model = load_checkpoint(path, pretrained_encoder=pretrained).train()
         if model.config.action_dim != self.ds.action_dim:
             raise CapeInputError(f"--init {path} takes {model.config.action_dim}-dim actions, the dataset has "

@@ -5,10 +5,11 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
-from cape.allocator import MAX_MMAP_THRESHOLD, keep_freed_memory
+from cape.allocator import MAX_MMAP_THRESHOLD, _mallopt, keep_freed_memory
 
 # Five demo-preset forwards of 300 candidates in a fresh process; print the minor page faults they caused.
 _FAULTS = """
@@ -28,13 +29,21 @@ print(applied, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 
 
 def _faults(mode: str) -> tuple[bool, int]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "CAPE_MALLOC"}
+    env = {k: v for k, v in os.environ.items()
+           if not k.startswith("MALLOC_") and k not in ("CAPE_MALLOC", "GLIBC_TUNABLES")}
     out = subprocess.run([sys.executable, "-c", _FAULTS, mode], capture_output=True, text=True, env=env,
                          check=True).stdout.split()
     return out[0] == "True", int(out[1])
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def _huge_pages_always() -> bool:
+    path = Path("/sys/kernel/mm/transparent_hugepage/enabled")
+    return path.is_file() and "[always]" in path.read_text()
+
+
+@pytest.mark.skipif(_mallopt() is None, reason="glibc's mallopt")
+@pytest.mark.skipif("LD_PRELOAD" in os.environ, reason="another allocator is preloaded")
+@pytest.mark.skipif(_huge_pages_always(), reason="2 MB pages: too few faults to compare")
 def test_freed_buffers_are_reused_without_page_faults() -> None:
     applied, tuned = _faults("tuned")
     _, default = _faults("default")
@@ -50,6 +59,7 @@ def test_user_malloc_settings_are_respected(monkeypatch: pytest.MonkeyPatch, nam
     assert keep_freed_memory() is False
 
 
-def test_trim_threshold_below_the_mmap_threshold_is_rejected() -> None:
+@pytest.mark.parametrize("trim", [MAX_MMAP_THRESHOLD - 1, 2**31, 2**32])  # 2**32 would wrap to 0 as a C int
+def test_trim_threshold_out_of_range_is_rejected(trim: int) -> None:
     with pytest.raises(ValueError, match="trim_threshold"):
-        keep_freed_memory(MAX_MMAP_THRESHOLD - 1)
+        keep_freed_memory(trim)

@@ -161,6 +161,25 @@ def test_cli_train_writes_files_and_a_loadable_checkpoint(dot_data: Path, tmp_pa
     assert read_log(out)[-1]["step"] == 4
 
 
+def test_cli_init_fine_tunes_and_rejects_bad_combinations(dot_data: Path, tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    base = ["--data", str(dot_data), "--steps", "2", "--n-group", "2", "--group-size", "4", "--warmup", "1",
+            "--val-every", "100", "--ckpt-every", "100", "--no-pretrained"]
+    first = tmp_path / "first"
+    assert main(["train", "--preset", "tiny", "--out", str(first), *base]) == 0
+    init = first / "model.safetensors"
+    tuned = tmp_path / "tuned"
+    assert main(["train", "--init", str(init), "--out", str(tuned), *base]) == 0  # --preset left at demo
+    meta = load_checkpoint(tuned / "model.safetensors").checkpoint_info.metadata
+    assert meta["preset"] == "tiny" and meta["init"] == str(init)
+    capsys.readouterr()
+    assert main(["train", "--init", str(tmp_path / "missing.safetensors"), "--out", str(tmp_path / "x"), *base]) == 2
+    err = capsys.readouterr().err
+    assert "--init" in err and "no such checkpoint file" in err
+    assert main(["train", "--init", str(init), "--no-context-encoder", "--out", str(tmp_path / "y"), *base]) == 2
+    assert "cannot be combined with --init" in capsys.readouterr().err
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
