@@ -44,11 +44,10 @@ class Engine:
     # --- /plan ------------------------------------------------------------------------------------------
 
     def plan_batch(self, jobs: list[PlanJob]) -> list[Result]:
-        t0 = time.perf_counter()
+        t0, cfg = time.perf_counter(), jobs[0].cfg  # the batcher groups jobs of one CEMConfig
         ctxs = [self.model.context(_batch([j.image])) for j in jobs]
-        goals = [self.goal_token(j.goal, jobs[0].cfg.space) for j in jobs]
+        goals = [self.goal_token(j.goal, cfg.space) for j in jobs]
         encode_ms = 1000 * (time.perf_counter() - t0)
-        cfg = jobs[0].cfg
         _, info = plan(self.model, cat_contexts(ctxs), torch.cat(goals), cfg, bounds=_bounds(jobs[0]),
                        warm_start=self._warm(jobs), seeds=[j.seed for j in jobs])
         costs = self._final_costs(ctxs, goals, info.mean, cfg) if len(jobs) > 1 else info.cost.tolist()

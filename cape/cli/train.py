@@ -53,7 +53,7 @@ def _train(args: argparse.Namespace) -> int:
                       pairing="direct" if args.direct_alignment else "goal_convergent",
                       val_every=args.val_every, ckpt_every=args.ckpt_every, seed=args.seed)
     trainer = Trainer(model_cfg, args.data, args.out, cfg, resume=args.resume, pretrained=not args.no_pretrained,
-                      metadata={"preset": args.preset, "init": args.init,
+                      metadata={"init": args.init,
                                 "command": "cape train " + " ".join(_argv())}, init=args.init)
     history = trainer.run()
     if trainer.rank == 0 and history:

@@ -266,8 +266,12 @@ class MethodResult:
     name: str
     results: list[EpisodeResult] = field(default_factory=list)
 
+    def picked(self, mask: Sequence[bool] | None = None) -> list[EpisodeResult]:
+        """The episodes in `mask` (all of them when None)."""
+        return [r for r, m in zip(self.results, mask or [True] * len(self.results), strict=True) if m]
+
     def rate(self, mask: Sequence[bool] | None = None) -> float:
-        picked = [r.success for r, m in zip(self.results, mask or [True] * len(self.results), strict=True) if m]
+        picked = [r.success for r in self.picked(mask)]
         return 100.0 * float(np.mean(picked)) if picked else float("nan")
 
     def mean_steps(self) -> float:
@@ -281,7 +285,7 @@ class MethodResult:
 
     def median_errors(self, mask: Sequence[bool]) -> dict[str, float]:
         """Median final errors over the episodes in `mask`: where a method leaves the pusher and the block."""
-        picked = [r for r, m in zip(self.results, mask, strict=True) if m]
+        picked = self.picked(mask)
         names = ("agent_px", "block_px", "angle_rad")
         return {n: float(np.median([getattr(r, n) for r in picked])) if picked else float("nan") for n in names}
 

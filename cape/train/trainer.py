@@ -123,7 +123,7 @@ class Trainer:
             self.step, self.history = load_train_state(self.out / TRAIN_STATE, self.opt)
         self.forward = self._wrap(BranchForward(self.model))
         self.metadata = {"data": str(data), "data_info": self.ds.meta.info, "train": asdict(cfg),
-                         **(metadata or {}), "preset": self.model.config.name}  # the fine-tuned one's, too
+                         **(metadata or {}), "preset": self.model.config.name}  # fine-tuned: the checkpoint's
 
     def _setup_device(self) -> torch.device:
         if self.world > 1 and not torch.distributed.is_initialized():
