@@ -105,6 +105,8 @@ class ActionSelfAttention(SelfAttention):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (M, L, d) -> (M, L, d)."""
+        if x.shape[1] == 1:
+            return self.single(x)
         q, k, v = self.heads_qkv(x)
         L = x.shape[1]
         att = (q * q.shape[-1] ** -0.5) @ k.transpose(-1, -2)  # (M, h, L, L)
@@ -113,9 +115,19 @@ class ActionSelfAttention(SelfAttention):
 
     def last(self, x: torch.Tensor) -> torch.Tensor:
         """x: (M, L, d) -> the last query's output only (M, 1, d); it sees every key, so no mask."""
+        if x.shape[1] == 1:
+            return self.single(x)
         q, k, v = self.heads_qkv(x)
         att = (q[:, :, -1:] * q.shape[-1] ** -0.5) @ k.transpose(-1, -2)  # (M, h, 1, L)
         return self.merge(att.softmax(-1) @ v)
+
+    def single(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (M, 1, d) -> (M, 1, d). One query and one key: its softmax weight is 1, so the output is the
+        projected value, and q, k are not computed. Exact, and it skips a bf16 batched matmul of
+        1 x 1 products that costs ~200 us per call on CPU (docs/benchmarks.md): H = 1 plans, goal encoding.
+        """
+        d = x.shape[-1]
+        return self.proj(F.linear(x, self.qkv.weight[2 * d:], self.qkv.bias[2 * d:]))  # v: heads side by side
 
 
 class CrossAttention(nn.Module):

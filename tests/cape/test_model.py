@@ -322,7 +322,10 @@ def test_action_self_attention_equals_the_fused_causal_kernel(length):
     explicit = ActionSelfAttention(32, 4)
     explicit.load_state_dict(fused.state_dict())  # same parameters, same checkpoint keys
     x = torch.randn(50, length, 32)
-    torch.testing.assert_close(explicit(x), fused(x), atol=1e-5, rtol=1e-5)
+    with torch.no_grad():
+        reference = fused(x)
+        torch.testing.assert_close(explicit(x), reference, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(explicit.last(x), reference[:, -1:], atol=1e-5, rtol=1e-5)
 
 
 @pytest.mark.parametrize("horizon", [1, 3, 4])
