@@ -1,4 +1,4 @@
-"""The `cape` command: `cape serve | train | data | eval | bench ...`."""
+"""The `cape` command: `cape serve | plan | train | data | eval | bench ...`."""
 
 from __future__ import annotations
 
@@ -6,14 +6,14 @@ import argparse
 import sys
 
 from cape.allocator import keep_freed_memory
-from cape.cli import bench, data, evaluate, serve, train
+from cape.cli import bench, data, evaluate, plan, serve, train
 from cape.errors import CapeError
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cape", description="CAPE world-model planning: train, evaluate, serve.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for module in (serve, train, data, evaluate, bench):
+    for module in (serve, plan, train, data, evaluate, bench):
         module.register(sub)
     return parser
 

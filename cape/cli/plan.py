@@ -1,0 +1,97 @@
+"""`cape plan IMAGE GOAL`: plan actions from a camera frame and a goal image on disk, without a server.
+
+    cape plan frame.png goal.png --steps 1 --seed 0
+    cape plan frame.png goal.png --checkpoint runs/mine/model.safetensors --low -20 -20 --high 20 20 --json p.json
+
+Same planner and defaults as the server's /v1/plan (N = 300, K = 10, J = 15, cost on the final step in the
+latent space); `--json` writes the server's answer fields (actions, plan, cost, costs, timing_ms, seed, horizon).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import secrets
+from pathlib import Path
+from typing import Any
+
+from cape import DEMO_CHECKPOINT
+from cape.errors import CapeInputError
+from cape.plan.cem import COST_MODES, COST_SPACES, Bounds, CEMConfig, PlanInfo, plan_images
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("plan", help="plan actions from a camera frame and a goal image (no server)")
+    p.add_argument("image", type=Path, help="the current camera frame (PNG, JPEG, ...)")
+    p.add_argument("goal", type=Path, help="the goal image")
+    p.add_argument("--checkpoint", type=Path, default=DEMO_CHECKPOINT, help="model (default: the bundled demo)")
+    p.add_argument("--horizon", type=int, default=None, help="H: planned actions (default: the model's horizon)")
+    p.add_argument("--samples", type=int, default=300, help="N candidates per CEM iteration")
+    p.add_argument("--elites", type=int, default=10, help="K")
+    p.add_argument("--iterations", type=int, default=15, help="J")
+    p.add_argument("--steps", type=int, default=None, help="m: actions to execute (default: all H)")
+    p.add_argument("--space", choices=COST_SPACES, default="latent", help="cost space (the server's default)")
+    p.add_argument("--cost", choices=COST_MODES, default="final")
+    p.add_argument("--low", type=float, nargs="+", default=None, help="lower action bound per dimension, raw units")
+    p.add_argument("--high", type=float, nargs="+", default=None, help="upper action bound per dimension")
+    p.add_argument("--seed", type=int, default=None, help="makes the plan reproducible (default: drawn, printed)")
+    p.add_argument("--bf16", action="store_true", help="plan with the weights cast to bf16")
+    p.add_argument("--device", default="cpu", help="cpu | cuda")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument("--json", type=Path, default=None, help="also write the plan here")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from cape.eval.common import load_model
+    from cape.images import read_frame
+
+    image, goal = read_frame(args.image), read_frame(args.goal)  # bad files fail before the model loads
+    bounds = _bounds(args.low, args.high)
+    model = load_model(args.checkpoint, args.threads, args.bf16).to(args.device)
+    cfg = CEMConfig(horizon=args.horizon or model.config.horizon, samples=args.samples, elites=args.elites,
+                    iterations=args.iterations, steps=args.steps, cost=args.cost, space=args.space)
+    seed = args.seed if args.seed is not None else secrets.randbits(31)
+    actions, info = plan_images(model, image[None].to(args.device), goal[None].to(args.device), cfg,
+                                bounds=bounds, seeds=[seed])
+    result = _result(actions[0].tolist(), info, seed, cfg.horizon)
+    _print(args, cfg, result, model.config.action_names)
+    if args.json is not None:
+        _write_json(args.json, result)
+    return 0
+
+
+def _bounds(low: list[float] | None, high: list[float] | None) -> Bounds | None:
+    if low is None and high is None:
+        return None
+    if low is None or high is None:
+        raise CapeInputError("--low and --high go together: give both, one value per action dimension", "bounds")
+    return Bounds(low, high)  # checks matching lengths, finiteness and low <= high; plan() checks the dims
+
+
+def _result(actions: list[list[float]], info: PlanInfo, seed: int, horizon: int) -> dict[str, Any]:
+    """The server's /v1/plan answer fields for one problem."""
+    return {"actions": actions, "plan": info.plan[0].tolist(), "cost": float(info.cost[0]),
+            "costs": info.costs[0].tolist(), "timing_ms": dict(info.timing_ms), "seed": seed, "horizon": horizon}
+
+
+def _print(args: argparse.Namespace, cfg: CEMConfig, result: dict[str, Any], names: tuple[str, ...]) -> None:
+    t = result["timing_ms"]
+    print(f"{args.image} -> {args.goal} ({args.checkpoint.name}): H = {cfg.horizon}, N = {cfg.samples}, "
+          f"K = {cfg.elites}, J = {cfg.iterations}, space {cfg.space}, seed {result['seed']}")
+    print(f"cost {result['cost']:.4f} (best candidate: {result['costs'][0]:.4f} at iteration 1, "
+          f"{result['costs'][-1]:.4f} at {cfg.iterations}); encode {t['encode']:.1f} ms, plan {t['plan']:.1f} ms")
+    print("step  " + "  ".join(f"{n:>9}" for n in names))
+    executed = len(result["actions"])
+    for i, row in enumerate(result["plan"], start=1):
+        mark = "  <- execute" if i <= executed else ""
+        print(f"{i:>4}  " + "  ".join(f"{v:9.3f}" for v in row) + mark)
+
+
+def _write_json(path: Path, result: dict[str, Any]) -> None:
+    """Written next to its target and renamed into place, so a reader never sees half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(result, indent=2) + "\n")
+    tmp.replace(path)
+    print(f"wrote {path}")

@@ -1,0 +1,117 @@
+"""`cape plan IMAGE GOAL`: a plan from two real PNG files, through the CLI entry point."""
+
+import json
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from cape import CapeConfig, CapeModel, save_checkpoint
+from cape.cli import main
+
+FAST = ["--samples", "20", "--elites", "4", "--iterations", "2"]
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    root = tmp_path_factory.mktemp("plan")
+    rng = np.random.default_rng(0)
+    for name in ("frame", "goal"):
+        Image.fromarray(rng.integers(0, 256, (24, 24, 3), dtype=np.uint8)).save(root / f"{name}.png")
+    save_checkpoint(CapeModel(CapeConfig.preset("tiny")), root / "tiny.safetensors")
+    return root
+
+
+def run(files, *extra, json_name=None):
+    args = ["plan", str(files / "frame.png"), str(files / "goal.png"), "--checkpoint", str(files / "tiny.safetensors")]
+    if json_name:
+        args += ["--json", str(files / json_name)]
+    return main([*args, *FAST, *extra])
+
+
+def test_plan_prints_the_plan_and_writes_the_server_fields(files, capsys):
+    assert run(files, "--steps", "2", "--seed", "3", json_name="p.json") == 0
+    out = capsys.readouterr().out
+    assert "H = 4, N = 20, K = 4, J = 2" in out and "seed 3" in out
+    assert out.count("<- execute") == 2
+    result = json.loads((files / "p.json").read_text())
+    assert np.array(result["plan"]).shape == (4, 2) and result["actions"] == result["plan"][:2]
+    assert len(result["costs"]) == 2 and result["seed"] == 3 and result["horizon"] == 4
+    assert 0.0 <= result["cost"] <= 2.0 and {"encode", "plan"} <= set(result["timing_ms"])  # 1 - cos
+
+
+def test_a_seed_makes_the_plan_reproducible(files):
+    plans = []
+    for seed, name in [("5", "a.json"), ("5", "b.json"), ("6", "c.json")]:
+        assert run(files, "--seed", seed, json_name=name) == 0
+        plans.append(json.loads((files / name).read_text())["plan"])
+    assert plans[0] == plans[1] and plans[0] != plans[2]
+
+
+def test_bounds_hold_in_raw_units(files):
+    assert run(files, "--seed", "0", "--low", "-0.1", "-0.3", "--high", "0.1", "0.05", json_name="b.json") == 0
+    plan = np.array(json.loads((files / "b.json").read_text())["plan"], dtype=np.float32)  # the planner's dtype
+    assert (plan >= np.float32([-0.1, -0.3])).all() and (plan <= np.float32([0.1, 0.05])).all()
+
+
+def test_the_bundled_demo_checkpoint_is_the_default(tmp_path, capsys):
+    frame = np.full((96, 96, 3), 255, dtype=np.uint8)
+    frame[40:56, 40:56] = (120, 120, 200)
+    Image.fromarray(frame).save(tmp_path / "frame.png")
+    Image.fromarray(np.roll(frame, 8, axis=1)).save(tmp_path / "goal.png")
+    assert main(["plan", str(tmp_path / "frame.png"), str(tmp_path / "goal.png"), *FAST, "--seed", "0"]) == 0
+    out = capsys.readouterr().out
+    assert "(demo.safetensors): H = 5" in out and "dx" in out and "dy" in out
+
+
+@pytest.mark.parametrize(("extra", "needle"), [
+    (["--low", "-1", "-1"], "--low and --high go together"),
+    (["--low", "-1", "-1", "-1", "--high", "1", "1", "1"], "bounds have 3 dims"),
+    (["--low", "1", "1", "--high", "0", "2"], "low[0]=1.0 > high[0]=0.0"),
+    (["--steps", "7"], "steps=7"),
+    (["--horizon", "9"], "horizon=9 exceeds the model's max horizon 4"),
+    (["--elites", "30"], "elites=30"),
+])
+def test_bad_options_exit_2_with_a_message(files, capsys, extra, needle):
+    assert run(files, *extra) == 2
+    assert needle in capsys.readouterr().err
+
+
+def test_bad_files_exit_2_naming_the_file(files, tmp_path, capsys):
+    (tmp_path / "notes.png").write_text("not pixels")
+    goal, ckpt = str(files / "goal.png"), str(files / "tiny.safetensors")
+    assert main(["plan", str(tmp_path / "notes.png"), goal, "--checkpoint", ckpt]) == 2
+    assert "notes.png: not an image" in capsys.readouterr().err
+    assert main(["plan", str(tmp_path / "missing.png"), goal, "--checkpoint", ckpt]) == 2
+    assert "missing.png does not exist" in capsys.readouterr().err
+    assert main(["plan", goal, goal, "--checkpoint", str(tmp_path / "none.safetensors")]) == 2
+    assert "none.safetensors" in capsys.readouterr().err
+
+
+@pytest.mark.integration
+def test_the_readme_command_runs_verbatim(tmp_path):
+    """README.md's `cape plan` line, as a user types it (the `cape` entry point of this environment)."""
+    from cape.sim.pusht import PushTSim  # gym-pusht renders the two frames
+
+    readme = (Path(__file__).resolve().parents[3] / "README.md").read_text()
+    section = re.search(r"<!-- cli-plan:start -->\n```bash\n(.*?)```", readme, re.S)
+    assert section, "README.md lost its cli-plan block"
+    command = section.group(1).strip()
+    assert command.startswith("cape plan frame.png goal.png")
+    sim = PushTSim(image_size=96)
+    sim.reset(np.random.default_rng(0))
+    Image.fromarray(sim.render()).save(tmp_path / "frame.png")
+    sim.step(np.array([30.0, 0.0]))
+    Image.fromarray(sim.render()).save(tmp_path / "goal.png")
+    cape = shutil.which("cape", path=str(Path(sys.executable).parent)) or shutil.which("cape")
+    assert cape, "the cape entry point is not installed"
+    done = subprocess.run([cape, *command.split()[1:]], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=300, check=False)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.count("<- execute") == 1
+    assert len(json.loads((tmp_path / "plan.json").read_text())["actions"]) == 1
