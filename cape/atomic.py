@@ -1,9 +1,15 @@
-"""Atomic safetensors writes: a temp file in the target folder, then an os.replace rename."""
+"""Atomic writes: a temp file in the target folder, then an os.replace rename.
+
+A crash or a full disk leaves the old file (or none), never half a file; two writers of one target each
+use their own temp file.
+"""
 
 from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -11,18 +17,31 @@ from safetensors.torch import save_file
 
 
 def save_safetensors_atomic(tensors: dict[str, torch.Tensor], path: str | Path, metadata: dict[str, str]) -> Path:
-    """Write `tensors` with string `metadata` to `path`; a crash leaves the old file (or none), never half a file."""
-    path = Path(path)
+    """Write `tensors` with string `metadata` to `path` atomically; returns the path."""
+    with _replacing(Path(path)) as tmp:
+        save_file(tensors, tmp, metadata=metadata)
+    return Path(path)
+
+
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    """Write `text` (UTF-8) to `path` atomically; returns the path."""
+    with _replacing(Path(path)) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return Path(path)
+
+
+@contextmanager
+def _replacing(path: Path) -> Iterator[Path]:
+    """A fresh temp file beside `path`; renamed onto `path` when the block ends without an error."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     tmp = Path(name)
     try:
-        save_file(tensors, tmp, metadata=metadata)
+        yield tmp
         umask = os.umask(0)
         os.umask(umask)
         tmp.chmod(0o666 & ~umask)  # mkstemp creates 0600; give the file the usual permissions
         tmp.replace(path)
     finally:
         tmp.unlink(missing_ok=True)
-    return path

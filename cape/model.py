@@ -124,7 +124,7 @@ class ActionSelfAttention(SelfAttention):
     def single(self, x: torch.Tensor) -> torch.Tensor:
         """x: (M, 1, d) -> (M, 1, d). One query and one key: its softmax weight is 1, so the output is the
         projected value, and q, k are not computed. Exact, and it skips a bf16 batched matmul of
-        1 x 1 products that costs ~200 us per call on CPU (docs/benchmarks.md): H = 1 plans, goal encoding.
+        1 x 1 products that costs ~220 us per call on CPU (docs/benchmarks.md): H = 1 plans, goal encoding.
         """
         d = x.shape[-1]
         return self.proj(F.linear(x, self.qkv.weight[2 * d:], self.qkv.bias[2 * d:]))  # v: heads side by side

@@ -20,6 +20,7 @@ from typing import Any
 
 import torch
 
+from cape.atomic import write_text_atomic
 from cape.config import CapeConfig
 from cape.model import CapeModel, Context
 
@@ -105,8 +106,7 @@ def _fmt(v: Any) -> str:
 
 def write_json(path: Path | None, data: dict[str, Any]) -> None:
     if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(data, indent=2) + "\n")
+        write_text_atomic(path, json.dumps(data, indent=2) + "\n")
         print(f"\nwrote {path}")
 
 

@@ -3,17 +3,19 @@
     cape plan frame.png goal.png --steps 1 --seed 0
     cape plan frame.png goal.png --checkpoint runs/mine/model.safetensors --low -20 -20 --high 20 20 --json p.json
 
-Same planner and defaults as the server's /v1/plan (N = 300, K = 10, J = 15, cost on the final step in the
-latent space); `--json` writes the server's answer fields (actions, plan, cost, costs, timing_ms, seed, horizon).
+The server's planner and CEM defaults (N = 300, K = min(10, N), J = 15, cost on the final step in the
+latent space); the horizon defaults to the model's. `--json` writes the fields of the server's /v1/plan
+answer (actions, plan, cost, costs, timing_ms, seed, horizon).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import secrets
 from pathlib import Path
 from typing import Any
+
+import torch
 
 from cape import DEMO_CHECKPOINT
 from cape.errors import CapeInputError
@@ -26,17 +28,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("goal", type=Path, help="the goal image")
     p.add_argument("--checkpoint", type=Path, default=DEMO_CHECKPOINT, help="model (default: the bundled demo)")
     p.add_argument("--horizon", type=int, default=None, help="H: planned actions (default: the model's horizon)")
-    p.add_argument("--samples", type=int, default=300, help="N candidates per CEM iteration")
-    p.add_argument("--elites", type=int, default=10, help="K")
-    p.add_argument("--iterations", type=int, default=15, help="J")
+    p.add_argument("--samples", type=int, default=300, help="N candidates per CEM iteration (default 300)")
+    p.add_argument("--elites", type=int, default=None, help="K (default: min(10, N))")
+    p.add_argument("--iterations", type=int, default=15, help="J (default 15)")
     p.add_argument("--steps", type=int, default=None, help="m: actions to execute (default: all H)")
-    p.add_argument("--space", choices=COST_SPACES, default="latent", help="cost space (the server's default)")
-    p.add_argument("--cost", choices=COST_MODES, default="final")
+    p.add_argument("--space", choices=COST_SPACES, default="latent", help="cost space (default: latent, as the server)")
+    p.add_argument("--cost", choices=COST_MODES, default="final", help="cost on the final step or all (default: final)")
     p.add_argument("--low", type=float, nargs="+", default=None, help="lower action bound per dimension, raw units")
     p.add_argument("--high", type=float, nargs="+", default=None, help="upper action bound per dimension")
     p.add_argument("--seed", type=int, default=None, help="makes the plan reproducible (default: drawn, printed)")
     p.add_argument("--bf16", action="store_true", help="plan with the weights cast to bf16")
-    p.add_argument("--device", default="cpu", help="cpu | cuda")
+    p.add_argument("--device", default="cpu", help="cpu | cuda (default: cpu)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     p.add_argument("--json", type=Path, default=None, help="also write the plan here")
     p.set_defaults(func=_run)
@@ -46,19 +48,52 @@ def _run(args: argparse.Namespace) -> int:
     from cape.eval.common import load_model
     from cape.images import read_frame
 
-    image, goal = read_frame(args.image), read_frame(args.goal)  # bad files fail before the model loads
+    _check_options(args)  # everything the model is not needed for fails before it loads
+    image, goal = read_frame(args.image), read_frame(args.goal)
     bounds = _bounds(args.low, args.high)
     model = load_model(args.checkpoint, args.threads, args.bf16).to(args.device)
-    cfg = CEMConfig(horizon=args.horizon or model.config.horizon, samples=args.samples, elites=args.elites,
-                    iterations=args.iterations, steps=args.steps, cost=args.cost, space=args.space)
-    seed = args.seed if args.seed is not None else secrets.randbits(31)
+    horizon = args.horizon if args.horizon is not None else model.config.horizon
+    cfg = CEMConfig(horizon=horizon, samples=args.samples, iterations=args.iterations, steps=args.steps,
+                    elites=args.elites if args.elites is not None else min(10, args.samples),
+                    cost=args.cost, space=args.space)
+    seed = args.seed if args.seed is not None else secrets.randbits(63)
     actions, info = plan_images(model, image[None].to(args.device), goal[None].to(args.device), cfg,
                                 bounds=bounds, seeds=[seed])
     result = _result(actions[0].tolist(), info, seed, cfg.horizon)
     _print(args, cfg, result, model.config.action_names)
     if args.json is not None:
-        _write_json(args.json, result)
+        _write(args.json, result)
     return 0
+
+
+def _check_options(args: argparse.Namespace) -> None:
+    if args.seed is not None and not 0 <= args.seed < 2**63:
+        raise CapeInputError(f"--seed {args.seed}: must be in [0, 2**63), as the server's", "seed")
+    if args.threads is not None and args.threads < 1:
+        raise CapeInputError(f"--threads {args.threads}: must be >= 1", "threads")
+    _check_device(args.device)
+    if args.json is not None:
+        _check_output(args.json)
+
+
+def _check_output(path: Path) -> None:
+    """Before the plan is made, so a mistyped --json path costs no planning time."""
+    if path.is_dir() or path.name in ("", ".", ".."):
+        raise CapeInputError(f"--json {path}: is a folder; give a file path such as plan.json", "json")
+    folder = next((p for p in path.parents if p.exists()), None)
+    if folder is not None and not folder.is_dir():
+        raise CapeInputError(f"--json {path}: {folder} is a file, not a folder", "json")
+
+
+def _check_device(device: str) -> None:
+    try:
+        kind = torch.device(device).type
+    except RuntimeError as exc:
+        raise CapeInputError(f"--device {device!r}: not a torch device (use cpu or cuda)", "device") from exc
+    if kind == "cuda" and not torch.cuda.is_available():
+        raise CapeInputError(f"--device {device}: this torch has no usable CUDA device; use --device cpu", "device")
+    if kind not in ("cpu", "cuda"):
+        raise CapeInputError(f"--device {device}: only cpu and cuda are supported", "device")
 
 
 def _bounds(low: list[float] | None, high: list[float] | None) -> Bounds | None:
@@ -88,10 +123,10 @@ def _print(args: argparse.Namespace, cfg: CEMConfig, result: dict[str, Any], nam
         print(f"{i:>4}  " + "  ".join(f"{v:9.3f}" for v in row) + mark)
 
 
-def _write_json(path: Path, result: dict[str, Any]) -> None:
-    """Written next to its target and renamed into place, so a reader never sees half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(result, indent=2) + "\n")
-    tmp.replace(path)
-    print(f"wrote {path}")
+def _write(path: Path, result: dict[str, Any]) -> None:
+    from cape.eval.common import write_json  # atomic, and NaN as null
+
+    try:
+        write_json(path, result)
+    except OSError as exc:
+        raise CapeInputError(f"--json {path}: cannot write it ({exc.strerror or exc})", "json") from exc

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from cape import DEMO_CHECKPOINT
+from cape.atomic import write_text_atomic
 from cape.checkpoint import load_checkpoint
 from cape.data.format import Dataset, Episode, open_dataset
 from cape.data.pusht import Trajectory, episode_seeds, generate_episode
@@ -101,9 +102,8 @@ def action_units(source: Dataset | EpisodeList) -> str:
 def write_json(path: Path | None, data: dict[str, Any]) -> None:
     if path is None:
         return
-    path.parent.mkdir(parents=True, exist_ok=True)
     # NaN (e.g. a success rate over an empty subset) is not JSON: it is written as null.
-    path.write_text(json.dumps(_finite(data), indent=2, default=_jsonable, allow_nan=False) + "\n")
+    write_text_atomic(path, json.dumps(_finite(data), indent=2, default=_jsonable, allow_nan=False) + "\n")
     print(f"wrote {path}")
 
 

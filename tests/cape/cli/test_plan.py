@@ -76,10 +76,27 @@ def test_the_bundled_demo_checkpoint_is_the_default(tmp_path, capsys):
     (["--steps", "7"], "steps=7"),
     (["--horizon", "9"], "horizon=9 exceeds the model's max horizon 4"),
     (["--elites", "30"], "elites=30"),
+    (["--horizon", "0"], "horizon=0"),
+    (["--seed", "-1"], "--seed -1: must be in [0, 2**63)"),
+    (["--threads", "0"], "--threads 0: must be >= 1"),
+    (["--device", "bogus"], "--device 'bogus': not a torch device"),
 ])
 def test_bad_options_exit_2_with_a_message(files, capsys, extra, needle):
     assert run(files, *extra) == 2
     assert needle in capsys.readouterr().err
+
+
+def test_elites_default_to_at_most_the_samples(files, capsys):
+    assert main(["plan", str(files / "frame.png"), str(files / "goal.png"), "--checkpoint",
+                 str(files / "tiny.safetensors"), "--samples", "5", "--iterations", "2", "--seed", "0"]) == 0
+    assert "N = 5, K = 5" in capsys.readouterr().out
+
+
+def test_a_bad_json_path_fails_before_planning(files, capsys):
+    for target, needle in [(files, "is a folder"), (files / "frame.png" / "p.json", "frame.png is a file")]:
+        assert run(files, "--seed", "0", "--json", str(target)) == 2
+        captured = capsys.readouterr()
+        assert needle in captured.err and "<- execute" not in captured.out
 
 
 def test_bad_files_exit_2_naming_the_file(files, tmp_path, capsys):

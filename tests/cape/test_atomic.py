@@ -1,0 +1,22 @@
+"""write_text_atomic: the target is replaced whole or not at all, and no temp file stays behind."""
+
+import pytest
+
+from cape.atomic import write_text_atomic
+
+
+def test_writes_and_replaces(tmp_path):
+    target = tmp_path / "out" / "r.json"  # the folder is created
+    write_text_atomic(target, "first")
+    write_text_atomic(target, "second")
+    assert target.read_text() == "second"
+    assert sorted(p.name for p in target.parent.iterdir()) == ["r.json"]
+
+
+def test_a_failed_write_keeps_the_old_file(tmp_path):
+    target = tmp_path / "r.json"
+    write_text_atomic(target, "old")
+    with pytest.raises(UnicodeEncodeError):
+        write_text_atomic(target, "new \ud800")  # a lone surrogate cannot be written as UTF-8
+    assert target.read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.json"]
