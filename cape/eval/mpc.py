@@ -29,6 +29,7 @@ import torch
 
 from cape.data.pusht import MAX_MOVE, episode_seeds, generate_episode
 from cape.eval.common import add_common_args, data_image_size, load_model, write_json
+from cape.eval.ranking import rank_costs
 from cape.model import CapeModel
 from cape.plan.cem import COST_SPACES, Bounds, CEMConfig, goal_tokens, plan
 from cape.sim.pusht import SUCCESS_ANGLE, SUCCESS_POS, PushTSim, PushTState, angle_diff, reached
@@ -330,8 +331,11 @@ def run(args: argparse.Namespace) -> int:
     base = baselines(sim, episodes, args.max_steps)
     variants = [(v, evaluate(sim, episodes, CapeMPC(model, v, args.seed), v.label(), args.max_steps))
                 for v in (variant_grid(opts) if args.variants else [])]
+    ranking, moving = rank_costs(model, sim, episodes, opts.space), [e.block_moving for e in episodes]
     print_report(episodes, opts, cape, base, variants, args)
-    write_json(args.json, report(episodes, opts, cape, base, variants, args))
+    print(ranking.describe(moving))
+    write_json(args.json, {**report(episodes, opts, cape, base, variants, args),
+                           "cost_ranking": ranking.summary(moving)})
     if args.gif and gif_frames:
         print(f"wrote {save_gif(args.gif, gif_frames)}")
     return 0

@@ -87,6 +87,8 @@ def test_end_to_end_json_and_gif(tiny_checkpoint: Path, tmp_path: Path, capsys) 
     assert data["baselines"]["replay"] == 100.0
     assert data["options"]["execute"] == 3 and data["plan_ms_per_step"] > 0
     assert {"mean_steps", "plan_ms_per_plan", "protocol", "per_episode"} <= set(data)
+    ranking = data["cost_ranking"]
+    assert ranking["recorded_first"] in (0.0, 50.0, 100.0) and set(ranking["median_cost"]) == {"recorded", "straight"}
     frames = Image.open(gif)
     assert frames.size == (2 * 2 * 32, 2 * 32) and frames.n_frames >= 2  # current | goal, upscaled 2x
 

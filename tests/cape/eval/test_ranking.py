@@ -1,0 +1,56 @@
+"""The cost-ranking check of `cape eval mpc`: the straight line, the shares, and the costs themselves."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("gym_pusht")
+
+from cape import load_checkpoint
+from cape.data.pusht import MAX_MOVE
+from cape.eval.mpc import STRIDE, make_episodes
+from cape.eval.ranking import CostRanking, rank_costs, straight_line
+from cape.plan.cem import CEMConfig, candidate_costs, goal_tokens
+from cape.sim.pusht import PushTSim, PushTState
+
+
+def test_straight_line_reaches_the_goal_pusher_in_clipped_moves() -> None:
+    start = PushTState(np.array([100.0, 100.0, 0.0, 0.0, 0.0]))
+    goal = PushTState(np.array([300.0, 50.0, 0.0, 0.0, 0.0]))
+    moves = straight_line(start, goal, 5)
+    expected = [[MAX_MOVE, -50.0], [MAX_MOVE, 0.0], [200.0 - 2 * MAX_MOVE, 0.0], [0.0, 0.0], [0.0, 0.0]]
+    np.testing.assert_allclose(moves, expected)
+    assert moves.dtype == np.float32
+
+
+def test_recorded_first_share_and_mask() -> None:
+    ranking = CostRanking(recorded=[0.1, 0.5, 0.2, 0.9], straight=[0.2, 0.4, 0.3, 0.1])
+    assert ranking.recorded_first() == 50.0
+    assert ranking.recorded_first([True, True, False, False]) == 50.0
+    assert ranking.recorded_first([True, False, True, False]) == 100.0
+    assert math.isnan(ranking.recorded_first([False] * 4))
+    assert ranking.medians() == {"recorded": pytest.approx(0.35), "straight": pytest.approx(0.25)}
+
+
+@pytest.mark.integration
+def test_rank_costs_are_the_planners_costs(tiny_checkpoint: Path) -> None:
+    model = load_checkpoint(tiny_checkpoint)
+    sim = PushTSim(image_size=32, stride=STRIDE)
+    episodes = make_episodes(sim, seed=4, episodes=3, image_size=32)
+    ranking = rank_costs(model, sim, episodes, "latent")
+    assert len(ranking.recorded) == len(ranking.straight) == 3
+    ep = episodes[1]  # recompute one episode's recorded cost the way CEM would
+    sim.set_state(ep.start)
+    with torch.no_grad():
+        ctx = model.context(torch.from_numpy(sim.render()[None]))
+        goal = goal_tokens(model, model.context(torch.from_numpy(ep.goal_frame[None])), "latent")
+        cand = model.normalize_actions(torch.from_numpy(ep.recorded.astype(np.float32)))[None, None]
+        cost = candidate_costs(model, ctx, goal, cand, CEMConfig(horizon=5, space="latent"))[0, 0]
+    assert ranking.recorded[1] == pytest.approx(float(cost), abs=1e-5)
+    assert all(0.0 <= c <= 2.0 for c in ranking.recorded + ranking.straight)
+    assert ranking.recorded != ranking.straight
