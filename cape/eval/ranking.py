@@ -33,6 +33,8 @@ class CostRanking:
 
     def recorded_first(self, mask: Sequence[bool] | None = None) -> float:
         """% of the (masked) episodes whose recorded actions cost less than the straight line; NaN if none."""
+        if not self.recorded:  # not measured
+            return float("nan")
         keep = mask if mask is not None else [True] * len(self.recorded)
         pairs = [(r, s) for r, s, k in zip(self.recorded, self.straight, keep, strict=True) if k]
         return 100.0 * sum(r < s for r, s in pairs) / len(pairs) if pairs else float("nan")
@@ -48,6 +50,8 @@ class CostRanking:
                 "median_cost": self.medians()}
 
     def describe(self, moving: Sequence[bool]) -> str:
+        if not self.recorded:
+            return "cost ranking: not measured (the model's horizon is shorter than the goal's distance)"
         m = self.medians()
         return (f"model cost ranks the recorded actions below the straight line in {self.recorded_first():.1f} % "
                 f"of episodes, {self.recorded_first(moving):.1f} % of block-moving ones (median cost "
@@ -66,8 +70,15 @@ def straight_line(start: PushTState, goal: PushTState, steps: int) -> np.ndarray
 
 @torch.no_grad()
 def rank_costs(model: CapeModel, sim: PushTSim, episodes: Sequence[GoalEpisode], space: str) -> CostRanking:
-    """The model's cost of the recorded and of the straight-line actions, from each episode's start frame."""
-    recorded, straight = [], []
+    """The model's cost of the recorded and of the straight-line actions, from each episode's start frame.
+
+    Empty (not measured) for a model whose horizon is shorter than the recorded sequences: it cannot
+    predict where they end.
+    """
+    recorded: list[float] = []
+    straight: list[float] = []
+    if any(len(ep.recorded) > model.config.horizon for ep in episodes):
+        return CostRanking(recorded, straight)
     for ep in episodes:
         sim.set_state(ep.start)
         ctx = model.context(torch.from_numpy(sim.render()[None]))

@@ -54,3 +54,15 @@ def test_rank_costs_are_the_planners_costs(tiny_checkpoint: Path) -> None:
     assert ranking.recorded[1] == pytest.approx(float(cost), abs=1e-5)
     assert all(0.0 <= c <= 2.0 for c in ranking.recorded + ranking.straight)
     assert ranking.recorded != ranking.straight
+
+
+@pytest.mark.integration
+def test_a_model_shorter_than_the_goal_is_not_ranked() -> None:
+    from cape import CapeConfig, CapeModel
+
+    model = CapeModel(CapeConfig.preset("tiny")).eval()  # horizon 4 < the goal's 5 steps
+    sim = PushTSim(image_size=16, stride=STRIDE)
+    ranking = rank_costs(model, sim, make_episodes(sim, seed=4, episodes=2, image_size=16), "latent")
+    assert ranking.recorded == [] and math.isnan(ranking.recorded_first([True, False]))
+    assert "not measured" in ranking.describe([True, False])
+    assert math.isnan(ranking.summary([True, False])["recorded_first_block_moving"])
