@@ -45,8 +45,8 @@ def read_frame(path: str | Path, *, max_pixels: int = MAX_PIXELS) -> torch.Tenso
     except CapeInputError:
         raise
     except Image.DecompressionBombError as exc:  # Pillow's own ceiling, hit before ours is checked
-        raise CapeInputError(f"{path}: more than {2 * Image.MAX_IMAGE_PIXELS} pixels exceeds the limit of "
-                             f"{max_pixels}", "image") from exc
+        raise CapeInputError(f"{path}: more than {2 * Image.MAX_IMAGE_PIXELS} pixels, Pillow's decompression-bomb "
+                             "ceiling", "image") from exc
     except UnidentifiedImageError as exc:
         raise CapeInputError(f"{path}: not an image file Pillow can read", "image") from exc
     except (OSError, SyntaxError, ValueError) as exc:  # truncated or corrupt image data
@@ -58,7 +58,7 @@ def _check_frame(im: PILImage, path: Path, max_pixels: int) -> None:
     if w * h > max_pixels:
         raise CapeInputError(f"{path}: {w}x{h} = {w * h} pixels exceeds the limit of {max_pixels}", "image")
     frames = getattr(im, "n_frames", 1)
-    if frames > 1:
+    if frames > 1 and im.format != "MPO":  # a phone's multi-picture JPEG: frame 0 is the photo itself
         raise CapeInputError(f"{path}: {frames} frames (an animation or a multi-page file); give one still "
                              "image", "image")
     if im.mode not in _EIGHT_BIT:

@@ -100,6 +100,7 @@ def action_units(source: Dataset | EpisodeList) -> str:
 
 
 def write_json(path: Path | None, data: dict[str, Any]) -> None:
+    """`data` as JSON at `path`, atomically (a symlink at `path` is replaced, not written through)."""
     if path is None:
         return
     # NaN (e.g. a success rate over an empty subset) is not JSON: it is written as null.

@@ -331,7 +331,7 @@ def run(args: argparse.Namespace) -> int:
     base = baselines(sim, episodes, args.max_steps)
     variants = [(v, evaluate(sim, episodes, CapeMPC(model, v, args.seed), v.label(), args.max_steps))
                 for v in (variant_grid(opts) if args.variants else [])]
-    ranking, moving = rank_costs(model, sim, episodes, opts.space), [e.block_moving for e in episodes]
+    ranking, moving = rank_costs(model, sim, episodes, opts.space, opts.cost), [e.block_moving for e in episodes]
     print_report(episodes, opts, cape, base, variants, args)
     print(ranking.describe(moving))
     write_json(args.json, {**report(episodes, opts, cape, base, variants, args),

@@ -1,10 +1,11 @@
 """Does the model's planning cost prefer the actions that reach the goal? A check for `cape eval mpc`.
 
-For each goal episode, CAPE's cost (CEM's: 1 - cos at the final step, in the plan's cost space) of two
-action sequences from the start frame: the recorded actions, which reach the goal, and the pusher's
-straight line to the goal's pusher position, which ends where they end but leaves the block behind. On a
-block-moving goal, CEM can only beat the straight-line baseline where its cost ranks the recorded
-actions first, so this share bounds what a better search could gain with the same model.
+For each goal episode, CAPE's planning cost (CEM's, in the plan's cost space and mode) of two action
+sequences from the start frame: the recorded actions, which reach the goal, and the pusher's straight line
+to the goal's pusher position, played open loop. The share that matters is taken over the goals the
+straight line does NOT reach (in the simulator): there, a cost that ranks the straight line first pulls CEM
+towards an outcome that fails, whichever candidates it samples. A heuristic of the model's cost, not a
+bound on the planner: CEM searches all sequences, not just these two.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import torch
 from cape.data.pusht import MAX_MOVE
 from cape.model import CapeModel
 from cape.plan.cem import CEMConfig, candidate_costs, goal_tokens
-from cape.sim.pusht import PushTSim, PushTState
+from cape.sim.pusht import PushTSim, PushTState, reached
 
 if TYPE_CHECKING:
     from cape.eval.mpc import GoalEpisode
@@ -30,14 +31,20 @@ if TYPE_CHECKING:
 class CostRanking:
     recorded: list[float]  # per episode: the model's cost of the recorded actions
     straight: list[float]  # per episode: its cost of the straight line
+    straight_reaches: list[bool]  # per episode: the straight line, played open loop, reaches the goal
 
     def recorded_first(self, mask: Sequence[bool] | None = None) -> float:
-        """% of the (masked) episodes whose recorded actions cost less than the straight line; NaN if none."""
+        """% of the masked episodes the straight line misses where the recorded actions cost less; NaN if none."""
         if not self.recorded:  # not measured
             return float("nan")
         keep = mask if mask is not None else [True] * len(self.recorded)
-        pairs = [(r, s) for r, s, k in zip(self.recorded, self.straight, keep, strict=True) if k]
+        pairs = [(r, s) for r, s, k, hit in zip(self.recorded, self.straight, keep, self.straight_reaches,
+                                                strict=True) if k and not hit]
         return 100.0 * sum(r < s for r, s in pairs) / len(pairs) if pairs else float("nan")
+
+    def misses(self, mask: Sequence[bool]) -> int:
+        """How many masked episodes the straight line misses (the denominator of `recorded_first`)."""
+        return sum(k and not hit for k, hit in zip(mask, self.straight_reaches, strict=True))
 
     def medians(self) -> dict[str, float]:
         if not self.recorded:
@@ -45,17 +52,20 @@ class CostRanking:
         return {"recorded": statistics.median(self.recorded), "straight": statistics.median(self.straight)}
 
     def summary(self, moving: Sequence[bool]) -> dict[str, object]:
-        """The JSON of `cape eval mpc`'s "cost_ranking"."""
+        """The JSON of `cape eval mpc`'s "cost_ranking" (NaN: not measured, written as null)."""
+        everything = [True] * len(moving)
         return {"recorded_first": self.recorded_first(), "recorded_first_block_moving": self.recorded_first(moving),
+                "straight_misses": self.misses(everything) if self.recorded else 0,
+                "straight_misses_block_moving": self.misses(moving) if self.recorded else 0,
                 "median_cost": self.medians()}
 
     def describe(self, moving: Sequence[bool]) -> str:
+        """The line `cape eval mpc` prints under its table."""
         if not self.recorded:
             return "cost ranking: not measured (the model's horizon is shorter than the goal's distance)"
-        m = self.medians()
-        return (f"model cost ranks the recorded actions below the straight line in {self.recorded_first():.1f} % "
-                f"of episodes, {self.recorded_first(moving):.1f} % of block-moving ones (median cost "
-                f"{m['recorded']:.4f} vs {m['straight']:.4f})")
+        return (f"on the goals the straight line misses, the model's cost ranks the recorded actions first on "
+                f"{self.recorded_first():.1f} % (n = {self.misses([True] * len(moving))}), block-moving "
+                f"{self.recorded_first(moving):.1f} % (n = {self.misses(moving)})")
 
 
 def straight_line(start: PushTState, goal: PushTState, steps: int) -> np.ndarray:
@@ -69,24 +79,42 @@ def straight_line(start: PushTState, goal: PushTState, steps: int) -> np.ndarray
 
 
 @torch.no_grad()
-def rank_costs(model: CapeModel, sim: PushTSim, episodes: Sequence[GoalEpisode], space: str) -> CostRanking:
+def rank_costs(model: CapeModel, sim: PushTSim, episodes: Sequence[GoalEpisode], space: str,
+               cost: str = "final") -> CostRanking:
     """The model's cost of the recorded and of the straight-line actions, from each episode's start frame.
 
     Empty (not measured) for a model whose horizon is shorter than the recorded sequences: it cannot
     predict where they end.
     """
-    recorded: list[float] = []
-    straight: list[float] = []
+    out = CostRanking([], [], [])
     if any(len(ep.recorded) > model.config.horizon for ep in episodes):
-        return CostRanking(recorded, straight)
+        return out
     for ep in episodes:
-        sim.set_state(ep.start)
-        ctx = model.context(torch.from_numpy(sim.render()[None]))
-        goal = goal_tokens(model, model.context(torch.from_numpy(ep.goal_frame[None])), space)
-        moves = np.stack([ep.recorded, straight_line(ep.start, ep.goal, len(ep.recorded))])  # (2, H, A)
-        cand = model.normalize_actions(torch.from_numpy(moves.astype(np.float32)))[None]  # (1, 2, H, A)
-        cfg = CEMConfig(horizon=len(ep.recorded), space=space)
-        cost = candidate_costs(model, ctx, goal, cand, cfg)[0].tolist()
-        recorded.append(cost[0])
-        straight.append(cost[1])
-    return CostRanking(recorded, straight)
+        line = straight_line(ep.start, ep.goal, len(ep.recorded))
+        cfg = CEMConfig(horizon=len(ep.recorded), space=space, cost=cost)
+        costs = _costs(model, sim, ep, np.stack([ep.recorded, line]), cfg)
+        out.recorded.append(costs[0])
+        out.straight.append(costs[1])
+        out.straight_reaches.append(_reaches(sim, ep, line))
+    return out
+
+
+def _costs(model: CapeModel, sim: PushTSim, ep: GoalEpisode, moves: np.ndarray, cfg: CEMConfig) -> list[float]:
+    """moves: (S, H, A) raw action sequences -> the planner's cost of each from the episode's start frame."""
+    sim.set_state(ep.start)
+    ctx = model.context(torch.from_numpy(sim.render()[None]))
+    goal = goal_tokens(model, model.context(torch.from_numpy(ep.goal_frame[None])), cfg.space)
+    cand = model.normalize_actions(torch.from_numpy(moves.astype(np.float32)))[None]  # (1, S, H, A)
+    return candidate_costs(model, ctx, goal, cand, cfg)[0].tolist()
+
+
+def _reaches(sim: PushTSim, ep: GoalEpisode, moves: np.ndarray) -> bool:
+    """Played open loop from the start state, do `moves` reach the goal at any step (the MPC success rule)?"""
+    state = sim.set_state(ep.start)
+    if reached(state, ep.goal):
+        return True
+    for move in moves:
+        state = sim.step(move.astype(np.float64))
+        if reached(state, ep.goal):
+            return True
+    return False

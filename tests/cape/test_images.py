@@ -95,6 +95,14 @@ def test_an_animation_is_refused(tmp_path, pixels):
         read_frame(tmp_path / "anim.gif")
 
 
+def test_a_multi_picture_jpeg_is_read_as_its_first_picture(tmp_path, pixels):
+    Image.fromarray(pixels).save(tmp_path / "phone.jpg", format="MPO", save_all=True,
+                                 append_images=[Image.fromarray(255 - pixels)], quality=95)
+    frame = read_frame(tmp_path / "phone.jpg").numpy().astype(int)
+    assert frame.shape == (12, 20, 3)
+    assert np.abs(frame - pixels).mean() < np.abs(frame - (255 - pixels)).mean()  # the first picture
+
+
 @pytest.mark.parametrize(("mode", "values"), [("I;16", np.uint16), ("F", np.float32)])
 def test_wide_or_float_pixels_are_refused(tmp_path, mode, values):
     Image.fromarray(np.full((8, 8), 1000, dtype=values)).save(tmp_path / "wide.tif")

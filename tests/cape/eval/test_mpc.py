@@ -88,7 +88,9 @@ def test_end_to_end_json_and_gif(tiny_checkpoint: Path, tmp_path: Path, capsys) 
     assert data["options"]["execute"] == 3 and data["plan_ms_per_step"] > 0
     assert {"mean_steps", "plan_ms_per_plan", "protocol", "per_episode"} <= set(data)
     ranking = data["cost_ranking"]
-    assert ranking["recorded_first"] in (0.0, 50.0, 100.0) and set(ranking["median_cost"]) == {"recorded", "straight"}
+    misses = ranking["straight_misses"]  # the share is over the goals the straight line misses; null if none
+    assert (ranking["recorded_first"] is None) == (misses == 0) and 0 <= misses <= 2
+    assert set(ranking["median_cost"]) == {"recorded", "straight"}
     frames = Image.open(gif)
     assert frames.size == (2 * 2 * 32, 2 * 32) and frames.n_frames >= 2  # current | goal, upscaled 2x
 

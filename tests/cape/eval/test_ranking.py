@@ -28,32 +28,54 @@ def test_straight_line_reaches_the_goal_pusher_in_clipped_moves() -> None:
     assert moves.dtype == np.float32
 
 
-def test_recorded_first_share_and_mask() -> None:
-    ranking = CostRanking(recorded=[0.1, 0.5, 0.2, 0.9], straight=[0.2, 0.4, 0.3, 0.1])
-    assert ranking.recorded_first() == 50.0
-    assert ranking.recorded_first([True, True, False, False]) == 50.0
-    assert ranking.recorded_first([True, False, True, False]) == 100.0
-    assert math.isnan(ranking.recorded_first([False] * 4))
-    assert ranking.medians() == {"recorded": pytest.approx(0.35), "straight": pytest.approx(0.25)}
+def test_recorded_first_counts_only_the_goals_the_straight_line_misses() -> None:
+    ranking = CostRanking(recorded=[0.1, 0.5, 0.2, 0.9, 0.1], straight=[0.2, 0.4, 0.3, 0.1, 0.9],
+                          straight_reaches=[False, False, False, False, True])
+    assert ranking.recorded_first() == 50.0  # the fifth episode is left out: the straight line reaches it
+    assert ranking.recorded_first([True, True, False, False, True]) == 50.0
+    assert ranking.recorded_first([True, False, True, False, False]) == 100.0
+    assert math.isnan(ranking.recorded_first([False, False, False, False, True]))
+    assert ranking.misses([True, True, False, False, True]) == 2
+    assert ranking.medians() == {"recorded": pytest.approx(0.2), "straight": pytest.approx(0.3)}
+    summary = ranking.summary([True, False, True, False, True])
+    assert summary["straight_misses"] == 4 and summary["straight_misses_block_moving"] == 2
 
 
-@pytest.mark.integration
-def test_rank_costs_are_the_planners_costs(tiny_checkpoint: Path) -> None:
-    model = load_checkpoint(tiny_checkpoint)
-    sim = PushTSim(image_size=32, stride=STRIDE)
-    episodes = make_episodes(sim, seed=4, episodes=3, image_size=32)
-    ranking = rank_costs(model, sim, episodes, "latent")
-    assert len(ranking.recorded) == len(ranking.straight) == 3
-    ep = episodes[1]  # recompute one episode's recorded cost the way CEM would
+def _planner_cost(model, sim, ep, moves: np.ndarray, cost: str) -> float:
     sim.set_state(ep.start)
     with torch.no_grad():
         ctx = model.context(torch.from_numpy(sim.render()[None]))
         goal = goal_tokens(model, model.context(torch.from_numpy(ep.goal_frame[None])), "latent")
-        cand = model.normalize_actions(torch.from_numpy(ep.recorded.astype(np.float32)))[None, None]
-        cost = candidate_costs(model, ctx, goal, cand, CEMConfig(horizon=5, space="latent"))[0, 0]
-    assert ranking.recorded[1] == pytest.approx(float(cost), abs=1e-5)
-    assert all(0.0 <= c <= 2.0 for c in ranking.recorded + ranking.straight)
-    assert ranking.recorded != ranking.straight
+        cand = model.normalize_actions(torch.from_numpy(moves.astype(np.float32)))[None, None]
+        return float(candidate_costs(model, ctx, goal, cand, CEMConfig(horizon=5, space="latent", cost=cost))[0, 0])
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("cost", ["final", "all"])
+def test_rank_costs_are_the_planners_costs(tiny_checkpoint: Path, cost: str) -> None:
+    model = load_checkpoint(tiny_checkpoint)
+    sim = PushTSim(image_size=32, stride=STRIDE)
+    episodes = make_episodes(sim, seed=4, episodes=3, image_size=32)
+    ranking = rank_costs(model, sim, episodes, "latent", cost)
+    assert len(ranking.recorded) == len(ranking.straight) == len(ranking.straight_reaches) == 3
+    for i, ep in enumerate(episodes):  # recompute both costs the way CEM would
+        line = straight_line(ep.start, ep.goal, 5)
+        assert ranking.recorded[i] == pytest.approx(_planner_cost(model, sim, ep, ep.recorded, cost), abs=1e-5)
+        assert ranking.straight[i] == pytest.approx(_planner_cost(model, sim, ep, line, cost), abs=1e-5)
+
+
+@pytest.mark.integration
+def test_straight_reaches_is_the_simulators_verdict(tiny_checkpoint: Path) -> None:
+    from cape.sim.pusht import reached
+
+    model = load_checkpoint(tiny_checkpoint)
+    sim = PushTSim(image_size=32, stride=STRIDE)
+    episodes = make_episodes(sim, seed=4, episodes=6, image_size=32)
+    ranking = rank_costs(model, sim, episodes, "latent")
+    for ep, hit in zip(episodes, ranking.straight_reaches, strict=True):
+        moves = straight_line(ep.start, ep.goal, 5)
+        states = [sim.set_state(ep.start)] + [sim.step(m.astype(np.float64)) for m in moves]
+        assert hit == any(reached(s, ep.goal) for s in states)
 
 
 @pytest.mark.integration
@@ -64,5 +86,6 @@ def test_a_model_shorter_than_the_goal_is_not_ranked() -> None:
     sim = PushTSim(image_size=16, stride=STRIDE)
     ranking = rank_costs(model, sim, make_episodes(sim, seed=4, episodes=2, image_size=16), "latent")
     assert ranking.recorded == [] and math.isnan(ranking.recorded_first([True, False]))
+    assert ranking.summary([True, False])["straight_misses"] == 0
     assert "not measured" in ranking.describe([True, False])
     assert math.isnan(ranking.summary([True, False])["recorded_first_block_moving"])
