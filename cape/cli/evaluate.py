@@ -1,11 +1,12 @@
-"""`cape eval retrieval | actions | mpc`: the paper's evaluations, as tables (and JSON with --json)."""
+"""`cape eval retrieval | actions | mpc | ranking`: the paper's evaluations and a check of the planning cost."""
 
 from __future__ import annotations
 
 import argparse
 import importlib
 
-EVALS = {"retrieval": "cape.eval.retrieval_cli", "actions": "cape.eval.actions", "mpc": "cape.eval.mpc"}
+EVALS = {"retrieval": "cape.eval.retrieval_cli", "actions": "cape.eval.actions", "mpc": "cape.eval.mpc",
+         "ranking": "cape.eval.ranking_cli"}
 
 
 def register(sub: argparse._SubParsersAction) -> None:

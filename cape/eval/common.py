@@ -40,6 +40,14 @@ def add_common_args(p: argparse.ArgumentParser, episodes: int) -> None:
                    help="side of generated frames (default: the checkpoint's training data, else 96)")
 
 
+def require_generated(args: argparse.Namespace, command: str) -> None:
+    """The simulator-based evaluations set the simulator to each start and goal state, which a --data file
+    (frames and actions) does not hold: say so instead of ignoring the file."""
+    if args.data is not None:
+        raise ValueError(f"cape eval {command} generates its episodes from --seed: it needs the simulator's states, "
+                         f"which a dataset file does not hold; drop --data {args.data}")
+
+
 def load_model(path: Path, threads: int | None = None, bf16: bool = False) -> CapeModel:
     """The checkpoint in eval mode (weights cast to bf16 with `bf16`); a missing bundled demo gets a hint."""
     if threads:

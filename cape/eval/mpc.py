@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from cape.data.pusht import MAX_MOVE, episode_seeds, generate_episode
-from cape.eval.common import add_common_args, data_image_size, load_model, write_json
+from cape.eval.common import add_common_args, data_image_size, load_model, require_generated, write_json
 from cape.eval.ranking import rank_costs
 from cape.model import CapeModel
 from cape.plan.cem import COST_SPACES, Bounds, CEMConfig, goal_tokens, plan
@@ -320,6 +320,7 @@ def variant_grid(base: MPCOptions) -> list[MPCOptions]:
 
 
 def run(args: argparse.Namespace) -> int:
+    require_generated(args, "mpc")
     model = load_model(args.checkpoint, args.threads, args.bf16)
     opts = options_from(args)
     size = data_image_size(model, args.image_size)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -89,3 +90,30 @@ def test_a_model_shorter_than_the_goal_is_not_ranked() -> None:
     assert ranking.summary([True, False])["straight_misses"] == 0
     assert "not measured" in ranking.describe([True, False])
     assert math.isnan(ranking.summary([True, False])["recorded_first_block_moving"])
+
+
+@pytest.mark.integration
+def test_eval_ranking_command_matches_the_mpc_episodes(tiny_checkpoint: Path, tmp_path: Path, capsys) -> None:
+    from cape.cli import main
+
+    out = tmp_path / "r.json"
+    argv = ["eval", "ranking", "--env", "pusht", "--checkpoint", str(tiny_checkpoint), "--episodes", "4",
+            "--seed", "4", "--threads", "1", "--json", str(out)]
+    assert main(argv) == 0
+    assert "straight line misses" in capsys.readouterr().out
+    data = json.loads(out.read_text())
+    model, sim = load_checkpoint(tiny_checkpoint), PushTSim(image_size=32, stride=STRIDE)
+    episodes = make_episodes(sim, seed=4, episodes=4, image_size=32)  # the checkpoint's data_info size
+    expected = rank_costs(model, sim, episodes, "latent").summary([e.block_moving for e in episodes])
+    assert data["episodes"] == 4 and data["straight_misses"] == expected["straight_misses"]
+    assert data["median_cost"] == pytest.approx(expected["median_cost"])
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("command", ["ranking", "mpc"])
+def test_simulator_evals_refuse_a_data_file(tiny_checkpoint: Path, tmp_path: Path, capsys, command: str) -> None:
+    from cape.cli import main
+
+    argv = ["eval", command, "--checkpoint", str(tiny_checkpoint), "--data", str(tmp_path / "d.safetensors")]
+    assert main(argv) == 2
+    assert f"cape eval {command} generates its episodes from --seed" in capsys.readouterr().err

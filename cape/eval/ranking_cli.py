@@ -1,0 +1,53 @@
+"""`cape eval ranking --env pusht`: the cost-ranking check of `cape eval mpc` alone, in seconds.
+
+The same held-out goal episodes as `cape eval mpc` (same `--seed`, same generator), without the closed-loop
+runs: does the model's planning cost rank the recorded actions below the pusher's straight line on the goals
+that line misses? A quick check of a checkpoint before the minutes of an MPC run (cape/eval/ranking.py).
+
+    cape eval ranking --env pusht --checkpoint runs/mine/model.safetensors --episodes 200 --seed 2
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from cape.eval.common import add_common_args, data_image_size, load_model, require_generated, write_json
+from cape.eval.mpc import STRIDE, make_episodes
+from cape.eval.ranking import CostRanking, rank_costs
+from cape.plan.cem import COST_MODES, COST_SPACES
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("ranking", help="does the model's cost prefer the recorded actions to a straight line?")
+    p.add_argument("--env", default="pusht", choices=["pusht"])
+    add_common_args(p, episodes=200)
+    p.add_argument("--space", choices=list(COST_SPACES), default="latent", help="cost space (default: latent)")
+    p.add_argument("--cost", choices=list(COST_MODES), default="final", help="final step or all (default: final)")
+    p.add_argument("--bf16", action="store_true", help="the weights cast to bf16")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    require_generated(args, "ranking")
+    if args.episodes < 1:
+        raise ValueError(f"--episodes {args.episodes}: must be >= 1")
+    model = load_model(args.checkpoint, args.threads, args.bf16)
+    from cape.sim.pusht import PushTSim  # imports pygame and pymunk
+
+    size = data_image_size(model, args.image_size)
+    sim = PushTSim(image_size=size, stride=STRIDE)
+    episodes = make_episodes(sim, args.seed, args.episodes, size)
+    moving = [e.block_moving for e in episodes]
+    ranking = rank_costs(model, sim, episodes, args.space, args.cost)
+    print(f"cost ranking: {len(episodes)} goal episodes (seed {args.seed}, {sum(moving)} block-moving), "
+          f"space {args.space}, cost {args.cost}")
+    print(ranking.describe(moving))
+    write_json(args.json, report(ranking, moving, args))
+    return 0
+
+
+def report(ranking: CostRanking, moving: list[bool], args: argparse.Namespace) -> dict[str, Any]:
+    return {**ranking.summary(moving), "episodes": len(moving), "block_moving": sum(moving),
+            "options": {"space": args.space, "cost": args.cost, "bf16": args.bf16},
+            "protocol": {"seed": args.seed, "checkpoint": str(args.checkpoint)}}
