@@ -19,6 +19,8 @@ import torch
 
 from cape import DEMO_CHECKPOINT
 from cape.errors import CapeInputError
+from cape.eval.common import load_model, write_json
+from cape.images import read_frame
 from cape.plan.cem import COST_MODES, COST_SPACES, Bounds, CEMConfig, PlanInfo, plan_images
 
 
@@ -45,9 +47,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from cape.eval.common import load_model
-    from cape.images import read_frame
-
     _check_options(args)  # everything the model is not needed for fails before it loads
     image, goal = read_frame(args.image), read_frame(args.goal)
     bounds = _bounds(args.low, args.high)
@@ -124,9 +123,7 @@ def _print(args: argparse.Namespace, cfg: CEMConfig, result: dict[str, Any], nam
 
 
 def _write(path: Path, result: dict[str, Any]) -> None:
-    from cape.eval.common import write_json  # atomic, and NaN as null
-
-    try:
+    try:  # write_json: atomic, and NaN as null
         write_json(path, result)
     except OSError as exc:
         raise CapeInputError(f"--json {path}: cannot write it ({exc.strerror or exc})", "json") from exc

@@ -100,6 +100,11 @@ class ScriptedPushPolicy:
         self.queue.extend([lambda s: speed * direction] * int(rng.integers(2, 7)))
 
 
+def clipped_move(agent: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(2,) relative pusher move from `agent` towards `target`, each dimension clipped to MAX_MOVE."""
+    return np.clip(target - agent, -MAX_MOVE, MAX_MOVE)
+
+
 def _toward(src: np.ndarray, dst: np.ndarray, limit: float) -> np.ndarray:
     delta = np.clip(dst, 15, 497) - src
     dist = np.linalg.norm(delta)

@@ -27,7 +27,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from cape.data.pusht import MAX_MOVE, episode_seeds, generate_episode
+from cape.data.pusht import MAX_MOVE, clipped_move, episode_seeds, generate_episode
 from cape.eval.common import add_common_args, data_image_size, load_model, require_generated, write_json
 from cape.eval.ranking import rank_costs
 from cape.model import CapeModel
@@ -200,8 +200,7 @@ class DoNothing(_Baseline):
 
 class StraightToGoal(_Baseline):
     def act(self, frame: np.ndarray, t: int) -> np.ndarray:
-        delta = self.ep.goal.agent - self.sim.state().agent
-        return np.clip(delta, -MAX_MOVE, MAX_MOVE)[None].astype(np.float32)
+        return clipped_move(self.sim.state().agent, self.ep.goal.agent)[None].astype(np.float32)
 
 
 class Replay(_Baseline):

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from cape.data.pusht import MAX_MOVE
+from cape.data.pusht import clipped_move
 from cape.model import CapeModel
 from cape.plan.cem import CEMConfig, candidate_costs, goal_tokens
 from cape.sim.pusht import PushTSim, PushTState, reached
@@ -35,16 +35,21 @@ class CostRanking:
 
     def recorded_first(self, mask: Sequence[bool] | None = None) -> float:
         """% of the masked episodes the straight line misses where the recorded actions cost less; NaN if none."""
-        if not self.recorded:  # not measured
+        missed = self._missed(mask)
+        if not missed:
             return float("nan")
-        keep = mask if mask is not None else [True] * len(self.recorded)
-        pairs = [(r, s) for r, s, k, hit in zip(self.recorded, self.straight, keep, self.straight_reaches,
-                                                strict=True) if k and not hit]
-        return 100.0 * sum(r < s for r, s in pairs) / len(pairs) if pairs else float("nan")
+        return 100.0 * sum(self.recorded[i] < self.straight[i] for i in missed) / len(missed)
 
-    def misses(self, mask: Sequence[bool]) -> int:
+    def misses(self, mask: Sequence[bool] | None = None) -> int:
         """How many masked episodes the straight line misses (the denominator of `recorded_first`)."""
-        return sum(k and not hit for k, hit in zip(mask, self.straight_reaches, strict=True))
+        return len(self._missed(mask))
+
+    def _missed(self, mask: Sequence[bool] | None) -> list[int]:
+        """Indices of the episodes in `mask` (all when None) that the straight line misses; none if not measured."""
+        if not self.recorded:
+            return []
+        keep = mask if mask is not None else [True] * len(self.recorded)
+        return [i for i, (k, hit) in enumerate(zip(keep, self.straight_reaches, strict=True)) if k and not hit]
 
     def medians(self) -> dict[str, float]:
         if not self.recorded:
@@ -53,10 +58,8 @@ class CostRanking:
 
     def summary(self, moving: Sequence[bool]) -> dict[str, object]:
         """The JSON of `cape eval mpc`'s "cost_ranking" (NaN: not measured, written as null)."""
-        everything = [True] * len(moving)
         return {"recorded_first": self.recorded_first(), "recorded_first_block_moving": self.recorded_first(moving),
-                "straight_misses": self.misses(everything) if self.recorded else 0,
-                "straight_misses_block_moving": self.misses(moving) if self.recorded else 0,
+                "straight_misses": self.misses(), "straight_misses_block_moving": self.misses(moving),
                 "median_cost": self.medians()}
 
     def describe(self, moving: Sequence[bool]) -> str:
@@ -64,15 +67,15 @@ class CostRanking:
         if not self.recorded:
             return "cost ranking: not measured (the model's horizon is shorter than the goal's distance)"
         return (f"on the goals the straight line misses, the model's cost ranks the recorded actions first on "
-                f"{self.recorded_first():.1f} % (n = {self.misses([True] * len(moving))}), block-moving "
+                f"{self.recorded_first():.1f} % (n = {self.misses()}), block-moving "
                 f"{self.recorded_first(moving):.1f} % (n = {self.misses(moving)})")
 
 
 def straight_line(start: PushTState, goal: PushTState, steps: int) -> np.ndarray:
-    """(steps, 2) relative pusher moves, each clipped to MAX_MOVE per dimension, from start to goal's pusher."""
+    """(steps, 2) the straight-to-goal baseline's moves (`clipped_move`), played open loop from `start`."""
     agent, moves = start.agent.copy(), []
     for _ in range(steps):
-        move = np.clip(goal.agent - agent, -MAX_MOVE, MAX_MOVE)
+        move = clipped_move(agent, goal.agent)
         moves.append(move)
         agent = agent + move
     return np.asarray(moves, dtype=np.float32)

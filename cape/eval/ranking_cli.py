@@ -16,6 +16,7 @@ from cape.eval.common import add_common_args, data_image_size, load_model, requi
 from cape.eval.mpc import STRIDE, make_episodes
 from cape.eval.ranking import CostRanking, rank_costs
 from cape.plan.cem import COST_MODES, COST_SPACES
+from cape.sim.pusht import PushTSim
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -33,8 +34,6 @@ def run(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise ValueError(f"--episodes {args.episodes}: must be >= 1")
     model = load_model(args.checkpoint, args.threads, args.bf16)
-    from cape.sim.pusht import PushTSim  # imports pygame and pymunk
-
     size = data_image_size(model, args.image_size)
     sim = PushTSim(image_size=size, stride=STRIDE)
     episodes = make_episodes(sim, args.seed, args.episodes, size)
