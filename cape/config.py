@@ -44,10 +44,14 @@ class CapeConfig:
     temperature: float = 0.07  # InfoNCE temperature tau (paper: fixed at 0.07)
     dropout: float = 0.0
     action_names: tuple[str, ...] = ("dx", "dy")
+    # Auxiliary state head: the features it regresses from state and predicted tokens (cape.state);
+    # empty = no head (the paper's model).
+    state_features: tuple[str, ...] = ()
+    state_hidden: int = 256
 
     def __post_init__(self) -> None:
         _positive(self, "image_size", "encoder_dim", "d_model", "n_heads", "n_dec_layers",
-                  "mlp_ratio", "horizon", "action_dim", "proj_hidden", "proj_dim")
+                  "mlp_ratio", "horizon", "action_dim", "proj_hidden", "proj_dim", "state_hidden")
         if self.encoder not in ("dinov2", "conv"):
             raise ValueError(f"encoder={self.encoder!r}: expected 'dinov2' or 'conv'")
         if self.n_ctx_layers < 0:
@@ -92,6 +96,7 @@ class CapeConfig:
         out = dataclasses.asdict(self)
         out["conv_channels"] = list(self.conv_channels)
         out["action_names"] = list(self.action_names)
+        out["state_features"] = list(self.state_features)
         return out
 
     @classmethod
@@ -101,7 +106,7 @@ class CapeConfig:
         if unknown:
             raise ValueError(f"unknown config fields {unknown}; known: {sorted(known)}")
         data = dict(data)
-        for key in ("conv_channels", "action_names"):
+        for key in ("conv_channels", "action_names", "state_features"):
             if key in data:
                 data[key] = tuple(data[key])
         return cls(**data)

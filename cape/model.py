@@ -227,6 +227,11 @@ class CapeModel(nn.Module):
         self.dec_blocks = nn.ModuleList(DecoderBlock(cfg) for _ in range(cfg.n_dec_layers))
         self.dec_ln = nn.LayerNorm(d)
         self.head = nn.Sequential(nn.Linear(d, cfg.proj_hidden), nn.GELU(), nn.Linear(cfg.proj_hidden, cfg.proj_dim))
+        if cfg.state_features:  # auxiliary state head s(z): standardised state features (cape.state)
+            nf = len(cfg.state_features)
+            self.state_head = nn.Sequential(nn.Linear(d, cfg.state_hidden), nn.GELU(), nn.Linear(cfg.state_hidden, nf))
+            self.register_buffer("state_mean", torch.zeros(nf))
+            self.register_buffer("state_std", torch.ones(nf))
         self.register_buffer("action_mean", torch.zeros(cfg.action_dim))
         self.register_buffer("action_std", torch.ones(cfg.action_dim))
         self.register_buffer("pixel_mean", torch.tensor(self.encoder.mean).view(1, 3, 1, 1), persistent=False)
@@ -297,6 +302,18 @@ class CapeModel(nn.Module):
         """z: (..., d) -> u = g(z) / |g(z)|, unit vectors (..., proj_dim)."""
         return F.normalize(self.head(z), dim=-1)
 
+    def read_state(self, z: torch.Tensor) -> torch.Tensor:
+        """z: (..., d) state or predicted tokens -> (..., F) standardised state features (`state_features`)."""
+        if not self.config.state_features:
+            raise CapeInputError("this model has no state head (config.state_features is empty); train one with "
+                                 "`cape train --state-weight W` on data with a state column", "space")
+        return self.state_head(z)
+
+    def set_state_stats(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """mean, std: (F,) of the raw state features; the head predicts (features - mean) / std."""
+        self.state_mean.copy_(mean)
+        self.state_std.copy_(torch.where(std < 1e-6, torch.ones_like(std), std))
+
     def _decode(self, x: torch.Tensor, ctx: Context) -> torch.Tensor:
         """x: (B * N, L, d) queries -> (B * N, L, d) predicted state tokens."""
         return self.dec_ln(self._through(x, ctx, len(self.dec_blocks)))
@@ -336,7 +353,8 @@ class CapeModel(nn.Module):
         The action statistics stay fp32, so raw <-> normalised conversions and CEM's refit keep full precision.
         """
         self.to(dtype)
-        for name in ("action_mean", "action_std"):
+        stats = ("action_mean", "action_std") + (("state_mean", "state_std") if self.config.state_features else ())
+        for name in stats:
             setattr(self, name, getattr(self, name).float())  # a registered buffer stays registered
         return self
 

@@ -1,4 +1,4 @@
-"""`cape eval retrieval | actions | mpc | ranking`: the paper's evaluations and a check of the planning cost."""
+"""`cape eval retrieval | actions | mpc | ranking | probe`: the paper's evaluations and a check of the planning cost."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import argparse
 import importlib
 
 EVALS = {"retrieval": "cape.eval.retrieval_cli", "actions": "cape.eval.actions", "mpc": "cape.eval.mpc",
-         "ranking": "cape.eval.ranking_cli"}
+         "ranking": "cape.eval.ranking_cli", "probe": "cape.eval.probe_cli"}
 
 
 def register(sub: argparse._SubParsersAction) -> None:

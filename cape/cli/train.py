@@ -22,6 +22,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-context-encoder", action="store_true", help="ablation: 0 context-encoder layers")
     p.add_argument("--direct-alignment", action="store_true",
                    help="ablation: align (o_t, a_{t:t+H-1}) with the state of o_{t+H} instead of goal-convergent pairs")
+    p.add_argument("--state-weight", type=float, default=0.0,
+                   help="weight of the auxiliary state regression (needs a `state` column; 0 = the paper's loss)")
     p.add_argument("--val-every", type=int, default=500)
     p.add_argument("--ckpt-every", type=int, default=500)
     p.add_argument("--seed", type=int, default=0)
@@ -51,7 +53,8 @@ def _train(args: argparse.Namespace) -> int:
                       weight_decay=args.weight_decay, warmup=args.warmup, grad_clip=args.grad_clip, bf16=args.bf16,
                       swap_negatives=not args.no_swap_negatives,
                       pairing="direct" if args.direct_alignment else "goal_convergent",
-                      val_every=args.val_every, ckpt_every=args.ckpt_every, seed=args.seed)
+                      val_every=args.val_every, ckpt_every=args.ckpt_every, seed=args.seed,
+                      state_weight=args.state_weight)
     trainer = Trainer(model_cfg, args.data, args.out, cfg, resume=args.resume, pretrained=not args.no_pretrained,
                       metadata={"init": args.init,
                                 "command": "cape train " + " ".join(_argv())}, init=args.init)

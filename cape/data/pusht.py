@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from cape.data.format import DatasetMeta, write_dataset
-from cape.sim.pusht import ACTION_NAMES, ACTION_UNITS, PushTSim, PushTState
+from cape.sim.pusht import ACTION_NAMES, ACTION_UNITS, STATE_NAMES, PushTSim, PushTState
 
 MAX_MOVE = 80.0  # px per model step; the PD controller covers ~96 % of it in 5 sim steps
 SEGMENTS = ("push", "goal_push", "rotate", "hold", "random_walk")
@@ -182,6 +182,6 @@ def generate_dataset(cfg: GeneratorConfig, out: str | Path, progress: bool = Tru
                        frame_stride=cfg.stride,
                        info={"generator": "cape.data.pusht", "seed": cfg.seed, "steps": cfg.steps,
                              "image_size": cfg.image_size, "block_moving_share": share,
-                             "state_names": ["agent_x", "agent_y", "block_x", "block_y", "block_angle"]})
+                             "state_names": list(STATE_NAMES)})
     write_dataset(out, frames, actions, ends, meta, state=states)
     return {"episodes": cfg.episodes, "frames": len(frames), "block_moving_share": share}

@@ -18,57 +18,31 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
-import torch
 
-from cape.data.pusht import MAX_MOVE, clipped_move, episode_seeds, generate_episode
 from cape.eval.common import add_common_args, data_image_size, load_model, require_generated, write_json
+from cape.eval.episodes import GOAL_STEPS, STRIDE, GoalEpisode, make_episodes
+from cape.eval.policies import (
+    CapeMPC,
+    DoNothing,
+    MPCOptions,
+    OracleMPC,
+    Policy,
+    PrivilegedPusher,
+    Replay,
+    StraightToGoal,
+)
 from cape.eval.ranking import rank_costs
-from cape.model import CapeModel
-from cape.plan.cem import COST_SPACES, Bounds, CEMConfig, goal_tokens, plan
-from cape.sim.pusht import SUCCESS_ANGLE, SUCCESS_POS, PushTSim, PushTState, angle_diff, reached
+from cape.eval.stats import mcnemar_p
+from cape.plan.cem import COST_SPACES, model_spaces
+from cape.sim.pusht import PushTSim, PushTState, angle_diff, reached
 
-GOAL_STEPS = 5  # model steps from start to goal (DINO-WM: 25 env steps at frame stride 5)
-STRIDE = 5
-BASELINES = ("do_nothing", "straight_to_goal", "replay")
-
-
-@dataclass(frozen=True)
-class MPCOptions:
-    """Receding-horizon CEM: plan H actions, execute m of them, replan from the new frame."""
-
-    horizon: int = 5
-    execute: int = 5  # m: actions executed per plan
-    shrink: bool = True  # plan horizon = steps left to the goal's GOAL_STEPS (at least 1)
-    cost: str = "final"  # "final": last predicted step vs the goal; "all": mean over every step
-    samples: int = 300
-    elites: int = 10
-    iterations: int = 15
-    init_std: float = 1.0  # sigma^0 in normalised action units
-    bf16: bool = False  # the model's weights in bf16 (`CapeModel.cast`, done by `run` at load time)
-    warm_start: bool = True  # start each plan from the previous mean, shifted by the executed steps
-    # cosine before the projection head ("latent") or in its space ("projected", the paper's): see cape.plan.cem
-    space: str = "latent"
-
-    def label(self) -> str:
-        return (f"H={self.horizon} m={self.execute} shrink={'on' if self.shrink else 'off'} cost={self.cost} "
-                f"space={self.space}")
-
-
-@dataclass(frozen=True)
-class GoalEpisode:
-    start: PushTState
-    goal: PushTState
-    goal_frame: np.ndarray  # (S, S, 3) the goal state rendered
-    recorded: np.ndarray  # (GOAL_STEPS, 2) the actions that led from start to goal
-    block_moving: bool
-    frame_error: float  # max |rendered goal - recorded frame| in pixel levels (0 = identical)
+BASELINES = ("do_nothing", "straight_to_goal", "privileged_pusher", "replay")
 
 
 @dataclass
@@ -91,17 +65,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--horizon", type=int, default=d.horizon, help="H: planned actions")
     p.add_argument("--execute", type=int, default=d.execute, help="m: actions executed before replanning")
     p.add_argument("--shrink", action=argparse.BooleanOptionalAction, default=d.shrink,
-                   help="plan horizon = steps left to the goal's 5 (at least 1)")
+                   help="plan horizon = steps left to the goal (--goal-steps; at least 1)")
     p.add_argument("--cost", choices=["final", "all"], default=d.cost)
     p.add_argument("--space", choices=list(COST_SPACES), default=d.space,
-                   help="cost space: latent (decoder output, default) or projected (the paper's g space)")
+                   help="cost space: latent (decoder output, default), projected (the paper's g space) or state "
+                        "(the state head's features; models trained with --state-weight)")
     p.add_argument("--samples", type=int, default=d.samples)
     p.add_argument("--elites", type=int, default=d.elites)
     p.add_argument("--iterations", type=int, default=d.iterations)
     p.add_argument("--init-std", type=float, default=d.init_std, help="CEM's sigma^0 (normalised units)")
     p.add_argument("--bf16", action="store_true", help="plan with the weights cast to bf16")
     p.add_argument("--no-warm-start", action="store_true")
-    p.add_argument("--max-steps", type=int, default=3 * GOAL_STEPS, help="budget in model steps (3x the goal's)")
+    p.add_argument("--goal-steps", type=int, default=GOAL_STEPS,
+                   help="goal this many model steps ahead (default 5: DINO-WM's 25 env steps; 10 is harder)")
+    p.add_argument("--max-steps", type=int, default=None, help="budget in model steps (default: 3x --goal-steps)")
+    p.add_argument("--oracle", action="store_true",
+                   help="also run the ceiling: the same CEM with the real simulator as world model")
+    p.add_argument("--oracle-episodes", type=int, default=50, help="the oracle's episodes (the first of them)")
+    p.add_argument("--oracle-samples", type=int, default=64, help="the oracle's N (each one a simulator rollout)")
+    p.add_argument("--oracle-iterations", type=int, default=5, help="the oracle's J")
     p.add_argument("--gif", type=Path, default=None, help="save one CAPE episode: current frame | goal")
     p.add_argument("--gif-episode", type=int, default=0)
     p.add_argument("--variants", action="store_true",
@@ -113,28 +95,7 @@ def options_from(args: argparse.Namespace) -> MPCOptions:
     return MPCOptions(horizon=args.horizon, execute=args.execute, shrink=args.shrink, cost=args.cost,
                       samples=args.samples, elites=args.elites, iterations=args.iterations,
                       init_std=args.init_std, bf16=args.bf16, warm_start=not args.no_warm_start,
-                      space=args.space)
-
-
-# --- episodes ------------------------------------------------------------------------------------------
-
-
-def make_episodes(sim: PushTSim, seed: int, episodes: int, image_size: int) -> list[GoalEpisode]:
-    """Held-out goal episodes: GOAL_STEPS model steps of a generated trajectory from `seed`."""
-    out = []
-    for s in episode_seeds(seed, episodes):
-        traj = generate_episode(s, GOAL_STEPS, sim.stride, image_size, sim=sim)
-        start, goal = PushTState(traj.states[0].astype(np.float64)), PushTState(traj.states[-1].astype(np.float64))
-        sim.set_state(goal)
-        goal_frame = sim.render()
-        error = float(np.abs(goal_frame.astype(np.int16) - traj.frames[-1].astype(np.int16)).max())
-        out.append(GoalEpisode(start, goal, goal_frame, traj.actions, is_block_moving(start, goal), error))
-    return out
-
-
-def is_block_moving(start: PushTState, goal: PushTState) -> bool:
-    return bool(np.linalg.norm(goal.block - start.block) > SUCCESS_POS
-                or angle_diff(goal.angle, start.angle) > SUCCESS_ANGLE)
+                      space=args.space, goal_steps=args.goal_steps)
 
 
 def run_episode(sim: PushTSim, ep: GoalEpisode, policy: Policy, max_steps: int,
@@ -168,96 +129,6 @@ def _record(frames: list[np.ndarray] | None, frame: np.ndarray, ep: GoalEpisode)
         frames.append(np.concatenate([frame, ep.goal_frame], axis=1))
 
 
-# --- policies: each returns the next actions to execute (k, 2) in workspace px -------------------------
-
-
-class Policy(Protocol):
-    def reset(self, ep: GoalEpisode) -> None: ...
-
-    def act(self, frame: np.ndarray, t: int) -> np.ndarray: ...
-
-    def cost(self) -> tuple[int, float]: ...  # plans made and their total ms in this episode
-
-
-class _Baseline:
-    """Baselines see the true state through the simulator they are given; they cost no planning."""
-
-    def __init__(self, sim: PushTSim) -> None:
-        self.sim = sim
-        self.ep: GoalEpisode | None = None
-
-    def reset(self, ep: GoalEpisode) -> None:
-        self.ep = ep
-
-    def cost(self) -> tuple[int, float]:
-        return 0, 0.0
-
-
-class DoNothing(_Baseline):
-    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
-        return np.zeros((1, 2), np.float32)
-
-
-class StraightToGoal(_Baseline):
-    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
-        return clipped_move(self.sim.state().agent, self.ep.goal.agent)[None].astype(np.float32)
-
-
-class Replay(_Baseline):
-    """The recorded actions, then holding still."""
-
-    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
-        return self.ep.recorded[t:] if t < len(self.ep.recorded) else np.zeros((1, 2), np.float32)
-
-
-class CapeMPC:
-    """CEM on CAPE's predictions: plan from the current frame to the goal frame, execute m, replan."""
-
-    def __init__(self, model: CapeModel, opts: MPCOptions, seed: int) -> None:
-        self.model, self.opts, self.seed = model, opts, seed
-        self.bounds = Bounds.symmetric(MAX_MOVE, model.config.action_dim)
-        self.episode = -1
-
-    def reset(self, ep: GoalEpisode) -> None:
-        with torch.no_grad():
-            goal_ctx = self.model.context(torch.from_numpy(ep.goal_frame[None]))
-            self.goal = goal_tokens(self.model, goal_ctx, self.opts.space)
-        self.mean: torch.Tensor | None = None
-        self.plans, self.ms, self.episode = 0, 0.0, self.episode + 1
-
-    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
-        t0 = time.perf_counter()
-        cfg = self.config(t)
-        with torch.no_grad():
-            ctx = self.model.context(torch.from_numpy(frame[None]))
-        actions, info = plan(self.model, ctx, self.goal, cfg, bounds=self.bounds, seeds=[self._seed(t)],
-                             warm_start=self._warm_start(cfg.horizon))
-        self.mean, self.executed = info.mean[0], actions.shape[1]
-        self.plans, self.ms = self.plans + 1, self.ms + 1000 * (time.perf_counter() - t0)
-        return actions[0].numpy()
-
-    def config(self, t: int) -> CEMConfig:
-        o = self.opts
-        horizon = max(1, min(o.horizon, GOAL_STEPS - t)) if o.shrink else o.horizon
-        return CEMConfig(horizon=horizon, samples=o.samples, elites=o.elites, iterations=o.iterations,
-                         steps=min(o.execute, horizon), init_std=o.init_std, cost=o.cost,
-                         space=o.space)
-
-    def cost(self) -> tuple[int, float]:
-        return self.plans, self.ms
-
-    def _warm_start(self, horizon: int) -> torch.Tensor | None:
-        """The previous mean shifted by the executed steps, zero-padded (the prior's mean) to `horizon`."""
-        if self.mean is None or not self.opts.warm_start:
-            return None
-        rest = self.mean[self.executed:self.executed + horizon]
-        pad = torch.zeros(horizon - len(rest), rest.shape[1])
-        return torch.cat([rest, pad])[None]
-
-    def _seed(self, t: int) -> int:
-        return int(np.random.SeedSequence([self.seed, self.episode, t]).generate_state(1)[0])
-
-
 # --- evaluation ----------------------------------------------------------------------------------------
 
 
@@ -267,8 +138,10 @@ class MethodResult:
     results: list[EpisodeResult] = field(default_factory=list)
 
     def picked(self, mask: Sequence[bool] | None = None) -> list[EpisodeResult]:
-        """The episodes in `mask` (all of them when None)."""
-        return [r for r, m in zip(self.results, mask or [True] * len(self.results), strict=True) if m]
+        """The episodes in `mask` (all of them when None). A method run on the first episodes only (the
+        oracle) is scored on the first entries of `mask`."""
+        keep = list(mask)[: len(self.results)] if mask is not None else [True] * len(self.results)
+        return [r for r, m in zip(self.results, keep, strict=True) if m]
 
     def rate(self, mask: Sequence[bool] | None = None) -> float:
         picked = [r.success for r in self.picked(mask)]
@@ -305,32 +178,48 @@ def evaluate(sim: PushTSim, episodes: list[GoalEpisode], policy: Policy, name: s
 
 
 def baselines(sim: PushTSim, episodes: list[GoalEpisode], max_steps: int) -> dict[str, MethodResult]:
-    policies = {"do_nothing": DoNothing(sim), "straight_to_goal": StraightToGoal(sim), "replay": Replay(sim)}
+    policies = {"do_nothing": DoNothing(sim), "straight_to_goal": StraightToGoal(sim),
+                "privileged_pusher": PrivilegedPusher(sim), "replay": Replay(sim)}
     return {name: evaluate(sim, episodes, p, name, max_steps) for name, p in policies.items()}
 
 
-def variant_grid(base: MPCOptions) -> list[MPCOptions]:
+def oracle_options(opts: MPCOptions, args: argparse.Namespace) -> MPCOptions:
+    """CAPE's CEM schedule with the oracle's (smaller) N and J; sigma^0 = 1 in its 40 px units."""
+    return replace(opts, samples=args.oracle_samples, iterations=args.oracle_iterations,
+                   elites=min(opts.elites, args.oracle_samples), init_std=1.0)
+
+
+def oracle(sim: PushTSim, episodes: list[GoalEpisode], opts: MPCOptions, args: argparse.Namespace) -> MethodResult:
+    world = PushTSim(image_size=sim.env.observation_width, stride=sim.stride)
+    policy = OracleMPC(sim, world, oracle_options(opts, args), args.seed)
+    return evaluate(sim, episodes[: args.oracle_episodes], policy, "oracle", args.max_steps)
+
+
+def variant_grid(base: MPCOptions, spaces: Sequence[str] = ("projected", "latent")) -> list[MPCOptions]:
     """The choices the default was picked from: m in {1, H} x shrink on/off x cost final/all, then the
-    other cost space with the default receding-horizon options."""
+    other cost spaces (of `spaces`, those the model has) with the default receding-horizon options."""
     grid = [replace(base, execute=m, shrink=s, cost=c)
             for m in sorted({1, base.horizon}) for s in (True, False) for c in ("final", "all")]
-    grid += [replace(base, space=s) for s in COST_SPACES]
+    grid += [replace(base, space=s) for s in spaces]
     return [v for v in grid if v != base]
 
 
 def run(args: argparse.Namespace) -> int:
     require_generated(args, "mpc")
+    args.max_steps = args.max_steps or 3 * args.goal_steps
     model = load_model(args.checkpoint, args.threads, args.bf16)
     opts = options_from(args)
     size = data_image_size(model, args.image_size)
     sim = PushTSim(image_size=size, stride=STRIDE)
-    episodes = make_episodes(sim, args.seed, args.episodes, size)
+    episodes = make_episodes(sim, args.seed, args.episodes, size, args.goal_steps)
     gif_frames: list[np.ndarray] = []
     cape = evaluate(sim, episodes, CapeMPC(model, opts, args.seed), "cape", args.max_steps,
                     (args.gif_episode, gif_frames) if args.gif else None)
     base = baselines(sim, episodes, args.max_steps)
+    if args.oracle:
+        base["oracle"] = oracle(sim, episodes, opts, args)
     variants = [(v, evaluate(sim, episodes, CapeMPC(model, v, args.seed), v.label(), args.max_steps))
-                for v in (variant_grid(opts) if args.variants else [])]
+                for v in (variant_grid(opts, model_spaces(model)) if args.variants else [])]
     ranking, moving = rank_costs(model, sim, episodes, opts.space, opts.cost), [e.block_moving for e in episodes]
     print_report(episodes, opts, cape, base, variants, args)
     print(ranking.describe(moving))
@@ -348,17 +237,33 @@ def print_report(episodes: list[GoalEpisode], opts: MPCOptions, cape: MethodResu
                  base: dict[str, MethodResult], variants: list[tuple[MPCOptions, MethodResult]],
                  args: argparse.Namespace) -> None:
     moving = [e.block_moving for e in episodes]
-    print(f"PushT closed-loop MPC: {len(episodes)} episodes (seed {args.seed}), goal {GOAL_STEPS} model steps "
-          f"({GOAL_STEPS * STRIDE} env steps) along a held-out trajectory, budget {args.max_steps} model steps; "
-          f"success = reached at any step")
+    print(f"PushT closed-loop MPC: {len(episodes)} episodes (seed {args.seed}), goal {args.goal_steps} model steps "
+          f"({args.goal_steps * STRIDE} env steps) along a held-out trajectory, budget {args.max_steps} model "
+          f"steps; success = reached at any step")
     rows = [(f"CAPE ({opts.label()})", cape)] + [(n.replace("_", " "), r) for n, r in base.items()]
     rows += [(f"  variant {v.label()}", r) for v, r in variants]
     w = max(len(label) for label, _ in rows)
-    print(f"{'method':<{w}} {'success %':>9} {f'block-moving % (n={sum(moving)})':>24} {'mean steps':>10} "
+    print(f"{'method':<{w}} {'n':>4} {'success %':>9} {f'block-moving % (n={sum(moving)})':>24} {'mean steps':>10} "
           f"{'plan ms/step':>12} {'ms/plan':>8} {'moving: final block px':>22}")
     for label, r in rows:
-        print(f"{label:<{w}} {r.rate():>9.1f} {r.rate(moving):>24.1f} {r.mean_steps():>10.2f} "
+        print(f"{label:<{w}} {len(r.results):>4} {r.rate():>9.1f} {r.rate(moving):>24.1f} {r.mean_steps():>10.2f} "
               f"{r.ms_per_step():>12.1f} {r.ms_per_plan():>8.1f} {r.median_errors(moving)['block_px']:>22.1f}")
+    for name, p in paired_tests(cape, base, moving).items():
+        print(f"CAPE vs {name.replace('_', ' ')}: McNemar p = {p['all']:.3g} (all), {p['block_moving']:.3g} "
+              f"(block-moving)")
+
+
+def paired_tests(cape: MethodResult, base: dict[str, MethodResult],
+                 moving: Sequence[bool]) -> dict[str, dict[str, float]]:
+    """Exact McNemar p of CAPE against each scripted baseline, over all episodes and the block-moving ones."""
+    ours = [r.success for r in cape.results]
+    out = {}
+    for name in ("straight_to_goal", "privileged_pusher"):
+        theirs = [r.success for r in base[name].results]
+        out[name] = {"all": mcnemar_p(ours, theirs),
+                     "block_moving": mcnemar_p(*([x for x, m in zip(v, moving, strict=True) if m]
+                                                 for v in (ours, theirs)))}
+    return out
 
 
 def report(episodes: list[GoalEpisode], opts: MPCOptions, cape: MethodResult, base: dict[str, MethodResult],
@@ -369,16 +274,20 @@ def report(episodes: list[GoalEpisode], opts: MPCOptions, cape: MethodResult, ba
         "block_moving": {"episodes": sum(moving), "success_rate": cape.rate(moving)},
         "baselines": {n: r.rate() for n, r in base.items()},
         "baselines_block_moving": {n: r.rate(moving) for n, r in base.items()},
+        "baseline_episodes": {n: len(r.results) for n, r in base.items()},
+        "mcnemar_p": paired_tests(cape, base, moving),
         "final_errors_block_moving": {n: r.median_errors(moving) for n, r in {"cape": cape, **base}.items()},
         "mean_steps": cape.mean_steps(), "plan_ms_per_step": cape.ms_per_step(),
         "plan_ms_per_plan": cape.ms_per_plan(), "options": asdict(opts),
-        "protocol": {"seed": args.seed, "goal_steps": GOAL_STEPS, "stride": STRIDE, "max_steps": args.max_steps,
-                     "success": "reached at any model step", "checkpoint": str(args.checkpoint),
+        "oracle_options": asdict(oracle_options(opts, args)) if "oracle" in base else None,
+        "protocol": {"seed": args.seed, "goal_steps": args.goal_steps, "stride": STRIDE,
+                     "max_steps": args.max_steps, "success": "reached at any model step",
+                     "checkpoint": str(args.checkpoint),
                      "max_goal_frame_error": max((e.frame_error for e in episodes), default=0.0)},
         "variants": [{"options": asdict(v), "success_rate": r.rate(), "block_moving_success_rate": r.rate(moving),
                       "mean_steps": r.mean_steps(), "plan_ms_per_step": r.ms_per_step()} for v, r in variants],
         "per_episode": [{"block_moving": e.block_moving, "cape": asdict(c),
-                         **{n: base[n].results[i].success for n in base}}
+                         **{n: base[n].results[i].success for n in base if i < len(base[n].results)}}
                         for i, (e, c) in enumerate(zip(episodes, cape.results, strict=True))],
     }
 

@@ -24,7 +24,7 @@ from cape.plan.cem import CEMConfig, candidate_costs, goal_tokens
 from cape.sim.pusht import PushTSim, PushTState, reached
 
 if TYPE_CHECKING:
-    from cape.eval.mpc import GoalEpisode
+    from cape.eval.episodes import GoalEpisode
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ import argparse
 from typing import Any
 
 from cape.eval.common import add_common_args, data_image_size, load_model, require_generated, write_json
-from cape.eval.mpc import STRIDE, make_episodes
+from cape.eval.episodes import GOAL_STEPS, STRIDE, make_episodes
 from cape.eval.ranking import CostRanking, rank_costs
 from cape.plan.cem import COST_MODES, COST_SPACES
 from cape.sim.pusht import PushTSim
@@ -26,6 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--space", choices=list(COST_SPACES), default="latent", help="cost space (default: latent)")
     p.add_argument("--cost", choices=list(COST_MODES), default="final", help="final step or all (default: final)")
     p.add_argument("--bf16", action="store_true", help="the weights cast to bf16")
+    p.add_argument("--goal-steps", type=int, default=GOAL_STEPS,
+                   help="goal this many model steps ahead, as `cape eval mpc --goal-steps` (at most the model's H)")
     p.set_defaults(func=run)
 
 
@@ -36,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     model = load_model(args.checkpoint, args.threads, args.bf16)
     size = data_image_size(model, args.image_size)
     sim = PushTSim(image_size=size, stride=STRIDE)
-    episodes = make_episodes(sim, args.seed, args.episodes, size)
+    episodes = make_episodes(sim, args.seed, args.episodes, size, args.goal_steps)
     moving = [e.block_moving for e in episodes]
     ranking = rank_costs(model, sim, episodes, args.space, args.cost)
     print(f"cost ranking: {len(episodes)} goal episodes (seed {args.seed}, {sum(moving)} block-moving), "

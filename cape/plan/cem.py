@@ -27,7 +27,7 @@ from cape.errors import CapeInputError
 from cape.model import CapeModel, Context
 
 COST_MODES = ("final", "all")
-COST_SPACES = ("projected", "latent")
+COST_SPACES = ("projected", "latent", "state")
 
 # A cost over normalised candidates (B, N, H, A) -> (B, N); `plan` uses the model's unless one is given.
 CostFn = Callable[[torch.Tensor], torch.Tensor]
@@ -45,7 +45,8 @@ class CEMConfig:
     cost: str = "final"
     bf16: bool = False  # bf16 autocast for the forward passes; costs and the refit stay fp32
     # "projected": cosine in the projection head's space, g(z) (paper); "latent": cosine of the decoder's
-    # outputs z before g. Goal tokens must come from `goal_tokens(..., space=<the same>)`.
+    # outputs z before g; "state": mean squared distance of the state head's standardised features (models
+    # trained with --state-weight). Goal tokens must come from `goal_tokens(..., space=<the same>)`.
     space: str = "projected"
 
     def __post_init__(self) -> None:
@@ -113,10 +114,33 @@ def goal_tokens(model: CapeModel, goal_ctx: Context, space: str) -> torch.Tensor
 
 
 def state_tokens(model: CapeModel, z: torch.Tensor, space: str) -> torch.Tensor:
-    """Decoder outputs z (..., d) -> unit vectors in the cost space: g(z) (..., p) or z / |z| (..., d)."""
+    """Decoder outputs z (..., d) -> points of the cost space: unit vectors g(z) (..., p) or z / |z| (..., d),
+    or the state head's standardised features (..., F)."""
     if space not in COST_SPACES:
         raise CapeInputError(f"space={space!r}: expected one of {COST_SPACES}", "space")
+    if space == "state":
+        return model.read_state(z)
     return model.project(z) if space == "projected" else torch.nn.functional.normalize(z, dim=-1)
+
+
+def space_distance(u: torch.Tensor, goal: torch.Tensor, space: str) -> torch.Tensor:
+    """u (..., D) and goal broadcastable -> (...): 1 - cos for the unit-vector spaces, mean squared error
+    of the standardised features for "state"."""
+    if space == "state":
+        return ((u - goal) ** 2).mean(-1)
+    return 1.0 - (u * goal).sum(-1)
+
+
+def model_spaces(model: CapeModel) -> tuple[str, ...]:
+    """The cost spaces `model` can plan in: "state" needs a state head."""
+    return tuple(s for s in COST_SPACES if s != "state" or model.config.state_features)
+
+
+def space_width(model: CapeModel, space: str) -> tuple[int, str]:
+    """Width of a goal token in `space`, and its name for error messages."""
+    cfg = model.config
+    return {"projected": (cfg.proj_dim, "proj_dim"), "latent": (cfg.d_model, "d"),
+            "state": (len(cfg.state_features), "state features")}[space]
 
 
 @torch.no_grad()
@@ -181,8 +205,8 @@ def candidate_costs(model: CapeModel, ctx: Context, goal: torch.Tensor, cand: to
         z = model.predict_final(ctx, cand) if cfg.cost == "final" else model.predict(ctx, cand)
         u = state_tokens(model, z, cfg.space).float()
     g = goal.float()[:, None] if cfg.cost == "final" else goal.float()[:, None, None]
-    cos = (u * g).sum(-1)
-    return 1.0 - (cos if cfg.cost == "final" else cos.mean(-1))
+    dist = space_distance(u, g, cfg.space)
+    return dist if cfg.cost == "final" else dist.mean(-1)
 
 
 @torch.no_grad()
@@ -232,7 +256,9 @@ def _check(model: CapeModel, ctx: Context, goal: torch.Tensor, cfg: CEMConfig, *
     if horizon > model.config.horizon:
         raise CapeInputError(f"horizon={horizon} exceeds the model's max horizon {model.config.horizon}",
                              "horizon")
-    dim, name = (model.config.proj_dim, "proj_dim") if cfg.space == "projected" else (model.config.d_model, "d")
+    if cfg.space == "state" and not model.config.state_features:
+        model.read_state(goal)  # raises: the model has no state head
+    dim, name = space_width(model, cfg.space)
     if goal.dim() != 2 or goal.shape[0] != batch or goal.shape[1] != dim:
         raise CapeInputError(f"goal tokens must be (B, {name}) = {(batch, dim)} for space={cfg.space!r}, "
                              f"got {tuple(goal.shape)}; make them with goal_tokens(model, ctx, space)", "goal")

@@ -13,6 +13,7 @@ import numpy as np
 WORKSPACE = 512.0
 ACTION_NAMES = ("dx", "dy")
 ACTION_UNITS = "px of the 512x512 PushT workspace (relative pusher target)"
+STATE_NAMES = ("agent_x", "agent_y", "block_x", "block_y", "block_angle")  # PushTState.vector's order
 SUCCESS_POS = 20.0  # DINO-WM: |(agent xy, block xy) - goal| < 20
 SUCCESS_ANGLE = np.pi / 9
 
@@ -85,6 +86,21 @@ class PushTSim:
         target = np.clip(np.asarray(self.env.agent.position) + np.asarray(action, dtype=np.float64), 0, WORKSPACE)
         for _ in range(self.stride):
             self.env.step(target)
+        return self.state()
+
+    def advance(self, action: np.ndarray) -> PushTState:
+        """`step` without gym-pusht's reward and observation (its shapely coverage costs ~80 % of a step):
+        the same PD control and physics, for planners that roll the simulator out many times."""
+        from pymunk import Vec2d  # already imported with gym-pusht
+
+        env = self.env
+        target = np.clip(np.asarray(env.agent.position) + np.asarray(action, dtype=np.float64), 0, WORKSPACE)
+        goal = Vec2d(*target)
+        substeps = int(1 / (env.dt * env.control_hz))
+        for _ in range(self.stride * substeps):
+            env.agent.velocity += (env.k_p * (goal - env.agent.position) + env.k_v * (Vec2d(0, 0) - env.agent.velocity)
+                                   ) * env.dt
+            env.space.step(env.dt)
         return self.state()
 
     def render(self) -> np.ndarray:

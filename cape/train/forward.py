@@ -55,21 +55,27 @@ def branch_inputs(context: torch.Tensor, window: torch.Tensor, offsets: torch.Te
 
 
 class BranchForward(nn.Module):
-    """(inputs) -> u (2, B, p) for both branches and swap (2, B, p) for their swapped-action twins."""
+    """(inputs) -> (u, swap, state, z), a tuple so DDP sees the tensors:
+
+    u (2, B, p): the projected final prediction (or state) of each branch; swap (2, B, p): the same for
+    the swapped-action twins; state (2B, d): empty-action state tokens of the branch contexts, branch-major;
+    z (2B, H, d): the predicted tokens after each of the branch's actions (for the state loss).
+    """
 
     def __init__(self, model: CapeModel) -> None:
         super().__init__()
         self.model = model
 
-    def forward(self, x: BranchInputs) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: BranchInputs) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         m = self.model
         ctx = m.context(x.context) if x.context.dtype == torch.uint8 else m.context_from_features(x.context)
         two, B, H, A = x.actions.shape
         lengths = x.lengths.reshape(two * B)
         state = m.encode_state(ctx)  # (2B, d)
-        u = self._final(m.predict(ctx, x.actions.reshape(two * B, H, A)), lengths, state)
+        z = m.predict(ctx, x.actions.reshape(two * B, H, A))
+        u = self._final(z, lengths, state)
         s = self._final(m.predict(ctx, x.swapped.reshape(two * B, H, A)), lengths, state)
-        return m.project(u).view(two, B, -1), m.project(s).view(two, B, -1)
+        return m.project(u).view(two, B, -1), m.project(s).view(two, B, -1), state, z
 
     @staticmethod
     def _final(z: torch.Tensor, lengths: torch.Tensor, state: torch.Tensor) -> torch.Tensor:

@@ -29,6 +29,7 @@ from cape.loss import LossConfig, goal_convergent_loss
 from cape.model import CapeModel
 from cape.train.forward import BranchForward, BranchInputs, branch_inputs
 from cape.train.state import TRAIN_STATE, load_train_state, save_train_state
+from cape.train.state_targets import StateTargets
 
 MODEL_FILE = "model.safetensors"
 
@@ -52,6 +53,8 @@ class TrainConfig:
     log_every: int = 10
     seed: int = 0
     val_fraction: float = 0.1
+    # Weight of the auxiliary state regression (cape/train/state_targets.py); 0 = the paper's objective.
+    state_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.n_group < 1 or self.group_size < 2:
@@ -60,6 +63,8 @@ class TrainConfig:
         if self.lr <= 0 or self.weight_decay < 0 or self.grad_clip <= 0:
             raise ValueError(f"lr={self.lr} and grad_clip={self.grad_clip} must be > 0, "
                              f"weight_decay={self.weight_decay} >= 0")
+        if not 0.0 <= self.state_weight <= 100.0:
+            raise ValueError(f"state_weight={self.state_weight}: must be in [0, 100]")
 
     def lr_at(self, step: int) -> float:
         if step < self.warmup:
@@ -110,6 +115,9 @@ class Trainer:
             model_cfg = model_cfg.replace(action_dim=self.ds.action_dim, action_names=self.ds.meta.action_names)
         torch.manual_seed(cfg.seed)
         self.split: Split = split_episodes(self.ds.num_episodes, cfg.val_fraction, seed=cfg.seed)
+        self.targets = StateTargets(self.ds, self.split.train) if cfg.state_weight > 0 else None
+        if self.targets is not None:
+            model_cfg = model_cfg.replace(state_features=self.targets.names)
         self.model = self._build_model(model_cfg, resume, pretrained, init)
         model_cfg = self.model.config  # a resumed or fine-tuned model brings its own
         self.frames = FrameSource(self.model, self.ds)
@@ -145,6 +153,8 @@ class Trainer:
         model = CapeModel(model_cfg, pretrained=pretrained)
         mean, std = action_stats(self.ds, self.split.train)
         model.set_action_stats(torch.from_numpy(mean), torch.from_numpy(std))
+        if self.targets is not None:
+            model.set_state_stats(torch.from_numpy(self.targets.mean), torch.from_numpy(self.targets.std))
         return model
 
     def _fine_tune_from(self, path: Path, pretrained: bool) -> CapeModel:
@@ -152,6 +162,9 @@ class Trainer:
         if not path.is_file():
             raise CapeInputError(f"--init {path}: no such checkpoint file", "init")
         model = load_checkpoint(path, pretrained_encoder=pretrained).train()
+        if self.targets is not None and model.config.state_features != self.targets.names:
+            raise CapeInputError(f"--init {path} has state head {list(model.config.state_features)}, the data's "
+                                 f"state features are {list(self.targets.names)}: train from scratch", "init")
         if model.config.action_dim != self.ds.action_dim:
             raise CapeInputError(f"--init {path} takes {model.config.action_dim}-dim actions, the dataset has "
                                  f"{self.ds.action_dim}: fine-tune on data with the same action space", "init")
@@ -176,15 +189,20 @@ class Trainer:
             g["lr"] = lr
         self.model.train()
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
-            u, s = self.forward(inputs)
+            u, s, state, z = self.forward(inputs)
         out = goal_convergent_loss(u[0].float(), u[1].float(), batch.target_index.to(self.device), self.loss_cfg,
                                    s[0].float(), s[1].float(), inputs.swap_valid)
+        loss, logs = out.loss, {}
+        if self.targets is not None:
+            aux, logs = self.targets.loss(self.model.state_head, batch.frame_index.reshape(-1),
+                                          inputs.lengths.reshape(-1), state, z)
+            loss = loss + cfg.state_weight * aux
         self.opt.zero_grad(set_to_none=True)
-        out.loss.backward()
+        loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
         self.opt.step()
         self.step += 1
-        return {"loss": out.loss.item(), "accuracy": out.accuracy.item(), "lr": lr}
+        return {"loss": out.loss.item(), "accuracy": out.accuracy.item(), "lr": lr, **logs}
 
     def validate(self) -> dict[str, float]:
         episodes = list(self.split.val[: self.cfg.val_episodes])
@@ -218,7 +236,8 @@ class Trainer:
                 if self.step % cfg.val_every == 0 or self.step == cfg.steps:
                     rec.update(self.validate())
                 self.history.append(rec)
-                bar.set_postfix(loss=f"{rec['loss']:.3f}", acc=f"{rec['accuracy']:.2f}")
+                bar.set_postfix(loss=f"{rec['loss']:.3f}", acc=f"{rec['accuracy']:.2f}",
+                                **({"state": f"{rec['state_loss']:.3f}"} if "state_loss" in rec else {}))
                 self._log(rec)
             if self.step % cfg.ckpt_every == 0 or self.step == cfg.steps:
                 self.save()

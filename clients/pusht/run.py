@@ -26,25 +26,16 @@ from cape_client import CapeClient, InfoResponse, PlanResult, image_bytes, shift
 from cape_client.mpc import Pad
 
 from cape.data.pusht import MAX_MOVE
-from cape.eval.mpc import (
-    GOAL_STEPS,
-    STRIDE,
-    EpisodeResult,
-    GoalEpisode,
-    MPCOptions,
-    baselines,
-    make_episodes,
-    run_episode,
-    save_gif,
-)
+from cape.eval.episodes import GOAL_STEPS, STRIDE, GoalEpisode, make_episodes
+from cape.eval.mpc import EpisodeResult, baselines, run_episode, save_gif
+from cape.eval.policies import MPCOptions
 from cape.plan.cem import COST_SPACES
 from cape.sim.pusht import PushTSim
 
 
 def plan_schedule(opts: MPCOptions, t: int) -> tuple[int, int]:
-    """(horizon, steps) of the plan made at model step t: `CapeMPC.config`'s rule (a test keeps them equal)."""
-    horizon = max(1, min(opts.horizon, GOAL_STEPS - t)) if opts.shrink else opts.horizon
-    return horizon, min(opts.execute, horizon)
+    """(horizon, steps) of the plan made at model step t: `MPCOptions.schedule`, as `CapeMPC` plans."""
+    return opts.schedule(t)
 
 
 def plan_seed(seed: int, episode: int, t: int) -> int:

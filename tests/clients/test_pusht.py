@@ -20,7 +20,9 @@ import pytest
 from cape_client import CapeClient
 
 from cape.eval.common import load_model
-from cape.eval.mpc import STRIDE, CapeMPC, GoalEpisode, MPCOptions, make_episodes, run_episode
+from cape.eval.episodes import STRIDE, GoalEpisode, make_episodes
+from cape.eval.mpc import run_episode
+from cape.eval.policies import CapeMPC, MPCOptions
 from cape.sim.pusht import PushTSim
 from clients.pusht.run import RemoteMPC, plan_schedule, plan_seed
 

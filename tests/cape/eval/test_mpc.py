@@ -14,16 +14,9 @@ pytest.importorskip("gym_pusht")
 
 from cape import load_checkpoint
 from cape.cli import main
-from cape.eval.mpc import (
-    GOAL_STEPS,
-    STRIDE,
-    CapeMPC,
-    MPCOptions,
-    baselines,
-    goal_errors,
-    is_block_moving,
-    make_episodes,
-)
+from cape.eval.episodes import GOAL_STEPS, STRIDE, is_block_moving, make_episodes
+from cape.eval.mpc import baselines, goal_errors
+from cape.eval.policies import CapeMPC, MPCOptions
 from cape.sim.pusht import SUCCESS_ANGLE, SUCCESS_POS, PushTSim, PushTState
 
 pytestmark = pytest.mark.integration
@@ -81,8 +74,11 @@ def test_end_to_end_json_and_gif(tiny_checkpoint: Path, tmp_path: Path, capsys) 
     data = json.loads(out.read_text())
     assert data["episodes"] == 2 and 0.0 <= data["success_rate"] <= 100.0
     assert set(data["block_moving"]) == {"episodes", "success_rate"}
-    assert set(data["baselines"]) == {"do_nothing", "straight_to_goal", "replay"}
-    assert set(data["final_errors_block_moving"]) == {"cape", "do_nothing", "straight_to_goal", "replay"}
+    assert set(data["baselines"]) == {"do_nothing", "straight_to_goal", "privileged_pusher", "replay"}
+    assert set(data["final_errors_block_moving"]) == {"cape", *data["baselines"]}
+    assert set(data["mcnemar_p"]) == {"straight_to_goal", "privileged_pusher"}
+    assert all(0.0 <= p <= 1.0 for v in data["mcnemar_p"].values() for p in v.values())
+    assert data["protocol"]["goal_steps"] == 5 and data["protocol"]["max_steps"] == 6
     assert set(data["per_episode"][0]["cape"]) >= {"success", "agent_px", "block_px", "angle_rad"}
     assert data["baselines"]["replay"] == 100.0
     assert data["options"]["execute"] == 3 and data["plan_ms_per_step"] > 0

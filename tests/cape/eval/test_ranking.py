@@ -14,7 +14,7 @@ pytest.importorskip("gym_pusht")
 
 from cape import load_checkpoint
 from cape.data.pusht import MAX_MOVE
-from cape.eval.mpc import STRIDE, make_episodes
+from cape.eval.episodes import STRIDE, make_episodes
 from cape.eval.ranking import CostRanking, rank_costs, straight_line
 from cape.plan.cem import CEMConfig, candidate_costs, goal_tokens
 from cape.sim.pusht import PushTSim, PushTState

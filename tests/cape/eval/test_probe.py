@@ -1,0 +1,72 @@
+"""`cape eval probe`: the ridge R² itself, the sites, and the command on generated PushT episodes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cape import load_checkpoint
+from cape.cli import main
+from cape.eval.probe import SITES, ridge_r2, run_probe
+from cape.state import state_feature_names, state_features
+
+
+def test_ridge_r2_recovers_a_linear_map_and_not_noise() -> None:
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(400, 20))
+    y = np.stack([x @ rng.normal(size=20), rng.normal(size=400)], axis=1)  # one readable, one noise
+    r2, alpha = ridge_r2(x[:300], y[:300], x[300:], y[300:])
+    assert r2[0] > 0.99 and r2[1] < 0.05 and alpha > 0
+
+
+def test_ridge_r2_in_the_dual_when_inputs_outnumber_rows() -> None:
+    rng = np.random.default_rng(1)
+    latent = rng.normal(size=(120, 5))  # tokens: 500 wide, spread over a few directions, as real ones are
+    x = latent @ rng.normal(size=(5, 500)) + 0.1 * rng.normal(size=(120, 500))
+    y = (latent @ np.array([1.0, -2.0, 0.5, 0.0, 0.0]))[:, None]
+    r2, _ = ridge_r2(x[:80], y[:80], x[80:], y[80:])
+    assert r2[0] > 0.9  # 500 inputs, 80 rows: read off, not memorised
+
+
+def test_state_features_turn_angles_into_sin_and_cos() -> None:
+    names = ("agent_x", "block_angle")
+    assert state_feature_names(names) == ("agent_x", "sin(block_angle)", "cos(block_angle)")
+    f = state_features(np.array([[3.0, np.pi / 2], [4.0, -np.pi]]), names)
+    assert f.shape == (2, 3) and np.allclose(f, [[3.0, 1.0, 0.0], [4.0, 0.0, -1.0]], atol=1e-6)
+    with pytest.raises(ValueError, match=r"state must be \(N, 2\)"):
+        state_features(np.zeros((2, 3)), names)
+
+
+@pytest.mark.integration
+def test_probe_command_on_generated_episodes(tiny_checkpoint: Path, tmp_path: Path, capsys) -> None:
+    pytest.importorskip("gym_pusht")
+    out = tmp_path / "probe.json"
+    assert main(["eval", "probe", "--checkpoint", str(tiny_checkpoint), "--episodes", "4", "--seed", "3",
+                 "--threads", "1", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "sin(block_angle)" in printed and "predicted" in printed
+    data = json.loads(out.read_text())
+    assert data["features"] == list(state_feature_names(("agent_x", "agent_y", "block_x", "block_y",
+                                                           "block_angle")))
+    assert set(data["r2"]) == set(SITES) and data["train_episodes"] == data["test_episodes"] == 2
+    assert all(v is None or v <= 1.0 for site in data["r2"].values() for v in site.values())
+    assert data["test_samples"]["state"] == 2 * 41 and data["test_samples"]["predicted"] == 2 * (41 - 5)
+
+
+def test_probe_rejects_too_few_episodes_and_a_long_horizon(tiny_checkpoint: Path, capsys) -> None:
+    assert main(["eval", "probe", "--checkpoint", str(tiny_checkpoint), "--episodes", "1"]) == 2
+    assert "--episodes 1" in capsys.readouterr().err
+    assert main(["eval", "probe", "--checkpoint", str(tiny_checkpoint), "--episodes", "2", "--horizon", "9"]) == 2
+    assert "--horizon 9" in capsys.readouterr().err
+
+
+def test_run_probe_needs_a_state(tiny_checkpoint: Path) -> None:
+    from cape.data.format import Episode
+
+    model = load_checkpoint(tiny_checkpoint)
+    ep = Episode(np.zeros((8, 32, 32, 3), np.uint8), np.zeros((7, 2), np.float32), None)
+    with pytest.raises(ValueError, match="no state"):
+        run_probe(model, lambda i: ep, [0, 1], ("x",))
