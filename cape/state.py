@@ -1,9 +1,11 @@
 """Low-dimensional state as regression targets: the one rule that turns a dataset's `state` column into features.
 
 An angle is not a number a regression can fit (−π and π are the same pose), so every state dimension whose
-name contains "angle" becomes two features, sin and cos; every other dimension is kept as it is. The feature
-names are written into the model's config (`CapeConfig.state_features`), so a checkpoint says what its state
-head predicts.
+name contains "angle" becomes two features, sin and cos; every other dimension is kept as it is. A dataset
+generator may register derived features on top (`DERIVED`, keyed by the dataset's `info["generator"]`):
+PushT adds the T's keypoints, which carry its angle as positions — what a conv encoder reads best. The
+feature names are written into the model's config (`CapeConfig.state_features`), so a checkpoint says what
+its state head predicts.
 
     >>> state_feature_names(("agent_x", "block_angle"))
     ('agent_x', 'sin(block_angle)', 'cos(block_angle)')
@@ -11,25 +13,33 @@ head predicts.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
+
 import numpy as np
 
 from cape.errors import CapeInputError
+from cape.sim import pusht
+
+# generator -> (the state names it writes, derived feature names, (N, S) raw state -> (N, k) features)
+DERIVED: dict[str, tuple[tuple[str, ...], tuple[str, ...], Callable[[np.ndarray], np.ndarray]]] = {
+    pusht.GENERATOR: (pusht.STATE_NAMES, pusht.KEYPOINT_NAMES, pusht.keypoint_features),
+}
 
 
 def is_angle(name: str) -> bool:
     return "angle" in name.lower()
 
 
-def state_feature_names(state_names: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+def state_feature_names(state_names: Sequence[str], generator: str | None = None) -> tuple[str, ...]:
     """The dataset's state dimension names -> the feature names the state head predicts."""
     out: list[str] = []
     for name in state_names:
         out += [f"sin({name})", f"cos({name})"] if is_angle(name) else [name]
-    return tuple(out)
+    return (*out, *_derived(state_names, generator)[0])
 
 
-def state_features(state: np.ndarray, state_names: tuple[str, ...] | list[str]) -> np.ndarray:
-    """state: (N, S) raw -> (N, F) float32 features, angles as sin/cos (`state_feature_names` order)."""
+def state_features(state: np.ndarray, state_names: Sequence[str], generator: str | None = None) -> np.ndarray:
+    """state: (N, S) raw -> (N, F) float32 features in `state_feature_names` order."""
     state = np.asarray(state, dtype=np.float64)
     if state.ndim != 2 or state.shape[1] != len(state_names):
         raise CapeInputError(f"state must be (N, {len(state_names)}) for names {list(state_names)}, "
@@ -37,7 +47,17 @@ def state_features(state: np.ndarray, state_names: tuple[str, ...] | list[str]) 
     cols: list[np.ndarray] = []
     for i, name in enumerate(state_names):
         cols += [np.sin(state[:, i]), np.cos(state[:, i])] if is_angle(name) else [state[:, i]]
-    return np.stack(cols, axis=1).astype(np.float32)
+    names, derive = _derived(state_names, generator)
+    extra = [derive(state)] if names else []
+    return np.concatenate([np.stack(cols, axis=1), *extra], axis=1).astype(np.float32)
+
+
+def _derived(state_names: Sequence[str], generator: str | None) -> tuple[tuple[str, ...], Callable]:
+    """The generator's derived features, when its dataset has the state layout they are computed from."""
+    layout, names, fn = DERIVED.get(generator or "", ((), (), None))
+    if tuple(state_names) != layout:
+        return (), lambda s: s[:, :0]
+    return names, fn
 
 
 def dataset_state_names(info: dict, state_dim: int) -> tuple[str, ...]:

@@ -24,6 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="ablation: align (o_t, a_{t:t+H-1}) with the state of o_{t+H} instead of goal-convergent pairs")
     p.add_argument("--state-weight", type=float, default=0.0,
                    help="weight of the auxiliary state regression (needs a `state` column; 0 = the paper's loss)")
+    p.add_argument("--no-derived-state", action="store_true",
+                   help="state head: only the state column (angles as sin/cos), not the generator's derived "
+                        "features (PushT: the T's keypoints)")
     p.add_argument("--val-every", type=int, default=500)
     p.add_argument("--ckpt-every", type=int, default=500)
     p.add_argument("--seed", type=int, default=0)
@@ -54,7 +57,7 @@ def _train(args: argparse.Namespace) -> int:
                       swap_negatives=not args.no_swap_negatives,
                       pairing="direct" if args.direct_alignment else "goal_convergent",
                       val_every=args.val_every, ckpt_every=args.ckpt_every, seed=args.seed,
-                      state_weight=args.state_weight)
+                      state_weight=args.state_weight, state_derived=not args.no_derived_state)
     trainer = Trainer(model_cfg, args.data, args.out, cfg, resume=args.resume, pretrained=not args.no_pretrained,
                       metadata={"init": args.init,
                                 "command": "cape train " + " ".join(_argv())}, init=args.init)

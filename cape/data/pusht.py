@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from cape.data.format import DatasetMeta, write_dataset
-from cape.sim.pusht import ACTION_NAMES, ACTION_UNITS, STATE_NAMES, PushTSim, PushTState
+from cape.sim.pusht import ACTION_NAMES, ACTION_UNITS, GENERATOR, STATE_NAMES, PushTSim, PushTState
 
 MAX_MOVE = 80.0  # px per model step; the PD controller covers ~96 % of it in 5 sim steps
 SEGMENTS = ("push", "goal_push", "rotate", "hold", "random_walk")
@@ -180,7 +180,7 @@ def generate_dataset(cfg: GeneratorConfig, out: str | Path, progress: bool = Tru
     share = block_moving_share(states, ends)
     meta = DatasetMeta(action_names=ACTION_NAMES, action_units=ACTION_UNITS, fps=10.0 / cfg.stride,
                        frame_stride=cfg.stride,
-                       info={"generator": "cape.data.pusht", "seed": cfg.seed, "steps": cfg.steps,
+                       info={"generator": GENERATOR, "seed": cfg.seed, "steps": cfg.steps,
                              "image_size": cfg.image_size, "block_moving_share": share,
                              "state_names": list(STATE_NAMES)})
     write_dataset(out, frames, actions, ends, meta, state=states)

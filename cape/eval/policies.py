@@ -24,7 +24,7 @@ from cape.data.pusht import MAX_MOVE, clipped_move
 from cape.eval.episodes import GOAL_STEPS, GoalEpisode
 from cape.model import CapeModel
 from cape.plan.cem import Bounds, CEMConfig, cem_loop, goal_tokens, plan
-from cape.sim.pusht import SUCCESS_ANGLE, SUCCESS_POS, PushTSim, PushTState, angle_diff
+from cape.sim.pusht import SUCCESS_ANGLE, SUCCESS_POS, T_COM, PushTSim, PushTState, angle_diff, block_points
 
 
 @dataclass(frozen=True)
@@ -134,13 +134,9 @@ class PrivilegedPusher(_Baseline):
         return com + 1.1 * self.standoff * np.array([np.cos(here + turn), np.sin(here + turn)])
 
 
-T_COM = np.array([0.0, 45.0])  # gym-pusht's T: centre of mass in the block's frame (bar 0-30 px, stem to 120)
-
-
 def block_centre(state: PushTState) -> np.ndarray:
     """The block's centre of mass in workspace px (its pose is the T's origin, on the bar's top edge)."""
-    c, s = np.cos(state.angle), np.sin(state.angle)
-    return state.block + np.array([c * T_COM[0] - s * T_COM[1], s * T_COM[0] + c * T_COM[1]])
+    return block_points(state.block[None], np.array([state.angle]), np.array([T_COM]))[0, 0]
 
 
 class RecedingCEM:

@@ -100,8 +100,10 @@ def site_inputs(model: CapeModel, ep: Episode, horizon: int) -> dict[str, tuple[
 
 
 def run_probe(model: CapeModel, episode: Callable[[int], Episode], episodes: Sequence[int],
-              state_names: Sequence[str], horizon: int | None = None, sites: Sequence[str] = SITES) -> ProbeResult:
-    """Probe `episodes` (first half trains the ridge, second half tests it) at every site."""
+              state_names: Sequence[str], horizon: int | None = None, sites: Sequence[str] = SITES,
+              generator: str | None = None) -> ProbeResult:
+    """Probe `episodes` (first half trains the ridge, second half tests it) at every site; `generator`
+    adds its derived features (cape.state.DERIVED)."""
     h = horizon or model.config.horizon
     half = max(1, len(episodes) // 2)
     rows: dict[str, dict[str, list[np.ndarray]]] = {s: {"xtr": [], "ytr": [], "xte": [], "yte": []} for s in sites}
@@ -109,13 +111,13 @@ def run_probe(model: CapeModel, episode: Callable[[int], Episode], episodes: Seq
         ep = episode(e)
         if ep.state is None:
             raise ValueError(f"episode {e} has no state column: the probe needs the true state")
-        y = state_features(ep.state, tuple(state_names))
+        y = state_features(ep.state, tuple(state_names), generator)
         split = "tr" if i < half else "te"
         for site, (x, idx) in site_inputs(model, ep, h).items():
             if site in rows:
                 rows[site]["x" + split].append(x)
                 rows[site]["y" + split].append(y[idx])
-    res = ProbeResult(state_feature_names(tuple(state_names)), train_episodes=half,
+    res = ProbeResult(state_feature_names(tuple(state_names), generator), train_episodes=half,
                       test_episodes=len(episodes) - half, horizon=h)
     for site, r in rows.items():
         if r["xtr"] and r["xte"]:

@@ -10,7 +10,7 @@ import argparse
 
 from cape.eval.common import add_common_args, held_out, load_model, write_json
 from cape.eval.probe import SITES, run_probe
-from cape.sim.pusht import STATE_NAMES
+from cape.sim.pusht import GENERATOR, STATE_NAMES
 from cape.state import dataset_state_names
 
 PROBE_STEPS = 40  # model steps per generated episode, as the training data
@@ -32,7 +32,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--horizon {args.horizon}: must be in [1, {model.config.horizon}] (the model's H)")
     source, episodes = held_out(args, model, PROBE_STEPS)
     names = STATE_NAMES if args.data is None else _names(source)
-    res = run_probe(model, source.episode, episodes, names, args.horizon, args.sites)
+    generator = GENERATOR if args.data is None else source.meta.info.get("generator")  # type: ignore[union-attr]
+    res = run_probe(model, source.episode, episodes, names, args.horizon, args.sites, generator)
     print(f"linear probe, R² on {res.test_episodes} test episodes (ridge fitted on {res.train_episodes}); "
           f"predicted = ẑ after the recorded {res.horizon} actions vs the true state then")
     print(res.table())

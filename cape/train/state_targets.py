@@ -19,15 +19,17 @@ from cape.state import dataset_state_names, state_feature_names, state_features
 class StateTargets:
     """Standardised features (N, F) of every frame; statistics from the training episodes only."""
 
-    def __init__(self, ds: Dataset, train_episodes: tuple[int, ...]) -> None:
+    def __init__(self, ds: Dataset, train_episodes: tuple[int, ...], derived: bool = True) -> None:
+        """derived: also the generator's derived features (cape.state.DERIVED; PushT: the T's keypoints)."""
         if ds.state is None:
             raise CapeInputError(f"{ds.path}: --state-weight needs a dataset with a `state` column; regenerate "
                                  "it with `cape data pusht`, or pass --state-key to `cape data lerobot`",
                                  "state_weight")
         state = np.asarray(ds.state)
         self.state_names = dataset_state_names(ds.meta.info, state.shape[1])
-        self.names = state_feature_names(self.state_names)
-        feats = state_features(state, self.state_names)
+        generator = ds.meta.info.get("generator") if derived else None
+        self.names = state_feature_names(self.state_names, generator)
+        feats = state_features(state, self.state_names, generator)
         rows = np.concatenate([np.arange(*ds.bounds(i)) for i in train_episodes])
         self.mean, self.std = feats[rows].mean(axis=0), np.maximum(feats[rows].std(axis=0), 1e-6)
         self.features = torch.from_numpy((feats - self.mean) / self.std)

@@ -55,6 +55,7 @@ class TrainConfig:
     val_fraction: float = 0.1
     # Weight of the auxiliary state regression (cape/train/state_targets.py); 0 = the paper's objective.
     state_weight: float = 0.0
+    state_derived: bool = True  # also regress the generator's derived state features (PushT: T keypoints)
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.n_group < 1 or self.group_size < 2:
@@ -115,7 +116,7 @@ class Trainer:
             model_cfg = model_cfg.replace(action_dim=self.ds.action_dim, action_names=self.ds.meta.action_names)
         torch.manual_seed(cfg.seed)
         self.split: Split = split_episodes(self.ds.num_episodes, cfg.val_fraction, seed=cfg.seed)
-        self.targets = StateTargets(self.ds, self.split.train) if cfg.state_weight > 0 else None
+        self.targets = StateTargets(self.ds, self.split.train, cfg.state_derived) if cfg.state_weight > 0 else None
         if self.targets is not None:
             model_cfg = model_cfg.replace(state_features=self.targets.names)
         self.model = self._build_model(model_cfg, resume, pretrained, init)

@@ -44,6 +44,8 @@ def test_plan_cost_spaces(server, b64):
                                   for extra in ({}, {"space": "latent"}, {"space": "projected"}))
     assert default["plan"] == latent["plan"] and default["cost"] == latent["cost"]
     assert projected["cost"] != latent["cost"]
+    r = server.client.post("/v1/plan", json={**req, "space": "state"})  # the tiny model has no state head
+    assert r.status_code == 422 and "no state head" in r.text, r.text
 
 
 def test_plan_same_seed_same_answer_and_drawn_seed_reproduces(server, b64):

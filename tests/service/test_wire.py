@@ -43,3 +43,14 @@ def test_requests_forbid_unknown_fields_answers_tolerate_them():
 def test_nan_is_rejected_by_the_model():
     with pytest.raises(ValidationError):
         PlanRequest(image="a", goal="b", warm_start=[[float("nan"), 0.0]])
+
+
+def test_wire_cost_spaces_are_the_planners() -> None:
+    """The client's CostSpace literal and the planner's registry name the same spaces."""
+    from typing import get_args
+
+    from cape_client.wire import CostSpace
+
+    from cape.plan.cem import COST_SPACES
+
+    assert set(get_args(CostSpace)) == set(COST_SPACES)

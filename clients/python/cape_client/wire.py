@@ -20,7 +20,8 @@ Finite = Annotated[float, Field(allow_inf_nan=False)]
 Image = Annotated[str, Field(min_length=1, description="base64 PNG or JPEG bytes; a data:image/...;base64, "
                                                        "prefix is accepted")]
 Positive = Annotated[int, Field(ge=1)]
-CostSpace = Literal["latent", "projected"]  # where /v1/plan measures the cosine (cape.plan.cem.COST_SPACES)
+# where /v1/plan measures the cost (cape.plan.cem.COST_SPACES); "state": models with a state head only
+CostSpace = Literal["latent", "projected", "state"]
 
 # A real 4x4 grey PNG, so the /docs examples can be sent as they are.
 EXAMPLE_PNG = "iVBORw0KGgoAAAANSUhEUgAAAAQAAAAECAIAAAAmkwkpAAAAFElEQVR4nGNsaGhggAEmBiSAmwMATAQBiKsEou0AAAAASUVORK5CYII="
@@ -63,8 +64,9 @@ class PlanRequest(_Request):
     cost: Literal["final", "all"] | None = Field(None, description="'final': cost of the last predicted step "
                                                                    "(paper); 'all': mean over every step")
     space: CostSpace | None = Field(
-        None, description="cosine of the decoder's outputs ('latent') or in the projection head's space "
-                          "('projected', the paper's); default: the server's CAPE_DEFAULT_SPACE")
+        None, description="cosine of the decoder's outputs ('latent'), in the projection head's space "
+                          "('projected', the paper's), or distance of the state head's features ('state', models "
+                          "trained with a state head); default: the server's CAPE_DEFAULT_SPACE")
 
 
 class PlanResponse(_Response):

@@ -11,6 +11,7 @@ import pytest
 from cape import load_checkpoint
 from cape.cli import main
 from cape.eval.probe import SITES, ridge_r2, run_probe
+from cape.sim.pusht import GENERATOR, STATE_NAMES, keypoint_features
 from cape.state import state_feature_names, state_features
 
 
@@ -40,6 +41,17 @@ def test_state_features_turn_angles_into_sin_and_cos() -> None:
         state_features(np.zeros((2, 3)), names)
 
 
+def test_pusht_datasets_add_the_keypoints_of_the_t() -> None:
+    state = np.array([[10.0, 20.0, 256.0, 256.0, np.pi / 2]])
+    names = state_feature_names(STATE_NAMES, GENERATOR)
+    feats = state_features(state, STATE_NAMES, GENERATOR)
+    assert len(names) == feats.shape[1] == 12 and names[-2:] == ("stem_tip_x", "stem_tip_y")
+    assert np.allclose(feats[0, -2:], [256.0 - 120.0, 256.0], atol=1e-4)  # the stem turned a quarter
+    assert np.allclose(feats[:, 6:], keypoint_features(state))
+    assert state_feature_names(STATE_NAMES) == state_feature_names(STATE_NAMES, "another generator")  # no extras
+    assert state_feature_names(("x", "y"), GENERATOR) == ("x", "y")  # another state layout: no keypoints
+
+
 @pytest.mark.integration
 def test_probe_command_on_generated_episodes(tiny_checkpoint: Path, tmp_path: Path, capsys) -> None:
     pytest.importorskip("gym_pusht")
@@ -49,8 +61,8 @@ def test_probe_command_on_generated_episodes(tiny_checkpoint: Path, tmp_path: Pa
     printed = capsys.readouterr().out
     assert "sin(block_angle)" in printed and "predicted" in printed
     data = json.loads(out.read_text())
-    assert data["features"] == list(state_feature_names(("agent_x", "agent_y", "block_x", "block_y",
-                                                           "block_angle")))
+    assert data["features"] == list(state_feature_names(STATE_NAMES, GENERATOR))
+    assert {"sin(block_angle)", "stem_tip_x"} <= set(data["features"])
     assert set(data["r2"]) == set(SITES) and data["train_episodes"] == data["test_episodes"] == 2
     assert all(v is None or v <= 1.0 for site in data["r2"].values() for v in site.values())
     assert data["test_samples"]["state"] == 2 * 41 and data["test_samples"]["predicted"] == 2 * (41 - 5)
