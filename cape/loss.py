@@ -3,7 +3,8 @@
 For anchor u1_i the positive is u2_i. Negatives:
   * temporal neighbours — u2_j of other samples of the same group (other targets of the same episode);
   * random states — u2_j of samples of other groups (other episodes);
-  * swapped actions — s2_j: branch 2's context of sample j with the actions of another sample of its group.
+  * swapped actions — s2_j: branch 2's context of sample j with the actions of another sample of its group;
+  * optionally hard negatives — h_j: target frame j re-rendered with only its block turned or moved.
 The symmetric term swaps the roles of the branches. Pairs that share a target frame are masked out.
 """
 
@@ -33,11 +34,12 @@ class LossOutput:
 
 def goal_convergent_loss(u1: torch.Tensor, u2: torch.Tensor, target: torch.Tensor, cfg: LossConfig,
                          swap1: torch.Tensor | None = None, swap2: torch.Tensor | None = None,
-                         swap_valid: torch.Tensor | None = None) -> LossOutput:
+                         swap_valid: torch.Tensor | None = None, hard: torch.Tensor | None = None) -> LossOutput:
     """u1, u2: (B, p) unit vectors of the two branches; target: (B,) target frame ids.
 
     swap1, swap2: (B, p) swapped-action predictions from branch 1's / 2's context; swap_valid: (2, B) bool,
     False where the branch has no actions to swap (offset H) or the swap equals the original.
+    hard: (B, p) hard-negative state tokens; every one is a negative for every anchor.
     """
     B = u1.shape[0]
     same_target = target[:, None] == target[None, :]
@@ -51,6 +53,8 @@ def goal_convergent_loss(u1: torch.Tensor, u2: torch.Tensor, target: torch.Tenso
             if valid is not None:
                 swap_logits = swap_logits.masked_fill(~valid[None, :], float("-inf"))
             logits = torch.cat([logits, swap_logits], dim=1)
+        if hard is not None and len(hard):
+            logits = torch.cat([logits, anchor @ hard.T / cfg.temperature], dim=1)
         labels = torch.arange(B, device=u1.device)
         terms.append(F.cross_entropy(logits, labels))
         hits.append((logits.argmax(dim=1) == labels).float().mean())

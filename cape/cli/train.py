@@ -27,6 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-derived-state", action="store_true",
                    help="state head: only the state column (angles as sin/cos), not the generator's derived "
                         "features (PushT: the T's keypoints)")
+    p.add_argument("--hard-negatives", action="store_true",
+                   help="PushT data: add each target frame re-rendered with only its block turned or moved as a "
+                        "negative (the paper's negatives off this switch)")
     p.add_argument("--val-every", type=int, default=500)
     p.add_argument("--ckpt-every", type=int, default=500)
     p.add_argument("--seed", type=int, default=0)
@@ -57,7 +60,8 @@ def _train(args: argparse.Namespace) -> int:
                       swap_negatives=not args.no_swap_negatives,
                       pairing="direct" if args.direct_alignment else "goal_convergent",
                       val_every=args.val_every, ckpt_every=args.ckpt_every, seed=args.seed,
-                      state_weight=args.state_weight, state_derived=not args.no_derived_state)
+                      state_weight=args.state_weight, state_derived=not args.no_derived_state,
+                      hard_negatives=args.hard_negatives)
     trainer = Trainer(model_cfg, args.data, args.out, cfg, resume=args.resume, pretrained=not args.no_pretrained,
                       metadata={"init": args.init,
                                 "command": "cape train " + " ".join(_argv())}, init=args.init)

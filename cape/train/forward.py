@@ -19,6 +19,8 @@ class BranchInputs:
     lengths: torch.Tensor  # (2, B) int64: actions in each branch (0 = empty-action state)
     swapped: torch.Tensor  # (2, B, H, A) another same-group sample's actions at the same offsets
     swap_valid: torch.Tensor  # (2, B) bool
+    # (B, h, w, 3) uint8: each target frame re-rendered with its block perturbed (cape/train/hard_negatives.py)
+    hard: torch.Tensor | None = None
 
 
 def shift_actions(window: torch.Tensor, offsets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -55,18 +57,19 @@ def branch_inputs(context: torch.Tensor, window: torch.Tensor, offsets: torch.Te
 
 
 class BranchForward(nn.Module):
-    """(inputs) -> (u, swap, state, z), a tuple so DDP sees the tensors:
+    """(inputs) -> (u, swap, state, z, hard), a tuple so DDP sees the tensors:
 
     u (2, B, p): the projected final prediction (or state) of each branch; swap (2, B, p): the same for
     the swapped-action twins; state (2B, d): empty-action state tokens of the branch contexts, branch-major;
-    z (2B, H, d): the predicted tokens after each of the branch's actions (for the state loss).
+    z (2B, H, d): the predicted tokens after each of the branch's actions (for the state loss);
+    hard (B, p): the projected state tokens of the hard-negative frames, or (0, p) without them.
     """
 
     def __init__(self, model: CapeModel) -> None:
         super().__init__()
         self.model = model
 
-    def forward(self, x: BranchInputs) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(self, x: BranchInputs) -> tuple[torch.Tensor, ...]:
         m = self.model
         ctx = m.context(x.context) if x.context.dtype == torch.uint8 else m.context_from_features(x.context)
         two, B, H, A = x.actions.shape
@@ -75,7 +78,8 @@ class BranchForward(nn.Module):
         z = m.predict(ctx, x.actions.reshape(two * B, H, A))
         u = self._final(z, lengths, state)
         s = self._final(m.predict(ctx, x.swapped.reshape(two * B, H, A)), lengths, state)
-        return m.project(u).view(two, B, -1), m.project(s).view(two, B, -1), state, z
+        hard = m.project(m.encode_state(m.context(x.hard))) if x.hard is not None else u.new_zeros(0, u.shape[-1])
+        return m.project(u).view(two, B, -1), m.project(s).view(two, B, -1), state, z, hard
 
     @staticmethod
     def _final(z: torch.Tensor, lengths: torch.Tensor, state: torch.Tensor) -> torch.Tensor:

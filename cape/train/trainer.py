@@ -28,6 +28,7 @@ from cape.eval.retrieval import retrieval_eval
 from cape.loss import LossConfig, goal_convergent_loss
 from cape.model import CapeModel
 from cape.train.forward import BranchForward, BranchInputs, branch_inputs
+from cape.train.hard_negatives import PushTHardNegatives
 from cape.train.state import TRAIN_STATE, load_train_state, save_train_state
 from cape.train.state_targets import StateTargets
 
@@ -56,6 +57,7 @@ class TrainConfig:
     # Weight of the auxiliary state regression (cape/train/state_targets.py); 0 = the paper's objective.
     state_weight: float = 0.0
     state_derived: bool = True  # also regress the generator's derived state features (PushT: T keypoints)
+    hard_negatives: bool = False  # PushT: target frames re-rendered with the block perturbed, as negatives
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.n_group < 1 or self.group_size < 2:
@@ -87,17 +89,22 @@ class FrameSource:
                 chunk = frames[i:i + batch]
                 if self.features:  # frozen encoder: each frame encoded once, reused every epoch
                     parts.append(model.features(chunk).half())
-                elif chunk.shape[1:3] != (size, size):
-                    x = F.interpolate(chunk.permute(0, 3, 1, 2).float(), size=(size, size), mode="bilinear",
-                                      antialias=True, align_corners=False)
-                    parts.append(x.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1))
                 else:
-                    parts.append(chunk)
+                    parts.append(resize_frames(chunk, size))
         self.data = torch.cat(parts)
 
     def __getitem__(self, index: torch.Tensor) -> torch.Tensor:
         x = self.data[index]
         return x.float() if self.features else x
+
+
+def resize_frames(frames: torch.Tensor, size: int) -> torch.Tensor:
+    """(B, h, w, 3) uint8 -> (B, size, size, 3) uint8, as `CapeModel.preprocess` resizes (antialiased bilinear)."""
+    if frames.shape[1:3] == (size, size):
+        return frames
+    x = F.interpolate(frames.permute(0, 3, 1, 2).float(), size=(size, size), mode="bilinear", antialias=True,
+                      align_corners=False)
+    return x.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1)
 
 
 class Trainer:
@@ -122,6 +129,10 @@ class Trainer:
         self.model = self._build_model(model_cfg, resume, pretrained, init)
         model_cfg = self.model.config  # a resumed or fine-tuned model brings its own
         self.frames = FrameSource(self.model, self.ds)
+        self.hard = PushTHardNegatives(self.ds, cfg.seed) if cfg.hard_negatives else None
+        if self.hard is not None and self.frames.features:
+            raise CapeInputError("--hard-negatives renders new frames every step: use a trainable encoder (demo "
+                                 "preset), not a frozen feature cache", "hard_negatives")
         self.sampler = GroupSampler(self.ds, self.split.train, SamplerConfig(
             model_cfg.horizon, cfg.n_group, cfg.group_size, cfg.pairing), seed=cfg.seed)
         self.loss_cfg = LossConfig(model_cfg.temperature, cfg.swap_negatives)
@@ -184,15 +195,17 @@ class Trainer:
         batch = self.sampler.batch(self.step, self.rank)
         window = self.model.normalize_actions(batch.window)
         inputs = branch_inputs(self.frames[batch.frame_index.reshape(-1)], window, batch.offsets, batch.group)
+        if self.hard is not None:
+            inputs.hard = resize_frames(self.hard.frames(batch.target_index, self.step), self.model.config.image_size)
         inputs = _to(inputs, self.device)
         lr = cfg.lr_at(self.step)
         for g in self.opt.param_groups:
             g["lr"] = lr
         self.model.train()
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
-            u, s, state, z = self.forward(inputs)
+            u, s, state, z, hard = self.forward(inputs)
         out = goal_convergent_loss(u[0].float(), u[1].float(), batch.target_index.to(self.device), self.loss_cfg,
-                                   s[0].float(), s[1].float(), inputs.swap_valid)
+                                   s[0].float(), s[1].float(), inputs.swap_valid, hard.float())
         loss, logs = out.loss, {}
         if self.targets is not None:
             aux, logs = self.targets.loss(self.model.state_head, batch.frame_index.reshape(-1),
@@ -256,7 +269,8 @@ class Trainer:
 
 def _to(x: BranchInputs, device: torch.device) -> BranchInputs:
     for name, value in vars(x).items():
-        setattr(x, name, value.to(device))
+        if value is not None:
+            setattr(x, name, value.to(device))
     return x
 
 

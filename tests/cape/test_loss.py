@@ -8,7 +8,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from cape.loss import LossConfig, goal_convergent_loss
+from cape.loss import LossConfig, goal_convergent_loss, state_loss
 
 TAU = 0.07
 
@@ -123,3 +123,27 @@ def test_gradients_flow_and_bad_temperature() -> None:
     assert u1.grad is not None and u1.grad.abs().sum() > 0 and u2.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="temperature"):
         LossConfig(0.0)
+
+
+def test_hard_negatives_are_extra_negatives_for_both_branches() -> None:
+    """With hard negatives h_j, each anchor's softmax gains the columns a_i . h_j / tau, in both directions."""
+    hard = unit([[0.8, 0.3, 0.1], [0.2, 0.9, 0.2], [0.1, 0.3, 0.95]])
+    cfg = LossConfig(TAU, swap_negatives=False)
+    target = torch.arange(3)
+    out = goal_convergent_loss(U1, U2, target, cfg, hard=hard)
+    # the hard rows join each softmax as extra columns, never the label
+    by_hand = (infonce_by_hand(U1, torch.cat([U2, hard]), None, [], set())
+               + infonce_by_hand(U2, torch.cat([U1, hard]), None, [], set())) / 2
+    assert float(out.loss) == pytest.approx(by_hand, rel=1e-9)
+    plain = goal_convergent_loss(U1, U2, target, cfg)
+    assert float(out.loss) > float(plain.loss)  # more negatives, never a lower loss
+    empty = goal_convergent_loss(U1, U2, target, cfg, hard=hard[:0])
+    assert float(empty.loss) == pytest.approx(float(plain.loss))
+
+
+def test_state_loss_masks_rows_and_weighs_features_alike() -> None:
+    pred = torch.tensor([[1.0, 0.0], [3.0, 2.0], [9.0, 9.0]])
+    target = torch.zeros(3, 2)
+    mask = torch.tensor([True, True, False])
+    assert float(state_loss(pred, target, mask)) == pytest.approx(((1 + 9) / 2 + (0 + 4) / 2) / 2)
+    assert float(state_loss(pred, target, torch.zeros(3, dtype=torch.bool))) == 0.0
