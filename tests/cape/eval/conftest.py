@@ -17,3 +17,13 @@ def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     model.set_action_stats(torch.zeros(2), torch.full((2,), 30.0))  # PushT-like px moves
     return save_checkpoint(model, tmp_path_factory.mktemp("ckpt") / "tiny.safetensors",
                            metadata={"data_info": {"image_size": 32}})
+
+
+@pytest.fixture(scope="module")
+def sim():
+    """A 32 px gym-pusht simulator at the protocol's stride (skips where gym-pusht is not installed)."""
+    pytest.importorskip("gym_pusht")
+    from cape.eval.episodes import STRIDE
+    from cape.sim.pusht import PushTSim
+
+    return PushTSim(image_size=32, stride=STRIDE)

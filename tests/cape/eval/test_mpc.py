@@ -22,11 +22,6 @@ from cape.sim.pusht import SUCCESS_ANGLE, SUCCESS_POS, PushTSim, PushTState
 pytestmark = pytest.mark.integration
 
 
-@pytest.fixture(scope="module")
-def sim() -> PushTSim:
-    return PushTSim(image_size=32, stride=STRIDE)
-
-
 def test_replay_reaches_every_goal_and_goal_frames_match(sim: PushTSim) -> None:
     episodes = make_episodes(sim, seed=5, episodes=8, image_size=32)
     assert all(e.frame_error == 0.0 for e in episodes)  # rendering the goal state gives the recorded frame

@@ -20,11 +20,6 @@ from cape.sim.pusht import PushTSim, PushTState, reached
 pytestmark = pytest.mark.integration
 
 
-@pytest.fixture(scope="module")
-def sim() -> PushTSim:
-    return PushTSim(image_size=32, stride=STRIDE)
-
-
 def test_advance_is_step_without_the_reward(sim: PushTSim) -> None:
     other = PushTSim(image_size=32, stride=STRIDE)
     rng = np.random.default_rng(0)
