@@ -26,6 +26,20 @@ DERIVED: dict[str, tuple[tuple[str, ...], tuple[str, ...], Callable[[np.ndarray]
 }
 
 
+# The pusher's features, weighed up in the state cost so that they count as much as the block's (which
+# PushT describes with 10 features: xy, sin/cos and three keypoints): its success test weighs them alike.
+PUSHER_PREFIX = "agent_"
+
+
+def cost_weights(features: Sequence[str]) -> np.ndarray:
+    """(F,) weights of the state cost (cape.plan.cem, space "state"), summing to 1: the pusher's features
+    together weigh as much as all the others; without pusher features, all alike."""
+    pusher = np.array([f.startswith(PUSHER_PREFIX) for f in features])
+    if not pusher.any() or pusher.all():
+        return np.full(len(features), 1.0 / max(len(features), 1))
+    return np.where(pusher, 0.5 / pusher.sum(), 0.5 / (~pusher).sum())
+
+
 def is_angle(name: str) -> bool:
     return "angle" in name.lower()
 

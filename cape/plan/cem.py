@@ -25,6 +25,7 @@ import torch
 
 from cape.errors import CapeInputError
 from cape.model import CapeModel, Context
+from cape.state import cost_weights
 
 COST_MODES = ("final", "all")
 COST_SPACES = ("projected", "latent", "state")
@@ -123,11 +124,13 @@ def state_tokens(model: CapeModel, z: torch.Tensor, space: str) -> torch.Tensor:
     return model.project(z) if space == "projected" else torch.nn.functional.normalize(z, dim=-1)
 
 
-def space_distance(u: torch.Tensor, goal: torch.Tensor, space: str) -> torch.Tensor:
-    """u (..., D) and goal broadcastable -> (...): 1 - cos for the unit-vector spaces, mean squared error
-    of the standardised features for "state"."""
+def space_distance(u: torch.Tensor, goal: torch.Tensor, space: str,
+                   weights: torch.Tensor | None = None) -> torch.Tensor:
+    """u (..., D) and goal broadcastable -> (...): 1 - cos for the unit-vector spaces; for "state" the
+    squared error of the standardised features, weighted by `weights` (D,) (`cape.state.cost_weights`)."""
     if space == "state":
-        return ((u - goal) ** 2).mean(-1)
+        err = (u - goal) ** 2
+        return (err * weights).sum(-1) if weights is not None else err.mean(-1)
     return 1.0 - (u * goal).sum(-1)
 
 
@@ -205,7 +208,10 @@ def candidate_costs(model: CapeModel, ctx: Context, goal: torch.Tensor, cand: to
         z = model.predict_final(ctx, cand) if cfg.cost == "final" else model.predict(ctx, cand)
         u = state_tokens(model, z, cfg.space).float()
     g = goal.float()[:, None] if cfg.cost == "final" else goal.float()[:, None, None]
-    dist = space_distance(u, g, cfg.space)
+    weights = None
+    if cfg.space == "state":
+        weights = torch.as_tensor(cost_weights(model.config.state_features), dtype=u.dtype, device=u.device)
+    dist = space_distance(u, g, cfg.space, weights)
     return dist if cfg.cost == "final" else dist.mean(-1)
 
 

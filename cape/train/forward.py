@@ -78,7 +78,7 @@ class BranchForward(nn.Module):
         z = m.predict(ctx, x.actions.reshape(two * B, H, A))
         u = self._final(z, lengths, state)
         s = self._final(m.predict(ctx, x.swapped.reshape(two * B, H, A)), lengths, state)
-        hard = m.project(m.encode_state(m.context(x.hard))) if x.hard is not None else u.new_zeros(0, u.shape[-1])
+        hard = m.project(m.encode_state(m.context(x.hard))) if x.hard is not None else u.new_zeros(0, m.config.proj_dim)
         return m.project(u).view(two, B, -1), m.project(s).view(two, B, -1), state, z, hard
 
     @staticmethod

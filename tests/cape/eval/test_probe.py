@@ -82,3 +82,12 @@ def test_run_probe_needs_a_state(tiny_checkpoint: Path) -> None:
     ep = Episode(np.zeros((8, 32, 32, 3), np.uint8), np.zeros((7, 2), np.float32), None)
     with pytest.raises(ValueError, match="no state"):
         run_probe(model, lambda i: ep, [0, 1], ("x",))
+
+
+def test_state_cost_weighs_the_pusher_as_much_as_everything_else() -> None:
+    from cape.state import cost_weights
+
+    names = state_feature_names(STATE_NAMES, GENERATOR)
+    w = cost_weights(names)
+    assert w.sum() == pytest.approx(1.0) and w[:2].sum() == pytest.approx(0.5)  # agent_x, agent_y
+    assert np.allclose(cost_weights(("x", "y", "z")), 1 / 3)  # no pusher features: all alike
