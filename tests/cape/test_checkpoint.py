@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import struct
+from pathlib import Path
 
 import pytest
 import torch
@@ -293,3 +294,19 @@ def test_dinov2_frozen_encoder_not_stored_by_default(tmp_path):
     for k in sa:
         if not k.startswith("encoder."):
             assert torch.equal(sa[k], sb[k]), k
+
+
+def test_committed_state_head_checkpoint_loads_and_plans_in_state_space() -> None:
+    """checkpoints/pusht_state_head_kp5.safetensors (issue 11's keypoint state-head model) stays loadable."""
+    from cape.plan.cem import CEMConfig, goal_tokens, plan
+
+    path = Path(__file__).resolve().parents[2] / "checkpoints" / "pusht_state_head_kp5.safetensors"
+    model = load_checkpoint(path).eval()
+    assert model.config.state_features[-2:] == ("stem_tip_x", "stem_tip_y")
+    frames = torch.full((1, 96, 96, 3), 240, dtype=torch.uint8)
+    with torch.no_grad():
+        ctx = model.context(frames)
+        goal = goal_tokens(model, ctx, "state")
+    actions, info = plan(model, ctx, goal, CEMConfig(horizon=2, samples=8, elites=2, iterations=1, space="state"),
+                         seeds=[0])
+    assert actions.shape == (1, 2, 2) and torch.isfinite(info.cost).all()
