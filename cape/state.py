@@ -13,6 +13,7 @@ its state head predicts.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -31,13 +32,17 @@ DERIVED: dict[str, tuple[tuple[str, ...], tuple[str, ...], Callable[[np.ndarray]
 PUSHER_PREFIX = "agent_"
 
 
-def cost_weights(features: Sequence[str]) -> np.ndarray:
+@functools.cache  # read on every CEM iteration: computed once per feature list
+def cost_weights(features: tuple[str, ...]) -> np.ndarray:
     """(F,) weights of the state cost (cape.plan.cem, space "state"), summing to 1: the pusher's features
     together weigh as much as all the others; without pusher features, all alike."""
     pusher = np.array([f.startswith(PUSHER_PREFIX) for f in features])
     if not pusher.any() or pusher.all():
-        return np.full(len(features), 1.0 / max(len(features), 1))
-    return np.where(pusher, 0.5 / pusher.sum(), 0.5 / (~pusher).sum())
+        weights = np.full(len(features), 1.0 / max(len(features), 1))
+    else:
+        weights = np.where(pusher, 0.5 / pusher.sum(), 0.5 / (~pusher).sum())
+    weights.setflags(write=False)  # shared by every caller through the cache
+    return weights
 
 
 def is_angle(name: str) -> bool:

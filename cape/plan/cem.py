@@ -46,8 +46,8 @@ class CEMConfig:
     cost: str = "final"
     bf16: bool = False  # bf16 autocast for the forward passes; costs and the refit stay fp32
     # "projected": cosine in the projection head's space, g(z) (paper); "latent": cosine of the decoder's
-    # outputs z before g; "state": mean squared distance of the state head's standardised features (models
-    # trained with --state-weight). Goal tokens must come from `goal_tokens(..., space=<the same>)`.
+    # outputs z before g; "state": weighted squared distance of the state head's standardised features
+    # (models trained with --state-weight). Goal tokens must come from `goal_tokens(..., space=<the same>)`.
     space: str = "projected"
 
     def __post_init__(self) -> None:
@@ -124,13 +124,12 @@ def state_tokens(model: CapeModel, z: torch.Tensor, space: str) -> torch.Tensor:
     return model.project(z) if space == "projected" else torch.nn.functional.normalize(z, dim=-1)
 
 
-def space_distance(u: torch.Tensor, goal: torch.Tensor, space: str,
-                   weights: torch.Tensor | None = None) -> torch.Tensor:
+def space_distance(model: CapeModel, u: torch.Tensor, goal: torch.Tensor, space: str) -> torch.Tensor:
     """u (..., D) and goal broadcastable -> (...): 1 - cos for the unit-vector spaces; for "state" the
-    squared error of the standardised features, weighted by `weights` (D,) (`cape.state.cost_weights`)."""
+    squared error of the standardised features, weighted by `cape.state.cost_weights`."""
     if space == "state":
-        err = (u - goal) ** 2
-        return (err * weights).sum(-1) if weights is not None else err.mean(-1)
+        weights = torch.tensor(cost_weights(model.config.state_features), dtype=u.dtype, device=u.device)
+        return (((u - goal) ** 2) * weights).sum(-1)
     return 1.0 - (u * goal).sum(-1)
 
 
@@ -208,10 +207,7 @@ def candidate_costs(model: CapeModel, ctx: Context, goal: torch.Tensor, cand: to
         z = model.predict_final(ctx, cand) if cfg.cost == "final" else model.predict(ctx, cand)
         u = state_tokens(model, z, cfg.space).float()
     g = goal.float()[:, None] if cfg.cost == "final" else goal.float()[:, None, None]
-    weights = None
-    if cfg.space == "state":
-        weights = torch.as_tensor(cost_weights(model.config.state_features), dtype=u.dtype, device=u.device)
-    dist = space_distance(u, g, cfg.space, weights)
+    dist = space_distance(model, u, g, cfg.space)
     return dist if cfg.cost == "final" else dist.mean(-1)
 
 

@@ -37,16 +37,15 @@ class StateTargets:
     def loss(self, read: torch.nn.Module, frame_index: torch.Tensor, lengths: torch.Tensor, state: torch.Tensor,
              z: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         """frame_index: (2B,) branch context frames; lengths: (2B,); state: (2B, d); z: (2B, H, d)."""
-        dev = state.device
-        frames = frame_index.to(dev)
-        own = state_loss(read(state), self.features[frame_index].to(dev))
-        H = z.shape[1]
-        ahead = frames[:, None] + torch.arange(1, H + 1, device=dev)  # (2B, H)
-        valid = torch.arange(H, device=dev)[None] < lengths.to(dev)[:, None]
-        target = self.features.to(dev)[ahead.clamp(max=len(self.features) - 1)]
-        pred = state_loss(read(z).flatten(0, 1), target.flatten(0, 1), valid.flatten())
-        with torch.no_grad():
-            per = ((read(state).float() - self.features[frame_index].to(dev)) ** 2).mean(0)
+        dev, H = state.device, z.shape[1]
+        # look targets up on the CPU, where the table lives, and move only the rows the batch needs
+        frame_index = frame_index.cpu()
+        ahead = (frame_index[:, None] + torch.arange(1, H + 1)).clamp(max=len(self.features) - 1)  # (2B, H)
+        valid = (torch.arange(H)[None] < lengths.cpu()[:, None]).to(dev)
+        seen, seen_target = read(state), self.features[frame_index].to(dev)
+        own = state_loss(seen, seen_target)
+        pred = state_loss(read(z).flatten(0, 1), self.features[ahead].to(dev).flatten(0, 1), valid.flatten())
+        per = ((seen.detach().float() - seen_target) ** 2).mean(0)
         logs = {"state_loss": own.item(), "state_pred_loss": pred.item(), "state_worst": per.max().item(),
                 "state_worst_name": self.names[int(per.argmax())]}
         return (own + pred) / 2, logs
