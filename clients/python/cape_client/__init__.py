@@ -11,6 +11,7 @@ from cape_client.results import PlanResult, PredictResult, RetrievalResult
 from cape_client.transport import RetryPolicy
 from cape_client.wire import (
     ActionBounds,
+    ActionContract,
     EncodeRequest,
     EncodeResponse,
     ErrorBody,
@@ -29,6 +30,7 @@ from cape_client.wire import (
 
 __all__ = [
     "ActionBounds",
+    "ActionContract",
     "AsyncCapeClient",
     "AsyncMPCController",
     "CapeAPIError",

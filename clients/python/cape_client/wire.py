@@ -127,6 +127,26 @@ class RetrieveResponse(_Response):
     results: list[RetrieveResult]
 
 
+class ActionContract(_Response):
+    """How the model's actions drive the robot, recorded from the training data's metadata.
+
+    A plan's actions are in these units; a user converts them to the robot's command with these facts
+    (PushT demo: relative pusher moves in px, each held for 5 simulator steps, within +-80 px)."""
+
+    names: list[str] = Field(description="one name per action dimension")
+    units: str | None = Field(None, description="the actions' unit, e.g. 'px' or 'm'")
+    relative: bool | None = Field(None, description="true: each action is a move from the current position; "
+                                                    "false: an absolute target")
+    hold_steps: int | None = Field(None, description="simulator/control steps each action is held for "
+                                                     "(the frame stride of the training data)")
+    fps: float | None = Field(None, description="control rate of the recorded data, per second")
+    low: list[float] | None = Field(None, description="per-dimension lower bound of the training actions "
+                                                      "(raw units; the default CEM bounds)")
+    high: list[float] | None = Field(None, description="per-dimension upper bound (raw units)")
+    frame_size: list[int] | None = Field(None, description="(height, width) of the training frames before they "
+                                                           "were resized to `image_size`")
+
+
 class InfoResponse(_Response):
     encoder: str
     image_size: int
@@ -148,6 +168,8 @@ class InfoResponse(_Response):
     action_mean: list[float] | None = Field(default=None, description="raw-unit mean of the training actions "
                                             "(the CEM prior's centre; pad warm starts with it)")
     action_std: list[float] | None = Field(default=None, description="raw-unit std of the training actions")
+    action_contract: ActionContract | None = Field(default=None, description="units, relative or absolute, "
+                                                   "hold, bounds and frame size of the model's actions")
 
 
 class HealthResponse(_Response):
