@@ -121,7 +121,7 @@ def test_local_checks_name_the_field(client: CapeClient, frames, kwargs, field) 
 
 
 @pytest.mark.parametrize(("image", "message"), [
-    (np.zeros((8, 8, 3), np.float32), "dtype float32"),
+    (np.full((8, 8, 3), 2.0, np.float32), "dtype float32: its values span"),  # floats must be in [0, 1]
     (np.zeros((8, 8, 5), np.uint8), "shape"),
     (b"not an image", "not a readable image"),
     ("/no/such/file.png", "cannot read"),

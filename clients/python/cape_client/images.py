@@ -1,8 +1,16 @@
-"""Images in the forms a robot has them -> the base64 PNG/JPEG strings the wire carries.
+"""Images in the forms robot code holds them -> the base64 PNG/JPEG strings the wire carries.
 
-Accepted: numpy arrays (H, W, 3) uint8 (also (H, W) grey and (H, W, 4) RGBA), PIL images, file paths, and
-raw PNG/JPEG bytes. PNG/JPEG bytes and files are sent unchanged (re-encoding would only cost time, and for
-JPEG lose quality again); everything else is encoded in the client's `image_format`.
+Accepted:
+- arrays: numpy arrays and anything with `__array__` (a torch tensor on the CPU, read without importing
+  torch), in HWC `(H, W, C)` or CHW `(C, H, W)` layout with C = 3 (RGB), 4 (RGBA) or 1 (grey), or `(H, W)`
+  grey; a batch of one `(1, H, W, C)` / `(1, C, H, W)` is unwrapped. dtype uint8 (0..255) or float in
+  [0, 1] (a LeRobot item: float32 CHW), converted as round(x * 255). HWC is read first when both fit.
+- PIL images, file paths, and raw PNG/JPEG bytes.
+Anything else is refused with a `CapeRequestError` that names the shape and dtype it got (NaN/inf, floats
+outside [0, 1], other dtypes, batches of more than one, other channel counts, empty arrays): a guess such as
+"floats are 0..255" or "take the first image of the batch" would plan on the wrong picture silently.
+PNG/JPEG bytes and files are sent unchanged (re-encoding would only cost time, and for JPEG lose quality
+again); everything else is encoded in the client's `image_format`.
 A `str` is a file path, never base64: an accidental base64 string must not be read as a path silently,
 so it fails with "no such file" instead.
 """
@@ -13,16 +21,26 @@ import base64
 import io
 import os
 from pathlib import Path
-from typing import Literal, Union
+from typing import Any, Literal, NoReturn, Protocol, Union
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from cape_client.errors import CapeRequestError
 
-ImageFormat = Literal["png", "jpeg"]
-ImageLike = Union[np.ndarray, Image.Image, str, os.PathLike, bytes, bytearray, memoryview]  # noqa: UP007
 
+class SupportsArray(Protocol):
+    """Anything numpy can read as an array: a torch tensor, a JAX array, an xarray..."""
+
+    def __array__(self, *args: Any, **kwargs: Any) -> np.ndarray: ...
+
+
+ImageFormat = Literal["png", "jpeg"]
+ImageLike = Union[np.ndarray, SupportsArray, Image.Image, str, os.PathLike, bytes, bytearray, memoryview]  # noqa: UP007
+
+ACCEPTED = ("accepted: (H, W, 3) or (3, H, W) arrays (also 4 = RGBA or 1 = grey channels, (H, W) grey, and a "
+            "batch of one) of uint8 0..255 or float 0..1; PIL images; file paths; PNG/JPEG bytes")
+_CHANNELS = (1, 3, 4)
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 _JPEG_MAGIC = b"\xff\xd8\xff"
 
@@ -40,15 +58,73 @@ def image_bytes(image: ImageLike, fmt: ImageFormat = "png", *, quality: int = 90
         return _from_path(Path(image), fmt, quality, field)
     if isinstance(image, Image.Image):
         return _encode(image, fmt, quality)
-    if isinstance(image, np.ndarray):
-        return _encode(Image.fromarray(_check_array(image, field)), fmt, quality)
-    raise CapeRequestError(f"unsupported image type {type(image).__name__}: pass a (H, W, 3) uint8 numpy "
-                           "array, a PIL image, a file path or PNG/JPEG bytes", field)
+    return _encode(Image.fromarray(image_array(image, field)), fmt, quality)
 
 
 def image_b64(image: ImageLike, fmt: ImageFormat = "png", *, quality: int = 90, field: str = "image") -> str:
     """Any accepted image -> the base64 string of its PNG/JPEG bytes (what the wire contract calls an image)."""
     return base64.b64encode(image_bytes(image, fmt, quality=quality, field=field)).decode("ascii")
+
+
+def image_array(image: np.ndarray | SupportsArray, field: str = "image") -> np.ndarray:
+    """An accepted array (any layout, dtype and batch of one above) -> (H, W) or (H, W, 3|4) uint8."""
+    array = _as_numpy(image, field)
+    _refuse_if(array.size == 0, array, "it is empty", field)
+    return _to_uint8(_to_hwc(_unbatch(array, field), field), field)
+
+
+def _as_numpy(image: Any, field: str) -> np.ndarray:
+    if isinstance(image, np.ndarray):
+        return image
+    if not hasattr(image, "__array__"):
+        raise CapeRequestError(f"unsupported image type {type(image).__name__}; {ACCEPTED}", field)
+    try:  # a tensor on a GPU, or one that requires grad, refuses: say how to hand it over
+        return np.asarray(image)
+    except (TypeError, RuntimeError, ValueError) as exc:
+        raise CapeRequestError(f"cannot read {type(image).__name__} as an array ({exc}); pass a CPU array, "
+                               f"e.g. tensor.detach().cpu(); {ACCEPTED}", field) from exc
+
+
+def _unbatch(array: np.ndarray, field: str) -> np.ndarray:
+    if array.ndim == 4:
+        _refuse_if(array.shape[0] != 1, array, f"it is a batch of {array.shape[0]}: pass one image at a time", field)
+        return array[0]
+    return array
+
+
+def _to_hwc(array: np.ndarray, field: str) -> np.ndarray:
+    if array.ndim == 2:
+        return array
+    _refuse_if(array.ndim != 3, array, f"it has {array.ndim} dimensions", field)
+    if array.shape[2] in _CHANNELS:  # HWC first: the layout of cameras, OpenCV and PIL
+        hwc = array
+    elif array.shape[0] in _CHANNELS:  # CHW: torch and LeRobot
+        hwc = np.moveaxis(array, 0, 2)
+    else:
+        _refuse(array, f"neither its first nor its last axis is {'/'.join(map(str, _CHANNELS))} channels", field)
+    return hwc[:, :, 0] if hwc.shape[2] == 1 else hwc
+
+
+def _to_uint8(array: np.ndarray, field: str) -> np.ndarray:
+    if array.dtype == np.uint8:
+        return np.ascontiguousarray(array)
+    _refuse_if(not np.issubdtype(array.dtype, np.floating), array, "its dtype is neither uint8 nor float", field)
+    values = array.astype(np.float64)
+    _refuse_if(not np.isfinite(values).all(), array, "it holds NaN or infinite values", field)
+    low, high = float(values.min()), float(values.max())
+    _refuse_if(low < 0.0 or high > 1.0, array, f"its values span [{low:g}, {high:g}], not [0, 1] (floats in 0..255: "
+               "divide by 255 or cast to uint8)", field)
+    return np.rint(values * 255.0).astype(np.uint8)  # round(x * 255): uint8 -> /255 -> back is exact
+
+
+def _refuse_if(condition: bool, array: np.ndarray, why: str, field: str) -> None:
+    if condition:
+        _refuse(array, why, field)
+
+
+def _refuse(array: np.ndarray, why: str, field: str) -> NoReturn:
+    raise CapeRequestError(f"image array of shape {list(array.shape)} and dtype {array.dtype}: {why}; {ACCEPTED}",
+                           field)
 
 
 def _from_bytes(data: bytes, fmt: ImageFormat, quality: int, field: str) -> bytes:
@@ -67,15 +143,6 @@ def _from_path(path: Path, fmt: ImageFormat, quality: int, field: str) -> bytes:
     except OSError as exc:
         raise CapeRequestError(f"cannot read image file {path}: {exc.strerror or exc}", field) from exc
     return _from_bytes(data, fmt, quality, field)
-
-
-def _check_array(array: np.ndarray, field: str) -> np.ndarray:
-    # Floats are refused rather than guessed at: [0, 1] and [0, 255] conventions both exist.
-    if array.dtype != np.uint8:
-        raise CapeRequestError(f"image array has dtype {array.dtype}; expected uint8 (H, W, 3) in 0..255", field)
-    if array.ndim == 2 or (array.ndim == 3 and array.shape[2] in (3, 4)):
-        return np.ascontiguousarray(array)
-    raise CapeRequestError(f"image array has shape {list(array.shape)}; expected (H, W, 3) uint8", field)
 
 
 def _encode(image: Image.Image, fmt: ImageFormat, quality: int) -> bytes:
