@@ -18,6 +18,7 @@ from safetensors import SafetensorError, safe_open
 
 from cape.atomic import save_safetensors_atomic
 from cape.config import CapeConfig
+from cape.contract import ActionContract
 from cape.errors import CheckpointError
 from cape.model import CapeModel
 
@@ -48,6 +49,8 @@ def save_checkpoint(model: CapeModel, path: str | Path, *, metadata: dict[str, A
         "weights_sha256": _weights_digest(tensors),
         "metadata": json.dumps(metadata or {}, default=str),
     }
+    if model.action_contract is not None:
+        header["action_contract"] = json.dumps(model.action_contract.to_dict())
     save_safetensors_atomic(tensors, path, header)
     return path
 
@@ -71,9 +74,24 @@ def load_checkpoint(path: str | Path, *, device: str | torch.device = "cpu",
     has_encoder = any(k.startswith("encoder.") for k in tensors)
     model = CapeModel(config, pretrained=pretrained_encoder and not has_encoder)
     _load_state(model, tensors, path, has_encoder)
+    model.set_action_contract(_read_contract(meta, path, config.action_dim))
     model.checkpoint_info = CheckpointInfo(path, file_sha256(path), int(meta["format_version"]),
                                            json.loads(meta.get("metadata", "{}")))
     return model.to(device).eval()
+
+
+def _read_contract(meta: dict[str, str], path: Path, action_dim: int) -> ActionContract | None:
+    """Checkpoints written before the contract was recorded have none."""
+    if "action_contract" not in meta:
+        return None
+    try:
+        contract = ActionContract.from_dict(json.loads(meta["action_contract"]))
+    except (ValueError, TypeError, KeyError) as exc:
+        raise CheckpointError(f"{path}: the stored action contract is invalid: {exc!r}") from exc
+    if len(contract.low) != action_dim:
+        raise CheckpointError(f"{path}: the action contract has {len(contract.low)} bounds for "
+                              f"{action_dim}-dim actions")
+    return contract
 
 
 def file_sha256(path: str | Path) -> str:

@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from cape.config import CapeConfig
+from cape.contract import ActionContract
 from cape.encoders import build_encoder
 from cape.errors import CapeInputError
 
@@ -236,6 +237,7 @@ class CapeModel(nn.Module):
         self.register_buffer("action_std", torch.ones(cfg.action_dim))
         self.register_buffer("pixel_mean", torch.tensor(self.encoder.mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(self.encoder.std).view(1, 3, 1, 1), persistent=False)
+        self.action_contract: ActionContract | None = None  # what the actions mean; set_action_contract
         nn.init.normal_(self.empty_query, std=0.02)
         nn.init.normal_(self.pos, std=0.02)
 
@@ -341,6 +343,13 @@ class CapeModel(nn.Module):
                                  f"and {tuple(std.shape)}", field="action_stats")
         self.action_mean.copy_(mean)
         self.action_std.copy_(torch.where(std < 1e-6, torch.ones_like(std), std))
+
+    def set_action_contract(self, contract: ActionContract | None) -> None:
+        """Record the training data's action contract (stored in the checkpoint, reported by the server)."""
+        if contract is not None and len(contract.low) != self.config.action_dim:
+            raise CapeInputError(f"action contract has {len(contract.low)} bounds, the model's actions "
+                                 f"{self.config.action_dim} dims", field="action_contract")
+        self.action_contract = contract
 
     @property
     def dtype(self) -> torch.dtype:

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import threading
+from collections import deque
+
+import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 _LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)
@@ -27,3 +31,25 @@ class Metrics:
         self.timeouts = Counter("cape_request_timeouts", "requests past their deadline", registry=r)
         self.goal_cache = Counter("cape_goal_cache", "goal-encoding cache lookups", ["result"], registry=r)
         self.ready = Gauge("cape_ready", "1 once the model is loaded and warmed up", registry=r)
+
+
+class RecentTimes:
+    """The last `size` durations in ms of one kind of job (/v1/info's `recent_plan_ms`): what a client can
+    expect now, under today's load, which the all-time Prometheus histogram does not say."""
+
+    def __init__(self, size: int = 100) -> None:
+        self._ms: deque[float] = deque(maxlen=size)
+        self._lock = threading.Lock()  # added to by the worker thread, read by request handlers
+
+    def add(self, ms: float) -> None:
+        with self._lock:
+            self._ms.append(float(ms))
+
+    def summary(self) -> dict[str, float]:
+        """{count, p50, p95, last} in ms; empty before the first job."""
+        with self._lock:
+            ms = np.asarray(self._ms, dtype=np.float64)
+        if not ms.size:
+            return {}
+        return {"count": float(ms.size), "p50": float(np.median(ms)), "p95": float(np.percentile(ms, 95)),
+                "last": float(ms[-1])}

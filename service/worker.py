@@ -25,7 +25,7 @@ from cape.allocator import keep_freed_memory
 from cape.model import CapeModel
 from service.engine import Engine, warmup_jobs
 from service.jobs import Job
-from service.metrics import Metrics
+from service.metrics import Metrics, RecentTimes
 from service.settings import Settings
 
 log = logging.getLogger("cape.service")
@@ -60,6 +60,7 @@ class Worker:
         self._cond = threading.Condition()
         self._stopping = False
         self._thread = threading.Thread(target=self._main, name="cape-worker", daemon=True)
+        self.recent_plan_ms = RecentTimes()
 
     @property
     def model(self) -> CapeModel:
@@ -199,14 +200,21 @@ class Worker:
                 self._run_one(w)
             return
         for w, r in zip(live, results, strict=True):
-            _deliver(w, r, started)
+            self._deliver(w, r, started)
 
     def _run_one(self, work: _Work) -> None:
         started = time.monotonic()
         try:
-            _deliver(work, self._execute(work.kind, [work.job])[0], started)
+            self._deliver(work, self._execute(work.kind, [work.job])[0], started)
         except Exception as exc:
             work.future.set_exception(exc)
+
+    def _deliver(self, work: _Work, result: dict[str, Any], started: float) -> None:
+        if "timing_ms" in result:
+            result["timing_ms"]["queue"] = 1000 * (started - work.enqueued)
+            if work.kind == "plan":  # queue wait + encode + CEM: what a plan costs a caller now
+                self.recent_plan_ms.add(sum(result["timing_ms"][k] for k in ("queue", "encode", "plan")))
+        work.future.set_result(result)
 
     def _execute(self, kind: str, jobs: list[Any]) -> list[dict[str, Any]]:
         assert self.engine is not None  # the loop runs only after a successful load
@@ -220,9 +228,3 @@ class Worker:
             work.future.set_exception(TimeoutError("the request's deadline passed while it was queued"))
             return False
         return True
-
-
-def _deliver(work: _Work, result: dict[str, Any], started: float) -> None:
-    if "timing_ms" in result:
-        result["timing_ms"]["queue"] = 1000 * (started - work.enqueued)
-    work.future.set_result(result)

@@ -36,6 +36,11 @@ class DatasetMeta:
     fps: float = 10.0
     frame_stride: int = 1  # simulator/recorder steps between two stored frames
     info: dict[str, Any] = field(default_factory=dict)
+    # The action contract's facts that only the data's source knows (cape.contract); None = not recorded,
+    # and the trainer falls back to the range the actions cover.
+    action_relative: bool | None = None
+    action_low: tuple[float, ...] | None = None
+    action_high: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -134,7 +139,9 @@ def open_dataset(path: str | Path) -> Dataset:
 def _read_meta(header: dict[str, str], path: Path) -> DatasetMeta:
     try:
         meta = json.loads(header["meta"])
-        meta["action_names"] = tuple(meta["action_names"])
+        for key in ("action_names", "action_low", "action_high"):
+            if meta.get(key) is not None:
+                meta[key] = tuple(meta[key])
         return DatasetMeta(**meta)
     except (KeyError, TypeError, ValueError) as exc:  # missing, malformed or unknown metadata fields
         raise DatasetError(f"{path}: the dataset metadata header is missing or invalid: {exc!r}") from exc
@@ -154,6 +161,9 @@ def _validate_index(frame_shape: tuple[int, ...], actions: np.ndarray, ends: np.
         raise DatasetError(f"{where}: actions must be (N, A) with N = {n} frames, got {actions.shape}")
     if len(meta.action_names) != actions.shape[1]:
         raise DatasetError(f"{where}: {len(meta.action_names)} action names for action dimension {actions.shape[1]}")
+    for name, bound in (("action_low", meta.action_low), ("action_high", meta.action_high)):
+        if bound is not None and len(bound) != actions.shape[1]:
+            raise DatasetError(f"{where}: {name} has {len(bound)} values for action dimension {actions.shape[1]}")
     if state is not None and (state.ndim != 2 or state.shape[0] != n):
         raise DatasetError(f"{where}: state must be (N, S) with N = {n}, got {state.shape}")
     if ends.ndim != 1 or len(ends) == 0:

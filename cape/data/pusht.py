@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from cape.data.format import DatasetMeta, write_dataset
+from cape.progress import progress_bar
 from cape.sim.pusht import ACTION_NAMES, ACTION_UNITS, GENERATOR, STATE_NAMES, PushTSim, PushTState
 
 MAX_MOVE = 80.0  # px per model step; the PD controller covers ~96 % of it in 5 sim steps
@@ -166,20 +167,19 @@ def _worker(args: tuple[np.random.SeedSequence, int, int, int]) -> Trajectory:
 
 def generate_dataset(cfg: GeneratorConfig, out: str | Path, progress: bool = True) -> dict[str, float]:
     """Generate `cfg.episodes` episodes with `cfg.workers` processes and write them to `out` atomically."""
-    from tqdm import tqdm
-
     jobs = [(s, cfg.steps, cfg.stride, cfg.image_size) for s in episode_seeds(cfg.seed, cfg.episodes)]
     ctx = mp.get_context("spawn" if cfg.workers > 1 else "fork")
     with ctx.Pool(cfg.workers) as pool:
-        trajs = list(tqdm(pool.imap(_worker, jobs, chunksize=8), total=len(jobs), disable=not progress,
-                          desc="pusht episodes", unit="ep"))
+        trajs = list(progress_bar(pool.imap(_worker, jobs, chunksize=8), total=len(jobs), disable=not progress,
+                                  desc="pusht episodes", unit="ep"))
     frames = np.concatenate([t.frames for t in trajs])
     actions = np.concatenate([np.vstack([t.actions, np.zeros((1, 2), np.float32)]) for t in trajs])
     states = np.concatenate([t.states for t in trajs])
     ends = np.cumsum([len(t.frames) for t in trajs])
     share = block_moving_share(states, ends)
     meta = DatasetMeta(action_names=ACTION_NAMES, action_units=ACTION_UNITS, fps=10.0 / cfg.stride,
-                       frame_stride=cfg.stride,
+                       frame_stride=cfg.stride, action_relative=True,
+                       action_low=(-MAX_MOVE,) * len(ACTION_NAMES), action_high=(MAX_MOVE,) * len(ACTION_NAMES),
                        info={"generator": GENERATOR, "seed": cfg.seed, "steps": cfg.steps,
                              "image_size": cfg.image_size, "block_moving_share": share,
                              "state_names": list(STATE_NAMES)})

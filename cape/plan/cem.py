@@ -154,9 +154,11 @@ def plan(model: CapeModel, ctx: Context, goal: torch.Tensor, cfg: CEMConfig, *, 
     ctx: Context of B current images; goal: (B, p) goal tokens (`goal_tokens`);
     warm_start: (B, H, A) normalised initial mean; seeds: B integers (problem b uses seeds[b]);
     cost_fn: replaces the model's cost (normalised (B, N, H, A) -> (B, N)), e.g. for tests.
+    bounds: raw-unit limits; None = the model's recorded action range (`model.action_contract`), if any.
     Returns actions (B, m, A) in raw units and a PlanInfo.
     """
     t0 = time.perf_counter()
+    bounds = bounds if bounds is not None else default_bounds(model)
     _check(model, ctx, goal, cfg, warm_start=warm_start, seeds=seeds)
     dev = ctx.tokens.device
     seeds = list(seeds) if seeds is not None else [secrets.randbits(63) for _ in range(ctx.batch)]
@@ -222,6 +224,12 @@ def plan_images(model: CapeModel, images: torch.Tensor, goals: torch.Tensor, cfg
     actions, info = plan(model, ctx, goal, cfg, **kwargs)  # type: ignore[arg-type]
     info.timing_ms["encode"] = encode_ms
     return actions, info
+
+
+def default_bounds(model: CapeModel) -> Bounds | None:
+    """The bounds of the model's training actions (its action contract); None where none was recorded."""
+    contract = model.action_contract
+    return None if contract is None else Bounds(list(contract.low), list(contract.high))
 
 
 def _initial_mean(model: CapeModel, ctx: Context, cfg: CEMConfig,

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-from cape_client.wire import InfoResponse
+from cape_client.wire import ActionContract, InfoResponse
 from fastapi import APIRouter, Depends, Request
 
 import cape
+from cape.model import CapeModel
 from service.auth import require_api_key
 from service.deps import ERRORS, require_ready, settings_of, worker_of
 
@@ -32,4 +33,10 @@ async def info(request: Request) -> InfoResponse:
         default_space=s.default_space,
         limits={k: getattr(s, k) for k in _LIMITS},
         batching={"max_batch": s.max_batch, "max_wait_ms": s.max_wait_ms, "queue_size": s.queue_size},
-        action_mean=engine.model.action_mean.tolist(), action_std=engine.model.action_std.tolist())
+        action_mean=engine.model.action_mean.tolist(), action_std=engine.model.action_std.tolist(),
+        action_contract=_contract(engine.model), recent_plan_ms=worker_of(request).recent_plan_ms.summary())
+
+
+def _contract(model: CapeModel) -> ActionContract | None:
+    c = model.action_contract
+    return None if c is None else ActionContract(names=list(model.config.action_names), **c.to_dict())

@@ -170,6 +170,9 @@ class InfoResponse(_Response):
     action_std: list[float] | None = Field(default=None, description="raw-unit std of the training actions")
     action_contract: ActionContract | None = Field(default=None, description="units, relative or absolute, "
                                                    "hold, bounds and frame size of the model's actions")
+    recent_plan_ms: dict[str, float] = Field(default_factory=dict, description="the server's last plans (up "
+                                             "to 100): count, p50, p95 and last, in ms of queue wait + "
+                                             "encoding + CEM; lower `iterations`/`samples` when they are high")
 
 
 class HealthResponse(_Response):

@@ -20,6 +20,7 @@ from cape.errors import DatasetError  # noqa: E402
 CAMERAS = ("observation.images.top", "observation.images.wrist")
 LENGTHS = (10, 9, 11)
 FPS = 10
+STATS_LOW, STATS_HIGH = [-1.0, -2.0, -3.0], [4.0, 12.0, 6.0]  # meta/stats.json's action min / max
 W, H = 64, 48  # not square: the importer resizes to image_size x image_size
 
 
@@ -55,6 +56,8 @@ def write_lerobot(root: Path, episodes_meta: bool = True, files: tuple[tuple[int
                          "observation.state": {"dtype": "float32", "shape": [2], "names": None}}}
     (root / "meta").mkdir(parents=True)
     (root / "meta" / "info.json").write_text(json.dumps(info))
+    # Wider than the actions (max [2, 10, 5]): the contract's bounds must come from here, not the data.
+    (root / "meta" / "stats.json").write_text(json.dumps({"action": {"min": STATS_LOW, "max": STATS_HIGH}}))
     starts = np.concatenate([[0], np.cumsum(LENGTHS)])
     ep_rows = []
     for file_index, eps in enumerate(files):
@@ -192,3 +195,31 @@ def test_episode_index_beyond_the_video(tmp_path: Path) -> None:
     pq.write_table(pa.Table.from_pylist(table), path)
     with pytest.raises(DatasetError, match=r"episode 2 frame 0 wants t = 6.900 s.*shorter than the data"):
         import_lerobot(LeRobotImport(root, image_size=16), tmp_path / "x.safetensors")
+
+
+def test_the_action_bounds_come_from_meta_stats(lerobot_root: Path, tmp_path: Path) -> None:
+    import_lerobot(LeRobotImport(root=lerobot_root, image_size=16), tmp_path / "out.safetensors")
+    meta = open_dataset(tmp_path / "out.safetensors").meta
+    assert (meta.action_low, meta.action_high) == (tuple(STATS_LOW), tuple(STATS_HIGH))
+
+
+@pytest.mark.parametrize("stats", ['{"action": {"min": [0, 0], "max": [1, 1]}}', '{"action": {"min": "x"}}',
+                                   '{"other": {}}'])
+def test_unusable_stats_leave_the_bounds_unrecorded(lerobot_root: Path, tmp_path: Path, stats: str) -> None:
+    import shutil
+
+    root = tmp_path / "ds"
+    shutil.copytree(lerobot_root, root)
+    (root / "meta" / "stats.json").write_text(stats)
+    import_lerobot(LeRobotImport(root=root, image_size=16), tmp_path / "out.safetensors")
+    assert open_dataset(tmp_path / "out.safetensors").meta.action_low is None
+
+
+def test_corrupt_stats_json_is_named(lerobot_root: Path, tmp_path: Path) -> None:
+    import shutil
+
+    root = tmp_path / "ds"
+    shutil.copytree(lerobot_root, root)
+    (root / "meta" / "stats.json").write_text("{not json")
+    with pytest.raises(DatasetError, match=r"stats\.json is not valid JSON"):
+        import_lerobot(LeRobotImport(root=root, image_size=16), tmp_path / "out.safetensors")
