@@ -8,6 +8,16 @@ import sys
 from cape.allocator import keep_freed_memory
 from cape.cli import bench, data, evaluate, plan, serve, train
 from cape.errors import CapeError
+from cape.extras import missing_extra, require_extras
+
+# The extras each command needs, checked before it starts (before any worker pool); the DINOv2 extra
+# depends on the checkpoint and is reported when its import fails (cape/extras.py).
+COMMAND_EXTRAS: dict[tuple[str, ...], tuple[str, ...]] = {
+    ("serve",): ("serve",), ("bench", "serve"): ("serve",),
+    ("data", "pusht"): ("sim",), ("data", "lerobot"): ("data",),
+    ("eval", "mpc"): ("sim",), ("eval", "ranking"): ("sim",),
+}
+GENERATES_UNLESS_DATA = {("eval", "retrieval"), ("eval", "actions"), ("eval", "probe")}  # PushT episodes: sim
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -18,14 +28,38 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def command_path(args: argparse.Namespace) -> tuple[str, ...]:
+    """("data", "pusht") for `cape data pusht ...`, ("train",) for `cape train ...`."""
+    sub = getattr(args, f"{args.command}_command", None)
+    return (args.command, sub) if sub else (args.command,)
+
+
+def needed_extras(args: argparse.Namespace) -> tuple[str, ...]:
+    path = command_path(args)
+    simulates = path in GENERATES_UNLESS_DATA and getattr(args, "data", None) is None
+    if simulates or getattr(args, "hard_negatives", False):  # cape train --hard-negatives renders PushT frames
+        return (*COMMAND_EXTRAS.get(path, ()), "sim")
+    return COMMAND_EXTRAS.get(path, ())
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     keep_freed_memory()  # every command runs forwards in a loop (cape/allocator.py)
+    name = "cape " + " ".join(command_path(args))
     try:
+        require_extras(*needed_extras(args))
         return int(args.func(args) or 0)
+    except ModuleNotFoundError as exc:
+        if (extra := missing_extra(exc)) is None:
+            raise
+        return _fail(name, extra)
     except (CapeError, ValueError, FileNotFoundError) as exc:
-        print(f"cape {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        return _fail(name, exc)
+
+
+def _fail(name: str, exc: Exception) -> int:
+    print(f"{name}: error: {exc}", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":

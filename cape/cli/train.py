@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -34,10 +35,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ckpt-every", type=int, default=500)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    p.add_argument("--resume", action="store_true", help="continue from --out's checkpoint and optimizer state")
+    again = p.add_mutually_exclusive_group()  # an existing run in --out: continue it or replace it, never mix
+    again.add_argument("--resume", action="store_true", help="continue from --out's checkpoint and optimizer state")
+    again.add_argument("--overwrite", action="store_true",
+                       help="replace the run already in --out (its model, optimizer state and log)")
     p.add_argument("--init", default=None, metavar="CHECKPOINT",
                    help="fine-tune from this checkpoint (its preset and action statistics; --preset is ignored) "
                         "with a fresh optimizer and schedule, e.g. the bundled demo on your own PushT data")
+    p.add_argument("--renormalize-actions", action="store_true",
+                   help="with --init: normalise actions with this data's mean and std instead of the checkpoint's "
+                        "(for data on another scale; the trainer warns when they are far apart)")
     p.add_argument("--no-pretrained", action="store_true", help="random encoder weights (tests, benchmarks)")
     p.set_defaults(func=_train)
 
@@ -46,12 +53,14 @@ def _train(args: argparse.Namespace) -> int:
     import torch
 
     from cape.config import CapeConfig
+    from cape.train.run_folder import check_data, check_out, clear_run
     from cape.train.trainer import TrainConfig, Trainer
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    if args.init and args.no_context_encoder:
-        raise ValueError("--no-context-encoder changes the architecture: it cannot be combined with --init")
+    _check_flags(args)
+    check_data(Path(args.data))
+    check_out(Path(args.out), args.resume, args.overwrite)
     model_cfg = CapeConfig.preset(args.preset)
     if args.no_context_encoder:
         model_cfg = model_cfg.replace(n_ctx_layers=0)
@@ -64,7 +73,10 @@ def _train(args: argparse.Namespace) -> int:
                       hard_negatives=args.hard_negatives)
     trainer = Trainer(model_cfg, args.data, args.out, cfg, resume=args.resume, pretrained=not args.no_pretrained,
                       metadata={"init": args.init,
-                                "command": "cape train " + " ".join(_argv())}, init=args.init)
+                                "command": "cape train " + " ".join(_argv())}, init=args.init,
+                      renormalize_actions=args.renormalize_actions)
+    if args.overwrite and trainer.rank == 0:
+        clear_run(trainer.out)  # only now: a run that fails to start keeps the old files
     history = trainer.run()
     if trainer.rank == 0 and history:
         last = history[-1]
@@ -75,6 +87,13 @@ def _train(args: argparse.Namespace) -> int:
     if torch.distributed.is_initialized():
         torch.distributed.destroy_process_group()
     return 0
+
+
+def _check_flags(args: argparse.Namespace) -> None:
+    if args.init and args.no_context_encoder:
+        raise ValueError("--no-context-encoder changes the architecture: it cannot be combined with --init")
+    if args.renormalize_actions and not args.init:
+        raise ValueError("--renormalize-actions applies to --init (a new run always uses its data's statistics)")
 
 
 def _argv() -> list[str]:

@@ -32,6 +32,7 @@ import numpy as np
 
 from cape.data.format import DatasetMeta, write_dataset
 from cape.errors import DatasetError
+from cape.progress import progress_bar
 
 _CHUNK_FILE = re.compile(r"chunk-(\d+)[/\\]file-(\d+)\.parquet$")
 
@@ -74,7 +75,7 @@ def import_lerobot(spec: LeRobotImport, out: str | Path) -> dict[str, Any]:
     episodes = _read_episodes(root, spec, float(info.get("fps", 10.0)))
     reader = _FrameReader(root, info, camera, spec.image_size)
     frames, actions, states, ends, skipped = [], [], [], [], 0
-    for ep in episodes:
+    for ep in progress_bar(episodes, desc="lerobot episodes", unit="ep"):  # DROID-sized imports take hours
         keep = slice(None, None, spec.stride)
         f, a = reader.frames(ep)[keep], ep.actions[keep]
         if len(f) < 2:  # a native episode needs a transition; too short after striding

@@ -48,16 +48,31 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--horizons {args.horizons}: none in [1, {model.config.horizon}] (the model's)")
     source, episodes = held_out(args, model, args.steps)
     result = retrieval_eval(model, source, episodes, horizons=horizons, ks=KS, pool_episodes=args.pool_episodes)
-    print_table(result, len(episodes), args.pool_episodes)
-    write_json(args.json, to_json(result, args, len(episodes)))
+    used = describe_source(args, model, source, episodes)
+    print_table(result, used, args.pool_episodes)
+    write_json(args.json, {**to_json(result, args, len(episodes)), "source": used})
     if args.png is not None:
         print(f"wrote {_png(model, source, episodes[:args.pool_episodes], max(horizons), args)}")
     return 0
 
 
-def print_table(result: RetrievalResult, episodes: int, pool_episodes: int) -> None:
+def describe_source(args: argparse.Namespace, model: CapeModel, source: Any, episodes: list[int]) -> str:
+    """What the figures were measured on: generated episodes, or which episodes of which file (a file is
+    read from its first episode on, whatever split it was trained with: say when it is the training file)."""
+    n = len(episodes)
+    if args.data is None:
+        return f"{n} held-out episodes generated from seed {args.seed}"
+    used = f"episodes 0-{n - 1} of {args.data.name} ({n} of its {source.num_episodes})"
+    info = getattr(model, "checkpoint_info", None)
+    trained_on = info.metadata.get("data") if info is not None else None
+    if trained_on and Path(trained_on).resolve() == args.data.resolve():
+        return used + ", the checkpoint's training file: not held out (its validation split is random)"
+    return used
+
+
+def print_table(result: RetrievalResult, used: str, pool_episodes: int) -> None:
     sizes = "/".join(str(s) for s in result.pool_sizes)
-    print(f"future-state retrieval: {episodes} held-out episodes, pools of {pool_episodes} episodes "
+    print(f"future-state retrieval: {used}; pools of {pool_episodes} episodes "
           f"({sizes} frames), own frame removed; Hit@k in %")
     head = [f"{METHODS[m]} Hit@{k}" for m in METHODS for k in KS]
     print("   h  queries  " + "  ".join(f"{h:>16}" for h in head))

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -27,12 +28,13 @@ from cape.errors import CapeInputError
 from cape.eval.retrieval import retrieval_eval
 from cape.loss import LossConfig, goal_convergent_loss
 from cape.model import CapeModel
+from cape.progress import progress_bar
+from cape.train.fine_tune import stats_warning
 from cape.train.forward import BranchForward, BranchInputs, branch_inputs
 from cape.train.hard_negatives import PushTHardNegatives
+from cape.train.run_folder import CURVE_FILE, LOG_FILE, MODEL_FILE
 from cape.train.state import TRAIN_STATE, load_train_state, save_train_state
 from cape.train.state_targets import StateTargets
-
-MODEL_FILE = "model.safetensors"
 
 
 @dataclass(frozen=True)
@@ -112,10 +114,11 @@ class Trainer:
 
     def __init__(self, model_cfg: CapeConfig, data: str | Path, out: str | Path, cfg: TrainConfig,
                  resume: bool = False, pretrained: bool = True, metadata: dict | None = None,
-                 init: str | Path | None = None) -> None:
+                 init: str | Path | None = None, renormalize_actions: bool = False) -> None:
         """`init`: fine-tune from this checkpoint (its config and action statistics; `model_cfg` is ignored)
-        instead of starting from random weights; `resume` of an existing run takes precedence."""
-        self.cfg, self.out = cfg, Path(out)
+        instead of starting from random weights; `resume` of an existing run takes precedence.
+        `renormalize_actions`: with `init`, normalise actions with the new data's statistics instead."""
+        self.cfg, self.out, self.renormalize_actions = cfg, Path(out), renormalize_actions
         self.rank, self.world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
         self.device = self._setup_device()
         self.ds = open_dataset(data)
@@ -180,7 +183,17 @@ class Trainer:
         if model.config.action_dim != self.ds.action_dim:
             raise CapeInputError(f"--init {path} takes {model.config.action_dim}-dim actions, the dataset has "
                                  f"{self.ds.action_dim}: fine-tune on data with the same action space", "init")
+        self._fit_action_stats(model, path)
         return model
+
+    def _fit_action_stats(self, model: CapeModel, path: Path) -> None:
+        """Keep the checkpoint's action statistics (warning when the data's are far off), or adopt the data's."""
+        mean, std = action_stats(self.ds, self.split.train)
+        old = (model.action_mean.cpu().numpy(), model.action_std.cpu().numpy())
+        if self.renormalize_actions:
+            model.set_action_stats(torch.from_numpy(mean), torch.from_numpy(std))
+        elif self.rank == 0 and (warning := stats_warning(str(path), old, (mean, std))):
+            print(f"warning: {warning}", file=sys.stderr)
 
     def _wrap(self, module: BranchForward) -> torch.nn.Module:
         module.to(self.device)
@@ -236,10 +249,9 @@ class Trainer:
 
     def run(self, progress: bool = True) -> list[dict]:
         """Train to `cfg.steps`, validating and checkpointing on the way; returns the history."""
-        from tqdm import tqdm
-
         cfg = self.cfg
-        bar = tqdm(total=cfg.steps, initial=self.step, disable=not progress or self.rank != 0, desc="train")
+        bar = progress_bar(total=cfg.steps, initial=self.step, disable=not progress or self.rank != 0, desc="train",
+                           unit="step")
         t0, samples0 = time.perf_counter(), self.step
         while self.step < cfg.steps:
             rec = self.train_step()
@@ -257,13 +269,13 @@ class Trainer:
                 self.save()
         bar.close()
         if self.rank == 0:
-            plot_curve(self.history, self.out / "curve.png")
+            plot_curve(self.history, self.out / CURVE_FILE)
         return self.history
 
     def _log(self, rec: dict) -> None:
         if self.rank == 0:
             self.out.mkdir(parents=True, exist_ok=True)
-            with (self.out / "log.jsonl").open("a") as f:
+            with (self.out / LOG_FILE).open("a") as f:
                 f.write(json.dumps(rec) + "\n")
 
 

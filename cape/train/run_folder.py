@@ -1,0 +1,48 @@
+"""The files of one training run (`cape train --out DIR`), and the rules that keep two runs apart.
+
+A second run into the same folder would replace the model and append its steps to the first run's log:
+it has to say which it means (`--resume` to continue, `--overwrite` to start afresh).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from cape.errors import CapeInputError, DatasetError
+from cape.train.state import TRAIN_STATE
+
+MODEL_FILE = "model.safetensors"
+LOG_FILE = "log.jsonl"
+CURVE_FILE = "curve.png"
+RUN_FILES = (MODEL_FILE, LOG_FILE, TRAIN_STATE, CURVE_FILE)
+
+
+def existing_run(out: Path) -> list[str]:
+    """The files of an earlier run in `out` (a model or a log is a run); [] for a new or empty folder."""
+    found = [name for name in RUN_FILES if (out / name).exists()]
+    return found if {MODEL_FILE, LOG_FILE} & set(found) else []
+
+
+def check_out(out: Path, resume: bool, overwrite: bool) -> None:
+    """Refuse to train into an earlier run's folder unless told to continue it or to replace it."""
+    found = existing_run(out)
+    if found and not (resume or overwrite):
+        raise CapeInputError(f"--out {out} already holds a run ({', '.join(found)}): pass --resume to continue "
+                             "it, --overwrite to replace it and start its log afresh, or choose another --out", "out")
+
+
+def clear_run(out: Path) -> None:
+    """`--overwrite`: remove the earlier run's files (called once the new run is set up, so a bad flag keeps them)."""
+    for name in RUN_FILES:
+        (out / name).unlink(missing_ok=True)
+
+
+def check_data(path: Path) -> None:
+    """`--data` must be a native dataset file; a folder gets the command that makes one from it."""
+    if not path.is_dir():
+        return
+    if (path / "meta" / "info.json").is_file():
+        raise DatasetError(f"--data {path} is a folder holding a LeRobot dataset, not a native dataset file "
+                           f"(fix: `cape data lerobot {path} --out FILE.safetensors`, then --data FILE.safetensors)")
+    raise DatasetError(f"--data {path} is a folder, not a native dataset file (fix: pass a .safetensors file, "
+                       "e.g. one made by `cape data pusht --out FILE.safetensors` or `cape data lerobot`)")
