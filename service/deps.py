@@ -8,6 +8,7 @@ from typing import Any
 
 from cape_client.wire import ErrorBody
 from fastapi import Request
+from fastapi.security import HTTPBearer
 
 from cape.config import CapeConfig
 from service.errors import ApiError
@@ -15,12 +16,46 @@ from service.jobs import Job
 from service.settings import Settings
 from service.worker import NotReadyError, QueueFullError, Worker
 
-# The error answers every /v1 route can give, for the OpenAPI page.
-ERRORS: dict[int | str, dict[str, Any]] = {
-    s: {"model": ErrorBody, "description": d} for s, d in (
-        (400, "malformed body"), (401, "missing or wrong API key"), (413, "body or image above the limits"),
-        (422, "invalid field (the body names it)"), (503, "not ready, or the queue is full (Retry-After)"),
-        (504, "the request's deadline passed"))}
+# Each error answer the routes can give: (description, an example's code, message and field). Every error
+# body is ErrorBody; service.errors and service.middleware write them.
+_ERROR_DOCS: dict[int, tuple[str, str, str, str | None]] = {
+    400: ("malformed body", "malformed_json", "malformed JSON body: Expecting value: line 1 column 10 (char 9)",
+          "body"),
+    401: ("missing or wrong API key (only when the server has keys)", "unauthorized",
+          "missing or invalid API key (send Authorization: Bearer <key>)", "Authorization"),
+    404: ("no such path", "not_found", "Not Found", None),
+    405: ("the path exists, the method does not", "method_not_allowed", "Method Not Allowed", None),
+    413: ("body or image above the limits", "body_too_large",
+          "request body (Content-Length 40000000) exceeds the server limit max_body_bytes=33554432", "body"),
+    415: ("a Content-Type this route does not parse", "unsupported_media_type",
+          "Content-Type 'text/plain': send application/json", "Content-Type"),
+    422: ("invalid field (the body names it)", "invalid_request",
+          "samples: Input should be greater than or equal to 1", "samples"),
+    503: ("not ready, or the queue is full (Retry-After)", "not_ready", "the model is still loading; retry shortly",
+          None),
+    504: ("the request's deadline passed", "timeout", "the request took longer than request_timeout_s=30.0", None),
+}
+
+
+def error_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI `responses` entries for `statuses`: the ErrorBody schema and an example answer."""
+    return {s: error_response_doc(s) for s in statuses}
+
+
+def error_response_doc(status: int) -> dict[str, Any]:
+    description, code, message, field = _ERROR_DOCS[status]
+    example = {"error": {"code": code, "message": message, "field": field, "request_id": "5f0c2a7e9b1d4c3e"}}
+    return {"model": ErrorBody, "description": description, "content": {"application/json": {"example": example}}}
+
+
+# What every /v1 route can answer (the API key, readiness), and what routes with a body that queue a job add.
+# GET /v1/info has no body and runs no job, so it answers neither 400/413/422 nor 504.
+ERRORS = error_responses(401, 503)
+BODY_ERRORS = error_responses(400, 413, 422, 504)
+# Declares `Authorization: Bearer <key>` in OpenAPI, so /docs and generated clients send it; require_api_key
+# (service.auth) does the check, and decides whether a key is needed at all.
+API_KEY = HTTPBearer(auto_error=False, scheme_name="bearer",
+                     description="an API key from CAPE_API_KEYS; not needed when the server has none")
 
 
 def settings_of(request: Request) -> Settings:

@@ -14,11 +14,11 @@ from fastapi import APIRouter, Depends, Request
 from fastapi.concurrency import run_in_threadpool
 
 from service.auth import require_api_key
-from service.deps import ERRORS, model_config, require_ready, run_job, settings_of
+from service.deps import BODY_ERRORS, ERRORS, model_config, require_ready, run_job, settings_of
 from service.validation import encode_job, predict_job, retrieve_job
 
 router = APIRouter(prefix="/v1", tags=["model"], dependencies=[Depends(require_api_key), Depends(require_ready)],
-                   responses=ERRORS)
+                   responses={**ERRORS, **BODY_ERRORS})
 
 
 @router.post("/encode", response_model=EncodeResponse, summary="Projected state tokens of images")

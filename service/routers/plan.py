@@ -1,10 +1,15 @@
-"""POST /v1/plan: JSON with base64 images, or multipart (files `image` and `goal`) for curl users."""
+"""POST /v1/plan: JSON with base64 images. POST /v1/plan/form: multipart (files `image` and `goal`) for curl.
+
+One content type per documented operation: OpenAPI generators mishandle a body with two (openapi-python-client
+#1451 writes a client that fails at import). /v1/plan still parses multipart too, for clients written before
+/v1/plan/form existed; the spec does not advertise it.
+"""
 
 from __future__ import annotations
 
 import base64
 import json
-from typing import Any
+from typing import Any, Literal
 
 from cape_client.wire import PlanRequest, PlanResponse
 from fastapi import APIRouter, Depends, Request
@@ -13,31 +18,66 @@ from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
 from service.auth import require_api_key
-from service.deps import ERRORS, elapsed_ms, model_config, require_ready, run_job, settings_of
+from service.deps import (
+    BODY_ERRORS,
+    ERRORS,
+    elapsed_ms,
+    error_responses,
+    model_config,
+    require_ready,
+    run_job,
+    settings_of,
+)
 from service.errors import ApiError, body_validation_error
 from service.validation import plan_job
 
-router = APIRouter(prefix="/v1", tags=["plan"], dependencies=[Depends(require_api_key), Depends(require_ready)])
-_JSON_FIELDS = ("warm_start", "bounds")  # multipart form fields that carry nested values as JSON text
+Body = Literal["json", "multipart"]
+router = APIRouter(prefix="/v1", tags=["plan"], dependencies=[Depends(require_api_key), Depends(require_ready)],
+                   responses={**ERRORS, **BODY_ERRORS, **error_responses(415)})
+# multipart file parts; their bytes become the base64 strings the JSON body carries
+_FILES = {"image": "the current camera frame", "goal": "the goal image"}
+_JSON_FIELDS = {"warm_start": "H x A raw units", "bounds": '{"low": [...], "high": [...]}'}  # nested: JSON text
 _MAX_FORM_PART = 1024 * 1024
-
-_FORM_SCHEMA = {"type": "object", "required": ["image", "goal"], "properties": {
-    "image": {"type": "string", "format": "binary", "description": "current camera frame, PNG or JPEG"},
-    "goal": {"type": "string", "format": "binary", "description": "goal image, PNG or JPEG"},
-    **{k: {"type": "integer"} for k in ("horizon", "samples", "iterations", "elites", "steps", "seed")},
-    "warm_start": {"type": "string", "description": "JSON text: H x A raw units"},
-    "bounds": {"type": "string", "description": 'JSON text: {"low": [...], "high": [...]}'},
-    "cost": {"type": "string", "enum": ["final", "all"]},
-    "space": {"type": "string", "enum": ["latent", "projected"]}}}
-OPENAPI = {"requestBody": {"required": True, "content": {
-    "application/json": {"schema": {"$ref": "#/components/schemas/PlanRequest"}},
-    "multipart/form-data": {"schema": _FORM_SCHEMA}}}}
+_JSON_HINT = "send application/json (image files: multipart/form-data to /v1/plan/form)"
+_FORM_HINT = "send multipart/form-data (base64 images in JSON: application/json to /v1/plan)"
+_SUMMARY = "Plan actions from an image towards a goal image (CEM, batched across requests)"
 
 
-@router.post("/plan", response_model=PlanResponse, responses=ERRORS, openapi_extra=OPENAPI,
-             summary="Plan actions from an image towards a goal image (CEM, batched across requests)")
+def form_schema() -> dict[str, Any]:
+    """PlanRequest as multipart parts: the images as files, nested values as JSON text, the rest as is."""
+    props = PlanRequest.model_json_schema()["properties"]
+    parts: dict[str, Any] = {k: {"type": "string", "format": "binary", "description": f"{what}, a PNG or JPEG file"}
+                             for k, what in _FILES.items()}
+    parts |= {k: _non_null(v) for k, v in props.items() if k not in _FILES and k not in _JSON_FIELDS}
+    parts |= {k: {"type": "string", "description": f"JSON text: {what}"} for k, what in _JSON_FIELDS.items()}
+    return {"type": "object", "title": "PlanForm", "required": list(_FILES), "properties": parts,
+            "description": "PlanRequest as multipart/form-data (curl -F): unset parts take server defaults."}
+
+
+def _non_null(prop: dict[str, Any]) -> dict[str, Any]:
+    """`X | None` (anyOf [X, null]) -> X: an unset form part is simply absent."""
+    branches = [b for b in prop.get("anyOf", [prop]) if b.get("type") != "null"]
+    return {**branches[0], **{k: v for k, v in prop.items() if k in ("description", "title")}}
+
+
+def _body(ctype: str, schema: str) -> dict[str, Any]:
+    return {"requestBody": {"required": True, "content": {ctype: {"schema": {
+        "$ref": f"#/components/schemas/{schema}"}}}}}
+
+
+@router.post("/plan", response_model=PlanResponse, openapi_extra=_body("application/json", "PlanRequest"),
+             summary=_SUMMARY)
 async def plan(request: Request) -> PlanResponse:
-    req = await _parse(request)
+    return await _plan(request, await _parse(request, ("json", "multipart")))
+
+
+@router.post("/plan/form", response_model=PlanResponse, openapi_extra=_body("multipart/form-data", "PlanForm"),
+             summary=f"{_SUMMARY}, from image files (multipart/form-data)")
+async def plan_form(request: Request) -> PlanResponse:
+    return await _plan(request, await _parse(request, ("multipart",)))
+
+
+async def _plan(request: Request, req: PlanRequest) -> PlanResponse:
     settings = settings_of(request)
     t0 = elapsed_ms(request)
     job = await run_in_threadpool(plan_job, req, model_config(request), settings)  # image decoding: off the loop
@@ -47,15 +87,21 @@ async def plan(request: Request) -> PlanResponse:
     return PlanResponse(**result)
 
 
-async def _parse(request: Request) -> PlanRequest:
-    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+def _kind(ctype: str) -> Body | None:
     if ctype == "multipart/form-data":
-        data = await _form(request)
-    elif ctype in ("", "application/json") or ctype.endswith("+json"):
-        data = await _json(request)
-    else:
-        raise ApiError(415, "unsupported_media_type", f"Content-Type {ctype!r}: send application/json or "
-                       "multipart/form-data", "Content-Type")
+        return "multipart"
+    if ctype in ("", "application/json") or ctype.endswith("+json"):
+        return "json"
+    return None
+
+
+async def _parse(request: Request, accepted: tuple[Body, ...]) -> PlanRequest:
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    kind = _kind(ctype)
+    if kind not in accepted:
+        hint = _JSON_HINT if "json" in accepted else _FORM_HINT
+        raise ApiError(415, "unsupported_media_type", f"Content-Type {ctype!r}: {hint}", "Content-Type")
+    data = await (_form(request) if kind == "multipart" else _json(request))
     try:
         return PlanRequest.model_validate(data)
     except ValidationError as exc:

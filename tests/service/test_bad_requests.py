@@ -56,9 +56,9 @@ def body(path: str, **fields: Any) -> Callable[[list[str]], dict[str, Any]]:
     return build
 
 
-def multipart(files: dict[str, int], **data: str) -> Callable[[list[str]], dict[str, Any]]:
+def multipart(files: dict[str, int], path: str = "/v1/plan", **data: str) -> Callable[[list[str]], dict[str, Any]]:
     def build(b64: list[str]) -> dict[str, Any]:
-        return {"path": "/v1/plan", "files": {k: (f"{k}.png", base64.b64decode(b64[i])) for k, i in files.items()},
+        return {"path": path, "files": {k: (f"{k}.png", base64.b64decode(b64[i])) for k, i in files.items()},
                 "data": {"samples": "16", "iterations": "2", "elites": "4", **data}}
     return build
 
@@ -112,6 +112,8 @@ CASES: list[tuple[str, Callable[[list[str]], dict[str, Any]], int, str]] = [
     ("plan-multipart-missing-goal", multipart({"image": 0}), 422, "goal"),
     ("plan-multipart-bad-warm-start", multipart({"image": 0, "goal": 1}, warm_start="[[1, 2"), 422, "warm_start"),
     ("plan-multipart-unknown-field", multipart({"image": 0, "goal": 1}, temperature="3"), 422, "temperature"),
+    ("plan-form-missing-goal", multipart({"image": 0}, "/v1/plan/form"), 422, "goal"),
+    ("plan-form-json-body", raw("/v1/plan/form", '{"image": "{IMG}", "goal": "{IMG}"}'), 415, "Content-Type"),
     ("encode-too-many-images", body("/v1/encode", images=lambda b: [b[0]] * 5), 422, "images"),
     ("encode-no-images", body("/v1/encode", images=[]), 422, "images"),
     ("encode-one-corrupt", body("/v1/encode", images=lambda b: [b[0], "aGVsbG8="]), 422, "images.1"),
