@@ -35,12 +35,20 @@ def test_readme_has_python_blocks() -> None:
 def test_readme_python_block_runs(index: int, live: LiveServer, tmp_path: Path,
                                   monkeypatch: pytest.MonkeyPatch) -> None:
     code = BLOCKS[index]
+    monkeypatch.chdir(ROOT)  # as a user runs them: from the repository root, on the shipped frames
+    exec(compile(code.replace(URL, live.url), f"README.md block {index}", "exec"), {})
+
+
+def test_the_shipped_frames_are_the_documented_pusht_episode() -> None:
+    """clients/examples/{frame,goal}.png: seed 100's first block-moving held-out episode, start and goal,
+    pixel for pixel as the generator renders them (so the README's claim about them stays true)."""
+    from cape.eval.episodes import make_episodes
     from cape.sim.pusht import PushTSim
 
-    sim = PushTSim(image_size=96)
-    sim.reset(np.random.default_rng(0))
-    Image.fromarray(sim.render()).save(tmp_path / "frame.png")  # the files the README's blocks name
-    sim.step(np.array([30.0, 0.0]))
-    Image.fromarray(sim.render()).save(tmp_path / "goal.png")
-    monkeypatch.chdir(tmp_path)
-    exec(compile(code.replace(URL, live.url), f"README.md block {index}", "exec"), {})
+    sim = PushTSim(image_size=96, stride=5)
+    ep = next(e for e in make_episodes(sim, 100, 8, 96) if e.block_moving)
+    sim.set_state(ep.start)
+    for name, expected in (("frame", sim.render()), ("goal", ep.goal_frame)):
+        path = ROOT / "clients" / "examples" / f"{name}.png"
+        assert path.stat().st_size < 8_000
+        assert np.array_equal(np.asarray(Image.open(path).convert("RGB")), expected), name

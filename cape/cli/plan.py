@@ -1,7 +1,8 @@
 """`cape plan IMAGE GOAL`: plan actions from a camera frame and a goal image on disk, without a server.
 
-    cape plan frame.png goal.png --steps 1 --seed 0
-    cape plan frame.png goal.png --checkpoint runs/mine/model.safetensors --low -20 -20 --high 20 20 --json p.json
+    cape plan clients/examples/frame.png clients/examples/goal.png --steps 1 --seed 0
+    cape plan clients/examples/frame.png clients/examples/goal.png --checkpoint runs/mine/model.safetensors \
+        --low -20 -20 --high 20 20 --json p.json
 
 The server's planner and CEM defaults (N = 300, K = min(10, N), J = 15, cost on the final step in the
 latent space); the horizon defaults to the model's. `--json` writes the fields of the server's /v1/plan
@@ -36,7 +37,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=int, default=None, help="m: actions to execute (default: all H)")
     p.add_argument("--space", choices=COST_SPACES, default="latent", help="cost space (default: latent, as the server)")
     p.add_argument("--cost", choices=COST_MODES, default="final", help="cost on the final step or all (default: final)")
-    p.add_argument("--low", type=float, nargs="+", default=None, help="lower action bound per dimension, raw units")
+    p.add_argument("--low", type=float, nargs="+", default=None, help="lower action bound per dimension, raw units "
+                   "(default: the range of the training actions, the checkpoint's action contract)")
     p.add_argument("--high", type=float, nargs="+", default=None, help="upper action bound per dimension")
     p.add_argument("--seed", type=int, default=None, help="makes the plan reproducible (default: drawn, printed)")
     p.add_argument("--bf16", action="store_true", help="plan with the weights cast to bf16")

@@ -29,13 +29,11 @@ def documented_curl(doc: str) -> str:
 
 @pytest.mark.skipif(shutil.which("curl") is None, reason="curl is not installed on this machine")
 @pytest.mark.parametrize("doc", DOCS)
-def test_documented_curl_plans_from_two_image_files(server, pngs, tmp_path, doc):
-    (tmp_path / "frame.png").write_bytes(pngs[0])
-    (tmp_path / "goal.png").write_bytes(pngs[5])
-    command = documented_curl(doc)
-    assert command.lstrip().startswith("curl ") and "frame.png" in command and "goal.png" in command
+def test_documented_curl_plans_from_two_image_files(server, doc):
+    command = documented_curl(doc)  # run from the repository root on the shipped frames, as a user would
+    assert command.lstrip().startswith("curl ") and "@clients/examples/frame.png" in command
     env = {**os.environ, "CAPE_URL": server.url}
-    done = subprocess.run(["bash", "-c", command], cwd=tmp_path, env=env, capture_output=True, text=True,
+    done = subprocess.run(["bash", "-c", command], cwd=ROOT, env=env, capture_output=True, text=True,
                           timeout=120, check=False)
     assert done.returncode == 0, done.stderr + done.stdout
     body = json.loads(done.stdout)

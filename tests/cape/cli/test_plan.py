@@ -112,23 +112,24 @@ def test_bad_files_exit_2_naming_the_file(files, tmp_path, capsys):
 
 @pytest.mark.integration
 def test_the_readme_command_runs_verbatim(tmp_path):
-    """README.md's `cape plan` line, as a user types it (the `cape` entry point of this environment)."""
-    from cape.sim.pusht import PushTSim  # gym-pusht renders the two frames
-
-    readme = (Path(__file__).resolve().parents[3] / "README.md").read_text()
-    section = re.search(r"<!-- cli-plan:start -->\n```bash\n(.*?)```", readme, re.S)
+    """README.md's `cape plan` line, as a user types it from the repository root (the shipped frames)."""
+    root = Path(__file__).resolve().parents[3]
+    section = re.search(r"<!-- cli-plan:start -->\n```bash\n(.*?)```", (root / "README.md").read_text(), re.S)
     assert section, "README.md lost its cli-plan block"
     command = section.group(1).strip()
-    assert command.startswith("cape plan frame.png goal.png")
-    sim = PushTSim(image_size=96)
-    sim.reset(np.random.default_rng(0))
-    Image.fromarray(sim.render()).save(tmp_path / "frame.png")
-    sim.step(np.array([30.0, 0.0]))
-    Image.fromarray(sim.render()).save(tmp_path / "goal.png")
+    assert command.startswith("cape plan clients/examples/frame.png clients/examples/goal.png")
     cape = shutil.which("cape", path=str(Path(sys.executable).parent)) or shutil.which("cape")
     assert cape, "the cape entry point is not installed"
-    done = subprocess.run([cape, *command.split()[1:]], cwd=tmp_path, capture_output=True, text=True,
-                          timeout=300, check=False)
-    assert done.returncode == 0, done.stderr
-    assert done.stdout.count("<- execute") == 1
-    assert len(json.loads((tmp_path / "plan.json").read_text())["actions"]) == 1
+    out, kept = root / "plan.json", tmp_path / "kept.json"
+    if out.exists():  # a developer's own plan.json from trying the README: put back afterwards
+        shutil.move(out, kept)
+    try:
+        done = subprocess.run([cape, *command.split()[1:]], cwd=root, capture_output=True, text=True,
+                              timeout=300, check=False)
+        assert done.returncode == 0, done.stderr
+        assert done.stdout.count("<- execute") == 1
+        assert len(json.loads(out.read_text())["actions"]) == 1
+    finally:
+        out.unlink(missing_ok=True)
+        if kept.exists():
+            shutil.move(kept, out)
