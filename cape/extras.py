@@ -18,7 +18,8 @@ EXTRAS: dict[str, tuple[str, ...]] = {
     "sim": ("gym_pusht", "gymnasium", "pymunk", "pygame", "shapely", "cv2", "imageio"),
     "data": ("pyarrow", "av"),
     "dinov2": ("transformers",),
-    "serve": ("fastapi", "uvicorn", "pydantic", "pydantic_settings", "prometheus_client", "multipart", "httpx"),
+    # python-multipart is left out: its module was renamed (multipart -> python_multipart) across versions
+    "serve": ("fastapi", "uvicorn", "pydantic", "pydantic_settings", "prometheus_client", "httpx"),
 }
 
 
