@@ -18,8 +18,9 @@ class LineProgress:
     """tqdm's `update` / `set_postfix` / `close` / iteration, written as `desc: n/total (p %), rate, postfix` lines."""
 
     def __init__(self, iterable: Iterable[Any] | None = None, total: int | None = None, initial: int = 0,
-                 desc: str = "", unit: str = "it", disable: bool = False, interval_s: float = LINE_INTERVAL_S,
+                 desc: str = "", unit: str = "it", disable: bool = False, interval_s: float | None = None,
                  file: IO[str] | None = None) -> None:
+        interval_s = LINE_INTERVAL_S if interval_s is None else interval_s  # read when made: settable
         if interval_s < 0:
             raise ValueError(f"interval_s={interval_s}: must be >= 0")
         self.iterable, self.n, self.desc, self.unit, self.disable = iterable, initial, desc, unit, disable
