@@ -1,4 +1,5 @@
-"""`cape eval retrieval | actions | mpc | ranking | probe`: the paper's evaluations and a check of the planning cost."""
+"""`cape eval retrieval | actions | mpc | ranking | probe | episodes`: the paper's evaluations, a check of the
+planning cost, and the export of `cape eval mpc`'s episodes for runners outside the package."""
 
 from __future__ import annotations
 
@@ -6,7 +7,8 @@ import argparse
 import importlib
 
 EVALS = {"retrieval": "cape.eval.retrieval_cli", "actions": "cape.eval.actions", "mpc": "cape.eval.mpc",
-         "ranking": "cape.eval.ranking_cli", "probe": "cape.eval.probe_cli"}
+         "ranking": "cape.eval.ranking_cli", "probe": "cape.eval.probe_cli",
+         "episodes": "cape.eval.episodes_cli"}
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -1,1 +1,2 @@
-"""gym-pusht closed loop through a running CAPE server: `python -m clients.pusht.run --url URL`."""
+"""gym-pusht closed loop through a running CAPE server, with only cape_client and gym-pusht:
+`python clients/pusht/run.py --url URL`."""

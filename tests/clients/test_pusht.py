@@ -1,17 +1,23 @@
-"""The PushT runner (clients/pusht/run.py) plays `cape eval mpc`'s protocol through HTTP.
+"""The PushT runner (clients/pusht/run.py) plays `cape eval mpc`'s protocol with only cape_client and gym-pusht.
 
-Three levels: the receding-horizon schedule and seeds equal CapeMPC's; the HTTP policy's actions equal
-the in-process planner's step by step (same checkpoint, same seeds, PNG is lossless); and the two command
-lines give the same per-episode outcomes on the same seeds. A tiny random model mostly fails, so the
-action-level check is the one with teeth.
+Levels: the exported episodes are cape eval mpc's and gym-pusht's public API lands on them and steps them
+exactly as `PushTSim` does (states and pixels); the runner's defaults, schedule, seeds and success test equal
+cape eval mpc's; the HTTP policy's actions equal the in-process planner's step by step (same checkpoint, same
+seeds, PNG is lossless); and the two command lines give the same per-episode outcomes, the runner with cape
+and torch unimportable (and, slow, in a fresh venv holding only cape-client and gym-pusht). A tiny random
+model mostly fails, so the action-level check is the one with teeth.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
+import shutil
 import subprocess
 import sys
+import textwrap
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -21,23 +27,159 @@ from cape_client import CapeClient
 
 from cape.eval.common import load_model
 from cape.eval.episodes import STRIDE, GoalEpisode, make_episodes
+from cape.eval.episodes_cli import FORMAT, export
 from cape.eval.mpc import run_episode
 from cape.eval.policies import CapeMPC, MPCOptions
-from cape.sim.pusht import PushTSim
-from clients.pusht.run import RemoteMPC, plan_schedule, plan_seed
+from cape.sim.pusht import PushTSim, PushTState, reached
+from clients.pusht import run as runner
+from tests.clients.conftest import server_settings
+from tests.support.live import LiveServer
 
 ROOT = Path(__file__).resolve().parents[2]
 SMALL = {"horizon": 4, "samples": 16, "elites": 4, "iterations": 2}  # the tiny model's max horizon is 4
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
+# Runs a script with `cape` and `torch` unimportable: the runner must need neither.
+NO_CAPE = textwrap.dedent("""
+    import importlib.abc, runpy, sys
+    class Refuse(importlib.abc.MetaPathFinder):
+        def find_spec(self, name, path=None, target=None):
+            if name.split(".")[0] in ("cape", "torch"):
+                raise ImportError(f"the runner imported {name}")
+    sys.meta_path.insert(0, Refuse())
+    sys.argv = sys.argv[1:]
+    runpy.run_path(sys.argv[0], run_name="__main__")
+""")
+
+
+@pytest.fixture(scope="module")
+def fp32_server(tiny_checkpoint: Path) -> Iterator[LiveServer]:
+    """A server planning in fp32 as `cape eval mpc` does (an `auto` dtype may pick bf16 on this CPU)."""
+    live = LiveServer(server_settings(tiny_checkpoint, dtype="fp32")).start()
+    yield live
+    live.stop()
+
+
+def runner_episodes(data: dict[str, Any]) -> runner.EpisodesFile:
+    return runner.EpisodesFile.model_validate(data)
+
+
+@pytest.fixture(scope="module")
+def exported() -> tuple[dict[str, Any], list[GoalEpisode]]:
+    """`cape eval episodes --seed 3 --episodes 4` and `cape eval mpc`'s own episodes of the same seed."""
+    return export(3, 4), make_episodes(PushTSim(96, STRIDE), 3, 4, 96)
+
+
+def test_exported_episodes_are_cape_eval_mpcs(exported: tuple[dict[str, Any], list[GoalEpisode]]) -> None:
+    data, episodes = exported
+    assert data["protocol"]["goal_steps"] == 5 and data["protocol"]["hold_steps"] == STRIDE
+    for rec, ep in zip(data["episodes"], episodes, strict=True):
+        assert rec["start"] == ep.start.vector.tolist() and rec["goal"] == ep.goal.vector.tolist()
+        assert rec["block_moving"] == ep.block_moving
+    assert any(r["start_reset"][2:4] != r["start"][2:4] for r in data["episodes"])  # the reset order matters
+
+
+def test_gym_pusht_lands_on_the_episodes_and_renders_their_goal_frames(
+        exported: tuple[dict[str, Any], list[GoalEpisode]]) -> None:
+    data, episodes = exported
+    env, sim = runner.make_env(96), PushTSim(96, STRIDE)
+    for ep, goal in zip(runner_episodes(data).episodes, episodes, strict=True):
+        np.testing.assert_array_equal(runner.goal_frame(env, ep), goal.goal_frame)
+        _, info = env.reset(options={"reset_to_state": ep.start_reset})
+        np.testing.assert_allclose(pose(info), sim.set_state(goal.start).vector, rtol=0, atol=1e-9)
+
+
+def pose(info: dict[str, Any]) -> np.ndarray:
+    return np.concatenate([info["pos_agent"], info["block_pose"]])
+
+
+def test_hold_steps_gym_pusht_as_cape_sim_does_pixel_for_pixel(
+        exported: tuple[dict[str, Any], list[GoalEpisode]]) -> None:
+    """The runner's relative -> absolute mapping and 5-step hold = PushTSim.step, to the last bit and pixel,
+    including moves that the table's edge clips."""
+    data, episodes = exported
+    env, sim, rng = runner.make_env(96), PushTSim(96, STRIDE), np.random.default_rng(0)
+    for ep, goal in zip(runner_episodes(data).episodes, episodes, strict=True):
+        obs, _ = env.reset(options={"reset_to_state": ep.start_reset})
+        sim.set_state(goal.start)
+        for move in [*goal.recorded, *rng.uniform(-80, 80, (6, 2)).astype(np.float32), np.float32([-600, 700])]:
+            obs, info = runner.hold(env, obs, move, runner.PUSHT.hold_steps)
+            np.testing.assert_array_equal(pose(info), sim.step(move).vector)
+            np.testing.assert_array_equal(obs["pixels"], sim.render())
+
+
+def test_shipped_episodes_file_is_cape_eval_mpc_seed_1() -> None:
+    shipped = json.loads(runner.EPISODES_FILE.read_text())
+    fresh = export(1, 8)
+    assert shipped["episodes"][:8] == fresh["episodes"]
+    assert shipped["protocol"] == {**fresh["protocol"], "episodes": len(shipped["episodes"])}
+    assert 20 <= len(shipped["episodes"]) <= 100 and shipped["format"] == FORMAT
+    loaded = runner.load_episodes(runner.EPISODES_FILE, 3)
+    assert loaded.protocol.seed == 1 and [e.index for e in loaded.episodes] == [0, 1, 2]
+
+
+def test_defaults_and_pusht_facts_equal_cape_eval_mpcs() -> None:
+    from cape.data.pusht import MAX_MOVE
+
+    opts = runner.Options()
+    assert {f.name: getattr(opts, f.name) for f in dataclasses.fields(opts)} == {
+        f.name: getattr(MPCOptions(), f.name) for f in dataclasses.fields(opts)}
+    assert runner.PUSHT.hold_steps == STRIDE and runner.PUSHT.high == (MAX_MOVE, MAX_MOVE) == tuple(
+        -x for x in runner.PUSHT.low)
+
+
+def as_runner(opts: MPCOptions) -> runner.Options:
+    return runner.Options(**{f.name: getattr(opts, f.name) for f in dataclasses.fields(runner.Options)})
+
+
+@pytest.mark.parametrize("opts", [MPCOptions(), MPCOptions(horizon=3, execute=1, shrink=False),
+                                  MPCOptions(horizon=5, execute=2, shrink=True), MPCOptions(goal_steps=10)])
+def test_schedule_and_seeds_equal_cape_mpc(tiny_checkpoint: Path, opts: MPCOptions) -> None:
+    cape_mpc = CapeMPC(load_model(tiny_checkpoint), opts, seed=7)
+    for episode in range(2):
+        cape_mpc.episode = episode
+        for t in range(16):
+            cfg = cape_mpc.config(t)
+            assert runner.schedule(as_runner(opts), opts.goal_steps, t) == (cfg.horizon, cfg.steps)
+            assert runner.plan_seed(7, episode, t) == cape_mpc._seed(t)
+
+
+def test_success_test_equals_cape_eval_mpcs() -> None:
+    rng = np.random.default_rng(0)
+    success = runner.Success(position_px=20.0, angle_rad=np.pi / 9)
+    verdicts = []
+    for _ in range(2000):
+        goal = np.array([*rng.uniform(50, 450, 4), rng.uniform(-np.pi, np.pi)])
+        state = goal + np.array([*rng.normal(0, 9, 4), rng.normal(0, 0.3) + 2 * np.pi * rng.integers(-1, 2)])
+        info = {"pos_agent": state[:2], "block_pose": state[2:]}
+        ours = runner.reached(info, goal.tolist(), success)
+        assert ours == reached(PushTState(state), PushTState(goal)), (state, goal)
+        verdicts.append(ours)
+    assert 0.2 < np.mean(verdicts) < 0.8  # both sides of the thresholds were tried
+
+
+def test_an_absolute_action_contract_is_refused() -> None:
+    from cape_client import InfoResponse
+
+    info = InfoResponse(encoder="x", image_size=64, action_dim=2, action_names=["x", "y"], horizon=5,
+                        checkpoint_sha256="0" * 64, action_contract={"names": ["x", "y"], "relative": False})
+    with pytest.raises(SystemExit, match="absolute"):
+        runner.contract_of(info)
+    info = info.model_copy(update={"action_contract": info.action_contract.model_copy(
+        update={"relative": True, "hold_steps": 3, "low": [-5.0, -6.0], "high": [5.0, 6.0], "frame_size": [64, 64]})})
+    assert runner.contract_of(info) == runner.Contract(3, (-5.0, -6.0), (5.0, 6.0), 64)
 
 
 class Recorder:
-    """Wraps a Policy and keeps every chunk of actions it hands out."""
+    """Keeps every chunk of actions a policy hands out (cape's Policy protocol or the runner's)."""
 
     def __init__(self, policy: Any) -> None:
         self.policy, self.actions = policy, []
 
-    def reset(self, ep: GoalEpisode) -> None:
-        self.policy.reset(ep)
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.policy, name)
+
+    def reset(self, *args: Any) -> None:
+        self.policy.reset(*args)
 
     def act(self, frame: np.ndarray, t: int) -> np.ndarray:
         out = np.asarray(self.policy.act(frame, t), dtype=np.float32)
@@ -48,54 +190,72 @@ class Recorder:
         return self.policy.cost()
 
 
-@pytest.mark.parametrize("opts", [MPCOptions(), MPCOptions(horizon=3, execute=1, shrink=False),
-                                  MPCOptions(horizon=5, execute=2, shrink=True)])
-def test_schedule_and_seeds_equal_cape_mpc(tiny_checkpoint: Path, opts: MPCOptions) -> None:
-    cape_mpc = CapeMPC(load_model(tiny_checkpoint), opts, seed=7)
-    for episode in range(2):
-        cape_mpc.episode = episode
-        for t in range(16):
-            cfg = cape_mpc.config(t)
-            assert plan_schedule(opts, t) == (cfg.horizon, cfg.steps)
-            assert plan_seed(7, episode, t) == cape_mpc._seed(t)
-
-
 @pytest.mark.integration
-def test_http_policy_plans_what_the_in_process_planner_plans(server, tiny_checkpoint: Path) -> None:
-    opts = MPCOptions(**SMALL)
-    sim = PushTSim(image_size=96, stride=STRIDE)
-    episodes = make_episodes(sim, seed=3, episodes=2, image_size=96)
+def test_http_runner_plans_and_plays_what_cape_eval_mpc_does(
+        fp32_server: LiveServer, tiny_checkpoint: Path, exported: tuple[dict[str, Any], list[GoalEpisode]]) -> None:
+    data, episodes = runner_episodes(exported[0]), exported[1]
+    opts, sim = MPCOptions(**SMALL), PushTSim(image_size=96, stride=STRIDE)
     local = Recorder(CapeMPC(load_model(tiny_checkpoint, threads=1), opts, seed=3))  # as the server's worker
-    with CapeClient(server.url) as client:
-        remote = Recorder(RemoteMPC(client, opts, seed=3, pad="zero", action_dim=2))
-        for ep in episodes:
-            a = run_episode(sim, ep, local, max_steps=8)
-            b = run_episode(sim, ep, remote, max_steps=8)
-            assert (a.success, a.steps, a.plans) == (b.success, b.steps, b.plans)
+    env = runner.make_env(96)
+    with CapeClient(fp32_server.url) as client:
+        remote = Recorder(runner.RemoteMPC(client, as_runner(opts), runner.PUSHT, data.protocol, pad="zero"))
+        for ep, goal in zip(data.episodes, episodes, strict=True):
+            a = run_episode(sim, goal, local, max_steps=8)
+            b = runner.run_episode(env, ep, remote, runner.PUSHT, data.protocol, max_steps=8)
+            assert (a.success, a.steps, a.plans) == (b.success, b.steps, len(b.latencies))
     assert len(local.actions) == len(remote.actions) > 2
     for x, y in zip(local.actions, remote.actions, strict=True):
         np.testing.assert_allclose(y, x, atol=1e-4)
 
 
-@pytest.mark.integration
-def test_runner_cli_matches_cape_eval_mpc(server, tiny_checkpoint: Path, tmp_path: Path) -> None:
-    """`python clients/pusht/run.py` through HTTP vs `cape eval mpc` in process: same seeds, same outcomes."""
-    common = ["--episodes", "3", "--seed", "1", *[f"--{k}={v}" for k, v in SMALL.items()]]
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
+def compare_with_cape_eval_mpc(python: Path, script: Path, url: str, checkpoint: Path, tmp_path: Path) -> None:
+    """The runner (`python script`, cape and torch refused) vs `cape eval mpc`: seed 1, 3 episodes."""
+    small = [f"--{k}={v}" for k, v in SMALL.items()]
     http_json, local_json, gif = tmp_path / "http.json", tmp_path / "local.json", tmp_path / "episode.gif"
-    runner = subprocess.run([sys.executable, str(ROOT / "clients/pusht/run.py"), "--url", server.url, *common,
-                             "--json", str(http_json), "--gif", str(gif)],
-                            capture_output=True, text=True, env=env, timeout=300, check=False)
-    assert runner.returncode == 0, runner.stderr[-3000:]
-    assert "success" in runner.stdout and "latency per step" in runner.stdout
-    cape = subprocess.run([sys.executable, "-m", "cape.cli", "eval", "mpc", "--checkpoint", str(tiny_checkpoint),
-                           *common, "--threads", "1", "--json", str(local_json)],
-                          capture_output=True, text=True, env=env, timeout=300, check=False, cwd=tmp_path)
+    ran = subprocess.run([str(python), "-c", NO_CAPE, str(script), "--url", url, "--episodes", "3", *small,
+                          "--json", str(http_json), "--gif", str(gif)],
+                         capture_output=True, text=True, env=ENV, timeout=300, check=False, cwd=tmp_path)
+    assert ran.returncode == 0, ran.stderr[-3000:]
+    assert "success" in ran.stdout and "latency per step" in ran.stdout and "held 5 steps" in ran.stdout
+    cape = subprocess.run([sys.executable, "-m", "cape.cli", "eval", "mpc", "--checkpoint", str(checkpoint),
+                           "--episodes", "3", "--seed", "1", *small, "--threads", "1", "--json", str(local_json)],
+                          capture_output=True, text=True, env=ENV, timeout=300, check=False, cwd=tmp_path)
     assert cape.returncode == 0, cape.stderr[-3000:]
     http = json.loads(http_json.read_text())["per_episode"]
     local = [e["cape"] for e in json.loads(local_json.read_text())["per_episode"]]
     assert len(http) == len(local) == 3
     assert sum(h["success"] != c["success"] for h, c in zip(http, local, strict=True)) <= 1
-    assert all(h["steps"] == c["steps"] for h, c in zip(http, local, strict=True) if h["success"] == c["success"])
+    assert all((h["steps"], h["plans"]) == (c["steps"], c["plans"])
+               for h, c in zip(http, local, strict=True) if h["success"] == c["success"])
     assert all(len(h["latency_ms"]) == h["plans"] for h in http)
     assert gif.stat().st_size > 0
+
+
+@pytest.mark.integration
+def test_runner_cli_without_cape_or_torch_matches_cape_eval_mpc(fp32_server: LiveServer, tiny_checkpoint: Path,
+                                                                 tmp_path: Path) -> None:
+    compare_with_cape_eval_mpc(Path(sys.executable), ROOT / "clients/pusht/run.py", fp32_server.url, tiny_checkpoint,
+                               tmp_path)
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_runner_in_a_fresh_venv_with_only_cape_client_and_gym_pusht(fp32_server: LiveServer, tiny_checkpoint: Path,
+                                                                      tmp_path: Path) -> None:
+    """What a user copies: the runner and its episodes file, outside the repository, in a venv holding
+    cape-client and gym-pusht from the package index (as tests/clients/test_install.py installs)."""
+    src, user = tmp_path / "cape-client", tmp_path / "user"
+    shutil.copytree(ROOT / "clients/python", src, ignore=shutil.ignore_patterns("*.egg-info", "build", "__pycache__"))
+    user.mkdir()
+    for name in ("run.py", runner.EPISODES_FILE.name):
+        shutil.copy(ROOT / "clients/pusht" / name, user / name)
+    py = tmp_path / "venv" / "bin" / "python"
+    subprocess.run([sys.executable, "-m", "venv", str(tmp_path / "venv")], check=True, timeout=120)
+    pip = subprocess.run([str(py), "-m", "pip", "install", "-q", str(src), "gym-pusht"], capture_output=True,
+                         text=True, timeout=900, check=False)
+    assert pip.returncode == 0, pip.stderr[-3000:]
+    for module in ("torch", "cape"):
+        found = subprocess.run([str(py), "-c", f"import {module}"], capture_output=True, text=True, check=False,
+                               cwd=user)
+        assert found.returncode != 0 and f"No module named '{module}'" in found.stderr
+    compare_with_cape_eval_mpc(py, user / "run.py", fp32_server.url, tiny_checkpoint, user)
