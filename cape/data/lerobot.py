@@ -91,6 +91,7 @@ def import_lerobot(spec: LeRobotImport, out: str | Path) -> dict[str, Any]:
     meta = DatasetMeta(action_names=_action_names(info, spec.action_key, actions[0].shape[1]),
                        action_units=f"as recorded in LeRobot column {spec.action_key!r}",
                        fps=float(info.get("fps", 10.0)) / spec.stride, frame_stride=spec.stride,
+                       **_action_bounds(root, spec.action_key, actions[0].shape[1]),
                        info={"source": "lerobot", "root": str(root), "camera": camera,
                              "action_key": spec.action_key, "state_key": spec.state_key,
                              "codebase_version": info.get("codebase_version"),
@@ -114,6 +115,24 @@ def _read_info(root: Path) -> dict[str, Any]:
     if not isinstance(info.get("features"), dict):
         raise DatasetError(f"{path} has no 'features' mapping")
     return info
+
+
+def _action_bounds(root: Path, key: str, dim: int) -> dict[str, tuple[float, ...]]:
+    """meta/stats.json's min/max of the action column as `DatasetMeta` fields; {} where it has none."""
+    path = root / "meta" / "stats.json"
+    if not path.is_file():
+        return {}
+    try:
+        stats = json.loads(path.read_text()).get(key, {})
+    except (OSError, json.JSONDecodeError, AttributeError) as exc:
+        raise DatasetError(f"{path} is not valid JSON with one entry per feature: {exc}") from exc
+    try:
+        low, high = (np.ravel(np.asarray(stats.get(k, []), dtype=np.float64)) for k in ("min", "max"))
+    except (TypeError, ValueError):
+        return {}
+    if low.shape != (dim,) or high.shape != (dim,) or not np.isfinite(np.r_[low, high]).all():
+        return {}  # absent or not one finite value per dimension: the trainer uses the data's range
+    return {"action_low": tuple(low.tolist()), "action_high": tuple(high.tolist())}
 
 
 def _pick_camera(info: dict[str, Any], camera: str | None, root: Path) -> str:

@@ -21,6 +21,7 @@ import torch.nn.functional as F
 
 from cape.checkpoint import load_checkpoint, save_checkpoint
 from cape.config import CapeConfig
+from cape.contract import dataset_contract
 from cape.data.format import Dataset, open_dataset
 from cape.data.sampler import GroupSampler, SamplerConfig
 from cape.data.split import Split, action_stats, split_episodes
@@ -130,6 +131,7 @@ class Trainer:
         if self.targets is not None:
             model_cfg = model_cfg.replace(state_features=self.targets.names)
         self.model = self._build_model(model_cfg, resume, pretrained, init)
+        self.model.set_action_contract(dataset_contract(self.ds))  # fine-tuned: the new data's contract
         model_cfg = self.model.config  # a resumed or fine-tuned model brings its own
         self.frames = FrameSource(self.model, self.ds)
         self.hard = PushTHardNegatives(self.ds, cfg.seed) if cfg.hard_negatives else None
