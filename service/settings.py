@@ -6,13 +6,14 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated
 
 from cape_client.wire import CostSpace
-from pydantic import Field, field_validator
+from pydantic import Field, PrivateAttr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from cape import DEMO_CHECKPOINT
+from cape.dtype import DEFAULT_DTYPE, DTYPE_REQUESTS, DtypeChoice, DtypeRequest, choose_dtype
 
 MiB = 1024 * 1024
 
@@ -22,7 +23,8 @@ class Settings(BaseSettings):
 
     checkpoint: Path = DEMO_CHECKPOINT
     device: str = "cpu"
-    dtype: Literal["fp32", "bf16"] = "fp32"
+    # auto: bf16 on CUDA and on CPUs with native bf16 matmul, fp32 elsewhere (cape/dtype.py); see dtype_choice.
+    dtype: DtypeRequest = DEFAULT_DTYPE
     # torch intra-op threads of the worker; None = torch's default. On a shared CPU, fewer threads than cores
     # avoids oversubscription (measured here: 2 threads beside a training job ran CEM ~100x slower than 1).
     threads: int | None = Field(None, ge=1)
@@ -59,6 +61,26 @@ class Settings(BaseSettings):
 
     access_log: bool = True
     log_level: str = "info"
+
+    # Decided once, at construction: reading /proc/cpuinfo can take milliseconds on a many-core machine.
+    _dtype_choice: DtypeChoice = PrivateAttr()
+
+    def model_post_init(self, context: object, /) -> None:
+        self._dtype_choice = choose_dtype(self.dtype, self.device)
+
+    @property
+    def dtype_choice(self) -> DtypeChoice:
+        """The dtype the model runs in (CAPE_DTYPE, with auto resolved for this device and CPU) and why."""
+        return self._dtype_choice
+
+    @field_validator("dtype", mode="before")
+    @classmethod
+    def _known_dtype(cls, value: object) -> object:
+        """A clear message with the fix, instead of pydantic's generic literal error."""
+        if isinstance(value, str) and value.strip().lower() in DTYPE_REQUESTS:
+            return value.strip().lower()
+        raise ValueError(f"CAPE_DTYPE={value!r} is not one of {', '.join(DTYPE_REQUESTS)} (fix: unset it for auto, "
+                         "which picks bf16 on CUDA and on CPUs with native bf16 matmul, fp32 elsewhere)")
 
     @field_validator("api_keys", mode="before")
     @classmethod

@@ -134,8 +134,11 @@ class Worker:
             keep_freed_memory()  # also when the app is served without the `cape` command
             if self.settings.threads:
                 torch.set_num_threads(self.settings.threads)  # from this thread: it runs every forward
+            choice = self.settings.dtype_choice  # CAPE_DTYPE, auto resolved (cape/dtype.py)
+            log.info(f"dtype {choice.dtype}: {choice.reason}",
+                     extra={"dtype": choice.dtype, "dtype_reason": choice.reason})
             model = self.loader(self.settings)
-            if self.settings.dtype == "bf16":
+            if choice.dtype == "bf16":
                 model.cast(torch.bfloat16)  # bf16 weights: faster than autocast, which re-casts on every call
             engine = Engine(model, goal_cache_size=self.settings.goal_cache_size, metrics=Metrics())
             plan_job, encode_job = warmup_jobs(model, self.settings.default_space)

@@ -11,14 +11,22 @@ Rows, all measured in one run so ratios are comparable on shared cores:
   the achieved GFLOP/s against a matrix product of the model's dominant shape, (N*H, d) @ (d, 4d), in the
   same dtype: `x floor` = plan time / (FLOPs at the matmul rate).
 - B = 8 problems in lockstep (one forward for all) vs 8 sequential plans, as throughput.
+- `--neighbours K`: K busy-spinning processes run beside the whole benchmark (a robot's computer runs other
+  things), so the cost of a noisy neighbour is a number in the table; each row records K and torch's threads.
+
+The JSON's environment names the CPU model and the flags that decide bf16's speed (cape/dtype.py).
 
     cape bench plan --preset paper demo --repeats 5
+    cape bench plan --preset demo --dtypes fp32 --neighbours 1 --threads 1
 """
 
 from __future__ import annotations
 
 import argparse
-from collections.abc import Callable, Sequence
+import subprocess
+import sys
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from typing import Any
 
 import torch
@@ -35,17 +43,16 @@ from cape.bench.predict import (
     setup,
     write_json,
 )
+from cape.dtype import TORCH_DTYPES, CpuInfoError, read_cpu_info
 from cape.model import CapeModel, Context
 from cape.plan.cem import COST_SPACES, CEMConfig, candidate_costs, goal_tokens, plan
-
-DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("plan", help="ms per CEM plan: cached vs naive, lockstep vs sequential, GFLOP/s")
     p.add_argument("--preset", nargs="+", default=["paper", "demo"], help="presets to time (random weights)")
     p.add_argument("--horizons", type=int, nargs="+", default=list(HORIZONS))
-    p.add_argument("--dtypes", nargs="+", default=list(DTYPES), choices=list(DTYPES))
+    p.add_argument("--dtypes", nargs="+", default=list(TORCH_DTYPES), choices=list(TORCH_DTYPES))
     p.add_argument("--samples", type=int, default=300, help="N")
     p.add_argument("--elites", type=int, default=10, help="K")
     p.add_argument("--iterations", type=int, default=15, help="J")
@@ -58,6 +65,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--space", choices=list(COST_SPACES), default="projected",
                    help="CEM cost space (the paper's projected one by default; latent skips the projection head)")
     p.add_argument("--quick", action="store_true", help="5 cached repeats, 1 naive run, H = 1 and 5 only")
+    p.add_argument("--neighbours", type=_non_negative, default=0, metavar="K",
+                   help="K busy-spinning processes beside the benchmark, as a noisy neighbour (default 0)")
     add_common(p)
     p.set_defaults(func=_run)
 
@@ -114,6 +123,58 @@ def matmul_gflops(model: CapeModel, rows: int, repeats: int) -> float:
     return 2 * rows * d * b.shape[1] / (ms * 1e6)
 
 
+# --- a noisy neighbour ---------------------------------------------------------------------------------
+
+# One spinning core. It says when it spins (so no timing starts before it does) and exits by itself once
+# orphaned: if the benchmark is killed outright (SIGKILL, no finally), a neighbour outlives it by milliseconds.
+_SPINNER = ("import os\n"
+            "parent = os.getppid()\n"
+            "print('spinning', flush=True)\n"
+            "while os.getppid() == parent:\n"
+            "    for _ in range(100_000): pass\n")
+
+
+@contextmanager
+def neighbours(count: int) -> Iterator[list[subprocess.Popen[bytes]]]:
+    """`count` busy-spinning processes for the duration of the block, killed on the way out (Ctrl-C too)."""
+    procs: list[subprocess.Popen[bytes]] = []
+    try:
+        for _ in range(count):
+            procs.append(subprocess.Popen([sys.executable, "-c", _SPINNER], stdin=subprocess.DEVNULL,
+                                          stdout=subprocess.PIPE, stderr=subprocess.DEVNULL))
+        for proc in procs:
+            if proc.stdout is None or proc.stdout.readline().strip() != b"spinning":
+                raise RuntimeError(f"a --neighbours process exited early (code {proc.poll()})")
+        yield procs
+    finally:
+        for proc in procs:
+            proc.kill()
+        for proc in procs:
+            proc.wait()
+            if proc.stdout is not None:
+                proc.stdout.close()
+
+
+def _non_negative(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value}: must be >= 0")
+    return value
+
+
+def cpu_environment() -> dict[str, Any]:
+    """The CPU model and the flags that decide bf16's speed, or why they are unknown."""
+    try:
+        return read_cpu_info().summary()
+    except CpuInfoError as exc:
+        return {"cpu_model": None, "cpu_flags": None, "cpu_info_error": str(exc)}
+
+
+def _conditions(args: argparse.Namespace) -> dict[str, int]:
+    """What each row was measured beside: spinning neighbours and torch's intra-op threads."""
+    return {"neighbours": args.neighbours, "threads": torch.get_num_threads()}
+
+
 # --- tables ----------------------------------------------------------------------------------------------
 
 
@@ -130,7 +191,7 @@ def plan_row(args: argparse.Namespace, model: CapeModel, horizon: int, dtype: st
     achieved = flops / (cached * 1e6)
     return {"preset": model.config.name, "dtype": dtype, "horizon": horizon, "cached_ms": cached,
             "naive_ms": naive, "naive_over_cached": naive / cached, "gflop_per_plan": flops / 1e9,
-            "gflops_achieved": achieved, "gflops_matmul": rate, "x_floor": rate / achieved}
+            "gflops_achieved": achieved, "gflops_matmul": rate, "x_floor": rate / achieved, **_conditions(args)}
 
 
 def lockstep_row(args: argparse.Namespace, model: CapeModel, horizon: int, dtype: str) -> dict[str, Any]:
@@ -142,24 +203,26 @@ def lockstep_row(args: argparse.Namespace, model: CapeModel, horizon: int, dtype
     singles = [(ctx.select(slice(b, b + 1)), goal[b:b + 1]) for b in range(B)]
     sequential = median_ms(lambda: [plan(model, c, g, cfg, seeds=[0]) for c, g in singles], args.repeats)
     return {"preset": model.config.name, "dtype": dtype, "horizon": horizon, "batch": B,
-            "sequential_ms": sequential, "lockstep_ms": lockstep, "throughput_ratio": sequential / lockstep}
+            "sequential_ms": sequential, "lockstep_ms": lockstep, "throughput_ratio": sequential / lockstep,
+            **_conditions(args)}
 
 
 def _print_plan_table(rows: Sequence[dict[str, Any]], args: argparse.Namespace) -> None:
     print_table(f"plan: N = {args.samples}, K = {args.elites}, J = {args.iterations}; ms per plan, median of "
                 f"{args.repeats} (naive: {args.naive_repeats} runs of {args.naive_iterations} iteration(s) x J)",
-                ["preset", "dtype", "H", "cached ms", "naive ms", "naive/cached", "GFLOP", "GFLOP/s",
-                 "matmul GFLOP/s", "x floor"],
-                [[r["preset"], r["dtype"], r["horizon"], r["cached_ms"], r["naive_ms"], r["naive_over_cached"],
-                  r["gflop_per_plan"], r["gflops_achieved"], r["gflops_matmul"], r["x_floor"]] for r in rows])
+                ["preset", "dtype", "H", "neighbours", "threads", "cached ms", "naive ms", "naive/cached", "GFLOP",
+                 "GFLOP/s", "matmul GFLOP/s", "x floor"],
+                [[r["preset"], r["dtype"], r["horizon"], r["neighbours"], r["threads"], r["cached_ms"], r["naive_ms"],
+                  r["naive_over_cached"], r["gflop_per_plan"], r["gflops_achieved"], r["gflops_matmul"],
+                  r["x_floor"]] for r in rows])
 
 
 def _print_lockstep_table(rows: Sequence[dict[str, Any]], args: argparse.Namespace) -> None:
     print_table(f"lockstep: B = {args.lockstep_batch} problems in one plan vs one after another "
                 f"(ms for all B, median of {args.repeats})",
-                ["preset", "dtype", "H", "sequential ms", "lockstep ms", "throughput x"],
-                [[r["preset"], r["dtype"], r["horizon"], r["sequential_ms"], r["lockstep_ms"],
-                  r["throughput_ratio"]] for r in rows])
+                ["preset", "dtype", "H", "neighbours", "threads", "sequential ms", "lockstep ms", "throughput x"],
+                [[r["preset"], r["dtype"], r["horizon"], r["neighbours"], r["threads"], r["sequential_ms"],
+                  r["lockstep_ms"], r["throughput_ratio"]] for r in rows])
 
 
 def _apply_quick(args: argparse.Namespace) -> None:
@@ -173,20 +236,26 @@ def _apply_quick(args: argparse.Namespace) -> None:
 def _run(args: argparse.Namespace) -> int:
     setup(args)
     _apply_quick(args)
+    with neighbours(args.neighbours):
+        plan_rows, lock_rows = _measure(args)
+    _print_plan_table(plan_rows, args)
+    if lock_rows:
+        _print_lockstep_table(lock_rows, args)
+    write_json(args.json, {"environment": {**environment(), **cpu_environment()}, "options": _options(args),
+                           "plan": plan_rows, "lockstep": lock_rows})
+    return 0
+
+
+def _measure(args: argparse.Namespace) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     plan_rows, lock_rows = [], []
     for preset in args.preset:
         for dtype in args.dtypes:
-            model = bench_model(preset, args.device).cast(DTYPES[dtype])
+            model = bench_model(preset, args.device).cast(TORCH_DTYPES[dtype])
             plan_rows += [plan_row(args, model, h, dtype) for h in args.horizons if h <= model.config.horizon]
             if preset == args.lockstep_preset:
                 lock_rows += [lockstep_row(args, model, h, dtype) for h in args.lockstep_horizons
                               if h <= model.config.horizon]
-    _print_plan_table(plan_rows, args)
-    if lock_rows:
-        _print_lockstep_table(lock_rows, args)
-    write_json(args.json, {"environment": environment(), "options": _options(args), "plan": plan_rows,
-                           "lockstep": lock_rows})
-    return 0
+    return plan_rows, lock_rows
 
 
 def _options(args: argparse.Namespace) -> dict[str, Any]:

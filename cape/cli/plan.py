@@ -19,6 +19,7 @@ from typing import Any
 import torch
 
 from cape import DEMO_CHECKPOINT
+from cape.dtype import DEFAULT_DTYPE, DTYPE_REQUESTS, DtypeChoice, choose_dtype
 from cape.errors import CapeInputError
 from cape.eval.common import load_model, write_json
 from cape.images import read_frame
@@ -41,7 +42,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "(default: the range of the training actions, the checkpoint's action contract)")
     p.add_argument("--high", type=float, nargs="+", default=None, help="upper action bound per dimension")
     p.add_argument("--seed", type=int, default=None, help="makes the plan reproducible (default: drawn, printed)")
-    p.add_argument("--bf16", action="store_true", help="plan with the weights cast to bf16")
+    p.add_argument("--dtype", choices=DTYPE_REQUESTS, default=DEFAULT_DTYPE,
+                   help="weights' dtype (default auto: bf16 on CUDA and on CPUs with native bf16 matmul, else fp32)")
+    p.add_argument("--bf16", dest="dtype", action="store_const", const="bf16", default=DEFAULT_DTYPE,
+                   help=argparse.SUPPRESS)  # older spelling of --dtype bf16
     p.add_argument("--device", default="cpu", help="cpu | cuda (default: cpu)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     p.add_argument("--json", type=Path, default=None, help="also write the plan here")
@@ -52,7 +56,8 @@ def _run(args: argparse.Namespace) -> int:
     _check_options(args)  # everything the model is not needed for fails before it loads
     image, goal = read_frame(args.image), read_frame(args.goal)
     bounds = _bounds(args.low, args.high)
-    model = load_model(args.checkpoint, args.threads, args.bf16).to(args.device)
+    dtype = choose_dtype(args.dtype, args.device)
+    model = load_model(args.checkpoint, args.threads, dtype.dtype == "bf16").to(args.device)
     horizon = args.horizon if args.horizon is not None else model.config.horizon
     cfg = CEMConfig(horizon=horizon, samples=args.samples, iterations=args.iterations, steps=args.steps,
                     elites=args.elites if args.elites is not None else min(10, args.samples),
@@ -61,7 +66,7 @@ def _run(args: argparse.Namespace) -> int:
     actions, info = plan_images(model, image[None].to(args.device), goal[None].to(args.device), cfg,
                                 bounds=bounds, seeds=[seed])
     result = _result(actions[0].tolist(), info, seed, cfg.horizon)
-    _print(args, cfg, result, model.config.action_names)
+    _print(args, cfg, result, model.config.action_names, dtype)
     if args.json is not None:
         _write(args.json, result)
     return 0
@@ -111,10 +116,12 @@ def _result(actions: list[list[float]], info: PlanInfo, seed: int, horizon: int)
             "costs": info.costs[0].tolist(), "timing_ms": dict(info.timing_ms), "seed": seed, "horizon": horizon}
 
 
-def _print(args: argparse.Namespace, cfg: CEMConfig, result: dict[str, Any], names: tuple[str, ...]) -> None:
+def _print(args: argparse.Namespace, cfg: CEMConfig, result: dict[str, Any], names: tuple[str, ...],
+           dtype: DtypeChoice) -> None:
     t = result["timing_ms"]
     print(f"{args.image} -> {args.goal} ({args.checkpoint.name}): H = {cfg.horizon}, N = {cfg.samples}, "
           f"K = {cfg.elites}, J = {cfg.iterations}, space {cfg.space}, seed {result['seed']}")
+    print(f"dtype {dtype.dtype} ({dtype.reason})")
     print(f"cost {result['cost']:.4f} (best candidate: {result['costs'][0]:.4f} at iteration 1, "
           f"{result['costs'][-1]:.4f} at {cfg.iterations}); encode {t['encode']:.1f} ms, plan {t['plan']:.1f} ms")
     print("step  " + "  ".join(f"{n:>9}" for n in names))

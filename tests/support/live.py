@@ -18,11 +18,16 @@ import uvicorn
 from prometheus_client.parser import text_string_to_metric_families
 
 from cape import CapeConfig, CapeModel, save_checkpoint
+from cape.dtype import DtypeRequest
 from service import Settings, create_app
 
 
 class IsolatedSettings(Settings):
     """Settings from init arguments only (no environment, no .env): CAPE_* variables cannot change a test."""
+
+    # fp32 unless a test asks: the server's auto default would pick bf16 on AMX machines and fp32 elsewhere,
+    # so the same test would check different numbers on different CPUs.
+    dtype: DtypeRequest = "fp32"
 
     @classmethod
     def settings_customise_sources(cls, settings_cls: Any, init_settings: Any, *_: Any, **__: Any) -> tuple:

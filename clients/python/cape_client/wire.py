@@ -159,6 +159,9 @@ class InfoResponse(_Response):
     parameters: int | None = None
     device: str | None = None
     dtype: str | None = None
+    dtype_reason: str | None = Field(None, description="why the server runs in `dtype`: CAPE_DTYPE as "
+                                     "requested, or auto's pick (bf16 on CUDA and on CPUs with native bf16 "
+                                     "matmul, fp32 elsewhere)")
     version: str | None = None
     defaults: dict[str, int] = Field(default_factory=dict)
     default_space: str | None = Field(None, description="the CEM cost space /v1/plan uses when a request "

@@ -3,15 +3,21 @@
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
 import torch
 import torch.nn.functional as F
 
+from cape import dtype as dtype_module
+from cape.bench import plan as bench_plan
 from cape.bench.plan import count_flops, iteration_flops, problems
 from cape.bench.predict import bench_model
-from cape.cli import main
+from cape.cli import build_parser, main
 from cape.plan.cem import CEMConfig
 
 
@@ -51,3 +57,84 @@ def test_iteration_flops_scale_with_samples() -> None:
     f10 = iteration_flops(model, ctx, goal, CEMConfig(horizon=3, samples=10, elites=2))
     f20 = iteration_flops(model, ctx, goal, CEMConfig(horizon=3, samples=20, elites=2))
     assert f20 == pytest.approx(2 * f10, rel=1e-6) and f10 > 0
+
+
+def _exited(pid: int) -> bool:
+    """Gone, or a zombie waiting for its new parent to reap it (it no longer runs)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return True
+    return state in ("Z", "X")
+
+
+def test_bench_plan_with_a_neighbour_records_it_and_kills_it(tmp_path: Path, monkeypatch, capsys) -> None:
+    started: list[subprocess.Popen] = []
+    alive_while_measuring: list[bool] = []
+
+    class Recording(subprocess.Popen):
+        def __init__(self, *args, **kwargs) -> None:
+            super().__init__(*args, **kwargs)
+            if bench_plan._SPINNER in args[0]:  # not the subprocesses libraries run (ldconfig -p ...)
+                started.append(self)
+
+    def measure(args):
+        alive_while_measuring.extend(p.poll() is None for p in started)
+        return real_measure(args)
+
+    real_measure = bench_plan._measure
+    monkeypatch.setattr(bench_plan.subprocess, "Popen", Recording)
+    monkeypatch.setattr(bench_plan, "_measure", measure)
+    out = tmp_path / "n.json"
+    argv = ["bench", "plan", "--preset", "tiny", "--horizons", "1", "--dtypes", "fp32", "--samples", "8",
+            "--elites", "2", "--iterations", "1", "--repeats", "1", "--naive-repeats", "1", "--lockstep-preset",
+            "tiny", "--lockstep-batch", "2", "--lockstep-horizons", "1", "--neighbours", "1", "--threads", "1",
+            "--json", str(out)]
+    threads = torch.get_num_threads()
+    try:  # one thread: two beside a spinning neighbour on this 2-core machine are ~40x slower
+        assert main(argv) == 0
+    finally:
+        torch.set_num_threads(threads)
+    assert len(started) == 1 and alive_while_measuring == [True]
+    assert started[0].returncode is not None  # killed and reaped before the table was printed
+    data = json.loads(out.read_text())
+    assert [r["neighbours"] for r in data["plan"] + data["lockstep"]] == [1, 1]
+    assert all(r["threads"] == 1 for r in data["plan"] + data["lockstep"])
+    env = data["environment"]
+    assert set(env["cpu_flags"] or {}) >= {"amx_bf16", "amx_tile", "avx512_bf16", "avx512f", "avx2"} \
+        or env.get("cpu_info_error")
+    assert env["threads"] == 1
+    assert "neighbours" in capsys.readouterr().out
+
+
+def test_neighbours_are_killed_on_ctrl_c() -> None:
+    with pytest.raises(KeyboardInterrupt), bench_plan.neighbours(2) as procs:
+        assert all(p.poll() is None for p in procs)  # spinning: each said so before the block began
+        raise KeyboardInterrupt
+    assert len(procs) == 2 and all(p.returncode == -signal.SIGKILL for p in procs)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_an_orphaned_neighbour_stops_by_itself() -> None:
+    """If the benchmark dies without its finally (SIGKILL), the spinner notices its parent is gone."""
+    parent = ("import os, subprocess, sys\n"
+              f"p = subprocess.Popen([sys.executable, '-c', {bench_plan._SPINNER!r}], stdout=subprocess.PIPE)\n"
+              "p.stdout.readline()\n"
+              "print(p.pid, flush=True)\n"
+              "os._exit(0)\n")
+    pid = int(subprocess.run([sys.executable, "-c", parent], capture_output=True, text=True, check=True).stdout)
+    deadline = time.monotonic() + 10
+    while not _exited(pid):
+        assert time.monotonic() < deadline, f"spinner {pid} outlived its parent"
+        time.sleep(0.05)
+
+
+def test_cpu_environment_when_cpuinfo_is_unreadable(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setattr(dtype_module, "CPUINFO", tmp_path / "missing")
+    env = bench_plan.cpu_environment()
+    assert env["cpu_model"] is None and env["cpu_flags"] is None and "cannot read" in env["cpu_info_error"]
+
+
+def test_negative_neighbours_are_refused() -> None:
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["bench", "plan", "--neighbours", "-1"])
