@@ -61,13 +61,18 @@ def goal_convergent_loss(u1: torch.Tensor, u2: torch.Tensor, target: torch.Tenso
     return LossOutput(loss=(terms[0] + terms[1]) / 2, accuracy=(hits[0] + hits[1]) / 2)
 
 
-def state_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-    """Auxiliary state regression: pred, target (M, F) standardised features; mask (M,) bool -> scalar MSE.
+def state_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None,
+               weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Auxiliary state regression: pred, target (M, F) standardised features; mask (M,) bool; weight (M,)
+    row weights -> scalar MSE.
 
-    Per-feature mean over the kept rows, then the mean over features, so a feature with few distinct
-    values (an angle's sin/cos) weighs as much as the others.
+    Per-feature (weighted) mean over the kept rows, then the mean over features, so a feature with few
+    distinct values (an angle's sin/cos) weighs as much as the others.
     """
     err = (pred.float() - target.float()) ** 2
+    w = torch.ones(len(err), device=err.device) if weight is None else weight.float()
     if mask is not None:
-        err = err[mask]
-    return err.mean(dim=0).mean() if err.numel() else pred.sum() * 0.0
+        err, w = err[mask], w[mask]
+    if not err.numel():
+        return pred.sum() * 0.0
+    return ((err * w[:, None]).sum(dim=0) / w.sum()).mean()

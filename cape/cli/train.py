@@ -28,6 +28,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-derived-state", action="store_true",
                    help="state head: only the state column (angles as sin/cos), not the generator's derived "
                         "features (PushT: the T's keypoints)")
+    p.add_argument("--state-motion-weight", type=float, default=0.0, metavar="W",
+                   help="with --state-weight: predicted-state rows weigh 1 + W x how far the non-pusher features "
+                        "move (over its mean), so pushes that move the block count more (0 = all alike)")
     p.add_argument("--hard-negatives", action="store_true",
                    help="PushT data: add each target frame re-rendered with only its block turned or moved as a "
                         "negative (the paper's negatives off this switch)")
@@ -70,7 +73,7 @@ def _train(args: argparse.Namespace) -> int:
                       pairing="direct" if args.direct_alignment else "goal_convergent",
                       val_every=args.val_every, ckpt_every=args.ckpt_every, seed=args.seed,
                       state_weight=args.state_weight, state_derived=not args.no_derived_state,
-                      hard_negatives=args.hard_negatives)
+                      hard_negatives=args.hard_negatives, state_motion_weight=args.state_motion_weight)
     trainer = Trainer(model_cfg, args.data, args.out, cfg, resume=args.resume, pretrained=not args.no_pretrained,
                       metadata={"init": args.init,
                                 "command": "cape train " + " ".join(_argv())}, init=args.init,

@@ -147,3 +147,11 @@ def test_state_loss_masks_rows_and_weighs_features_alike() -> None:
     mask = torch.tensor([True, True, False])
     assert float(state_loss(pred, target, mask)) == pytest.approx(((1 + 9) / 2 + (0 + 4) / 2) / 2)
     assert float(state_loss(pred, target, torch.zeros(3, dtype=torch.bool))) == 0.0
+
+
+def test_state_loss_row_weights() -> None:
+    pred, target = torch.tensor([[1.0], [3.0]]), torch.zeros(2, 1)
+    assert float(state_loss(pred, target, weight=torch.tensor([1.0, 1.0]))) == pytest.approx(5.0)
+    assert float(state_loss(pred, target, weight=torch.tensor([3.0, 1.0]))) == pytest.approx((3 + 9) / 4)
+    mask = torch.tensor([False, True])
+    assert float(state_loss(pred, target, mask, torch.tensor([100.0, 1.0]))) == pytest.approx(9.0)

@@ -86,3 +86,20 @@ def test_cli_state_weight(dot_state_data: Path, tmp_path: Path) -> None:
     model = load_checkpoint(out / "model.safetensors")
     assert len(model.config.state_features) == 4
     assert model.checkpoint_info.metadata["train"]["state_weight"] == 2.0
+
+
+def test_motion_weights_favour_rows_where_the_state_moves(dot_state_data: Path) -> None:
+    from cape.data import open_dataset
+    from cape.train.state_targets import StateTargets
+
+    ds = open_dataset(dot_state_data)
+    assert StateTargets(ds, (0, 1, 2), motion_weight=0.0)._motion_weights(torch.zeros(2, 4), torch.zeros(2, 3, 4)) \
+        is None
+    targets = StateTargets(ds, (0, 1, 2), motion_weight=2.0)
+    seen = torch.zeros(2, 4)
+    ahead = torch.zeros(2, 3, 4)
+    ahead[1, :, 0] = torch.tensor([1.0, 2.0, 3.0]) * targets.mean_motion  # row 1 moves 1, 2, 3 mean steps
+    w = targets._motion_weights(seen, ahead)
+    assert torch.allclose(w[0], torch.ones(3)) and torch.allclose(w[1], torch.tensor([3.0, 5.0, 7.0]))
+    with pytest.raises(ValueError, match="state_motion_weight"):
+        TrainConfig(state_weight=1.0, state_motion_weight=-1.0)
