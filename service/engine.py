@@ -140,8 +140,10 @@ class Engine:
     # --- shared ------------------------------------------------------------------------------------------
 
     def embed(self, frames: Sequence[Frame]) -> torch.Tensor:
-        """Frames -> projected empty-action state tokens (n, p), fp32."""
-        return self.model.project(self.model.encode_state(self.contexts(frames))).float()
+        """Frames -> projected empty-action state tokens (n, p), fp32. In chunks: a Context holds every decoder
+        layer's K/V, ~0.5 MB per frame for the demo model, 0.5 GB for 1,024 /retrieve candidates at once."""
+        return torch.cat([self.model.project(self.model.encode_state(self.contexts(frames[i : i + _CHUNK]))).float()
+                          for i in range(0, len(frames), _CHUNK)])
 
     def contexts(self, frames: Sequence[Frame]) -> Context:
         """One Context for `frames`, in order; frames of equal size share a forward (chunks of 64)."""

@@ -1,6 +1,8 @@
-"""Wire images -> uint8 frames, with the byte and pixel limits checked BEFORE the full decode.
+"""Wire images -> uint8 frames, by cape/images.py's one decoding rule, with the server's limits.
 
-`Image.open` reads only the header, so `.size` is known before a decompression bomb is expanded.
+The byte limit is checked before the base64 is decoded; `Image.open` reads only the header, so the pixel
+limits (per image and per request) are checked before a decompression bomb is expanded. Frames are resized to
+the model's input while they are decoded: each full-size image is freed before the next is read.
 """
 
 from __future__ import annotations
@@ -10,22 +12,35 @@ import binascii
 import hashlib
 import io
 import re
-import warnings
+import threading
 from dataclasses import dataclass
 
 import numpy as np
-from PIL import Image, UnidentifiedImageError
+from PIL import Image
 
+from cape.images import DecodeOptions, ImageError, ImageTooLargeError, PixelBudget, decode_image
 from service.errors import ApiError
 
 _DATA_URL = re.compile(r"^data:image/[A-Za-z0-9.+-]+;base64,")
-_FORMATS = ("PNG", "JPEG")
+_FORMATS = frozenset({"PNG", "JPEG"})  # the wire contract; a multi-picture JPEG (MPO) counts as JPEG
+# Full-size images being decoded at once, across all requests (the routes decode in a pool of ~40 threads): each
+# holds up to ~10 bytes per pixel while it is decoded (40 MB at 2048²); more at once would not decode faster.
+_DECODING = threading.BoundedSemaphore(4)
+# Which setting each of cape.images' pixel limits is, for the 413 message.
+_PIXEL_SETTINGS = {"image": "max_image_pixels", "request": "max_request_pixels"}
 
 
 @dataclass(frozen=True)
 class ImageLimits:
+    """`size`: the model's input side (frames are resized to size x size as they are decoded; None = as stored)."""
+
     max_bytes: int
     max_pixels: int
+    size: int | None = None
+
+    @property
+    def options(self) -> DecodeOptions:
+        return DecodeOptions(max_pixels=self.max_pixels, size=self.size, formats=_FORMATS)
 
 
 @dataclass(frozen=True)
@@ -36,8 +51,9 @@ class Frame:
     digest: str
 
 
-def decode_b64(text: str, field: str, limits: ImageLimits) -> Frame:
-    """A base64 PNG/JPEG string (data-URL prefix allowed) -> Frame; 4xx naming `field` otherwise."""
+def decode_b64(text: str, field: str, limits: ImageLimits, budget: PixelBudget | None = None) -> Frame:
+    """A base64 PNG/JPEG string (data-URL prefix allowed) -> Frame; 4xx naming `field` otherwise. `budget`: the
+    decoded pixels the request has left (max_request_pixels)."""
     payload = _DATA_URL.sub("", text, count=1)
     # base64 is 4/3 of the bytes: reject an oversized string before spending memory on decoding it.
     if len(payload) > 4 * (limits.max_bytes // 3 + 1) + 4:
@@ -46,34 +62,21 @@ def decode_b64(text: str, field: str, limits: ImageLimits) -> Frame:
         raw = base64.b64decode(payload, validate=True)
     except (binascii.Error, ValueError) as exc:
         raise ApiError(422, "invalid_image", f"{field}: not valid base64 ({exc})", field) from exc
-    return decode_bytes(raw, field, limits)
+    return decode_bytes(raw, field, limits, budget)
 
 
-def decode_bytes(raw: bytes, field: str, limits: ImageLimits) -> Frame:
-    """PNG/JPEG bytes -> Frame, checking bytes, format and pixel count before decoding the pixels."""
+def decode_bytes(raw: bytes, field: str, limits: ImageLimits, budget: PixelBudget | None = None) -> Frame:
+    """PNG/JPEG bytes -> Frame, checking bytes, format and pixel counts before decoding the pixels."""
     if len(raw) > limits.max_bytes:
         raise _too_large(field, f"{len(raw)} bytes", f"max_image_bytes={limits.max_bytes}")
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # our own pixel limit decides
-            return Frame(_pixels(raw, field, limits), hashlib.sha256(raw).hexdigest())
-    except Image.DecompressionBombError as exc:
-        raise _too_large(field, "a decompression bomb", f"max_image_pixels={limits.max_pixels}") from exc
-    except UnidentifiedImageError as exc:
-        raise ApiError(422, "invalid_image", f"{field}: not a PNG or JPEG image", field) from exc
-    except (OSError, SyntaxError, ValueError) as exc:  # truncated or corrupt image data
-        raise ApiError(422, "invalid_image", f"{field}: not a readable PNG or JPEG image ({exc})", field) from exc
-
-
-def _pixels(raw: bytes, field: str, limits: ImageLimits) -> np.ndarray:
-    with Image.open(io.BytesIO(raw)) as im:
-        if im.format not in _FORMATS:
-            raise ApiError(422, "invalid_image", f"{field}: {im.format} images are not accepted; send PNG or JPEG",
-                           field)
-        w, h = im.size
-        if w * h > limits.max_pixels:
-            raise _too_large(field, f"{w}x{h} = {w * h} pixels", f"max_image_pixels={limits.max_pixels}")
-        return np.asarray(im.convert("RGB"), dtype=np.uint8).copy()
+        with _DECODING:
+            array = decode_image(raw, field, limits.options, budget)
+    except ImageTooLargeError as exc:
+        raise _too_large(field, exc.got, f"{_PIXEL_SETTINGS[exc.limit]}={exc.allowed}") from exc
+    except ImageError as exc:
+        raise ApiError(422, "invalid_image", str(exc), field) from exc
+    return Frame(array, hashlib.sha256(raw).hexdigest())
 
 
 def _too_large(field: str, got: str, limit: str) -> ApiError:

@@ -44,6 +44,8 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(32 * MiB, ge=1)
     max_image_bytes: int = Field(4 * MiB, ge=1)
     max_image_pixels: int = Field(2048 * 2048, ge=1)
+    # Decoded pixels of all the images of one request (from their headers): bounds its decoding time.
+    max_request_pixels: int = Field(32 * 2048 * 2048, ge=1)
     max_samples: int = Field(2000, ge=2)
     max_iterations: int = Field(100, ge=1)
     max_candidates: int = Field(1024, ge=1)

@@ -14,15 +14,27 @@ import numpy as np
 from cape_client.wire import EncodeRequest, PlanRequest, PredictRequest, RetrieveRequest
 
 from cape.config import CapeConfig
+from cape.images import PixelBudget
 from cape.plan.cem import CEMConfig
 from service.errors import ApiError
-from service.images import ImageLimits, decode_b64
+from service.images import Frame, ImageLimits, decode_b64
 from service.jobs import BoundsTuple, EncodeJob, PlanJob, PredictJob, RetrieveJob
 from service.settings import Settings
 
 
-def limits(settings: Settings) -> ImageLimits:
-    return ImageLimits(settings.max_image_bytes, settings.max_image_pixels)
+def limits(settings: Settings, cfg: CapeConfig) -> ImageLimits:
+    """The per-image limits; frames are resized to the model's image_size as they are decoded."""
+    return ImageLimits(settings.max_image_bytes, settings.max_image_pixels, cfg.image_size)
+
+
+class Decoder:
+    """Decodes the images of one request: per-image limits, and max_request_pixels over all of them."""
+
+    def __init__(self, settings: Settings, cfg: CapeConfig) -> None:
+        self.limits, self.budget = limits(settings, cfg), PixelBudget(settings.max_request_pixels)
+
+    def __call__(self, text: str, field: str) -> Frame:
+        return decode_b64(text, field, self.limits, self.budget)
 
 
 def check_limit(field: str, value: int, setting: str, limit: int) -> None:
@@ -43,25 +55,25 @@ def plan_job(req: PlanRequest, cfg: CapeConfig, settings: Settings) -> PlanJob:
     cem = CEMConfig(horizon=H, samples=samples, elites=elites, iterations=iterations, steps=req.steps,
                     cost=req.cost or "final", space=req.space or settings.default_space)
     warm = None if req.warm_start is None else array(req.warm_start, "warm_start", (H, cfg.action_dim))
-    lim = limits(settings)
-    return PlanJob(image=decode_b64(req.image, "image", lim), goal=decode_b64(req.goal, "goal", lim),
+    decode = Decoder(settings, cfg)
+    return PlanJob(image=decode(req.image, "image"), goal=decode(req.goal, "goal"),
                    cfg=dataclasses.replace(cem, steps=None), seed=_seed(req.seed),
                    steps=req.steps or H, warm_start=warm, bounds=_bounds(req, cfg.action_dim))
 
 
-def encode_job(req: EncodeRequest, settings: Settings) -> EncodeJob:
+def encode_job(req: EncodeRequest, cfg: CapeConfig, settings: Settings) -> EncodeJob:
     check_limit("images", len(req.images), "max_images", settings.max_images)
-    lim = limits(settings)
-    return EncodeJob([decode_b64(img, f"images.{i}", lim) for i, img in enumerate(req.images)])
+    decode = Decoder(settings, cfg)
+    return EncodeJob([decode(img, f"images.{i}") for i, img in enumerate(req.images)])
 
 
 def predict_job(req: PredictRequest, cfg: CapeConfig, settings: Settings) -> PredictJob:
     acts = array(req.actions, "actions", (None, None, cfg.action_dim))
     check_limit("actions", acts.shape[0], "max_samples", settings.max_samples)
     _check_horizon(acts.shape[1], cfg)
-    lim = limits(settings)
-    goal = None if req.goal is None else decode_b64(req.goal, "goal", lim)
-    return PredictJob(decode_b64(req.image, "image", lim), acts, goal)
+    decode = Decoder(settings, cfg)
+    image = decode(req.image, "image")
+    return PredictJob(image, acts, None if req.goal is None else decode(req.goal, "goal"))
 
 
 def retrieve_job(req: RetrieveRequest, cfg: CapeConfig, settings: Settings) -> RetrieveJob:
@@ -70,9 +82,9 @@ def retrieve_job(req: RetrieveRequest, cfg: CapeConfig, settings: Settings) -> R
     check_limit("candidates", len(req.candidates), "max_candidates", settings.max_candidates)
     if req.k > len(req.candidates):
         raise ApiError(422, "invalid_request", f"k={req.k} is more than the {len(req.candidates)} candidates", "k")
-    lim = limits(settings)
-    cands = [decode_b64(c, f"candidates.{i}", lim) for i, c in enumerate(req.candidates)]
-    return RetrieveJob(decode_b64(req.image, "image", lim), acts, cands, req.k)
+    decode = Decoder(settings, cfg)
+    image = decode(req.image, "image")
+    return RetrieveJob(image, acts, [decode(c, f"candidates.{i}") for i, c in enumerate(req.candidates)], req.k)
 
 
 def array(rows: Any, field: str, shape: tuple[int | None, ...]) -> np.ndarray:

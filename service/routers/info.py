@@ -13,8 +13,8 @@ from service.deps import ERRORS, require_ready, settings_of, worker_of
 router = APIRouter(prefix="/v1", tags=["info"], dependencies=[Depends(require_api_key), Depends(require_ready)],
                    responses=ERRORS)
 
-_LIMITS = ("max_body_bytes", "max_image_bytes", "max_image_pixels", "max_samples", "max_iterations",
-           "max_candidates", "max_images", "request_timeout_s")
+_LIMITS = ("max_body_bytes", "max_image_bytes", "max_image_pixels", "max_request_pixels", "max_samples",
+           "max_iterations", "max_candidates", "max_images", "request_timeout_s")
 
 
 @router.get("/info", response_model=InfoResponse, summary="Model card and server limits")

@@ -23,7 +23,7 @@ router = APIRouter(prefix="/v1", tags=["model"], dependencies=[Depends(require_a
 
 @router.post("/encode", response_model=EncodeResponse, summary="Projected state tokens of images")
 async def encode(body: EncodeRequest, request: Request) -> EncodeResponse:
-    job = await run_in_threadpool(encode_job, body, settings_of(request))
+    job = await run_in_threadpool(encode_job, body, model_config(request), settings_of(request))
     return EncodeResponse(**await run_job(request, "encode", job))
 
 

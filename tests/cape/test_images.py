@@ -1,4 +1,5 @@
-"""read_frame: real image files of several formats and modes, and the files it must refuse."""
+"""cape.images: the one decoding rule (the shared table of tests/support/image_cases.py, through `cape plan`'s
+read_frame), and the resizing and pixel budget the server decodes with."""
 
 import struct
 import zlib
@@ -9,7 +10,8 @@ import torch
 from PIL import Image
 
 from cape.errors import CapeInputError
-from cape.images import read_frame
+from cape.images import DecodeOptions, ImageError, ImageTooLargeError, PixelBudget, decode_image, read_frame
+from tests.support.image_cases import ACCEPTED, REFUSED, check_pixels
 
 
 @pytest.fixture
@@ -103,11 +105,74 @@ def test_a_multi_picture_jpeg_is_read_as_its_first_picture(tmp_path, pixels):
     assert np.abs(frame - pixels).mean() < np.abs(frame - (255 - pixels)).mean()  # the first picture
 
 
-@pytest.mark.parametrize(("mode", "values"), [("I;16", np.uint16), ("F", np.float32)])
-def test_wide_or_float_pixels_are_refused(tmp_path, mode, values):
-    Image.fromarray(np.full((8, 8), 1000, dtype=values)).save(tmp_path / "wide.tif")
-    with pytest.raises(CapeInputError, match=r"wide\.tif: pixel mode .* save the frame as 8-bit RGB"):
-        read_frame(tmp_path / "wide.tif")
+@pytest.mark.parametrize("case", ACCEPTED, ids=lambda c: c.name)
+def test_the_shared_table_accepted(tmp_path, case):
+    (tmp_path / "frame").write_bytes(case.build())
+    check_pixels(case, read_frame(tmp_path / "frame").numpy())
+
+
+@pytest.mark.parametrize("case", REFUSED, ids=lambda c: c.name)
+def test_the_shared_table_refused(tmp_path, case):
+    (tmp_path / "frame").write_bytes(case.build())
+    with pytest.raises(ImageTooLargeError if case.too_large else ImageError, match=rf"frame: .*{case.refusal}"):
+        read_frame(tmp_path / "frame")
+
+
+def test_a_sixteen_bit_png_is_scaled_not_clipped_to_white(tmp_path):
+    """The bug of issue 12: convert("RGB") clips 16-bit values, so any bright-ish 16-bit frame became white."""
+    Image.fromarray(np.full((8, 8), 40000, dtype=np.uint16)).save(tmp_path / "wide.png")
+    assert read_frame(tmp_path / "wide.png").unique().tolist() == [40000 >> 8]
+
+
+def _jpeg(side: int) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    smooth = np.zeros((side, side, 3), np.uint8)
+    smooth[:, side // 2 :] = (200, 40, 90)
+    Image.fromarray(smooth).save(buf, format="JPEG", quality=95)
+    return buf.getvalue()
+
+
+def test_size_resizes_while_decoding_and_drafts_jpeg(monkeypatch):
+    from PIL import JpegImagePlugin
+
+    drafts = []
+    real = JpegImagePlugin.JpegImageFile.draft
+    monkeypatch.setattr(JpegImagePlugin.JpegImageFile, "draft",
+                        lambda im, mode, size: drafts.append(size) or real(im, mode, size))
+    frame = decode_image(_jpeg(512), "big.jpg", DecodeOptions(size=16))
+    assert frame.shape == (16, 16, 3) and drafts == [(16, 16)]
+    assert abs(int(frame[8, 2, 0]) - 0) < 12 and abs(int(frame[8, 13, 0]) - 200) < 12  # both halves kept
+    assert decode_image(_jpeg(512), "big.jpg").shape == (512, 512, 3) and drafts == [(16, 16)]  # no size, no draft
+
+
+def test_the_resize_is_the_training_resize(tmp_path):
+    """Antialiased bilinear: within a grey level of training's resize_frames (torch), which the model saw."""
+    from cape.train.trainer import resize_frames
+
+    pixels = np.random.default_rng(3).integers(0, 256, (96, 80, 3), dtype=np.uint8)
+    Image.fromarray(pixels).save(tmp_path / "f.png")
+    ours = decode_image(tmp_path / "f.png", "f.png", DecodeOptions(size=16)).astype(int)
+    theirs = resize_frames(torch.from_numpy(pixels)[None], 16)[0].numpy().astype(int)
+    assert np.abs(ours - theirs).max() <= 2 and np.abs(ours - theirs).mean() < 0.6
+
+
+def test_a_pixel_budget_counts_every_image_of_a_request(tmp_path, pixels):
+    Image.fromarray(pixels).save(tmp_path / "f.png")  # 20 x 12 = 240 pixels
+    budget = PixelBudget(500)
+    for _ in range(2):
+        decode_image(tmp_path / "f.png", "f.png", budget=budget)
+    with pytest.raises(ImageTooLargeError, match="240 pixels on top of the request's 480 exceeds the request limit "
+                       "of 500") as err:
+        decode_image(tmp_path / "f.png", "third", budget=budget)
+    assert (err.value.limit, err.value.allowed, err.value.field) == ("request", 500, "third")
+
+
+def test_formats_limit_what_is_accepted(tmp_path, pixels):
+    Image.fromarray(pixels).save(tmp_path / "f.bmp")
+    with pytest.raises(ImageError, match="BMP images are not accepted; send JPEG or PNG"):
+        decode_image(tmp_path / "f.bmp", "f.bmp", DecodeOptions(formats=frozenset({"PNG", "JPEG"})))
 
 
 def test_a_folder_is_not_an_image(tmp_path):

@@ -96,7 +96,8 @@ def test_retrieve(client: CapeClient, frames: list[np.ndarray]) -> None:
     (lambda c, f: c.plan(f[0], f[1], warm_start=np.zeros((4, 3))), 422, "invalid_shape", "warm_start"),
     (lambda c, f: c.plan(f[0], f[1], horizon=9), 422, "limit_exceeded", "horizon"),
     (lambda c, f: c.plan(f[0], f[1], samples=10_000), 422, "limit_exceeded", "samples"),
-    (lambda c, f: c.plan(b"\x89PNG\r\n\x1a\n" + b"garbage", f[1]), 422, "invalid_image", "image"),
+    # a corrupt file is refused by the SDK itself now (test_image_rules.py); an image above the server's limit is not
+    (lambda c, f: c.plan(np.zeros((2049, 2048, 3), np.uint8), f[1]), 413, "image_too_large", "image"),
     (lambda c, f: c.retrieve(f[0], np.zeros((2, 2)), f[:2], k=3), 422, "invalid_request", "k"),
     (lambda c, f: c.plan(f[0], f[1], bounds=([1.0, 1.0], [0.0, 0.0])), 422, "invalid_request", "bounds"),
 ])

@@ -9,8 +9,13 @@ Accepted:
 Anything else is refused with a `CapeRequestError` that names the shape and dtype it got (NaN/inf, floats
 outside [0, 1], other dtypes, batches of more than one, other channel counts, empty arrays): a guess such as
 "floats are 0..255" or "take the first image of the batch" would plan on the wrong picture silently.
-PNG/JPEG bytes and files are sent unchanged (re-encoding would only cost time, and for JPEG lose quality
-again); everything else is encoded in the client's `image_format`.
+Bytes and files are decoded by the server's rules first (cape/images.py; this is their torch-free copy, and
+tests/support/image_cases.py checks all three paths against one table): one still picture (animations refused,
+a phone's multi-picture JPEG read as its primary picture), EXIF orientation applied, 16-bit grey scaled to
+8 bits (its high byte, never clipped to white), 32-bit integer and float pixels refused, at most MAX_PIXELS
+pixels (checked from the header), truncated files refused. PNG/JPEG files that pass are sent unchanged
+(re-encoding would only cost time, and for JPEG lose quality again; the server applies the same rules);
+16-bit ones and every other format are sent as their decoded 8-bit RGB, encoded in the client's `image_format`.
 A `str` is a file path, never base64: an accidental base64 string must not be read as a path silently,
 so it fails with "no such file" instead.
 """
@@ -20,11 +25,12 @@ from __future__ import annotations
 import base64
 import io
 import os
+import warnings
 from pathlib import Path
 from typing import Any, Literal, NoReturn, Protocol, Union
 
 import numpy as np
-from PIL import Image, UnidentifiedImageError
+from PIL import Image, ImageOps, UnidentifiedImageError
 
 from cape_client.errors import CapeRequestError
 
@@ -41,12 +47,13 @@ ImageLike = Union[np.ndarray, SupportsArray, Image.Image, str, os.PathLike, byte
 ACCEPTED = ("accepted: (H, W, 3) or (3, H, W) arrays (also 4 = RGBA or 1 = grey channels, (H, W) grey, and a "
             "batch of one) of uint8 0..255 or float 0..1; PIL images; file paths; PNG/JPEG bytes")
 _CHANNELS = (1, 3, 4)
-_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-_JPEG_MAGIC = b"\xff\xd8\xff"
-
-
-def is_png_or_jpeg(data: bytes) -> bool:
-    return data.startswith(_PNG_MAGIC) or data.startswith(_JPEG_MAGIC)
+MAX_PIXELS = 50_000_000  # cape.images.MAX_PIXELS: above this a file is a mistake or a bomb
+# The decoding rules' modes, as cape/images.py: convert("RGB") maps EIGHT_BIT faithfully; 16-bit grey keeps its
+# high byte; other modes (32-bit integer, float) have no known range and are refused.
+_EIGHT_BIT = frozenset({"1", "L", "LA", "La", "P", "PA", "RGB", "RGBA", "RGBa", "RGBX", "CMYK", "YCbCr", "LAB",
+                        "HSV"})
+_SIXTEEN_BIT = frozenset({"I;16", "I;16B", "I;16L", "I;16N"})
+_WIRE = frozenset({"PNG", "JPEG", "MPO"})  # what the server reads as sent (MPO: a JPEG followed by more pictures)
 
 
 def image_bytes(image: ImageLike, fmt: ImageFormat = "png", *, quality: int = 90,
@@ -56,8 +63,8 @@ def image_bytes(image: ImageLike, fmt: ImageFormat = "png", *, quality: int = 90
         return _from_bytes(bytes(image), fmt, quality, field)
     if isinstance(image, str | os.PathLike):
         return _from_path(Path(image), fmt, quality, field)
-    if isinstance(image, Image.Image):
-        return _encode(image, fmt, quality)
+    if isinstance(image, Image.Image):  # the same mode rules as a file's
+        return _encode(_to_rgb(image, _check_header(image, field)), fmt, quality)
     return _encode(Image.fromarray(image_array(image, field)), fmt, quality)
 
 
@@ -128,13 +135,51 @@ def _refuse(array: np.ndarray, why: str, field: str) -> NoReturn:
 
 
 def _from_bytes(data: bytes, fmt: ImageFormat, quality: int, field: str) -> bytes:
-    if is_png_or_jpeg(data):
-        return data
-    try:  # another format PIL can read (e.g. BMP from a camera SDK): convert rather than refuse
-        with Image.open(io.BytesIO(data)) as im:
-            return _encode(im, fmt, quality)
-    except (UnidentifiedImageError, OSError) as exc:
-        raise CapeRequestError(f"{len(data)} bytes are not a readable image (send PNG or JPEG)", field) from exc
+    """Decoded by the server's rules: refused here as the server would, sent as is when the server reads it so."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # MAX_PIXELS decides
+            warnings.simplefilter("ignore", UserWarning)  # corrupt EXIF: skipped by Pillow, not a log line per image
+            with Image.open(io.BytesIO(data)) as im:
+                wide = _check_header(im, field)
+                im.load()  # a truncated file fails here
+                if im.format in _WIRE and not wide:
+                    return data
+                ImageOps.exif_transpose(im, in_place=True)
+                return _encode(_to_rgb(im, wide), fmt, quality)
+    except CapeRequestError:  # one of the rules (a ValueError too)
+        raise
+    except Image.DecompressionBombError as exc:
+        raise CapeRequestError(f"more than {2 * Image.MAX_IMAGE_PIXELS} pixels, Pillow's decompression-bomb "
+                               "ceiling", field) from exc
+    except UnidentifiedImageError as exc:
+        raise CapeRequestError(f"{len(data)} bytes are not a readable image (not an image file Pillow can "
+                               "read; send PNG or JPEG)", field) from exc
+    except (OSError, SyntaxError, ValueError) as exc:  # truncated or corrupt image data
+        raise CapeRequestError(f"not a readable image ({exc})", field) from exc
+
+
+def _check_header(im: Image.Image, field: str) -> bool:
+    """cape.images.check_header's rules, from the header alone; True when the pixels are 16-bit grey."""
+    w, h = im.size
+    if w * h > MAX_PIXELS:
+        raise CapeRequestError(f"{w}x{h} = {w * h} pixels exceeds the limit of {MAX_PIXELS}", field)
+    frames = getattr(im, "n_frames", 1)
+    if frames > 1 and im.format != "MPO":  # a phone's multi-picture JPEG: frame 0 is the photo itself
+        raise CapeRequestError(f"{frames} frames (an animation or a multi-page file); give one still image", field)
+    if im.mode in _SIXTEEN_BIT or (im.mode == "I" and im.format == "PNG"):  # older Pillows: 16-bit PNG as "I"
+        return True
+    if im.mode not in _EIGHT_BIT:
+        raise CapeRequestError(f"pixel mode {im.mode} (32-bit integer or float values of unknown range); save the "
+                               "frame as 8-bit RGB", field)
+    return False
+
+
+def _to_rgb(im: Image.Image, wide: bool) -> Image.Image:
+    """8-bit RGB; 16-bit grey keeps its high byte (v >> 8), as Pillow reads 16-bit RGB PNGs."""
+    if wide:
+        return Image.fromarray((np.asarray(im).astype(np.uint32) >> 8).astype(np.uint8)).convert("RGB")
+    return im if im.mode == "RGB" else im.convert("RGB")
 
 
 def _from_path(path: Path, fmt: ImageFormat, quality: int, field: str) -> bytes:

@@ -1,0 +1,139 @@
+"""Peak memory of the worst legal requests at the default settings, in a real server process.
+
+The server runs in a child process (the demo checkpoint, default limits, one torch thread); its peak resident
+size (VmHWM in /proc/<pid>/status) after each request must stay under PEAK_BOUND. The requests are the most
+decoded pixels the defaults allow (max_request_pixels = 32 images of max_image_pixels): 32 solid 2048² PNGs in
+one /v1/encode body (0.5 MB that decode to 400 MB of pixels), a /v1/retrieve with 31 such candidates, and a
+/v1/retrieve with 1,024 candidates of 361². Before issue 12 the first peaked at 4.2 GiB
+(docs/service.md, "Memory").
+
+    python tests/service/test_memory.py   # prints the figures (docs/service.md); run from the repository root
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import httpx
+import pytest
+from PIL import Image
+
+pytestmark = [pytest.mark.slow, pytest.mark.integration]
+
+GiB = 1024**3
+PEAK_BOUND = 1 * GiB  # documented in docs/service.md, "Memory"
+ROOT = Path(__file__).resolve().parents[2]
+# The child: a real uvicorn server on loopback with the default settings (settings from init arguments only).
+_CHILD = """
+import sys
+from tests.support.live import IsolatedSettings, LiveServer
+live = LiveServer(IsolatedSettings(threads=1, access_log=False)).start(timeout=300)
+print(live.url, flush=True)
+sys.stdin.read()
+live.stop()
+"""
+
+
+def _png(side: int, width: int | None = None) -> str:
+    """A solid grey PNG, base64: a few kB that decode to side x width x 3 bytes."""
+    buf = io.BytesIO()
+    Image.new("RGB", (width or side, side), (90, 120, 150)).save(buf, format="PNG")
+    return base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def worst_requests() -> dict[str, tuple[str, dict]]:
+    """name -> (path, body): each decodes 32 x 2048² pixels, the default max_request_pixels, or just under."""
+    big, small = _png(2048), _png(361)
+    actions = [[0.0, 0.0]] * 5
+    return {
+        "encode 32 x 2048²": ("/v1/encode", {"images": [big] * 32}),
+        "retrieve 1 + 31 x 2048²": ("/v1/retrieve", {"image": big, "actions": actions, "candidates": [big] * 31,
+                                                     "k": 5}),
+        "retrieve 1 + 1024 x 361²": ("/v1/retrieve", {"image": small, "actions": actions,
+                                                      "candidates": [small] * 1024, "k": 5}),
+    }
+
+
+def vm_hwm(pid: int) -> int:
+    """Peak resident bytes of process `pid` so far."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) * 1024
+    raise AssertionError("no VmHWM in /proc/<pid>/status")
+
+
+def settle(pid: int, timeout: float = 300) -> None:
+    """Wait until process `pid` stops using CPU: a request that timed out (504) may still be running."""
+    def cpu() -> int:
+        return sum(int(v) for v in Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[11:13])
+
+    end, last = time.monotonic() + timeout, -1
+    while time.monotonic() < end and (now := cpu()) != last:
+        last = now
+        time.sleep(1.0)
+
+
+@contextmanager
+def server_process() -> Iterator[tuple[subprocess.Popen, str]]:
+    child = subprocess.Popen([sys.executable, "-c", _CHILD], cwd=Path.cwd(), stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout is not None
+        url = child.stdout.readline().strip()
+        assert url.startswith("http://127.0.0.1:"), f"the server did not start (exit {child.poll()})"
+        yield child, url
+    finally:
+        assert child.stdin is not None
+        child.stdin.close()
+        try:
+            child.wait(60)
+        except subprocess.TimeoutExpired:
+            child.kill()
+
+
+Peaks = dict[str, tuple[int, int, float]]
+
+
+def measure(requests: dict[str, tuple[str, dict]]) -> tuple[int, Peaks, dict]:
+    """(peak after start-up, {name: (status, peak after the request, seconds)}, the server's limits); each
+    request in a fresh server."""
+    start, out, limits = 0, {}, {}
+    for name, (path, body) in requests.items():
+        with server_process() as (child, url), httpx.Client(base_url=url, timeout=600) as client:
+            start = max(start, vm_hwm(child.pid))
+            limits = client.get("/v1/info").json()["limits"]
+            t0 = time.perf_counter()
+            status = client.post(path, json=body).status_code
+            seconds = time.perf_counter() - t0
+            settle(child.pid)
+            out[name] = (status, vm_hwm(child.pid), seconds)
+    return start, out, limits
+
+
+def test_the_worst_legal_requests_stay_under_the_memory_bound(monkeypatch):
+    monkeypatch.chdir(ROOT)
+    _, peaks, limits = measure(worst_requests())
+    # the requests are the worst legal ones only while the defaults are these
+    assert limits["max_request_pixels"] == 32 * limits["max_image_pixels"] == 32 * 2048 * 2048
+    assert limits["max_images"] >= 32 and limits["max_candidates"] >= 1024
+    for name, (status, peak, _) in peaks.items():
+        assert status == 200, name
+        assert peak < PEAK_BOUND, f"{name}: peak RSS {peak / GiB:.2f} GiB"
+
+
+def main() -> None:
+    start, peaks, _ = measure(worst_requests())
+    print(f"peak RSS after start-up: {start / 2**20:.0f} MiB")
+    for name, (status, peak, seconds) in peaks.items():
+        print(f"{name}: HTTP {status}, peak RSS {peak / 2**20:.0f} MiB, {seconds:.1f} s")
+
+
+if __name__ == "__main__":
+    main()
