@@ -1,7 +1,7 @@
 """Atomic writes: a temp file in the target folder, then an os.replace rename.
 
 A crash or a full disk leaves the old file (or none), never half a file; two writers of one target each
-use their own temp file.
+use their own temp file. A killed writer leaves its temp file behind: `remove_stale_temps` clears them.
 """
 
 from __future__ import annotations
@@ -30,6 +30,17 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
     return Path(path)
 
 
+def remove_stale_temps(folder: str | Path, target: str) -> list[Path]:
+    """Delete the temp files that interrupted writes of `folder`/`target` left (a kill -9 skips their clean-up).
+
+    `target` is a file name or a glob over names ("model.step-*.safetensors"). Only safe while nothing else
+    writes those targets: a live writer's temp file looks the same. Returns the files removed."""
+    stale = sorted(Path(folder).glob(f".{target}.*.tmp"))
+    for tmp in stale:
+        tmp.unlink(missing_ok=True)
+    return stale
+
+
 @contextmanager
 def _replacing(path: Path) -> Iterator[Path]:
     """A fresh temp file beside `path`; renamed onto `path` when the block ends without an error."""
@@ -42,6 +53,15 @@ def _replacing(path: Path) -> Iterator[Path]:
         umask = os.umask(0)
         os.umask(umask)
         tmp.chmod(0o666 & ~umask)  # mkstemp creates 0600; give the file the usual permissions
+        _fsync(tmp)  # the data is on disk before the rename makes it the file: a power cut keeps old or new
         tmp.replace(path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +26,9 @@ from cape.model import CapeModel
 FORMAT = "cape-checkpoint"
 FORMAT_VERSION = 1
 _MAX_HEADER = 100 * 1024 * 1024
+# Bytes per element of each safetensors dtype: a header's shapes must fill exactly the bytes it points at.
+_DTYPE_BYTES = {"BOOL": 1, "U8": 1, "I8": 1, "F8_E4M3": 1, "F8_E5M2": 1, "I16": 2, "U16": 2, "F16": 2, "BF16": 2,
+                "I32": 4, "U32": 4, "F32": 4, "I64": 8, "U64": 8, "F64": 8}
 
 
 @dataclass(frozen=True)
@@ -68,16 +72,24 @@ def load_checkpoint(path: str | Path, *, device: str | torch.device = "cpu",
         config = CapeConfig.from_dict(json.loads(meta["config"]))
     except (ValueError, TypeError, KeyError) as exc:
         raise CheckpointError(f"{path}: the stored config is invalid: {exc}") from exc
+    shapes = {k: tuple(v["shape"]) for k, v in header.items() if k != "__metadata__"}
+    has_encoder = any(k.startswith("encoder.") for k in shapes)
+    _check_sizes(config, shapes, path, has_encoder)  # before anything is allocated
     tensors = _read_tensors(path)
     if _weights_digest(tensors) != meta.get("weights_sha256"):
         raise CheckpointError(f"{path}: weights do not match their stored sha256 (the file is corrupt)")
-    has_encoder = any(k.startswith("encoder.") for k in tensors)
     model = CapeModel(config, pretrained=pretrained_encoder and not has_encoder)
-    _load_state(model, tensors, path, has_encoder)
+    model.load_state_dict(tensors, strict=False)  # _check_sizes matched every stored name and shape
     model.set_action_contract(_read_contract(meta, path, config.action_dim))
     model.checkpoint_info = CheckpointInfo(path, file_sha256(path), int(meta["format_version"]),
                                            json.loads(meta.get("metadata", "{}")))
     return model.to(device).eval()
+
+
+def read_checkpoint_header(path: str | Path) -> dict[str, str]:
+    """The CAPE header of a checkpoint (config, weights_sha256, metadata... as JSON strings), reading no tensors."""
+    path = Path(path)
+    return _check_format(path, _read_header(path).get("__metadata__", {}))
 
 
 def _read_contract(meta: dict[str, str], path: Path, action_dim: int) -> ActionContract | None:
@@ -118,10 +130,18 @@ def _weights_digest(tensors: dict[str, torch.Tensor]) -> str:
     return digest.hexdigest()
 
 
+def check_checkpoint_path(path: Path, fix: str = "pass a path to a .safetensors file") -> None:
+    """A CheckpointError naming what `path` is when it is not a file (missing, or a folder); `fix` ends it."""
+    if path.is_dir():
+        raise CheckpointError(f"checkpoint {path} is a folder, not a checkpoint file (a training run's folder "
+                              f"holds its model as {path / 'model.safetensors'}; fix: {fix})")
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist (fix: {fix})")
+
+
 def _read_header(path: Path) -> dict[str, Any]:
     """Parse the safetensors header ourselves so truncation is reported precisely."""
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint {path} does not exist (fix: pass a path to a .safetensors file)")
+    check_checkpoint_path(path)
     size = path.stat().st_size
     with path.open("rb") as f:
         raw = f.read(8)
@@ -135,10 +155,24 @@ def _read_header(path: Path) -> dict[str, Any]:
             header = json.loads(f.read(n))
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise CheckpointError(f"{path} is corrupt: its header is not valid JSON ({exc})") from exc
-    ends = [v["data_offsets"][1] for k, v in header.items() if k != "__metadata__"]
+    ends = [_entry_end(path, k, v) for k, v in header.items() if k != "__metadata__"]
     if 8 + n + max(ends, default=0) > size:
         raise CheckpointError(f"{path} is truncated: tensors need {8 + n + max(ends)} bytes, file has {size}")
     return header
+
+
+def _entry_end(path: Path, name: str, entry: Any) -> int:
+    """Where tensor `name`'s bytes end; its shape must fill exactly its byte range, so shapes bound memory."""
+    try:
+        shape, (start, end) = [int(d) for d in entry["shape"]], entry["data_offsets"]
+        numel = math.prod(shape)
+        itemsize = _DTYPE_BYTES[entry["dtype"]]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path} is corrupt: tensor {name!r} has a malformed header entry ({exc!r})") from exc
+    if min(shape, default=0) < 0 or not 0 <= start <= end or end - start != numel * itemsize:
+        raise CheckpointError(f"{path} is corrupt: tensor {name!r} of shape {shape} ({entry['dtype']}) needs "
+                              f"{numel * itemsize} bytes, its header gives it {end - start}")
+    return int(end)
 
 
 def _check_format(path: Path, meta: dict[str, str]) -> dict[str, str]:
@@ -159,15 +193,26 @@ def _read_tensors(path: Path) -> dict[str, torch.Tensor]:
         raise CheckpointError(f"{path} is corrupt: {exc}") from exc
 
 
-def _load_state(model: CapeModel, tensors: dict[str, torch.Tensor], path: Path, has_encoder: bool) -> None:
-    expected = model.state_dict()
-    if not has_encoder and model.encoder.frozen:
-        expected = {k: v for k, v in expected.items() if not k.startswith("encoder.")}
-    missing = sorted(set(expected) - set(tensors))
-    unexpected = sorted(set(tensors) - set(expected))
-    wrong = [f"{k}: file {tuple(tensors[k].shape)} vs config {tuple(v.shape)}"
-             for k, v in expected.items() if k in tensors and tensors[k].shape != v.shape]
+def _check_sizes(config: CapeConfig, shapes: dict[str, tuple[int, ...]], path: Path, has_encoder: bool) -> None:
+    """The config's model, built on the meta device (no memory), must have exactly the file's tensors.
+
+    So a header whose config claims a far larger model than its weights (d_model 4096 over tiny tensors)
+    is refused before any allocation: the tensors in the file bound the memory a load takes.
+    """
+    depth = config.n_ctx_layers + config.n_dec_layers + (len(config.conv_channels) if config.encoder == "conv" else 0)
+    if depth > len(shapes):  # every layer holds tensors; checked first, as building 10^6 layers takes long
+        raise CheckpointError(f"{path}: weights do not match the stored config — it asks for {depth} layers, the "
+                              f"file holds only {len(shapes)} tensors (the file is corrupt or forged)")
+    with torch.device("meta"):
+        blueprint = CapeModel(config, pretrained=False)
+    skip_encoder = blueprint.encoder.frozen and not has_encoder  # a frozen encoder loads from its source
+    expected = {k: tuple(v.shape) for k, v in blueprint.state_dict().items()
+                if not (skip_encoder and k.startswith("encoder."))}
+    missing = sorted(set(expected) - set(shapes))
+    unexpected = sorted(set(shapes) - set(expected))
+    wrong = [f"{k}: file {shapes[k]} vs config {v}" for k, v in expected.items() if k in shapes and shapes[k] != v]
     if missing or unexpected or wrong:
-        raise CheckpointError(f"{path}: weights do not match the stored config — missing {missing[:5]}, "
+        claimed, held = (sum(math.prod(v) for v in d.values()) for d in (expected, shapes))
+        raise CheckpointError(f"{path}: weights do not match the stored config — the config describes "
+                              f"{claimed:,} stored values, the file holds {held:,}; missing {missing[:5]}, "
                               f"unexpected {unexpected[:5]}, shape mismatches {wrong[:5]}")
-    model.load_state_dict(tensors, strict=False)

@@ -13,6 +13,7 @@ from pydantic import Field, PrivateAttr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from cape import DEMO_CHECKPOINT
+from cape.device import DeviceError, check_device
 from cape.dtype import DEFAULT_DTYPE, DTYPE_REQUESTS, DtypeChoice, DtypeRequest, choose_dtype
 
 MiB = 1024 * 1024
@@ -87,7 +88,26 @@ class Settings(BaseSettings):
     @field_validator("api_keys", mode="before")
     @classmethod
     def _split_keys(cls, value: object) -> object:
-        """"a, b,,c" -> ["a", "b", "c"]: the environment holds one comma-separated string."""
-        if isinstance(value, str):
-            return [k.strip() for k in value.split(",") if k.strip()]
-        return value
+        """"a, b,,c" -> ["a", "b", "c"]: the environment holds one comma-separated string.
+
+        Only an unset or empty value means an open server: " , ," names keys but holds none, a slip that
+        would otherwise expose the server without a word."""
+        items = value.split(",") if isinstance(value, str) else value
+        if not isinstance(items, list | tuple) or not all(isinstance(k, str) for k in items):
+            return value  # pydantic reports the wrong type
+        keys = [k.strip() for k in items if k.strip()]
+        if not keys and value:  # "" and [] are an open server on purpose
+            raise ValueError(f"CAPE_API_KEYS={value!r} holds only blank keys (fix: unset it or set it empty for an "
+                             "open server, or give comma-separated keys, e.g. CAPE_API_KEYS=key1,key2)")
+        return keys
+
+    @field_validator("device", mode="before")
+    @classmethod
+    def _known_device(cls, value: object) -> object:
+        """Refused at start: a device this machine lacks would keep the server up but never ready."""
+        if not isinstance(value, str):
+            return value
+        try:
+            return check_device(value)
+        except DeviceError as exc:
+            raise ValueError(f"CAPE_DEVICE: {exc}") from exc

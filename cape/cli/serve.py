@@ -7,9 +7,19 @@ Settings come from the environment (CAPE_*, see service/settings.py); --host, --
 from __future__ import annotations
 
 import argparse
+from collections.abc import Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from cape.dtype import DTYPE_REQUESTS
+from cape.errors import CapeError
+
+if TYPE_CHECKING:
+    from service.settings import Settings
+
+
+class SettingsError(CapeError, ValueError):
+    """A CAPE_* variable (or the flag that overrides it) holds a value the server cannot start with."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -23,18 +33,33 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _serve(args: argparse.Namespace) -> int:
+    from cape.checkpoint import check_checkpoint_path
     from service.app import serve  # lazy: fastapi and uvicorn are the `serve` extra
-    from service.settings import Settings
 
     overrides = {k: v for k in ("host", "port", "checkpoint", "dtype") if (v := getattr(args, k)) is not None}
-    settings = Settings(**overrides)  # init arguments win over the environment in pydantic-settings
-    _check_checkpoint(Path(settings.checkpoint))
+    settings = _settings(overrides)
+    # Fail before binding the port: a server that can never become ready helps nobody.
+    check_checkpoint_path(Path(settings.checkpoint), "pass --checkpoint PATH or set CAPE_CHECKPOINT; the "
+                          "bundled demo checkpoint ships with trained releases")
     serve(settings)
     return 0
 
 
-def _check_checkpoint(path: Path) -> None:
-    """Fail before binding the port: a server that can never become ready helps nobody."""
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist (fix: pass --checkpoint PATH or set "
-                                "CAPE_CHECKPOINT; the bundled demo checkpoint ships with trained releases)")
+def _settings(overrides: dict[str, object]) -> Settings:
+    """The settings, or one line naming each bad value (pydantic's own text spans lines and links its docs)."""
+    from pydantic import ValidationError
+
+    from service.settings import Settings
+
+    try:
+        return Settings(**overrides)  # init arguments win over the environment in pydantic-settings
+    except ValidationError as exc:
+        raise SettingsError("; ".join(_error_line(e) for e in exc.errors())) from None
+
+
+def _error_line(error: Mapping[str, Any]) -> str:
+    msg = str(error["msg"]).removeprefix("Value error, ")
+    if msg.startswith("CAPE_"):  # our validators name the variable themselves
+        return msg
+    name = "CAPE_" + "_".join(str(part) for part in error["loc"]).upper()
+    return f"{name}={error['input']!r}: {msg}"

@@ -6,10 +6,12 @@ it has to say which it means (`--resume` to continue, `--overwrite` to start afr
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
+from cape.atomic import remove_stale_temps, write_text_atomic
 from cape.errors import CapeInputError, DatasetError
-from cape.train.state import TRAIN_STATE
+from cape.train.state import TRAIN_STATE, remove_pending_models
 
 MODEL_FILE = "model.safetensors"
 LOG_FILE = "log.jsonl"
@@ -32,9 +34,30 @@ def check_out(out: Path, resume: bool, overwrite: bool) -> None:
 
 
 def clear_run(out: Path) -> None:
-    """`--overwrite`: remove the earlier run's files (called once the new run is set up, so a bad flag keeps them)."""
+    """`--overwrite`: remove the earlier run's files (called once the new run is set up, so a bad flag keeps them),
+    with what its interrupted saves left (pending models, temp files)."""
+    remove_pending_models(out / MODEL_FILE)
     for name in RUN_FILES:
+        remove_stale_temps(out, name)
         (out / name).unlink(missing_ok=True)
+
+
+def trim_log(path: Path, step: int) -> None:
+    """`--resume` from `step`: drop the log lines of steps after it (a killed run logged them, then lost them),
+    and a last line cut short by the kill, so the resumed run's lines follow on without repeats."""
+    if not path.exists():
+        return
+    lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
+    kept = [line.rstrip("\n") + "\n" for line in lines if (logged := _logged_step(line)) is not None and logged <= step]
+    if kept != lines:
+        write_text_atomic(path, "".join(kept))
+
+
+def _logged_step(line: str) -> int | None:
+    try:
+        return int(json.loads(line)["step"])
+    except (ValueError, KeyError, TypeError):
+        return None
 
 
 def check_data(path: Path) -> None:

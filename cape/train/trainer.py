@@ -2,7 +2,8 @@
 
 Runs on one process, or on several through `torchrun` (DistributedDataParallel; gloo on CPU, nccl on GPU).
 Files in `out`: model.safetensors (latest model), train_state.safetensors (optimizer + step),
-log.jsonl (one line per logged step), curve.png (loss and accuracy).
+log.jsonl (one line per logged step), curve.png (loss and accuracy). The model and training state are saved
+as a consistent pair (cape/train/state.py `save_pair`), and `--resume` checks that they agree.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from cape.checkpoint import load_checkpoint, save_checkpoint
+from cape.checkpoint import load_checkpoint
 from cape.config import CapeConfig
 from cape.contract import dataset_contract
 from cape.data.format import Dataset, open_dataset
@@ -33,8 +34,8 @@ from cape.progress import progress_bar
 from cape.train.fine_tune import stats_warning
 from cape.train.forward import BranchForward, BranchInputs, branch_inputs
 from cape.train.hard_negatives import PushTHardNegatives
-from cape.train.run_folder import CURVE_FILE, LOG_FILE, MODEL_FILE
-from cape.train.state import TRAIN_STATE, load_train_state, save_train_state
+from cape.train.run_folder import CURVE_FILE, LOG_FILE, MODEL_FILE, trim_log
+from cape.train.state import TRAIN_STATE, check_resume, load_train_state, save_pair
 from cape.train.state_targets import StateTargets
 
 
@@ -122,6 +123,8 @@ class Trainer:
         self.cfg, self.out, self.renormalize_actions = cfg, Path(out), renormalize_actions
         self.rank, self.world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
         self.device = self._setup_device()
+        if resume:
+            self._prepare_resume()
         self.ds = open_dataset(data)
         if (model_cfg.action_dim, model_cfg.action_names) != (self.ds.action_dim, self.ds.meta.action_names):
             model_cfg = model_cfg.replace(action_dim=self.ds.action_dim, action_names=self.ds.meta.action_names)
@@ -149,6 +152,14 @@ class Trainer:
         self.forward = self._wrap(BranchForward(self.model))
         self.metadata = {"data": str(data), "data_info": self.ds.meta.info, "train": asdict(cfg),
                          **(metadata or {}), "preset": self.model.config.name}  # fine-tuned: the checkpoint's
+
+    def _prepare_resume(self) -> None:
+        """Rank 0 finishes or drops an interrupted save (and trims the log to it) before any rank reads the pair."""
+        if self.rank == 0:
+            step = check_resume(self.out / MODEL_FILE, self.out / TRAIN_STATE)
+            trim_log(self.out / LOG_FILE, step or 0)
+        if torch.distributed.is_initialized():
+            torch.distributed.barrier()
 
     def _setup_device(self) -> torch.device:
         if self.world > 1 and not torch.distributed.is_initialized():
@@ -246,8 +257,7 @@ class Trainer:
             return
         self.out.mkdir(parents=True, exist_ok=True)
         meta = {**self.metadata, "step": self.step, "history_tail": self.history[-3:]}
-        save_checkpoint(self.model, self.out / MODEL_FILE, metadata=meta)
-        save_train_state(self.out / TRAIN_STATE, self.opt, self.step, self.history)
+        save_pair(self.model, self.out / MODEL_FILE, self.out / TRAIN_STATE, self.opt, self.step, self.history, meta)
 
     def run(self, progress: bool = True) -> list[dict]:
         """Train to `cfg.steps`, validating and checkpointing on the way; returns the history."""

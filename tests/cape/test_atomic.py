@@ -4,7 +4,7 @@ import os
 
 import pytest
 
-from cape.atomic import write_text_atomic
+from cape.atomic import remove_stale_temps, write_text_atomic
 
 
 def test_writes_and_replaces(tmp_path):
@@ -31,3 +31,15 @@ def test_the_file_gets_the_usual_permissions(tmp_path):
     finally:
         os.umask(old)
     assert path.stat().st_mode & 0o777 == 0o644  # not mkstemp's 0600
+
+
+def test_remove_stale_temps_removes_only_the_targets_temp_files(tmp_path):
+    """A kill -9 between mkstemp and the rename leaves `.NAME.XXXX.tmp` behind (issue 12: three 0-byte ones)."""
+    ours = [tmp_path / ".r.json.abc123.tmp", tmp_path / ".r.json.x.tmp"]
+    others = [tmp_path / "r.json", tmp_path / ".q.json.abc.tmp", tmp_path / ".r.json.tmp", tmp_path / "r.json.a.tmp"]
+    for path in ours + others:
+        path.write_bytes(b"")
+    assert remove_stale_temps(tmp_path, "r.json") == sorted(ours)
+    assert not any(p.exists() for p in ours) and all(p.exists() for p in others)
+    (tmp_path / ".m.step-3.st.k.tmp").write_bytes(b"")
+    assert [p.name for p in remove_stale_temps(tmp_path, "m.step-*.st")] == [".m.step-3.st.k.tmp"]

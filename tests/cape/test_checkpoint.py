@@ -5,6 +5,9 @@ from __future__ import annotations
 import hashlib
 import json
 import struct
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -265,6 +268,79 @@ def test_unknown_config_field(saved):
     config["future_option"] = True
     _resave(path, config=json.dumps(config))
     with pytest.raises(CheckpointError, match="future_option"):
+        load_checkpoint(path)
+
+
+def test_a_folder_is_named_a_folder(tmp_path):
+    with pytest.raises(CheckpointError, match="is a folder, not a checkpoint file") as info:
+        load_checkpoint(tmp_path)
+    assert "does not exist" not in str(info.value)
+    assert str(tmp_path / "model.safetensors") in str(info.value)  # the hint names the run's model file
+
+
+# --- headers that claim more than the file holds (issue 12, item 8) ----------------------------------------
+
+_LOAD_AND_MEASURE = """
+import json, sys, time
+from cape import load_checkpoint
+from cape.errors import CheckpointError
+
+def hwm_kib():
+    line = next(x for x in open("/proc/self/status") if x.startswith("VmHWM:"))
+    return int(line.split()[1])
+
+load_checkpoint(sys.argv[1])  # a sound checkpoint first: lazy imports and allocator pools are in place
+before, t0 = hwm_kib(), time.perf_counter()
+try:
+    load_checkpoint(sys.argv[2])
+    error = None
+except CheckpointError as exc:
+    error = str(exc)
+print(json.dumps({"seconds": time.perf_counter() - t0, "grew_mib": (hwm_kib() - before) / 1024, "error": error}))
+"""
+
+
+def _forge(path, **config_changes) -> None:
+    config = json.loads(_header(path)["config"])
+    config.update(config_changes)
+    _resave(path, config=json.dumps(config))
+
+
+def test_a_config_claiming_a_huge_model_is_refused_before_allocating(saved):
+    """d_model 4096 over tiny weights: ~740M parameters (3 GB) if allocated; refused from the header instead."""
+    _, path = saved
+    forged = path.with_name("forged.safetensors")
+    forged.write_bytes(path.read_bytes())
+    _forge(forged, d_model=4096)
+    proc = subprocess.run([sys.executable, "-c", _LOAD_AND_MEASURE, str(path), str(forged)], capture_output=True,
+                          text=True, timeout=120, check=True)
+    result = json.loads(proc.stdout.splitlines()[-1])
+    assert result["error"] is not None and "do not match the stored config" in result["error"]
+    assert "in_proj.weight: file (32, 16) vs config (4096, 16)" in result["error"]  # says what disagrees
+    assert "738,665,516" in result["error"]  # and how much more the config claims than the file holds
+    assert result["seconds"] < 2.0, result  # a full build took 11 s (issue 12)
+    assert result["grew_mib"] < 50, result  # the peak RSS stays where it was (a full build: +2800 MiB)
+
+
+def test_a_config_claiming_a_million_layers_is_refused_at_once(saved):
+    _, path = saved
+    _forge(path, n_dec_layers=10**6)
+    t0 = time.perf_counter()
+    with pytest.raises(CheckpointError, match="asks for 1000003 layers, the file holds only"):
+        load_checkpoint(path)
+    assert time.perf_counter() - t0 < 2.0
+
+
+def test_a_tensor_shape_larger_than_its_bytes_is_corrupt(saved):
+    """The header's shapes are what the size check trusts, so each must fill exactly its byte range."""
+    _, path = saved
+    data = path.read_bytes()
+    (n,) = struct.unpack("<Q", data[:8])
+    header = json.loads(data[8:8 + n])
+    header["in_proj.weight"]["shape"] = [4096, 16]
+    raw = json.dumps(header).encode()
+    path.write_bytes(struct.pack("<Q", len(raw)) + raw + data[8 + n:])
+    with pytest.raises(CheckpointError, match=r"corrupt: tensor 'in_proj.weight' of shape \[4096, 16\]"):
         load_checkpoint(path)
 
 
