@@ -30,7 +30,9 @@ def test_every_call_matches_the_sync_client(server, frames: list[np.ndarray]) ->
 
     got = run(main())
     with CapeClient(server.url) as c:
-        assert got["info"] == c.info() and got["health"].status == "ok" and got["ready"]
+        live = {"recent_plan_ms"}  # the server's recent plan times change between the two calls
+        assert got["info"].model_dump(exclude=live) == c.info().model_dump(exclude=live)
+        assert got["health"].status == "ok" and got["ready"]
         np.testing.assert_allclose(got["encode"], c.encode(frames[:2]), atol=1e-6)
         np.testing.assert_allclose(got["predict"].costs, c.predict(frames[0], acts, goal=frames[1]).costs, atol=1e-6)
         np.testing.assert_array_equal(got["retrieve"].indices, c.retrieve(frames[0], acts[0], frames, k=2).indices)
