@@ -5,7 +5,10 @@ tokens c_t, the empty-action state token z_t, and the prediction ẑ_{t+h} after
 a_{t:t+h-1} (scored against the true state at t + h). Each feature of the dataset's `state` (angles as
 sin/cos, `cape.state`) gets R² = 1 - SSE / SST on the test episodes; the ridge strength is chosen on a
 part of the training episodes. A low R² where the frames clearly show a quantity says the model does not
-represent it — what `cape eval mpc` then cannot plan for.
+represent it — what `cape eval mpc` then cannot plan for. Beside the predicted tokens, the "copy" column
+scores the true state at t as the prediction of t + h (a model that moves nothing), and the "*" columns
+both on the half of the rows where the non-pusher state moves most: a predictor that has learned how
+actions move the world beats copy there.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import torch
 
 from cape.data.format import Episode
 from cape.model import CapeModel
-from cape.state import state_feature_names, state_features
+from cape.state import PUSHER_PREFIX, state_feature_names, state_features
 
 SITES = ("encoder", "context", "state", "predicted")
 ALPHAS = (1e-2, 1e-1, 1.0, 10.0, 100.0, 1000.0)
@@ -50,7 +53,14 @@ class ProbeResult:
 
 def ridge_r2(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, y_test: np.ndarray,
              alphas: Sequence[float] = ALPHAS) -> tuple[np.ndarray, float]:
-    """Ridge from (n, D) to (n, F), alpha picked on the last fifth of the training rows -> (R² (F,), alpha).
+    """Ridge from (n, D) to (n, F), alpha picked on the last fifth of the training rows -> (R² (F,), alpha)."""
+    pred, alpha = ridge_predict(x_train, y_train, x_test, alphas)
+    return _r2(pred, y_test), alpha
+
+
+def ridge_predict(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray,
+                  alphas: Sequence[float] = ALPHAS) -> tuple[np.ndarray, float]:
+    """The ridge's predictions (n_test, F) for `x_test`, and its alpha.
 
     Rows of one episode must be contiguous in `x_train` so the inner split is by episode, more or less.
     """
@@ -58,7 +68,7 @@ def ridge_r2(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, y_tes
     scores = [_r2(_fit_predict(x_train[:cut], y_train[:cut], x_train[cut:], a), y_train[cut:]).mean()
               for a in alphas]
     alpha = float(alphas[int(np.nanargmax(scores))])
-    return _r2(_fit_predict(x_train, y_train, x_test, alpha), y_test), alpha
+    return _fit_predict(x_train, y_train, x_test, alpha), alpha
 
 
 def _fit_predict(x: np.ndarray, y: np.ndarray, x_new: np.ndarray, alpha: float) -> np.ndarray:
@@ -107,6 +117,7 @@ def run_probe(model: CapeModel, episode: Callable[[int], Episode], episodes: Seq
     h = horizon or model.config.horizon
     half = max(1, len(episodes) // 2)
     rows: dict[str, dict[str, list[np.ndarray]]] = {s: {"xtr": [], "ytr": [], "xte": [], "yte": []} for s in sites}
+    starts_te: list[np.ndarray] = []  # the true state at t of each predicted test row (the copy baseline)
     for i, e in enumerate(episodes):
         ep = episode(e)
         if ep.state is None:
@@ -117,10 +128,29 @@ def run_probe(model: CapeModel, episode: Callable[[int], Episode], episodes: Seq
             if site in rows:
                 rows[site]["x" + split].append(x)
                 rows[site]["y" + split].append(y[idx])
+                if site == "predicted" and split == "te":
+                    starts_te.append(y[idx - h])
     res = ProbeResult(state_feature_names(tuple(state_names), generator), train_episodes=half,
                       test_episodes=len(episodes) - half, horizon=h)
     for site, r in rows.items():
         if r["xtr"] and r["xte"]:
-            r2, alpha = ridge_r2(*(np.concatenate(r[k]).astype(np.float64) for k in ("xtr", "ytr", "xte", "yte")))
-            res.r2[site], res.alpha[site], res.samples[site] = r2.tolist(), alpha, sum(len(x) for x in r["xte"])
+            xtr, ytr, xte, yte = (np.concatenate(r[k]).astype(np.float64) for k in ("xtr", "ytr", "xte", "yte"))
+            pred, alpha = ridge_predict(xtr, ytr, xte)
+            res.r2[site], res.alpha[site], res.samples[site] = _r2(pred, yte).tolist(), alpha, len(xte)
+            if site == "predicted":
+                _add_copy_baseline(res, pred, yte, np.concatenate(starts_te), res.features)
     return res
+
+
+def _add_copy_baseline(res: ProbeResult, pred: np.ndarray, y: np.ndarray, y_start: np.ndarray,
+                       names: Sequence[str]) -> None:
+    """"copy": the true state at t as the prediction of t + h (a model that moves nothing); "*" columns:
+    the same on the half of the rows where the non-pusher features move most — where actions matter."""
+    res.r2["copy"] = _r2(y_start, y).tolist()
+    moving = ~np.array([n.startswith(PUSHER_PREFIX) for n in names])
+    motion = np.linalg.norm(((y - y_start) / (y.std(0) + 1e-9))[:, moving], axis=1) if moving.any() else None
+    if motion is None or len(motion) < 4:
+        return
+    top = motion > np.median(motion)
+    res.r2["predicted*"], res.r2["copy*"] = _r2(pred[top], y[top]).tolist(), _r2(y_start[top], y[top]).tolist()
+    res.samples["predicted*"] = int(top.sum())

@@ -63,7 +63,9 @@ def test_probe_command_on_generated_episodes(tiny_checkpoint: Path, tmp_path: Pa
     data = json.loads(out.read_text())
     assert data["features"] == list(state_feature_names(STATE_NAMES, GENERATOR))
     assert {"sin(block_angle)", "stem_tip_x"} <= set(data["features"])
-    assert set(data["r2"]) == set(SITES) and data["train_episodes"] == data["test_episodes"] == 2
+    assert set(data["r2"]) == {*SITES, "copy", "predicted*", "copy*"}
+    assert data["train_episodes"] == data["test_episodes"] == 2
+    assert data["r2"]["copy"]["agent_x"] < 0.99  # the pusher moves in 5 steps: copying it is not perfect
     assert all(v is None or v <= 1.0 for site in data["r2"].values() for v in site.values())
     assert data["test_samples"]["state"] == 2 * 41 and data["test_samples"]["predicted"] == 2 * (41 - 5)
 
@@ -91,3 +93,17 @@ def test_state_cost_weighs_the_pusher_as_much_as_everything_else() -> None:
     w = cost_weights(names)
     assert w.sum() == pytest.approx(1.0) and w[:2].sum() == pytest.approx(0.5)  # agent_x, agent_y
     assert np.allclose(cost_weights(("x", "y", "z")), 1 / 3)  # no pusher features: all alike
+
+
+def test_copy_baseline_and_the_moving_half() -> None:
+    from cape.eval.probe import ProbeResult, _add_copy_baseline
+
+    rng = np.random.default_rng(0)
+    start = rng.normal(size=(40, 2))
+    y = start.copy()
+    y[20:, 1] += rng.normal(scale=3.0, size=20)  # the second ("block") feature moves in half of the rows
+    res = ProbeResult(("agent_x", "block_x"))
+    _add_copy_baseline(res, y.copy(), y, start, res.features)  # a perfect predictor
+    assert res.r2["copy"][0] == pytest.approx(1.0) and res.r2["copy"][1] < 0.5
+    assert res.r2["predicted*"] == pytest.approx([1.0, 1.0]) and res.samples["predicted*"] == 20
+    assert res.r2["copy*"][1] < res.r2["predicted*"][1]
