@@ -62,6 +62,9 @@ class TrainConfig:
     state_weight: float = 0.0
     state_derived: bool = True  # also regress the generator's derived state features (PushT: T keypoints)
     hard_negatives: bool = False  # PushT: target frames re-rendered with the block perturbed, as negatives
+    # predicted-state rows weigh 1 + w * (how far the non-pusher features move, over its mean): the rare pushes
+    # that move the block count more than the many steps where it stays put (0 = every row alike)
+    state_motion_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.n_group < 1 or self.group_size < 2:
@@ -72,6 +75,8 @@ class TrainConfig:
                              f"weight_decay={self.weight_decay} >= 0")
         if not 0.0 <= self.state_weight <= 100.0:
             raise ValueError(f"state_weight={self.state_weight}: must be in [0, 100]")
+        if not 0.0 <= self.state_motion_weight <= 100.0:
+            raise ValueError(f"state_motion_weight={self.state_motion_weight}: must be in [0, 100]")
 
     def lr_at(self, step: int) -> float:
         if step < self.warmup:
@@ -130,7 +135,8 @@ class Trainer:
             model_cfg = model_cfg.replace(action_dim=self.ds.action_dim, action_names=self.ds.meta.action_names)
         torch.manual_seed(cfg.seed)
         self.split: Split = split_episodes(self.ds.num_episodes, cfg.val_fraction, seed=cfg.seed)
-        self.targets = StateTargets(self.ds, self.split.train, cfg.state_derived) if cfg.state_weight > 0 else None
+        self.targets = (StateTargets(self.ds, self.split.train, cfg.state_derived, cfg.state_motion_weight)
+                        if cfg.state_weight > 0 else None)
         if self.targets is not None:
             model_cfg = model_cfg.replace(state_features=self.targets.names)
         self.model = self._build_model(model_cfg, resume, pretrained, init)
