@@ -22,7 +22,7 @@ from service import errors, logs
 from service.deps import API_KEY, error_response_doc
 from service.examples import RESPONSE_EXAMPLES
 from service.metrics import Metrics
-from service.middleware import Arrivals, BodyLimit, RequestContext
+from service.middleware import BodyLimit, RequestContext
 from service.routers import health, info, model, plan
 from service.settings import Settings
 from service.worker import Loader, Worker
@@ -63,7 +63,6 @@ def create_app(settings: Settings | None = None, *, loader: Loader | None = None
         app.include_router(r, dependencies=[Security(API_KEY)])
     app.include_router(health.router)
     errors.install(app)
-    app.add_middleware(Arrivals, worker=worker)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(RequestContext, metrics=metrics, enabled=settings.access_log)  # outermost
     _extend_openapi(app, key_required=bool(settings.api_keys))
@@ -131,9 +130,10 @@ def _operations(schema: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def serve(settings: Settings) -> None:
-    """Run the app under uvicorn with JSON logs (our access log replaces uvicorn's)."""
+    """Run the app under uvicorn with JSON logs and the connection limits (service.connections)."""
     import uvicorn
 
+    from service.connections import uvicorn_config  # lazy: uvicorn is the `serve` extra
+
     logs.configure(settings.log_level)
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_config=None,
-                access_log=False, timeout_graceful_shutdown=10)
+    uvicorn.Server(uvicorn_config(create_app(settings), settings)).run()

@@ -10,7 +10,7 @@ from service.errors import ApiError
 
 
 def require_api_key(request: Request) -> None:
-    """FastAPI dependency of the /v1 routers; health and metrics routes do not use it."""
+    """Checked by every /v1 route before its body is read (service.deps.V1Route); health and metrics are open."""
     keys: list[str] = request.app.state.settings.api_keys
     if not keys:
         return

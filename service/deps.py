@@ -1,20 +1,40 @@
-"""What the routes share: readiness, the model's config, and handing a job to the worker."""
+"""What the routes share: the checks made before a body is read, readiness, the model's config, and handing
+a job to the worker (withdrawn when its client hangs up).
+
+FastAPI reads and parses a declared body before any dependency runs, so the /v1 routes use `V1Route`: it
+checks the API key, readiness and (routes that queue a job) admission first, then lets FastAPI read the body
+through `BodyRequest` — one rule for every route: JSON that does not parse (nested too deep too) is 400
+`malformed_json`, and a client that hangs up mid-body is 499 `client_disconnect`, not a 500.
+"""
 
 from __future__ import annotations
 
 import asyncio
+import json
+import math
 import time
+from collections.abc import AsyncGenerator, Callable, Coroutine
+from concurrent.futures import Future
 from typing import Any
 
 from cape_client.wire import ErrorBody
-from fastapi import Request
+from fastapi import Request, Response
+from fastapi.routing import APIRoute
 from fastapi.security import HTTPBearer
+from starlette.requests import ClientDisconnect
 
 from cape.config import CapeConfig
+from service.auth import require_api_key
 from service.errors import ApiError
 from service.jobs import Job
 from service.settings import Settings
-from service.worker import NotReadyError, QueueFullError, Worker
+from service.worker import BusyError, NotReadyError, QueueFullError, Worker
+
+# The job each POST /v1 route queues (the worker's runner): admission estimates its wait before the body.
+JOB_KINDS = {"/v1/plan": "plan", "/v1/plan/form": "plan", "/v1/encode": "encode", "/v1/predict": "predict",
+             "/v1/retrieve": "retrieve"}
+# nginx's "client closed request": the client hung up before its answer (not an error of the server's).
+CLIENT_GONE = 499
 
 # Each error answer the routes can give: (description, an example's code, message and field). Every error
 # body is ErrorBody; service.errors and service.middleware write them.
@@ -31,8 +51,8 @@ _ERROR_DOCS: dict[int, tuple[str, str, str, str | None]] = {
           "Content-Type 'text/plain': send application/json", "Content-Type"),
     422: ("invalid field (the body names it)", "invalid_request",
           "samples: Input should be greater than or equal to 1", "samples"),
-    503: ("not ready, or the queue is full (Retry-After)", "not_ready", "the model is still loading; retry shortly",
-          None),
+    503: ("not ready, the queue full, or the estimated wait beyond the deadline (Retry-After)", "not_ready",
+          "the model is still loading; retry shortly", None),
     504: ("the request's deadline passed", "timeout", "the request took longer than request_timeout_s=30.0", None),
 }
 
@@ -83,20 +103,127 @@ def elapsed_ms(request: Request) -> float:
     return 1000 * (time.perf_counter() - request.scope.get("state", {}).get("t0", time.perf_counter()))
 
 
-async def run_job(request: Request, kind: str, job: Job) -> dict[str, Any]:
-    """Queue `job` on the worker and await its result, within what is left of the request's deadline."""
-    settings, worker = settings_of(request), worker_of(request)
-    remaining = max(settings.request_timeout_s - elapsed_ms(request) / 1000, 0.001)
-    arrived = request.scope.get("state", {}).pop("arriving", False)  # set by the Arrivals middleware
+def remaining_s(request: Request) -> float:
+    """What is left of the request's deadline (`request_timeout_s` from its entry into the app)."""
+    return settings_of(request).request_timeout_s - elapsed_ms(request) / 1000
+
+
+def client_gone() -> ApiError:
+    return ApiError(CLIENT_GONE, "client_disconnect", "the client closed the connection before its answer")
+
+
+async def busy(request: Request, exc: BusyError) -> ApiError:
+    """503, answered after `refusal_delay_s`, with Retry-After: the rest of the estimated wait (at least 1 s).
+
+    The delay paces clients that ignore Retry-After: retried at once, refusals alone would take the CPU the
+    worker needs (measured: docs/service.md, "Connections and overload"); a polite client waits as long.
+    """
+    delay = settings_of(request).refusal_delay_s
+    await asyncio.sleep(delay)
+    code = "queue_full" if isinstance(exc, QueueFullError) else "overloaded"
+    retry = max(math.ceil(exc.retry_after_s - delay), 1)
+    return ApiError(503, code, f"{exc}; retry in {retry} s", None, {"Retry-After": str(retry)})
+
+
+def parse_json(raw: bytes) -> Any:
+    """The one JSON rule of every route: what does not parse is 400 malformed_json, nesting too deep too."""
+    try:
+        return json.loads(raw)
+    except (ValueError, RecursionError) as exc:  # RecursionError: absurdly deep nesting
+        raise ApiError(400, "malformed_json", f"malformed JSON body: {exc}", "body") from exc
+
+
+class BodyRequest(Request):
+    """The request the /v1 handlers (and FastAPI's body parsing) read the body from."""
+
+    async def stream(self) -> AsyncGenerator[bytes, None]:
+        try:
+            async for chunk in super().stream():
+                yield chunk
+        except ClientDisconnect as exc:  # a hang-up mid-body: the client's doing, answered to nobody
+            raise client_gone() from exc
+
+    async def json(self) -> Any:
+        if not hasattr(self, "_json"):
+            self._json = parse_json(await self.body())
+        return self._json
+
+
+async def admit(request: Request, kind: str) -> None:
+    """Admission before the body is read: 503 when the queue is full or the wait would pass the deadline."""
+    try:
+        worker_of(request).admit(kind, remaining_s(request))
+    except BusyError as exc:
+        raise await busy(request, exc) from exc
+    request.scope["state"]["arriving"] = kind  # run_job hands it to the worker's queue
+
+
+class V1Route(APIRoute):
+    """A /v1 route: the key, readiness and admission are checked before FastAPI reads the body."""
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handler, kind = super().get_route_handler(), JOB_KINDS.get(self.path)
+
+        async def checked(request: Request) -> Response:
+            request = BodyRequest(request.scope, request.receive)
+            require_api_key(request)
+            require_ready(request)
+            if kind is None:
+                return await handler(request)
+            await admit(request, kind)
+            try:
+                return await handler(request)
+            finally:
+                if request.scope["state"].pop("arriving", None):  # answered (an error) before queueing
+                    worker_of(request).depart(kind)
+
+        return checked
+
+
+async def run_job(request: Request, job: Job) -> dict[str, Any]:
+    """Queue `job` on the worker and await its result, within what is left of the request's deadline.
+
+    A client that hung up (while its images were decoded, or while its job waited) gets no job run for it:
+    it is not queued, or it is withdrawn from the queue.
+    """
+    worker, kind = worker_of(request), JOB_KINDS[request.scope["route"].path]
+    if await request.is_disconnected():
+        worker.metrics.abandoned.inc()
+        raise client_gone()
+    remaining = max(remaining_s(request), 0.001)
+    arrived = bool(request.scope["state"].pop("arriving", None))  # set by admission (V1Route)
     try:
         future = worker.submit(kind, job, remaining, arrived=arrived)
-    except QueueFullError as exc:
-        raise ApiError(503, "queue_full", f"{exc}; retry shortly", None, {"Retry-After": "1"}) from exc
+    except BusyError as exc:
+        raise await busy(request, exc) from exc
     except NotReadyError as exc:
         raise ApiError(503, "not_ready", str(exc), None, {"Retry-After": "1"}) from exc
+    return await _outcome(request, worker, future, remaining)
+
+
+async def _outcome(request: Request, worker: Worker, future: Future, remaining: float) -> dict[str, Any]:
+    """The job's result; or, first, the client's hang-up (499) or the deadline (504), which withdraw it."""
+    result, hang_up = asyncio.wrap_future(future), asyncio.ensure_future(_hang_up(request))
+    withdrawn = False
     try:
-        return await asyncio.wait_for(asyncio.wrap_future(future), remaining)
-    except TimeoutError as exc:
-        worker.metrics.timeouts.inc()
-        raise ApiError(504, "timeout", f"the request took longer than request_timeout_s="
-                       f"{settings.request_timeout_s}", None) from exc
+        done, _ = await asyncio.wait({result, hang_up}, timeout=remaining, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        hang_up.cancel()
+        if not result.done():
+            withdrawn = worker.withdraw(future)
+            result.cancel()  # a job already running finishes; its answer goes nowhere
+    if result in done:
+        return result.result()
+    if hang_up in done:
+        if withdrawn:
+            worker.metrics.abandoned.inc()
+        raise client_gone()
+    worker.metrics.timeouts.inc()
+    raise ApiError(504, "timeout", f"the request took longer than request_timeout_s="
+                   f"{settings_of(request).request_timeout_s}", None)
+
+
+async def _hang_up(request: Request) -> None:
+    """Returns when the client disconnects: with the body read, the next ASGI message is the disconnect."""
+    while (await request.receive())["type"] != "http.disconnect":
+        pass

@@ -28,6 +28,10 @@ class Metrics:
         # One per batched model call: fewer than plans x (iterations + 1) when requests run in lockstep.
         self.plan_forwards = Counter("cape_plan_forward_passes", "batched CEM forward passes", registry=r)
         self.rejected = Counter("cape_queue_rejected", "requests refused because the queue was full", registry=r)
+        self.overloaded = Counter("cape_overloaded", "requests refused because the estimated wait exceeded "
+                                  "their deadline", registry=r)
+        self.abandoned = Counter("cape_abandoned", "jobs not run because their client hung up (before they were "
+                                 "queued, or while they waited)", registry=r)
         self.timeouts = Counter("cape_request_timeouts", "requests past their deadline", registry=r)
         self.goal_cache = Counter("cape_goal_cache", "goal-encoding cache lookups", ["result"], registry=r)
         self.ready = Gauge("cape_ready", "1 once the model is loaded and warmed up", registry=r)

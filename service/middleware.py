@@ -3,7 +3,6 @@
 - `RequestContext` (outermost): a request id (the client's X-Request-ID when sane, else a new one) echoed in
   the response header; one JSON access-log line and a latency observation per request; and the last line of
   defence — an unexpected exception is logged with its traceback and answered as a plain 500.
-- `Arrivals`: tells the batcher which requests are on their way to the queue (see service.worker).
 - `BodyLimit`: bodies above `max_body_bytes` are refused 413, by Content-Length up front and by counting the
   streamed bytes (chunked uploads carry no Content-Length).
 """
@@ -95,26 +94,6 @@ class BodyLimit:
             return message
 
         await self.app(scope, counted, send)
-
-
-class Arrivals:
-    """Counts POST /v1 requests from entry until they queue a job, so the batcher knows whom to wait for."""
-
-    def __init__(self, app: ASGIApp, worker: Any) -> None:
-        self.app, self.worker = app, worker
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope.get("method") != "POST" or not scope.get("path", "").startswith("/v1/"):
-            await self.app(scope, receive, send)
-            return
-        state = scope.setdefault("state", {})
-        self.worker.arrive()
-        state["arriving"] = True
-        try:
-            await self.app(scope, receive, send)
-        finally:
-            if state.pop("arriving", False):  # never reached the queue (an error answer)
-                self.worker.depart()
 
 
 def _content_length(scope: Scope) -> int | None:

@@ -40,6 +40,9 @@ class Settings(BaseSettings):
     max_wait_ms: float = Field(5.0, ge=0, le=10_000)
     queue_size: int = Field(64, ge=1)
     request_timeout_s: float = Field(30.0, gt=0)
+    # A 503 for a full queue or a wait beyond the deadline is answered after this (its Retry-After is the rest
+    # of the estimated wait): clients that retry at once are paced to one try per this, per connection.
+    refusal_delay_s: float = Field(1.0, ge=0, le=30)
 
     # Limits: every one is checked before any work is done, and answered 4xx naming the limit.
     max_body_bytes: int = Field(32 * MiB, ge=1)
@@ -52,6 +55,16 @@ class Settings(BaseSettings):
     max_candidates: int = Field(1024, ge=1)
     max_images: int = Field(64, ge=1)
     goal_cache_size: int = Field(256, ge=0)
+
+    # Connections (enforced by service.connections, below the app): what a client can hold without sending a
+    # complete request. Header bytes: request line + headers (h11's incomplete-event limit; 431 above it).
+    max_header_bytes: int = Field(16 * 1024, ge=1024, le=1 * MiB)
+    header_timeout_s: float = Field(10.0, gt=0)  # connect (or the previous answer) -> the whole head received
+    body_timeout_s: float = Field(30.0, gt=0)  # the head -> the whole body received
+    keep_alive_s: float = Field(5.0, gt=0)  # a connection that sends nothing, before or between requests
+    # Open connections; above it the oldest one without a request in progress is closed (clamped to the
+    # process's file-handle limit at start).
+    max_connections: int = Field(256, ge=2)
 
     # CEM defaults for knobs a request leaves out (paper: N = 300, K = 10, J = 15, H = 5).
     default_horizon: int = Field(5, ge=1)

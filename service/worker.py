@@ -3,9 +3,14 @@
 The queue is bounded (full -> `QueueFullError`, answered 503 with Retry-After). The batcher takes the oldest
 job, then gathers queued jobs with the same key (same kind and, for /plan, the same CEM config), at most
 `max_batch` in all, and runs them as one batch; jobs of other keys keep their place. It waits for more only
-while requests are still *arriving* (entered the app, not yet queued: `arrive`/`submit(arrived=True)`), and
+while requests are still *arriving* (admitted, not yet queued: `admit`/`submit(arrived=True)`), and
 never longer than `max_wait_ms`: a lone request runs at once, and a burst runs as soon as all of it is queued.
-Every job carries a deadline: one that expired while queued is dropped without running.
+Every job carries a deadline: one that expired while queued is dropped without running, and one whose client
+hung up is withdrawn (`withdraw`) from the queue.
+
+Admission (`admit`) happens before a request's body is read: it is refused when the queue and the requests on
+their way to it already hold `queue_size`, or when the estimated wait — the per-job run time of the recent
+batches of each kind, summed over the work ahead and the request's own — exceeds what is left of its deadline.
 """
 
 from __future__ import annotations
@@ -14,7 +19,7 @@ import concurrent.futures as cf
 import logging
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -32,8 +37,20 @@ log = logging.getLogger("cape.service")
 Loader = Callable[[Settings], CapeModel]
 
 
-class QueueFullError(Exception):
-    """The bounded queue holds `queue_size` jobs already."""
+class BusyError(Exception):
+    """The server cannot take the request now; `retry_after_s` estimates when it could (the work ahead)."""
+
+    def __init__(self, message: str, retry_after_s: float) -> None:
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
+
+
+class QueueFullError(BusyError):
+    """The bounded queue, with the requests on their way to it, holds `queue_size` jobs already."""
+
+
+class OverloadedError(BusyError):
+    """The estimated wait for the work ahead, plus the request's own, is longer than its deadline."""
 
 
 class NotReadyError(Exception):
@@ -56,11 +73,17 @@ class Worker:
         self.ready = threading.Event()
         self.load_error: str | None = None
         self._queue: deque[_Work] = deque()
-        self._arriving = 0  # requests between entering the app and reaching the queue
+        self._arriving = 0  # admitted requests not yet queued (the batcher may wait for them)
+        self._arriving_kinds: Counter[str] = Counter()  # the same, by kind (their cost in the wait estimate)
         self._cond = threading.Condition()
         self._stopping = False
         self._thread = threading.Thread(target=self._main, name="cape-worker", daemon=True)
         self.recent_plan_ms = RecentTimes()
+        # Per-job run time of each kind's recent batches (ms; the worker thread writes, admission reads) and
+        # the batch running now (monotonic start, expected ms): what admission's wait estimate is made of.
+        self._recent_job_ms: dict[str, RecentTimes] = {}
+        self._job_ms: dict[str, float] = {}
+        self._running: tuple[float, float] | None = None
 
     @property
     def model(self) -> CapeModel:
@@ -82,36 +105,77 @@ class Worker:
                 if work.future.set_running_or_notify_cancel():
                     work.future.set_exception(NotReadyError("the server is shutting down"))
 
-    def arrive(self) -> None:
-        """A request that may submit a job has entered the app: the batcher may wait for it."""
-        with self._cond:
-            self._arriving += 1
+    def admit(self, kind: str, budget_s: float) -> None:
+        """Take a request of `kind` before its body is read, or refuse it (QueueFullError, OverloadedError).
 
-    def depart(self) -> None:
-        """An arrived request finished without submitting (an error answer): stop waiting for it."""
+        An admitted request counts as arriving (the batcher may wait for it) until `submit(arrived=True)` or
+        `depart`. `budget_s`: what is left of its deadline.
+        """
         with self._cond:
-            self._arriving -= 1
-            self._cond.notify_all()
+            ahead_ms = self._backlog_ms()
+            if len(self._queue) + self._arriving >= self.settings.queue_size:
+                self.metrics.rejected.inc()
+                raise QueueFullError(f"the queue is full ({self.settings.queue_size} requests waiting or on "
+                                     "their way)", ahead_ms / 1000)
+            if (wait_ms := ahead_ms + self._job_ms.get(kind, 0.0)) > 1000 * budget_s:
+                self.metrics.overloaded.inc()
+                raise OverloadedError(f"the estimated wait ({wait_ms / 1000:.1f} s) exceeds the request's "
+                                      f"deadline ({budget_s:.1f} s left)", ahead_ms / 1000)
+            self._count_arrival(kind, +1)
+
+    def depart(self, kind: str) -> None:
+        """An admitted request finished without submitting (an error answer): stop waiting for it."""
+        with self._cond:
+            self._count_arrival(kind, -1)
 
     def submit(self, kind: str, job: Job, timeout_s: float, *, arrived: bool = False) -> cf.Future:
         """Enqueue `job`; the future resolves to its result (a dict) or raises its exception.
 
-        `arrived`: the request was counted by `arrive`; it stops counting here, atomically with queueing.
+        `arrived`: the request was counted by `admit`; it stops counting here, atomically with queueing.
         """
         work = _Work(kind, job, time.monotonic() + timeout_s)
         with self._cond:
             if arrived:
-                self._arriving -= 1
-                self._cond.notify_all()
+                self._count_arrival(kind, -1)
             if not self.ready.is_set():
                 raise NotReadyError(self.load_error or "the model is still loading")
             if len(self._queue) >= self.settings.queue_size:
                 self.metrics.rejected.inc()
-                raise QueueFullError(f"the queue is full ({self.settings.queue_size} requests waiting)")
+                raise QueueFullError(f"the queue is full ({self.settings.queue_size} requests waiting)",
+                                     self._backlog_ms() / 1000)
             self._queue.append(work)
             self.metrics.queue_depth.set(len(self._queue))
             self._cond.notify()
         return work.future
+
+    def withdraw(self, future: cf.Future) -> bool:
+        """Its client hung up: cancel the job unless it has started, and free its place in the queue."""
+        if not future.cancel():
+            return False
+        with self._cond:
+            for work in self._queue:
+                if work.future is future:
+                    self._queue.remove(work)
+                    break
+            self.metrics.queue_depth.set(len(self._queue))
+        return True
+
+    def _count_arrival(self, kind: str, delta: int) -> None:
+        """(lock held) One more (+1) or one fewer (-1) admitted request on its way to the queue."""
+        self._arriving += delta
+        self._arriving_kinds[kind] += delta
+        if delta < 0:
+            self._cond.notify_all()  # the batcher may be waiting for it
+
+    def _backlog_ms(self) -> float:
+        """Estimated ms until the worker is through with what is queued, arriving and running (lock held)."""
+        cost = self._job_ms
+        queued = sum(cost.get(w.kind, 0.0) for w in self._queue)
+        arriving = sum(cost.get(k, 0.0) * n for k, n in self._arriving_kinds.items())
+        running = 0.0
+        if (now := self._running) is not None:
+            running = max(now[1] - 1000 * (time.monotonic() - now[0]), 0.0)
+        return queued + arriving + running
 
     # --- the worker thread -------------------------------------------------------------------------------
 
@@ -192,6 +256,7 @@ class Worker:
         self.metrics.batch_size.labels(kind=live[0].kind).observe(len(live))
         self.metrics.batches.labels(kind=live[0].kind).inc()
         started = time.monotonic()
+        self._running = (started, self._job_ms.get(live[0].kind, 0.0) * len(live))
         try:
             results = self._execute(live[0].kind, [w.job for w in live])
         except Exception as exc:
@@ -202,8 +267,17 @@ class Worker:
             for w in live:
                 self._run_one(w)
             return
+        finally:
+            self._running = None
+        self._record_cost(live[0].kind, 1000 * (time.monotonic() - started) / len(live))
         for w, r in zip(live, results, strict=True):
             self._deliver(w, r, started)
+
+    def _record_cost(self, kind: str, ms_per_job: float) -> None:
+        """The median of the recent batches: one slow batch (a cold cache, a GC) does not shut the door."""
+        recent = self._recent_job_ms.setdefault(kind, RecentTimes(size=20))
+        recent.add(ms_per_job)
+        self._job_ms[kind] = recent.summary()["p50"]
 
     def _run_one(self, work: _Work) -> None:
         started = time.monotonic()

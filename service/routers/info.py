@@ -3,18 +3,18 @@
 from __future__ import annotations
 
 from cape_client.wire import ActionContract, InfoResponse
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Request
 
 import cape
 from cape.model import CapeModel
-from service.auth import require_api_key
-from service.deps import ERRORS, require_ready, settings_of, worker_of
+from service.deps import ERRORS, V1Route, settings_of, worker_of
 
-router = APIRouter(prefix="/v1", tags=["info"], dependencies=[Depends(require_api_key), Depends(require_ready)],
-                   responses=ERRORS)
+router = APIRouter(prefix="/v1", tags=["info"], route_class=V1Route, responses=ERRORS)  # checks key, readiness
 
 _LIMITS = ("max_body_bytes", "max_image_bytes", "max_image_pixels", "max_request_pixels", "max_samples",
-           "max_iterations", "max_candidates", "max_images", "request_timeout_s")
+           "max_iterations", "max_candidates", "max_images", "request_timeout_s",
+           # connections (service.connections)
+           "max_header_bytes", "header_timeout_s", "body_timeout_s", "keep_alive_s", "max_connections")
 
 
 @router.get("/info", response_model=InfoResponse, summary="Model card and server limits")

@@ -12,19 +12,18 @@ import json
 from typing import Any, Literal
 
 from cape_client.wire import PlanRequest, PlanResponse
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Request
 from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
-from service.auth import require_api_key
 from service.deps import (
     BODY_ERRORS,
     ERRORS,
+    V1Route,
     elapsed_ms,
     error_responses,
     model_config,
-    require_ready,
     run_job,
     settings_of,
 )
@@ -32,7 +31,8 @@ from service.errors import ApiError, body_validation_error
 from service.validation import plan_job
 
 Body = Literal["json", "multipart"]
-router = APIRouter(prefix="/v1", tags=["plan"], dependencies=[Depends(require_api_key), Depends(require_ready)],
+# V1Route checks the key, readiness and admission before the body is read.
+router = APIRouter(prefix="/v1", tags=["plan"], route_class=V1Route,
                    responses={**ERRORS, **BODY_ERRORS, **error_responses(415)})
 # multipart file parts; their bytes become the base64 strings the JSON body carries
 _FILES = {"image": "the current camera frame", "goal": "the goal image"}
@@ -82,7 +82,7 @@ async def _plan(request: Request, req: PlanRequest) -> PlanResponse:
     t0 = elapsed_ms(request)
     job = await run_in_threadpool(plan_job, req, model_config(request), settings)  # image decoding: off the loop
     decode_ms = elapsed_ms(request) - t0
-    result = await run_job(request, "plan", job)
+    result = await run_job(request, job)
     result["timing_ms"].update(decode=decode_ms, total=elapsed_ms(request))
     return PlanResponse(**result)
 
@@ -109,13 +109,9 @@ async def _parse(request: Request, accepted: tuple[Body, ...]) -> PlanRequest:
 
 
 async def _json(request: Request) -> Any:
-    raw = await request.body()
-    if not raw:
+    if not await request.body():
         raise ApiError(422, "invalid_request", "empty body: send a JSON object with image and goal", "body")
-    try:
-        return json.loads(raw)
-    except (ValueError, RecursionError) as exc:  # RecursionError: absurdly deep nesting
-        raise ApiError(400, "malformed_json", f"malformed JSON body: {exc}", "body") from exc
+    return await request.json()  # service.deps.BodyRequest: malformed JSON is 400 malformed_json
 
 
 async def _form(request: Request) -> dict[str, Any]:
@@ -137,6 +133,6 @@ async def _form_value(key: str, value: UploadFile | str) -> Any:
     if key in _JSON_FIELDS:
         try:
             return json.loads(value)
-        except ValueError as exc:
+        except (ValueError, RecursionError) as exc:  # RecursionError: absurdly deep nesting
             raise ApiError(422, "invalid_request", f"form field {key!r} must be JSON text ({exc})", key) from exc
     return value

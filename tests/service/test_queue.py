@@ -28,7 +28,8 @@ def test_full_queue_answers_503_with_retry_after(make_server, b64):
     statuses = sorted(r.status_code for r in results)
     assert 200 in statuses and 503 in statuses, statuses
     refused = [r for r in results if r.status_code == 503]
-    assert all(r.headers["retry-after"] == "1" and r.json()["error"]["code"] == "queue_full" for r in refused)
+    # Retry-After: the estimated seconds of the work ahead (service.worker), at least 1
+    assert all(int(r.headers["retry-after"]) >= 1 and r.json()["error"]["code"] == "queue_full" for r in refused)
     assert live.metric("cape_queue_rejected_total") == len(refused)
     # Still serving once the queue drains.
     ok = live.client.post("/v1/plan", json={"image": b64[0], "goal": b64[1], "samples": 16, "iterations": 2,

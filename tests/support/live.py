@@ -20,6 +20,7 @@ from prometheus_client.parser import text_string_to_metric_families
 from cape import CapeConfig, CapeModel, save_checkpoint
 from cape.dtype import DtypeRequest
 from service import Settings, create_app
+from service.connections import uvicorn_config
 
 
 class IsolatedSettings(Settings):
@@ -42,7 +43,8 @@ class LiveServer:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self.sock.bind(("127.0.0.1", 0))  # bound, not listening: connections are refused until start()
         self.url = f"http://127.0.0.1:{self.sock.getsockname()[1]}"
-        config = uvicorn.Config(self.app, log_config=None, access_log=False, loop="asyncio", lifespan="on")
+        # The same config as `cape serve` (connection limits included); host and port come from the socket.
+        config = uvicorn_config(self.app, settings, loop="asyncio", lifespan="on")
         self.server = uvicorn.Server(config)
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
         self.client = httpx.Client(base_url=self.url, timeout=60)
@@ -89,3 +91,81 @@ def tiny_checkpoint_at(path: Path) -> Path:
 
     torch.manual_seed(0)
     return save_checkpoint(CapeModel(CapeConfig.preset("tiny")), path)
+
+
+def connect(live: LiveServer) -> socket.socket:
+    """A raw TCP connection to `live`, for what an HTTP client will not do (trickle, hang up, stay silent)."""
+    host, port = live.url.removeprefix("http://").split(":")
+    return socket.create_connection((host, int(port)), timeout=10)
+
+
+def read_until_closed(sock: socket.socket, timeout: float) -> tuple[bytes, float | None]:
+    """Everything the server sends, and the seconds until it closed the connection (None: still open)."""
+    t0, data = time.monotonic(), b""
+    sock.settimeout(0.05)
+    while time.monotonic() - t0 < timeout:
+        try:
+            chunk = sock.recv(65536)
+        except TimeoutError:
+            continue
+        except ConnectionResetError:
+            return data, time.monotonic() - t0
+        if not chunk:
+            return data, time.monotonic() - t0
+        data += chunk
+    return data, None
+
+
+class WorkerHold:
+    """Wraps the worker's runner of `kind`: each batch waits while held, then sleeps `delay_s`, then runs.
+
+    Lets a test fill the queue, or make each job cost a known time, without burning CPU on slow plans."""
+
+    def __init__(self, live: LiveServer, kind: str = "plan", delay_s: float = 0.0) -> None:
+        runners = live.worker.engine.runners
+        self._run, self.delay_s, self.started = runners[kind], delay_s, 0
+        self._open = threading.Event()
+        self._open.set()
+        runners[kind] = self._runner
+
+    def _runner(self, jobs: list[Any]) -> list[Any]:
+        self.started += len(jobs)
+        self._open.wait(60)
+        time.sleep(self.delay_s)
+        return self._run(jobs)
+
+    def hold(self) -> None:
+        self._open.clear()
+
+    def release(self) -> None:
+        self._open.set()
+
+
+def raw_request(path: str, body: bytes, content_length: int | None = None, headers: str = "") -> bytes:
+    """An HTTP/1.1 POST as bytes; `content_length` may promise more than `body` holds (a body never sent)."""
+    length = len(body) if content_length is None else content_length
+    return (f"POST {path} HTTP/1.1\r\nHost: test\r\nContent-Type: application/json\r\nContent-Length: {length}\r\n"
+            f"{headers}\r\n").encode() + body
+
+
+def read_response(sock: socket.socket, timeout: float) -> tuple[bytes, float | None]:
+    """One whole answer (head and Content-Length body), and the seconds it took (None: none within timeout)."""
+    t0, data = time.monotonic(), b""
+    sock.settimeout(timeout)
+    while b"\r\n\r\n" not in data or len(data.split(b"\r\n\r\n", 1)[1]) < _content_length(data):
+        try:
+            chunk = sock.recv(65536)
+        except (TimeoutError, ConnectionResetError):
+            return data, None
+        if not chunk:
+            return data, None
+        data += chunk
+    return data, time.monotonic() - t0
+
+
+def _content_length(data: bytes) -> int:
+    for line in data.split(b"\r\n\r\n", 1)[0].split(b"\r\n")[1:]:
+        name, _, value = line.partition(b":")
+        if name.strip().lower() == b"content-length":
+            return int(value)
+    return 0
