@@ -94,7 +94,9 @@ def test_retry_after_counts_the_work_ahead(make_server, b64):
     assert live.client.post("/v1/plan", json={"image": b64[0], "goal": b64[1], **CHEAP}).status_code == 200
     hold.hold()
     answers: list[httpx.Response] = []
-    threads = [_plan(live, b64, answers) for _ in range(5)]  # one running (held), four queued: full
+    threads = [_plan(live, b64, answers)]
+    _until(lambda: hold.started == 2)  # running, held
+    threads += [_plan(live, b64, answers) for _ in range(4)]  # four queued: full
     _until(lambda: len(live.worker._queue) == 4)
     data, _ = _head_only(live)
     head = data.split(b"\r\n\r\n")[0].decode().lower()
