@@ -13,8 +13,10 @@ same rules, and tests/support/image_cases.py runs one table of files against all
 - the pixel count is checked from the header before the pixels are decoded (decompression bombs), and a
   truncated or corrupt file is refused.
 
-With `size`, the frame is resized to size x size while it is decoded (JPEG decodes at 1/2, 1/4 or 1/8 scale
-via `Image.draft` first), so a request's memory is its small frames, not its full-size images.
+With `size`, a frame more than `EARLY_RESIZE` times the model's input on a side (and over
+`EARLY_RESIZE_MIN` px) is resized to size x size while it is decoded (JPEG decodes at 1/2, 1/4 or 1/8 scale
+via `Image.draft` first), so a request's memory is its small frames, not its full-size images; smaller
+frames are kept as stored, and the model resizes them as it does in-process.
 """
 
 from __future__ import annotations
@@ -121,6 +123,12 @@ def decode_image(source: bytes | Path, name: str, options: DecodeOptions = Decod
         raise ImageError(f"{name}: not a readable image ({exc})", field) from exc
 
 
+# Frames with a side above EARLY_RESIZE x the model's input (and above EARLY_RESIZE_MIN px) are resized while
+# decoded; smaller ones are kept as stored: at most 1,024 x 256² kept pixels for the demo's 64 px input.
+EARLY_RESIZE = 4
+EARLY_RESIZE_MIN = 128
+
+
 def _decode(im: PILImage, name: str, field: str, options: DecodeOptions, budget: PixelBudget | None) -> np.ndarray:
     """The header checks, then the pixels: draft (JPEG), load, upright, 8-bit RGB, resized."""
     from PIL import ImageOps
@@ -128,12 +136,15 @@ def _decode(im: PILImage, name: str, field: str, options: DecodeOptions, budget:
     wide = check_header(im, name, field, options.max_pixels, options.formats)
     if budget is not None:
         budget.charge(im.size[0] * im.size[1], name)
-    if options.size is not None and im.format in _JPEG:
+    # Only frames far above the model's input are shrunk here: smaller ones reach the model as stored, so
+    # the server plans on exactly the pixels in-process planning (`cape eval mpc`, `cape plan`) sees.
+    shrink = options.size is not None and max(im.size) > max(EARLY_RESIZE * options.size, EARLY_RESIZE_MIN)
+    if shrink and im.format in _JPEG:
         im.draft(im.mode, (options.size, options.size))  # DCT scaling: at least size x size, far fewer pixels
     im.load()  # a truncated file fails here
     ImageOps.exif_transpose(im, in_place=True)
     rgb = to_rgb(im, wide)
-    if options.size is not None and rgb.size != (options.size, options.size):
+    if shrink:
         rgb = _resized(rgb, options.size)
     return np.asarray(rgb, dtype=np.uint8).copy()
 

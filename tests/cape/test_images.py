@@ -151,11 +151,21 @@ def test_the_resize_is_the_training_resize(tmp_path):
     """Antialiased bilinear: within a grey level of training's resize_frames (torch), which the model saw."""
     from cape.train.trainer import resize_frames
 
-    pixels = np.random.default_rng(3).integers(0, 256, (96, 80, 3), dtype=np.uint8)
+    pixels = np.random.default_rng(3).integers(0, 256, (160, 136, 3), dtype=np.uint8)  # > EARLY_RESIZE_MIN
     Image.fromarray(pixels).save(tmp_path / "f.png")
     ours = decode_image(tmp_path / "f.png", "f.png", DecodeOptions(size=16)).astype(int)
     theirs = resize_frames(torch.from_numpy(pixels)[None], 16)[0].numpy().astype(int)
     assert np.abs(ours - theirs).max() <= 2 and np.abs(ours - theirs).mean() < 0.6
+
+
+def test_frames_up_to_early_resize_times_the_input_are_kept_as_stored(tmp_path):
+    """The model resizes those itself, so a server plans on exactly the pixels in-process planning sees."""
+    from cape.images import EARLY_RESIZE, EARLY_RESIZE_MIN
+
+    side = max(EARLY_RESIZE * 16, EARLY_RESIZE_MIN)
+    pixels = np.random.default_rng(4).integers(0, 256, (side, 96, 3), dtype=np.uint8)
+    Image.fromarray(pixels).save(tmp_path / "f.png")
+    assert np.array_equal(decode_image(tmp_path / "f.png", "f.png", DecodeOptions(size=16)), pixels)
 
 
 def test_a_pixel_budget_counts_every_image_of_a_request(tmp_path, pixels):

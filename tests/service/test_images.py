@@ -67,8 +67,14 @@ def test_a_sixteen_bit_frame_is_not_planned_as_white(server):
     np.testing.assert_allclose(wide, grey, atol=1e-6)
 
 
-def test_frames_are_resized_to_the_model_input_as_they_are_decoded(tiny_checkpoint, b64):
-    """Every job holds size x size frames (16 px for the tiny model), never the 96 px originals."""
+def test_large_frames_are_resized_to_the_model_input_as_they_are_decoded(tiny_checkpoint):
+    """Frames above EARLY_RESIZE x the input (16 px for the tiny model) are held at size x size, never the
+    originals; the 96 px frames of the other tests stay as stored (the model resizes them, as in-process)."""
+    from cape.images import EARLY_RESIZE, EARLY_RESIZE_MIN
+
+    rng = np.random.default_rng(5)
+    side = max(EARLY_RESIZE * 16, EARLY_RESIZE_MIN) + 8
+    b64 = [to_b64(encode_png(rng.integers(0, 256, (side, 140, 3), dtype=np.uint8))) for _ in range(4)]
     cfg, s = CapeConfig.preset("tiny"), server_settings(tiny_checkpoint)
     acts = [[0.0, 0.0]] * 2
     jobs = [plan_job(PlanRequest(image=b64[0], goal=b64[1]), cfg, s),
