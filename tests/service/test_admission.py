@@ -88,16 +88,23 @@ def test_a_wait_beyond_the_deadline_is_refused_early_with_retry_after_from_the_e
     assert all(r.status_code in (200, 503) for r in answers), [r.status_code for r in answers]
 
 
-def test_retry_after_counts_the_work_ahead(make_server, b64):
-    live = make_server(max_batch=1, max_wait_ms=0, queue_size=4, request_timeout_s=30, refusal_delay_s=0)
+def _full_queue(make_server, b64, queue_size: int, refusal_delay_s: float) -> tuple:
+    """A server whose worker holds one plan (~1 s each once released) and whose queue is full behind it."""
+    live = make_server(max_batch=1, max_wait_ms=0, queue_size=queue_size, request_timeout_s=30,
+                       refusal_delay_s=refusal_delay_s)
     hold = WorkerHold(live, delay_s=1.0)
     assert live.client.post("/v1/plan", json={"image": b64[0], "goal": b64[1], **CHEAP}).status_code == 200
     hold.hold()
     answers: list[httpx.Response] = []
     threads = [_plan(live, b64, answers)]
     _until(lambda: hold.started == 2)  # running, held
-    threads += [_plan(live, b64, answers) for _ in range(4)]  # four queued: full
-    _until(lambda: len(live.worker._queue) == 4)
+    threads += [_plan(live, b64, answers) for _ in range(queue_size)]
+    _until(lambda: len(live.worker._queue) == queue_size)
+    return live, hold, answers, threads
+
+
+def test_retry_after_counts_the_work_ahead(make_server, b64):
+    live, hold, answers, threads = _full_queue(make_server, b64, 4, 0)  # four queued: full
     data, _ = _head_only(live)
     head = data.split(b"\r\n\r\n")[0].decode().lower()
     retry = int(head.split("retry-after: ")[1].split("\r\n")[0])
@@ -110,15 +117,7 @@ def test_retry_after_counts_the_work_ahead(make_server, b64):
 
 
 def test_refusals_are_paced_and_their_retry_after_is_the_rest_of_the_wait(make_server, b64):
-    live = make_server(max_batch=1, max_wait_ms=0, queue_size=1, request_timeout_s=30, refusal_delay_s=0.5)
-    hold = WorkerHold(live, delay_s=1.0)
-    assert live.client.post("/v1/plan", json={"image": b64[0], "goal": b64[1], **CHEAP}).status_code == 200
-    hold.hold()
-    answers: list[httpx.Response] = []
-    threads = [_plan(live, b64, answers)]
-    _until(lambda: hold.started == 2)  # running, held
-    threads.append(_plan(live, b64, answers))
-    _until(lambda: len(live.worker._queue) == 1)  # queued: the queue is full
+    live, hold, answers, threads = _full_queue(make_server, b64, 1, 0.5)  # one queued: the queue is full
     s = connect(live)
     request = raw_request("/v1/plan", json.dumps({"image": b64[0], "goal": b64[1], **CHEAP}).encode())
     t0, refused = time.monotonic(), []
