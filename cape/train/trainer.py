@@ -20,6 +20,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from cape.atomic import remove_stale_temps
 from cape.checkpoint import load_checkpoint
 from cape.config import CapeConfig
 from cape.contract import dataset_contract
@@ -163,6 +164,8 @@ class Trainer:
         """Rank 0 finishes or drops an interrupted save (and trims the log to it) before any rank reads the pair."""
         if self.rank == 0:
             step = check_resume(self.out / MODEL_FILE, self.out / TRAIN_STATE)
+            for name in (LOG_FILE, CURVE_FILE):  # a kill while the log or curve was rewritten leaves a temp file
+                remove_stale_temps(self.out, name)
             trim_log(self.out / LOG_FILE, step or 0)
         if torch.distributed.is_initialized():
             torch.distributed.barrier()

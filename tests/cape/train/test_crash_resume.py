@@ -189,7 +189,11 @@ def test_the_trainer_resumes_a_save_killed_after_its_commit(dot_data: Path, tmp_
     with pytest.raises(SimulatedKillError):
         first.run(progress=False)
     assert load_checkpoint(tmp_path / MODEL_FILE).checkpoint_info.metadata["step"] == 2  # the pair is apart
+    killed_rewrites = [tmp_path / f".{LOG_FILE}.x1.tmp", tmp_path / ".curve.png.x2.tmp"]  # kills mid-write
+    for tmp in killed_rewrites:
+        tmp.write_text("cut short")
     resumed = Trainer(TINY, dot_data, tmp_path, cfg, resume=True, pretrained=False)
+    assert not any(tmp.exists() for tmp in killed_rewrites)
     assert resumed.step == 4 and resumed.model.checkpoint_info.metadata["step"] == 4
     assert torch.equal(resumed.model.in_proj.weight, first.model.in_proj.weight.detach())
 
@@ -259,7 +263,8 @@ def test_cape_train_killed_at_random_moments_always_resumes_a_consistent_pair(do
                           text=True, timeout=300, check=False, env={**os.environ, "HF_HUB_OFFLINE": "1"})
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert _assert_pair_agrees(out) == (final, False)
-    assert sorted(p.name for p in out.iterdir()) == sorted([MODEL_FILE, TRAIN_STATE, LOG_FILE, "curve.png"])
+    left = sorted(p.name for p in out.iterdir())
+    assert left == sorted([MODEL_FILE, TRAIN_STATE, LOG_FILE, "curve.png"]), left
     logged = [json.loads(x)["step"] for x in (out / LOG_FILE).read_text().splitlines()]
     assert logged == sorted(set(logged)) and logged[-1] == final  # no step logged twice after the trims
     print(f"steps after each kill: {steps}; kills inside the commit window: {pending_kills}")
