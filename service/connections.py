@@ -24,7 +24,8 @@ import asyncio
 import logging
 import resource
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from http import HTTPStatus
 from typing import Any, ClassVar, Literal
 
 import h11
@@ -49,7 +50,7 @@ class ConnectionLimits:
     max_connections: int
 
     def __post_init__(self) -> None:
-        for name in ("header_bytes", "header_timeout_s", "body_timeout_s", "keep_alive_s", "max_connections"):
+        for name in (f.name for f in fields(self)):
             if getattr(self, name) <= 0:
                 raise ValueError(f"ConnectionLimits.{name}={getattr(self, name)} must be positive "
                                  "(fix: the CAPE_* setting of the same meaning, see docs/service.md)")
@@ -184,14 +185,11 @@ class LimitedH11Protocol(H11Protocol):
         """A complete answer written below h11 (which cannot answer before a request), then close."""
         body = ErrorBody(error=ErrorDetail(code=code, message=message, field=None, request_id=None))
         data = body.model_dump_json().encode()
-        lines = [f"HTTP/1.1 {status} {_REASONS.get(status, '')}", "content-type: application/json",
+        lines = [f"HTTP/1.1 {status} {HTTPStatus(status).phrase}", "content-type: application/json",
                  f"content-length: {len(data)}", "connection: close",
                  *(f"{k}: {v}" for k, v in (headers or {}).items())]
         self.transport.write(("\r\n".join(lines) + "\r\n\r\n").encode("latin-1") + data)
         self.transport.close()
-
-
-_REASONS = {400: "Bad Request", 431: "Request Header Fields Too Large", 503: "Service Unavailable"}
 
 
 def protocol_class(limits: ConnectionLimits) -> type[LimitedH11Protocol]:

@@ -73,8 +73,8 @@ class Worker:
         self.ready = threading.Event()
         self.load_error: str | None = None
         self._queue: deque[_Work] = deque()
-        self._arriving = 0  # admitted requests not yet queued (the batcher may wait for them)
-        self._arriving_kinds: Counter[str] = Counter()  # the same, by kind (their cost in the wait estimate)
+        # Admitted requests not yet queued, by kind: the batcher may wait for them, and admission counts their cost.
+        self._arriving_kinds: Counter[str] = Counter()
         self._cond = threading.Condition()
         self._stopping = False
         self._thread = threading.Thread(target=self._main, name="cape-worker", daemon=True)
@@ -160,9 +160,13 @@ class Worker:
             self.metrics.queue_depth.set(len(self._queue))
         return True
 
+    @property
+    def _arriving(self) -> int:
+        """(lock held) Admitted requests of every kind on their way to the queue."""
+        return self._arriving_kinds.total()
+
     def _count_arrival(self, kind: str, delta: int) -> None:
         """(lock held) One more (+1) or one fewer (-1) admitted request on its way to the queue."""
-        self._arriving += delta
         self._arriving_kinds[kind] += delta
         if delta < 0:
             self._cond.notify_all()  # the batcher may be waiting for it
