@@ -12,7 +12,7 @@ import math
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
+from cape.data.format import transition_rows
 
 if TYPE_CHECKING:
     from cape.data.format import Dataset
@@ -57,8 +57,7 @@ def dataset_contract(ds: Dataset) -> ActionContract:
     if meta.action_low is not None and meta.action_high is not None:
         low, high = meta.action_low, meta.action_high
     else:
-        used = np.ones(ds.num_frames, dtype=bool)
-        used[ds.episode_ends - 1] = False  # an episode's last row has no successor frame: padding
+        used = transition_rows(ds.num_frames, ds.episode_ends)
         low, high = ds.actions[used].min(axis=0).tolist(), ds.actions[used].max(axis=0).tolist()
     h, w = ds.frame_shape[:2]
     return ActionContract(meta.action_units, meta.action_relative, meta.frame_stride, meta.fps,

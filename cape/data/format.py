@@ -131,6 +131,13 @@ class Dataset:
         return self._file.get_tensor("frames")
 
 
+def transition_rows(num_frames: int, episode_ends: np.ndarray) -> np.ndarray:
+    """(N,) bool: the rows whose action leads to a next frame (an episode's last row is padding)."""
+    used = np.ones(num_frames, dtype=bool)
+    used[episode_ends - 1] = False
+    return used
+
+
 def open_dataset(path: str | Path) -> Dataset:
     """Open and validate a native dataset file."""
     return Dataset(path)
@@ -174,8 +181,7 @@ def _validate_index(frame_shape: tuple[int, ...], actions: np.ndarray, ends: np.
         raise DatasetError(f"{where}: episode {bad} has {lengths[bad]} frames; every episode needs >= 2")
     if int(ends[-1]) != n:
         raise DatasetError(f"{where}: episode_ends[-1] = {int(ends[-1])} but there are {n} frames")
-    used = np.ones(n, dtype=bool)
-    used[ends - 1] = False  # the last row of each episode has no successor frame
+    used = transition_rows(n, ends)
     if not np.isfinite(actions[used]).all():
         row = int(np.argmax(~np.isfinite(actions).all(axis=1) & used))
         raise DatasetError(f"{where}: actions contain NaN or Inf (first at frame {row})")

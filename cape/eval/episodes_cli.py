@@ -52,7 +52,8 @@ def export(seed: int, episodes: int, goal_steps: int = GOAL_STEPS, image_size: i
     """The episodes `cape eval mpc --seed seed --episodes episodes --goal-steps goal_steps` plays, as JSON data."""
     sim = PushTSim(image_size=image_size, stride=STRIDE)
     eps = make_episodes(sim, seed, episodes, image_size, goal_steps)
-    records = [record(i, seed, ep) for i, ep in enumerate(eps)]
+    seeds = episode_seeds(seed, len(eps))  # the generator's seed of each episode
+    records = [record(i, seeds[i], ep) for i, ep in enumerate(eps)]
     for r in records:
         check_reset(sim, r["start_reset"], r["start"])
         check_reset(sim, r["goal_reset"], r["goal"])
@@ -69,8 +70,8 @@ def protocol(seed: int, episodes: int, goal_steps: int, image_size: int) -> dict
             "planner_seed": "SeedSequence([seed, episode index, model step]).generate_state(1)[0]"}
 
 
-def record(index: int, seed: int, ep: GoalEpisode) -> dict[str, Any]:
-    spawned = episode_seeds(seed, index + 1)[index]  # the generator's seed of this episode
+def record(index: int, spawned: np.random.SeedSequence, ep: GoalEpisode) -> dict[str, Any]:
+    """One episode as JSON; `spawned`: the generator's seed of this episode (`episode_seeds(seed, n)[index]`)."""
     return {"index": index, "seed": {"entropy": int(spawned.entropy), "spawn_key": list(spawned.spawn_key)},
             "start": ep.start.vector.tolist(), "goal": ep.goal.vector.tolist(),
             "start_reset": reset_to_state(ep.start), "goal_reset": reset_to_state(ep.goal),
