@@ -32,11 +32,16 @@ DERIVED: dict[str, tuple[tuple[str, ...], tuple[str, ...], Callable[[np.ndarray]
 PUSHER_PREFIX = "agent_"
 
 
+def pusher_mask(features: Sequence[str]) -> np.ndarray:
+    """(F,) bool: which features describe the pusher (the rest are the block's, or the scene's)."""
+    return np.array([f.startswith(PUSHER_PREFIX) for f in features], dtype=bool)
+
+
 @functools.cache  # read on every CEM iteration: computed once per feature list
 def cost_weights(features: tuple[str, ...]) -> np.ndarray:
     """(F,) weights of the state cost (cape.plan.cem, space "state"), summing to 1: the pusher's features
     together weigh as much as all the others; without pusher features, all alike."""
-    pusher = np.array([f.startswith(PUSHER_PREFIX) for f in features])
+    pusher = pusher_mask(features)
     if not pusher.any() or pusher.all():
         weights = np.full(len(features), 1.0 / max(len(features), 1))
     else:

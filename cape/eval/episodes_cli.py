@@ -23,7 +23,7 @@ import numpy as np
 from cape.data.pusht import GENERATOR, episode_seeds
 from cape.eval.common import DEFAULT_SEED, write_json
 from cape.eval.episodes import GOAL_STEPS, STRIDE, GoalEpisode, make_episodes
-from cape.sim.pusht import STATE_NAMES, SUCCESS_ANGLE, SUCCESS_POS, T_COM, PushTSim, PushTState
+from cape.sim.pusht import STATE_NAMES, SUCCESS_ANGLE, SUCCESS_POS, T_COM, PushTSim, PushTState, block_points
 
 FORMAT = "cape.pusht-episodes/1"
 RESET_TOLERANCE = 1e-9  # px / rad: how close gym-pusht's reset must land to the exported state
@@ -81,10 +81,9 @@ def record(index: int, spawned: np.random.SeedSequence, ep: GoalEpisode) -> dict
 def reset_to_state(state: PushTState) -> list[float]:
     """The `reset_to_state` that lands gym-pusht on `state`: the block position shifted so that turning it
     about its centre of mass (T_COM in the block's frame) afterwards brings its origin to `state.block`."""
-    c, s = np.cos(state.angle), np.sin(state.angle)
-    com = np.asarray(T_COM)
-    turned = np.array([c * com[0] - s * com[1], s * com[0] + c * com[1]])
-    return [*state.agent.tolist(), *(state.block - com + turned).tolist(), state.angle]
+    com = np.asarray([T_COM])
+    block = block_points(state.block[None] - com, np.array([state.angle]), com)[0, 0]
+    return [*state.agent.tolist(), *block.tolist(), state.angle]
 
 
 def check_reset(sim: PushTSim, vector: list[float], state: list[float]) -> None:

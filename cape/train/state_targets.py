@@ -13,7 +13,7 @@ import torch
 from cape.data.format import Dataset
 from cape.errors import CapeInputError
 from cape.loss import state_loss
-from cape.state import PUSHER_PREFIX, dataset_state_names, state_feature_names, state_features
+from cape.state import dataset_state_names, pusher_mask, state_feature_names, state_features
 
 
 class StateTargets:
@@ -36,7 +36,7 @@ class StateTargets:
         self.mean, self.std = feats[rows].mean(axis=0), np.maximum(feats[rows].std(axis=0), 1e-6)
         self.features = torch.from_numpy((feats - self.mean) / self.std)
         self.motion_weight = motion_weight
-        self.moving = torch.from_numpy(~np.array([n.startswith(PUSHER_PREFIX) for n in self.names]))
+        self.moving = torch.from_numpy(~pusher_mask(self.names))
         self.mean_motion = 1.0  # set from the data: the mean one-step motion of the non-pusher features
         if motion_weight > 0 and self.moving.any():
             step = np.linalg.norm(np.diff(self.features[rows][:, self.moving].numpy(), axis=0), axis=1)
