@@ -21,7 +21,7 @@ import torch
 
 from cape.data.format import Episode
 from cape.model import CapeModel
-from cape.state import PUSHER_PREFIX, state_feature_names, state_features
+from cape.state import pusher_mask, state_feature_names, state_features
 
 SITES = ("encoder", "context", "state", "predicted")
 ALPHAS = (1e-2, 1e-1, 1.0, 10.0, 100.0, 1000.0)
@@ -147,7 +147,7 @@ def _add_copy_baseline(res: ProbeResult, pred: np.ndarray, y: np.ndarray, y_star
     """"copy": the true state at t as the prediction of t + h (a model that moves nothing); "*" columns:
     the same on the half of the rows where the non-pusher features move most — where actions matter."""
     res.r2["copy"] = _r2(y_start, y).tolist()
-    moving = ~np.array([n.startswith(PUSHER_PREFIX) for n in names])
+    moving = ~pusher_mask(names)
     motion = np.linalg.norm(((y - y_start) / (y.std(0) + 1e-9))[:, moving], axis=1) if moving.any() else None
     if motion is None or len(motion) < 4:
         return
