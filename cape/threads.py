@@ -1,0 +1,178 @@
+"""Adaptive torch threads: a CPU planner that stays calm when another process takes a core.
+
+With OpenMP, every intra-op thread waits at a barrier for the slowest one; when a neighbour process holds
+one of two cores, the thread without a core makes each forward several times slower than one thread alone
+(docs/benchmarks.md, "A noisy neighbour"). No fixed count is right on both a quiet and a busy machine, so
+`AdaptiveThreads` measures: it times every costed CEM iteration per unit of work at the thread count it
+ran with, now and then tries a neighbouring count on the same work, and keeps the faster one. Probes back
+off while they keep losing and come back at once when the current count gets much slower than it was.
+
+    controller = AdaptiveThreads(most=2)
+    with use_threads(controller):
+        actions, info = plan(model, ctx, goal, cfg)   # every cost evaluation runs under the controller
+
+`CAPE_THREADS=auto` (the server) and `--threads auto` (`cape plan`, `cape eval mpc`, `cape bench plan`)
+install one; a number keeps torch's count fixed, as before.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import torch
+
+__all__ = ["AUTO", "AdaptiveThreads", "ThreadSetting", "active", "controller_for", "parse_threads", "timed",
+           "use_threads"]
+
+AUTO = "auto"
+ThreadSetting = int | str  # a fixed count, or AUTO
+
+
+@dataclass(frozen=True)
+class _Tuning:
+    first_probe: int = 8  # iterations before the first probe of a neighbouring count
+    longest_gap: int = 512  # probes that keep losing back off to at most this many iterations apart
+    margin: float = 0.95  # a probe must be this much faster (per unit of work) to take over
+    drift: float = 1.5  # the current count this much slower than its best -> probe at once
+    smoothing: float = 0.3  # weight of a new timing in the running mean
+
+
+@dataclass
+class AdaptiveThreads:
+    """Chooses torch's intra-op thread count per costed iteration from measured seconds per unit of work."""
+
+    most: int
+    tuning: _Tuning = field(default_factory=_Tuning)
+    current: int = 0
+    _mean: dict[tuple[int, int], float] = field(default_factory=dict)  # (work, threads) -> s per unit
+    _best: dict[tuple[int, int], float] = field(default_factory=dict)
+    _gap: int = 0
+    _until_probe: int = 0
+    _probe_index: int = 0
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def __post_init__(self) -> None:
+        if self.most < 1:
+            raise ValueError(f"AdaptiveThreads(most={self.most}): must be >= 1 (the cores torch may use)")
+        self.current = self.current or self.most
+        self._gap = self._until_probe = self.tuning.first_probe
+
+    def ladder(self) -> list[int]:
+        """The counts tried: 1, 2, 4, ... up to `most`, and `most` itself."""
+        counts = {self.most}
+        n = 1
+        while n < self.most:
+            counts.add(n)
+            n *= 2
+        return sorted(counts)
+
+    def choose(self, work: int) -> int:
+        """The count for the next `work` units: the current one, or a neighbour when a probe is due."""
+        with self._lock:
+            # a probe is compared with the current count on the same work, so that must be timed first
+            if self._until_probe > 0 or len(self.ladder()) == 1 or (work, self.current) not in self._mean:
+                return self.current
+            return self._neighbour(fewer=self._until_probe < 0)
+
+    def observe(self, threads: int, seconds: float, work: int) -> None:
+        """Record that `work` units took `seconds` at `threads`; switch, back off or re-probe."""
+        per_unit = seconds / max(work, 1)
+        with self._lock:
+            key = (work, threads)
+            old = self._mean.get(key)
+            self._best[key] = min(self._best.get(key, per_unit), per_unit)
+            if threads == self.current:
+                self._mean[key] = per_unit if old is None else old + self.tuning.smoothing * (per_unit - old)
+                self._after_current(work, per_unit)
+            else:
+                self._mean[key] = per_unit  # a probe's last timing is news; its mean from long ago is not
+                self._after_probe(work, threads)
+
+    def _neighbour(self, fewer: bool) -> int:
+        ladder = self.ladder()
+        i = ladder.index(self.current) if self.current in ladder else len(ladder) - 1
+        if fewer and i > 0:
+            return ladder[i - 1]
+        options = [ladder[j] for j in (i - 1, i + 1) if 0 <= j < len(ladder)]
+        self._probe_index += 1
+        return options[self._probe_index % len(options)]
+
+    def _after_current(self, work: int, per_unit: float) -> None:
+        self._until_probe -= 1
+        # Slower than before means a neighbour took cores: then fewer threads, not more, can help.
+        if self.current > 1 and per_unit > self.tuning.drift * self._best[(work, self.current)]:
+            self._until_probe = -1
+
+    def _after_probe(self, work: int, threads: int) -> None:
+        mine = self._mean.get((work, self.current))
+        if mine is None or self._mean[(work, threads)] < self.tuning.margin * mine:
+            self.current = threads
+            self._gap = self.tuning.first_probe
+        else:
+            self._gap = min(2 * self._gap, self.tuning.longest_gap)
+        self._until_probe = self._gap
+
+
+_ACTIVE: AdaptiveThreads | None = None
+
+
+def active() -> AdaptiveThreads | None:
+    """The controller installed by `use_threads`, if any."""
+    return _ACTIVE
+
+
+@contextmanager
+def use_threads(controller: AdaptiveThreads | None) -> Iterator[AdaptiveThreads | None]:
+    """Run the block's CEM cost evaluations under `controller` (None: torch's count stays fixed)."""
+    global _ACTIVE
+    previous, _ACTIVE = _ACTIVE, controller
+    try:
+        yield controller
+    finally:
+        _ACTIVE = previous
+
+
+def timed(costs: Callable[[torch.Tensor], torch.Tensor]) -> Callable[[torch.Tensor], torch.Tensor]:
+    """Wrap a CEM cost function cand (B, N, H, A) -> (B, N) so the active controller sets and times it."""
+    controller = _ACTIVE
+    if controller is None:
+        return costs
+
+    def run(cand: torch.Tensor) -> torch.Tensor:
+        work = cand.shape[0] * cand.shape[1] * cand.shape[2]
+        threads = controller.choose(work)
+        torch.set_num_threads(threads)
+        t0 = time.perf_counter()
+        out = costs(cand)
+        controller.observe(threads, time.perf_counter() - t0, work)
+        return out
+
+    return run
+
+
+def parse_threads(value: str | int | None, where: str) -> ThreadSetting | None:
+    """'auto', a positive count or None -> the setting; anything else names `where` and the choices."""
+    if value is None or value == AUTO:
+        return value
+    try:
+        count = int(value)
+    except (TypeError, ValueError):
+        count = 0
+    if count < 1:
+        raise ValueError(f"{where}={value!r}: use 'auto' or a thread count >= 1")
+    return count
+
+
+def controller_for(setting: ThreadSetting | None) -> AdaptiveThreads | None:
+    """AUTO -> a controller over the cores torch may use; a fixed count is set now and None returned."""
+    if setting == AUTO:
+        return AdaptiveThreads(most=len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                               else torch.get_num_threads())
+    if setting is not None:
+        torch.set_num_threads(int(setting))
+    return None
