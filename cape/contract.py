@@ -12,6 +12,7 @@ import math
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
 
+from cape.bounds import check_bounds
 from cape.data.format import transition_rows
 
 if TYPE_CHECKING:
@@ -33,11 +34,7 @@ class ActionContract:
     def __post_init__(self) -> None:
         if self.hold_steps < 1 or not (math.isfinite(self.fps) and self.fps > 0):
             raise ValueError(f"hold_steps={self.hold_steps} must be >= 1 and fps={self.fps} finite and > 0")
-        if len(self.low) != len(self.high) or not self.low:
-            raise ValueError(f"low has {len(self.low)} values, high {len(self.high)}: one per action dimension")
-        for i, (lo, hi) in enumerate(zip(self.low, self.high, strict=True)):
-            if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
-                raise ValueError(f"bounds of action {i}: low={lo}, high={hi} must be finite with low <= high")
+        check_bounds(self.low, self.high, "action contract bounds")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

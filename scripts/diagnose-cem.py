@@ -19,7 +19,7 @@ from cape import load_checkpoint
 from cape.eval.episodes import GoalEpisode, make_episodes
 from cape.eval.policies import goal_distance
 from cape.model import CapeModel
-from cape.plan.cem import Bounds, CEMConfig, goal_tokens, plan, space_distance
+from cape.plan.cem import DEFAULTS, Bounds, CEMConfig, goal_tokens, plan, space_distance
 from cape.sim.pusht import GENERATOR, STATE_NAMES, PushTSim, PushTState
 from cape.state import state_features
 
@@ -41,7 +41,7 @@ def one_goal(model: CapeModel, sim: PushTSim, ep: GoalEpisode, seed: int, iterat
     sim.set_state(ep.start)
     ctx = model.context(torch.from_numpy(sim.render()[None]))
     goal = goal_tokens(model, model.context(torch.from_numpy(ep.goal_frame[None])), "state")[0]
-    cfg = CEMConfig(horizon=5, samples=300, elites=10, iterations=iterations, space="state")
+    cfg = CEMConfig(iterations=iterations, space="state")  # the CEM defaults otherwise
     acts = plan(model, ctx, goal[None], cfg, bounds=Bounds.symmetric(80.0, 2), seeds=[seed])[0][0].numpy()
 
     def predicted(raw: np.ndarray) -> torch.Tensor:
@@ -79,7 +79,7 @@ def main() -> None:
     p.add_argument("checkpoint")
     p.add_argument("--seed", type=int, default=2)
     p.add_argument("--episodes", type=int, default=40)
-    p.add_argument("--iterations", type=int, default=15)
+    p.add_argument("--iterations", type=int, default=DEFAULTS.iterations)
     args = p.parse_args()
     torch.set_num_threads(1)
     model, sim = load_checkpoint(args.checkpoint), PushTSim(image_size=96, stride=5)

@@ -19,6 +19,8 @@ from cape_client.wire import (
 )
 from pydantic import BaseModel
 
+from cape.plan.cem import DEFAULTS
+
 _PLAN = [[12.4, -3.1], [8.0, 1.6], [0.9, 4.2], [-2.5, 3.0], [-1.2, 0.4]]
 
 RESPONSE_EXAMPLES: dict[type[BaseModel], dict[str, Any]] = {
@@ -35,7 +37,8 @@ RESPONSE_EXAMPLES: dict[type[BaseModel], dict[str, Any]] = {
         "encoder": "conv", "image_size": 64, "action_dim": 2, "action_names": ["dx", "dy"], "horizon": 5,
         "checkpoint_sha256": "b330e4f75dcfce83bb42176e3247b7225545d6493dc0da060ecbc780c38296fc", "model": "demo",
         "embedding_dim": 128, "parameters": 1834720, "device": "cpu", "dtype": "fp32", "version": "0.1.0",
-        "defaults": {"horizon": 5, "samples": 300, "iterations": 15, "elites": 10}, "default_space": "latent",
+        "defaults": {k: getattr(DEFAULTS, k) for k in ("horizon", "samples", "iterations", "elites")},
+        "default_space": DEFAULTS.space, "default_cost": DEFAULTS.cost,
         "limits": {"max_body_bytes": 33554432, "max_samples": 2000, "max_iterations": 100,
                    "request_timeout_s": 30.0},
         "batching": {"max_batch": 8, "max_wait_ms": 5.0, "queue_size": 64},

@@ -8,6 +8,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated
 
+from cape_client.wire import COST_MODES as WIRE_COST_MODES
+from cape_client.wire import COST_SPACES as WIRE_COST_SPACES
 from cape_client.wire import CostSpace
 from pydantic import Field, PrivateAttr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -15,6 +17,12 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 from cape import DEMO_CHECKPOINT
 from cape.device import DeviceError, check_device
 from cape.dtype import DEFAULT_DTYPE, DTYPE_REQUESTS, DtypeChoice, DtypeRequest, choose_dtype
+from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS
+from cape.plan.costs import check_declared
+
+# The wire types the cost names the client may send; the planner registers the functions behind them.
+check_declared("cape_client.wire.CostMode", WIRE_COST_MODES, COST_MODES)
+check_declared("cape_client.wire.CostSpace", WIRE_COST_SPACES, COST_SPACES)
 
 MiB = 1024 * 1024
 
@@ -66,14 +74,14 @@ class Settings(BaseSettings):
     # process's file-handle limit at start).
     max_connections: int = Field(256, ge=2)
 
-    # CEM defaults for knobs a request leaves out (paper: N = 300, K = 10, J = 15, H = 5).
-    default_horizon: int = Field(5, ge=1)
-    default_samples: int = Field(300, ge=2)
-    default_iterations: int = Field(15, ge=1)
-    default_elites: int = Field(10, ge=2)
+    # CEM defaults for knobs a request leaves out: the planner's own (cape.plan.cem.DEFAULTS).
+    default_horizon: int = Field(DEFAULTS.horizon, ge=1)
+    default_samples: int = Field(DEFAULTS.samples, ge=2)
+    default_iterations: int = Field(DEFAULTS.iterations, ge=1)
+    default_elites: int = Field(DEFAULTS.elites, ge=2)
     # Where /plan measures the cosine: "latent" (decoder outputs, best measured in closed loop) or "projected"
     # (the paper's projection-head space). A request's `space` overrides it.
-    default_space: CostSpace = "latent"
+    default_space: CostSpace = DEFAULTS.space  # type: ignore[assignment]  # a registered name (checked above)
 
     access_log: bool = True
     log_level: str = "info"

@@ -13,9 +13,10 @@ from typing import Any
 import numpy as np
 from cape_client.wire import EncodeRequest, PlanRequest, PredictRequest, RetrieveRequest
 
+from cape.bounds import check_bounds
 from cape.config import CapeConfig
 from cape.images import PixelBudget
-from cape.plan.cem import CEMConfig
+from cape.plan.cem import DEFAULTS, CEMConfig, default_elites
 from service.errors import ApiError
 from service.images import Frame, ImageLimits, decode_b64
 from service.jobs import BoundsTuple, EncodeJob, PlanJob, PredictJob, RetrieveJob
@@ -50,10 +51,10 @@ def plan_job(req: PlanRequest, cfg: CapeConfig, settings: Settings) -> PlanJob:
     iterations = req.iterations or settings.default_iterations
     check_limit("samples", samples, "max_samples", settings.max_samples)
     check_limit("iterations", iterations, "max_iterations", settings.max_iterations)
-    elites = req.elites or min(settings.default_elites, samples)
+    elites = req.elites or default_elites(samples, settings.default_elites)
     # CEMConfig checks elites <= samples and steps <= horizon itself (CapeInputError with the field -> 422).
     cem = CEMConfig(horizon=H, samples=samples, elites=elites, iterations=iterations, steps=req.steps,
-                    cost=req.cost or "final", space=req.space or settings.default_space)
+                    cost=req.cost or DEFAULTS.cost, space=req.space or settings.default_space)
     warm = None if req.warm_start is None else array(req.warm_start, "warm_start", (H, cfg.action_dim))
     decode = Decoder(settings, cfg)
     return PlanJob(image=decode(req.image, "image"), goal=decode(req.goal, "goal"),
@@ -116,10 +117,7 @@ def _bounds(req: PlanRequest, action_dim: int) -> BoundsTuple | None:
         return None
     low = array(req.bounds.low, "bounds.low", (action_dim,))
     high = array(req.bounds.high, "bounds.high", (action_dim,))
-    bad = np.nonzero(low > high)[0]
-    if bad.size:
-        i = int(bad[0])
-        raise ApiError(422, "invalid_request", f"bounds.low[{i}]={low[i]} > bounds.high[{i}]={high[i]}", "bounds")
+    check_bounds(low, high)  # the one low <= high rule: CapeInputError("bounds") -> 422
     return tuple(low.tolist()), tuple(high.tolist())
 
 

@@ -45,7 +45,7 @@ from cape.bench.predict import (
 )
 from cape.dtype import TORCH_DTYPES, CpuInfoError, read_cpu_info
 from cape.model import CapeModel, Context
-from cape.plan.cem import COST_SPACES, CEMConfig, candidate_costs, goal_tokens, plan
+from cape.plan.cem import COST_SPACES, DEFAULTS, CEMConfig, candidate_costs, goal_tokens, plan
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -53,9 +53,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", nargs="+", default=["paper", "demo"], help="presets to time (random weights)")
     p.add_argument("--horizons", type=int, nargs="+", default=list(HORIZONS))
     p.add_argument("--dtypes", nargs="+", default=list(TORCH_DTYPES), choices=list(TORCH_DTYPES))
-    p.add_argument("--samples", type=int, default=300, help="N")
-    p.add_argument("--elites", type=int, default=10, help="K")
-    p.add_argument("--iterations", type=int, default=15, help="J")
+    p.add_argument("--samples", type=int, default=DEFAULTS.samples, help="N")
+    p.add_argument("--elites", type=int, default=DEFAULTS.elites, help="K")
+    p.add_argument("--iterations", type=int, default=DEFAULTS.iterations, help="J")
     p.add_argument("--repeats", type=int, default=5, help="timed cached plans per cell (median)")
     p.add_argument("--naive-repeats", type=int, default=3, help="timed naive runs per cell (median)")
     p.add_argument("--naive-iterations", type=int, default=1, help="CEM iterations per naive run (scaled to J)")

@@ -23,6 +23,7 @@ import torch
 from cape.atomic import write_text_atomic
 from cape.config import CapeConfig
 from cape.model import CapeModel, Context
+from cape.plan.cem import DEFAULTS
 
 HORIZONS = (1, 3, 5)
 
@@ -30,7 +31,7 @@ HORIZONS = (1, 3, 5)
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("predict", help="ms per batched predict, cached K/V vs plain context")
     p.add_argument("--preset", default="paper", help="paper | demo | tiny (random weights)")
-    p.add_argument("--samples", type=int, default=300, help="N sequences per predict")
+    p.add_argument("--samples", type=int, default=DEFAULTS.samples, help="N sequences per predict")
     p.add_argument("--horizons", type=int, nargs="+", default=list(HORIZONS))
     p.add_argument("--repeats", type=int, default=7, help="timed runs per cell (the median is reported)")
     p.add_argument("--quick", action="store_true", help="5 repeats")

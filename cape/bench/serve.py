@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from cape.plan.cem import DEFAULTS
+
 _CAPE = [sys.executable, "-c", "import sys; from cape.cli import main; sys.exit(main())"]
 
 
@@ -40,10 +42,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint", default=None, help="default: the bundled demo checkpoint")
     p.add_argument("--preset", choices=("tiny", "demo"), default=None,
                    help="benchmark random weights of this preset instead of a checkpoint file")
-    p.add_argument("--samples", type=int, default=300)
-    p.add_argument("--iterations", type=int, default=15)
-    p.add_argument("--elites", type=int, default=10)
-    p.add_argument("--horizon", type=int, default=5, help="clamped to the model's max horizon")
+    p.add_argument("--samples", type=int, default=DEFAULTS.samples)
+    p.add_argument("--iterations", type=int, default=DEFAULTS.iterations)
+    p.add_argument("--elites", type=int, default=DEFAULTS.elites)
+    p.add_argument("--horizon", type=int, default=DEFAULTS.horizon, help="clamped to the model's max horizon")
     p.add_argument("--requests", type=int, default=10, help="requests per client")
     p.add_argument("--clients", default="1,4,8", help="comma-separated concurrent client counts")
     p.add_argument("--max-batch", type=int, default=8, help="the server's max_batch with batching on")
@@ -136,9 +138,8 @@ def _in_process(checkpoint: Path, images: tuple[np.ndarray, np.ndarray],
 
     model = load_checkpoint(checkpoint)
     horizon = min(args.horizon, model.config.horizon)
-    # The request names its cost space, so the in-process baseline does exactly the server's work.
-    cfg = CEMConfig(horizon=horizon, samples=args.samples, elites=args.elites, iterations=args.iterations,
-                    space="latent")
+    # The request names its cost space (the default), so the in-process baseline does exactly the server's work.
+    cfg = CEMConfig(horizon=horizon, samples=args.samples, elites=args.elites, iterations=args.iterations)
     frame, goal = (torch.from_numpy(x)[None] for x in images)
     with torch.inference_mode():
         # The server caches the goal's encoding (an MPC loop repeats it), so the baseline precomputes it too.

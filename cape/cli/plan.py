@@ -4,8 +4,8 @@
     cape plan clients/examples/frame.png clients/examples/goal.png --checkpoint runs/mine/model.safetensors \
         --low -20 -20 --high 20 20 --json p.json
 
-The server's planner and CEM defaults (N = 300, K = min(10, N), J = 15, cost on the final step in the
-latent space); the horizon defaults to the model's. `--json` writes the fields of the server's /v1/plan
+The server's planner and CEM defaults (`cape.plan.cem.DEFAULTS`; an unset K is min(K, N)); the horizon
+defaults to the model's. `--json` writes the fields of the server's /v1/plan
 answer (actions, plan, cost, costs, timing_ms, seed, horizon).
 """
 
@@ -23,7 +23,7 @@ from cape.dtype import DEFAULT_DTYPE, DTYPE_REQUESTS, DtypeChoice, choose_dtype
 from cape.errors import CapeInputError
 from cape.eval.common import load_model, write_json
 from cape.images import read_frame
-from cape.plan.cem import COST_MODES, COST_SPACES, Bounds, CEMConfig, PlanInfo, plan_images
+from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS, Bounds, CEMConfig, PlanInfo, default_elites, plan_images
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -32,12 +32,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("goal", type=Path, help="the goal image")
     p.add_argument("--checkpoint", type=Path, default=DEMO_CHECKPOINT, help="model (default: the bundled demo)")
     p.add_argument("--horizon", type=int, default=None, help="H: planned actions (default: the model's horizon)")
-    p.add_argument("--samples", type=int, default=300, help="N candidates per CEM iteration (default 300)")
-    p.add_argument("--elites", type=int, default=None, help="K (default: min(10, N))")
-    p.add_argument("--iterations", type=int, default=15, help="J (default 15)")
+    p.add_argument("--samples", type=int, default=DEFAULTS.samples,
+                   help=f"N candidates per CEM iteration (default {DEFAULTS.samples})")
+    p.add_argument("--elites", type=int, default=None, help=f"K (default: min({DEFAULTS.elites}, N))")
+    p.add_argument("--iterations", type=int, default=DEFAULTS.iterations, help=f"J (default {DEFAULTS.iterations})")
     p.add_argument("--steps", type=int, default=None, help="m: actions to execute (default: all H)")
-    p.add_argument("--space", choices=COST_SPACES, default="latent", help="cost space (default: latent, as the server)")
-    p.add_argument("--cost", choices=COST_MODES, default="final", help="cost on the final step or all (default: final)")
+    p.add_argument("--space", choices=list(COST_SPACES), default=DEFAULTS.space,
+                   help=f"cost space (default: {DEFAULTS.space}, as the server)")
+    p.add_argument("--cost", choices=list(COST_MODES), default=DEFAULTS.cost,
+                   help=f"cost mode: the final step or all (default: {DEFAULTS.cost})")
     p.add_argument("--low", type=float, nargs="+", default=None, help="lower action bound per dimension, raw units "
                    "(default: the range of the training actions, the checkpoint's action contract)")
     p.add_argument("--high", type=float, nargs="+", default=None, help="upper action bound per dimension")
@@ -60,7 +63,7 @@ def _run(args: argparse.Namespace) -> int:
     model = load_model(args.checkpoint, args.threads, dtype.dtype == "bf16").to(args.device)
     horizon = args.horizon if args.horizon is not None else model.config.horizon
     cfg = CEMConfig(horizon=horizon, samples=args.samples, iterations=args.iterations, steps=args.steps,
-                    elites=args.elites if args.elites is not None else min(10, args.samples),
+                    elites=args.elites if args.elites is not None else default_elites(args.samples),
                     cost=args.cost, space=args.space)
     seed = args.seed if args.seed is not None else secrets.randbits(63)
     actions, info = plan_images(model, image[None].to(args.device), goal[None].to(args.device), cfg,

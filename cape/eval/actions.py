@@ -1,6 +1,6 @@
 """`cape eval actions`: offline action matching (paper Appendix C; JEPA-WM's Action Score).
 
-From (o_t, o_{t+H}) pairs of held-out episodes, CEM (H = 3, N = 300, J = 15, K = 10) plans H actions; the
+From (o_t, o_{t+H}) pairs of held-out episodes, CEM (H = 3, CEM defaults for N, J, K) plans H actions; the
 error E is the mean L1 distance to the recorded actions over the position dimensions and the H steps,
 and Action Score = max(0, 800 * (0.1 - E)).
 
@@ -25,7 +25,7 @@ import torch
 from cape.data.pusht import MAX_MOVE
 from cape.eval.common import action_units, add_common_args, held_out, load_model, write_json
 from cape.model import CapeModel
-from cape.plan.cem import COST_SPACES, Bounds, CEMConfig, plan_images
+from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS, Bounds, CEMConfig, plan_images
 from cape.sim.pusht import ACTION_UNITS, WORKSPACE
 
 
@@ -52,16 +52,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_common_args(p, episodes=50)
     p.add_argument("--pairs", type=int, default=50, help="(o_t, o_{t+H}) pairs drawn from the episodes")
     p.add_argument("--horizon", type=int, default=3)
-    p.add_argument("--samples", type=int, default=300)
-    p.add_argument("--iterations", type=int, default=15)
-    p.add_argument("--elites", type=int, default=10)
+    p.add_argument("--samples", type=int, default=DEFAULTS.samples)
+    p.add_argument("--iterations", type=int, default=DEFAULTS.iterations)
+    p.add_argument("--elites", type=int, default=DEFAULTS.elites)
     p.add_argument("--steps", type=int, default=20, help="model steps per generated episode")
     p.add_argument("--position-dims", type=int, default=3, help="the first this-many dims are positions")
     p.add_argument("--scale", type=float, default=None,
                    help="divisor to normalised units (default: 512 for PushT px, else 1)")
-    p.add_argument("--cost", choices=["final", "all"], default="final",
+    p.add_argument("--cost", choices=list(COST_MODES), default=DEFAULTS.cost,
                    help="CEM cost on the last predicted step (paper) or the mean over all steps")
-    p.add_argument("--space", choices=list(COST_SPACES), default="latent",
+    p.add_argument("--space", choices=list(COST_SPACES), default=DEFAULTS.space,
                    help="cost space: latent (decoder output) or projected (the paper's g space); cape.plan.cem")
     p.add_argument("--bf16", action="store_true", help="plan with the weights cast to bf16")
     p.set_defaults(func=run)

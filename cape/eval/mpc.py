@@ -39,7 +39,7 @@ from cape.eval.policies import (
 )
 from cape.eval.ranking import rank_costs
 from cape.eval.stats import mcnemar_p
-from cape.plan.cem import COST_SPACES, model_spaces
+from cape.plan.cem import COST_MODES, COST_SPACES, model_spaces
 from cape.sim.pusht import PushTSim, PushTState, angle_diff, reached
 
 BASELINES = ("do_nothing", "straight_to_goal", "privileged_pusher", "replay")
@@ -66,7 +66,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--execute", type=int, default=d.execute, help="m: actions executed before replanning")
     p.add_argument("--shrink", action=argparse.BooleanOptionalAction, default=d.shrink,
                    help="plan horizon = steps left to the goal (--goal-steps; at least 1)")
-    p.add_argument("--cost", choices=["final", "all"], default=d.cost)
+    p.add_argument("--cost", choices=list(COST_MODES), default=d.cost)
     p.add_argument("--space", choices=list(COST_SPACES), default=d.space,
                    help="cost space: latent (decoder output, default), projected (the paper's g space) or state "
                         "(the state head's features; models trained with --state-weight)")
@@ -199,7 +199,7 @@ def variant_grid(base: MPCOptions, spaces: Sequence[str] = ("projected", "latent
     """The choices the default was picked from: m in {1, H} x shrink on/off x cost final/all, then the
     other cost spaces (of `spaces`, those the model has) with the default receding-horizon options."""
     grid = [replace(base, execute=m, shrink=s, cost=c)
-            for m in sorted({1, base.horizon}) for s in (True, False) for c in ("final", "all")]
+            for m in sorted({1, base.horizon}) for s in (True, False) for c in COST_MODES]
     grid += [replace(base, space=s) for s in spaces]
     return [v for v in grid if v != base]
 

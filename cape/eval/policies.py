@@ -23,27 +23,28 @@ import torch
 from cape.data.pusht import MAX_MOVE, clipped_move
 from cape.eval.episodes import GOAL_STEPS, GoalEpisode
 from cape.model import CapeModel
-from cape.plan.cem import Bounds, CEMConfig, cem_loop, goal_tokens, plan
+from cape.plan.cem import COST_MODES, DEFAULTS, Bounds, CEMConfig, cem_loop, goal_tokens, plan
 from cape.sim.pusht import SUCCESS_ANGLE, SUCCESS_POS, T_COM, PushTSim, PushTState, angle_diff, block_points
 
 
 @dataclass(frozen=True)
 class MPCOptions:
-    """Receding-horizon CEM: plan H actions, execute m of them, replan from the new frame."""
+    """Receding-horizon CEM: plan H actions, execute m of them, replan from the new frame. The CEM knobs
+    default to the planner's (`cape.plan.cem.DEFAULTS`)."""
 
-    horizon: int = 5
+    horizon: int = DEFAULTS.horizon
     execute: int = 5  # m: actions executed per plan
     shrink: bool = True  # plan horizon = steps left to the goal's `goal_steps` (at least 1)
-    cost: str = "final"  # "final": last predicted step vs the goal; "all": mean over every step
-    samples: int = 300
-    elites: int = 10
-    iterations: int = 15
-    init_std: float = 1.0  # sigma^0 in normalised action units
-    bf16: bool = False  # the model's weights in bf16 (`CapeModel.cast`, done by `run` at load time)
+    cost: str = DEFAULTS.cost  # a cost mode (cape.plan.costs): "final", last predicted step; "all", every step
+    samples: int = DEFAULTS.samples
+    elites: int = DEFAULTS.elites
+    iterations: int = DEFAULTS.iterations
+    init_std: float = DEFAULTS.init_std  # sigma^0 in normalised action units
+    bf16: bool = False  # the weights cast to bf16 (`CapeModel.cast`): `cape eval mpc` loads the model so
     warm_start: bool = True  # start each plan from the previous mean, shifted by the executed steps
-    # cosine before the projection head ("latent"), in its space ("projected", the paper's), or the state
-    # head's features ("state"): see cape.plan.cem
-    space: str = "latent"
+    # a cost space (cape.plan.costs): cosine before the projection head ("latent"), in its space
+    # ("projected", the paper's), or the state head's features ("state")
+    space: str = DEFAULTS.space
     goal_steps: int = GOAL_STEPS  # how far ahead the goal is, in model steps (the shrinking horizon's end)
 
     def label(self) -> str:
@@ -241,5 +242,5 @@ class OracleMPC(RecedingCEM):
             for action in seq:
                 state = self.world.advance(action)
                 costs.append(goal_distance(state, self.ep.goal))
-            out[0, n] = costs[-1] if cfg.cost == "final" else float(np.mean(costs))
+            out[0, n] = float(COST_MODES[cfg.cost].reduce(np.asarray(costs)))
         return out

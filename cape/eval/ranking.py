@@ -20,7 +20,7 @@ import torch
 
 from cape.data.pusht import clipped_move
 from cape.model import CapeModel
-from cape.plan.cem import CEMConfig, candidate_costs, goal_tokens
+from cape.plan.cem import DEFAULTS, CEMConfig, candidate_costs, goal_tokens
 from cape.sim.pusht import PushTSim, PushTState, reached
 
 if TYPE_CHECKING:
@@ -83,7 +83,7 @@ def straight_line(start: PushTState, goal: PushTState, steps: int) -> np.ndarray
 
 @torch.no_grad()
 def rank_costs(model: CapeModel, sim: PushTSim, episodes: Sequence[GoalEpisode], space: str,
-               cost: str = "final") -> CostRanking:
+               cost: str = DEFAULTS.cost) -> CostRanking:
     """The model's cost of the recorded and of the straight-line actions, from each episode's start frame.
 
     Empty (not measured) for a model whose horizon is shorter than the recorded sequences: it cannot

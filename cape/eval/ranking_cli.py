@@ -15,7 +15,7 @@ from typing import Any
 from cape.eval.common import add_common_args, data_image_size, load_model, require_generated, write_json
 from cape.eval.episodes import GOAL_STEPS, STRIDE, make_episodes
 from cape.eval.ranking import CostRanking, rank_costs
-from cape.plan.cem import COST_MODES, COST_SPACES
+from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS
 from cape.sim.pusht import PushTSim
 
 
@@ -23,8 +23,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("ranking", help="does the model's cost prefer the recorded actions to a straight line?")
     p.add_argument("--env", default="pusht", choices=["pusht"])
     add_common_args(p, episodes=200)
-    p.add_argument("--space", choices=list(COST_SPACES), default="latent", help="cost space (default: latent)")
-    p.add_argument("--cost", choices=list(COST_MODES), default="final", help="final step or all (default: final)")
+    p.add_argument("--space", choices=list(COST_SPACES), default=DEFAULTS.space,
+                   help=f"cost space (default: {DEFAULTS.space})")
+    p.add_argument("--cost", choices=list(COST_MODES), default=DEFAULTS.cost,
+                   help=f"cost mode: final step or all (default: {DEFAULTS.cost})")
     p.add_argument("--bf16", action="store_true", help="the weights cast to bf16")
     p.add_argument("--goal-steps", type=int, default=GOAL_STEPS,
                    help="goal this many model steps ahead, as `cape eval mpc --goal-steps` (at most the model's H)")

@@ -2,10 +2,9 @@
 
 In normalised action space: mu^0 = 0 (or a warm start), sigma^0 = 1; each of J iterations samples N
 sequences (B, N, H, A), predicts all of them in one forward pass against contexts computed once per plan,
-costs them by 1 - cos(g(z_hat_{t+H}), g(z_goal)), keeps the K lowest and refits mu, sigma.
-`CEMConfig(space="latent")` measures the cosine before the projection head instead, 1 - cos(z_hat, z_goal):
-the paper's cost lives in g's space, but on the demo model the latent cost plans far better in closed loop
-(docs/evaluation.md), so the MPC evaluation and the server use it by default.
+costs them (`cape.plan.costs`: by default 1 - cos(z_hat_{t+H}, z_goal) before the projection head, the
+"latent" space; the paper's 1 - cos(g(z_hat_{t+H}), g(z_goal)) is `space="projected"`: on the demo model the
+latent cost plans far better in closed loop, docs/evaluation.md), keeps the K lowest and refits mu, sigma.
 Returns the first m actions of mu^J in raw units, and a `PlanInfo`.
 
     >>> actions, info = plan_images(model, frame, goal_frame, CEMConfig(horizon=3))  # doctest: +SKIP
@@ -20,15 +19,28 @@ import secrets
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Final
 
 import torch
 
+from cape.bounds import Bounds
 from cape.errors import CapeInputError
 from cape.model import CapeModel, Context
-from cape.state import cost_weights
+from cape.plan.costs import (
+    COST_MODES,
+    COST_SPACES,
+    candidate_costs,
+    check_name,
+    goal_tokens,
+    model_spaces,
+    space_distance,
+    space_width,
+    state_tokens,
+)
 
-COST_MODES = ("final", "all")
-COST_SPACES = ("projected", "latent", "state")
+__all__ = ["COST_MODES", "COST_SPACES", "DEFAULTS", "Bounds", "CEMConfig", "CostFn", "PlanInfo", "candidate_costs",
+           "cem_loop", "default_bounds", "default_elites", "goal_tokens", "model_spaces", "plan", "plan_images",
+           "refit", "select_elites", "space_distance", "space_width", "state_tokens"]
 
 # A cost over normalised candidates (B, N, H, A) -> (B, N); `plan` uses the model's unless one is given.
 CostFn = Callable[[torch.Tensor], torch.Tensor]
@@ -36,19 +48,21 @@ CostFn = Callable[[torch.Tensor], torch.Tensor]
 
 @dataclass(frozen=True)
 class CEMConfig:
+    """The planner's knobs. These field defaults are CAPE's CEM defaults, everywhere: the CLI commands, the
+    evaluations, the benches and the server's settings read them (`DEFAULTS`), none retypes them."""
+
     horizon: int = 5  # H: length of the planned sequence
     samples: int = 300  # N candidates per iteration (paper: 300)
     elites: int = 10  # K (paper: 10)
     iterations: int = 15  # J (paper: 15)
     steps: int | None = None  # m: actions returned for execution; None = all H
     init_std: float = 1.0  # sigma^0 in normalised units
-    # "final": cost on the last predicted step (paper); "all": mean cost over every predicted step
+    # a name in cape.plan.costs.COST_MODES: "final", cost on the last predicted step (paper); "all", the mean
     cost: str = "final"
-    bf16: bool = False  # bf16 autocast for the forward passes; costs and the refit stay fp32
-    # "projected": cosine in the projection head's space, g(z) (paper); "latent": cosine of the decoder's
-    # outputs z before g; "state": weighted squared distance of the state head's standardised features
-    # (models trained with --state-weight). Goal tokens must come from `goal_tokens(..., space=<the same>)`.
-    space: str = "projected"
+    # a name in cape.plan.costs.COST_SPACES: "latent", cosine of the decoder's outputs z before g (the best in
+    # closed loop on the demo model, docs/evaluation.md); "projected", in the projection head's space g(z)
+    # (paper); "state", the state head's features. Goal tokens must come from `goal_tokens(..., space=<the same>)`.
+    space: str = "latent"
 
     def __post_init__(self) -> None:
         for name in ("horizon", "samples", "elites", "iterations"):
@@ -61,10 +75,16 @@ class CEMConfig:
             raise CapeInputError(f"steps={self.steps}: must be in [1, horizon={self.horizon}]", "steps")
         if not self.init_std > 0:
             raise CapeInputError(f"init_std={self.init_std}: must be > 0", "init_std")
-        if self.cost not in COST_MODES:
-            raise CapeInputError(f"cost={self.cost!r}: expected one of {COST_MODES}", "cost")
-        if self.space not in COST_SPACES:
-            raise CapeInputError(f"space={self.space!r}: expected one of {COST_SPACES}", "space")
+        check_name("cost", self.cost, COST_MODES)
+        check_name("space", self.space, COST_SPACES)
+
+
+DEFAULTS: Final = CEMConfig()  # the one set of CEM defaults: read `DEFAULTS.samples`, never write 300
+
+
+def default_elites(samples: int, elites: int = DEFAULTS.elites) -> int:
+    """K for a plan that leaves it unset: the default K, at most N, so a small N stays a valid config."""
+    return min(elites, samples)
 
 
 @dataclass
@@ -76,73 +96,6 @@ class PlanInfo:
     costs: torch.Tensor  # (B, J) best candidate cost of each iteration
     timing_ms: dict[str, float] = field(default_factory=dict)
     seeds: list[int] = field(default_factory=list)  # the seed of each problem (drawn when none was given)
-
-
-@dataclass(frozen=True)
-class Bounds:
-    """Per-dimension action limits in raw units (tensors or sequences of floats)."""
-
-    low: torch.Tensor  # (A,)
-    high: torch.Tensor  # (A,)
-
-    def __post_init__(self) -> None:
-        # Accept lists so callers (and the wire format) need not build tensors themselves.
-        object.__setattr__(self, "low", torch.as_tensor(self.low, dtype=torch.float32))
-        object.__setattr__(self, "high", torch.as_tensor(self.high, dtype=torch.float32))
-        if self.low.shape != self.high.shape or self.low.dim() != 1:
-            raise CapeInputError(f"bounds low {tuple(self.low.shape)} and high {tuple(self.high.shape)} "
-                                 "must be matching (A,) vectors", "bounds")
-        if not (torch.isfinite(self.low).all() and torch.isfinite(self.high).all()):
-            raise CapeInputError("bounds contain NaN or Inf", "bounds")
-        if (self.low > self.high).any():
-            i = int(torch.nonzero(self.low > self.high)[0])
-            raise CapeInputError(f"bounds: low[{i}]={float(self.low[i])} > high[{i}]={float(self.high[i])}",
-                                 "bounds")
-
-    @classmethod
-    def symmetric(cls, limit: float, dims: int) -> Bounds:
-        """[-limit, limit] on every one of `dims` dimensions."""
-        return cls(torch.full((dims,), -float(limit)), torch.full((dims,), float(limit)))
-
-
-def goal_tokens(model: CapeModel, goal_ctx: Context, space: str) -> torch.Tensor:
-    """Goal contexts -> empty-action goal tokens as unit vectors: u_g = g(z_g) (B, p), or z_g / |z_g| (B, d).
-
-    `space` is required, and must be the plan's `CEMConfig.space`: where proj_dim == d (the demo and paper
-    presets) a goal from the other space has the right shape and cannot be caught by `plan`.
-    """
-    return state_tokens(model, model.encode_state(goal_ctx), space)
-
-
-def state_tokens(model: CapeModel, z: torch.Tensor, space: str) -> torch.Tensor:
-    """Decoder outputs z (..., d) -> points of the cost space: unit vectors g(z) (..., p) or z / |z| (..., d),
-    or the state head's standardised features (..., F)."""
-    if space not in COST_SPACES:
-        raise CapeInputError(f"space={space!r}: expected one of {COST_SPACES}", "space")
-    if space == "state":
-        return model.read_state(z)
-    return model.project(z) if space == "projected" else torch.nn.functional.normalize(z, dim=-1)
-
-
-def space_distance(model: CapeModel, u: torch.Tensor, goal: torch.Tensor, space: str) -> torch.Tensor:
-    """u (..., D) and goal broadcastable -> (...): 1 - cos for the unit-vector spaces; for "state" the
-    squared error of the standardised features, weighted by `cape.state.cost_weights`."""
-    if space == "state":
-        weights = torch.tensor(cost_weights(model.config.state_features), dtype=u.dtype, device=u.device)
-        return (((u - goal) ** 2) * weights).sum(-1)
-    return 1.0 - (u * goal).sum(-1)
-
-
-def model_spaces(model: CapeModel) -> tuple[str, ...]:
-    """The cost spaces `model` can plan in: "state" needs a state head."""
-    return tuple(s for s in COST_SPACES if s != "state" or model.config.state_features)
-
-
-def space_width(model: CapeModel, space: str) -> tuple[int, str]:
-    """Width of a goal token in `space`, and its name for error messages."""
-    cfg = model.config
-    return {"projected": (cfg.proj_dim, "proj_dim"), "latent": (cfg.d_model, "d"),
-            "state": (len(cfg.state_features), "state features")}[space]
 
 
 @torch.no_grad()
@@ -201,18 +154,6 @@ def refit(elites: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return elites.mean(dim=1), elites.std(dim=1)
 
 
-def candidate_costs(model: CapeModel, ctx: Context, goal: torch.Tensor, cand: torch.Tensor,
-                    cfg: CEMConfig) -> torch.Tensor:
-    """cand: (B, N, H, A) normalised -> costs (B, N), one batched forward pass."""
-    with torch.autocast(ctx.tokens.device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
-        # (B, N, d) for a cost on the final step, (B, N, H, d) for one on every step
-        z = model.predict_final(ctx, cand) if cfg.cost == "final" else model.predict(ctx, cand)
-        u = state_tokens(model, z, cfg.space).float()
-    g = goal.float()[:, None] if cfg.cost == "final" else goal.float()[:, None, None]
-    dist = space_distance(model, u, g, cfg.space)
-    return dist if cfg.cost == "final" else dist.mean(-1)
-
-
 @torch.no_grad()
 def plan_images(model: CapeModel, images: torch.Tensor, goals: torch.Tensor, cfg: CEMConfig,
                 **kwargs: object) -> tuple[torch.Tensor, PlanInfo]:
@@ -266,8 +207,9 @@ def _check(model: CapeModel, ctx: Context, goal: torch.Tensor, cfg: CEMConfig, *
     if horizon > model.config.horizon:
         raise CapeInputError(f"horizon={horizon} exceeds the model's max horizon {model.config.horizon}",
                              "horizon")
-    if cfg.space == "state" and not model.config.state_features:
-        model.read_state(goal)  # raises: the model has no state head
+    if not COST_SPACES[cfg.space].available(model.config):
+        COST_SPACES[cfg.space].points(model, goal)  # raises, with the space's own fix (e.g. train a state head)
+        raise CapeInputError(f"space={cfg.space!r}: this model cannot plan in it", "space")
     dim, name = space_width(model, cfg.space)
     if goal.dim() != 2 or goal.shape[0] != batch or goal.shape[1] != dim:
         raise CapeInputError(f"goal tokens must be (B, {name}) = {(batch, dim)} for space={cfg.space!r}, "

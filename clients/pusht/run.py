@@ -34,6 +34,7 @@ import gymnasium as gym
 import numpy as np
 from cape_client import CapeClient, InfoResponse, PlanResult, image_bytes, shift_plan
 from cape_client.mpc import Pad
+from cape_client.wire import COST_MODES, COST_SPACES
 from PIL import Image
 from pydantic import BaseModel, Field
 
@@ -137,17 +138,20 @@ def goal_frame(env: gym.Env, ep: Episode) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Options:
-    """cape eval mpc's defaults (`MPCOptions`): plan H, execute m, replan; shrink H to the goal's steps."""
+    """cape eval mpc's defaults (`MPCOptions`): plan H, execute m, replan; shrink H to the goal's steps.
 
-    horizon: int = 5
+    The CEM knobs left None take the server's defaults (its /v1/info, which reports cape's): `options` fills
+    them in, so this torch-free runner never retypes them."""
+
+    horizon: int | None = None
     execute: int = 5
     shrink: bool = True
-    cost: str = "final"
-    samples: int = 300
-    elites: int = 10
-    iterations: int = 15
+    cost: str | None = None
+    samples: int | None = None
+    elites: int | None = None
+    iterations: int | None = None
     warm_start: bool = True
-    space: str = "latent"
+    space: str | None = None
 
     def label(self) -> str:
         return (f"H={self.horizon} m={self.execute} shrink={'on' if self.shrink else 'off'} cost={self.cost} "
@@ -320,10 +324,12 @@ def save_gif(path: Path, frames: list[np.ndarray], scale: int = 2, ms: int = 300
 
 
 def options(args: argparse.Namespace, info: InfoResponse) -> Options:
-    horizon = args.horizon or min(Options().horizon, info.horizon)  # the default, within the model's
-    return Options(horizon=horizon, execute=args.execute, shrink=args.shrink, cost=args.cost, samples=args.samples,
-                   elites=args.elites, iterations=args.iterations, warm_start=not args.no_warm_start,
-                   space=args.space)
+    """The command line's knobs; the server's defaults for those it leaves out (its horizon: within the model's)."""
+    d = info.defaults
+    return Options(horizon=args.horizon or d["horizon"], execute=args.execute, shrink=args.shrink,
+                   cost=args.cost or info.default_cost, samples=args.samples or d["samples"],
+                   elites=args.elites or d["elites"], iterations=args.iterations or d["iterations"],
+                   warm_start=not args.no_warm_start, space=args.space or info.default_space)
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -335,15 +341,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="held-out episodes from `cape eval episodes` (default: cape eval mpc --seed 1's)")
     p.add_argument("--episodes", type=int, default=10, help="the first N episodes of the file (0: all)")
     p.add_argument("--max-steps", type=int, default=None, help="budget in model steps (default: the file's, 15)")
-    p.add_argument("--horizon", type=int, default=None, help=f"H (default {d.horizon}, within the model's)")
+    p.add_argument("--horizon", type=int, default=None, help="H (default: the server's, within the model's)")
     p.add_argument("--execute", type=int, default=d.execute, help="m: actions executed per plan (at most H)")
     p.add_argument("--shrink", action=argparse.BooleanOptionalAction, default=d.shrink)
-    p.add_argument("--cost", choices=["final", "all"], default=d.cost)
-    p.add_argument("--space", choices=["latent", "projected", "state"], default=d.space,
-                   help="cost space, sent with every plan (overrides the server default; as cape eval mpc)")
-    p.add_argument("--samples", type=int, default=d.samples)
-    p.add_argument("--elites", type=int, default=d.elites)
-    p.add_argument("--iterations", type=int, default=d.iterations)
+    p.add_argument("--cost", choices=COST_MODES, default=None, help="cost mode (default: the server's)")
+    p.add_argument("--space", choices=COST_SPACES, default=None,
+                   help="cost space, sent with every plan (default: the server's, as cape eval mpc's)")
+    p.add_argument("--samples", type=int, default=None, help="CEM N (default: the server's)")
+    p.add_argument("--elites", type=int, default=None, help="CEM K (default: the server's)")
+    p.add_argument("--iterations", type=int, default=None, help="CEM J (default: the server's)")
     p.add_argument("--no-warm-start", action="store_true")
     p.add_argument("--image-format", choices=["png", "jpeg"], default="png",
                    help="png is lossless: the same pixels as in-process planning")

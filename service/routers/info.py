@@ -7,6 +7,7 @@ from fastapi import APIRouter, Request
 
 import cape
 from cape.model import CapeModel
+from cape.plan.cem import DEFAULTS
 from service.deps import ERRORS, V1Route, settings_of, worker_of
 
 router = APIRouter(prefix="/v1", tags=["info"], route_class=V1Route, responses=ERRORS)  # checks key, readiness
@@ -31,7 +32,7 @@ async def info(request: Request) -> InfoResponse:
         dtype_reason=s.dtype_choice.reason, version=cape.__version__,
         defaults={"horizon": min(s.default_horizon, cfg.horizon), "samples": s.default_samples,
                   "iterations": s.default_iterations, "elites": s.default_elites},
-        default_space=s.default_space,
+        default_space=s.default_space, default_cost=DEFAULTS.cost,
         limits={k: getattr(s, k) for k in _LIMITS},
         batching={"max_batch": s.max_batch, "max_wait_ms": s.max_wait_ms, "queue_size": s.queue_size},
         action_mean=engine.model.action_mean.tolist(), action_std=engine.model.action_std.tolist(),

@@ -30,6 +30,7 @@ from cape.eval.episodes import STRIDE, GoalEpisode, make_episodes
 from cape.eval.episodes_cli import FORMAT, export
 from cape.eval.mpc import run_episode
 from cape.eval.policies import CapeMPC, MPCOptions
+from cape.plan.cem import CEMConfig
 from cape.sim.pusht import PushTSim, PushTState, reached
 from clients.pusht import run as runner
 from tests.clients.conftest import server_settings
@@ -118,9 +119,17 @@ def test_shipped_episodes_file_is_cape_eval_mpc_seed_1() -> None:
 
 
 def test_defaults_and_pusht_facts_equal_cape_eval_mpcs() -> None:
-    from cape.data.pusht import MAX_MOVE
+    from cape_client import InfoResponse
 
-    opts = runner.Options()
+    from cape.data.pusht import MAX_MOVE
+    from service.settings import Settings
+
+    s = Settings()  # a server's defaults, as its /v1/info reports them (service/routers/info.py)
+    info = InfoResponse(encoder="x", image_size=96, action_dim=2, action_names=["x", "y"], horizon=5,
+                        checkpoint_sha256="0" * 64, default_space=s.default_space, default_cost=CEMConfig.cost,
+                        defaults={"horizon": s.default_horizon, "samples": s.default_samples,
+                                  "iterations": s.default_iterations, "elites": s.default_elites})
+    opts = runner.options(runner.parse_args([]), info)
     assert {f.name: getattr(opts, f.name) for f in dataclasses.fields(opts)} == {
         f.name: getattr(MPCOptions(), f.name) for f in dataclasses.fields(opts)}
     assert runner.PUSHT.hold_steps == STRIDE and runner.PUSHT.high == (MAX_MOVE, MAX_MOVE) == tuple(

@@ -11,7 +11,7 @@ Field names are fixed by the service issue: add fields freely, rename none.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -20,8 +20,12 @@ Finite = Annotated[float, Field(allow_inf_nan=False)]
 Image = Annotated[str, Field(min_length=1, description="base64 PNG or JPEG bytes; a data:image/...;base64, "
                                                        "prefix is accepted")]
 Positive = Annotated[int, Field(ge=1)]
-# where /v1/plan measures the cost (cape.plan.cem.COST_SPACES); "state": models with a state head only
+# The cost modes and spaces /v1/plan serves: the names of cape.plan.costs' registries (the service checks at
+# import that the two agree; this package cannot import cape). "state": models with a state head only.
+CostMode = Literal["final", "all"]
 CostSpace = Literal["latent", "projected", "state"]
+COST_MODES: tuple[str, ...] = get_args(CostMode)
+COST_SPACES: tuple[str, ...] = get_args(CostSpace)
 
 # A real 4x4 grey PNG, so the /docs examples can be sent as they are.
 EXAMPLE_PNG = "iVBORw0KGgoAAAANSUhEUgAAAAQAAAAECAIAAAAmkwkpAAAAFElEQVR4nGNsaGhggAEmBiSAmwMATAQBiKsEou0AAAAASUVORK5CYII="
@@ -46,8 +50,7 @@ class PlanRequest(_Request):
     """Plan actions from the current image towards the goal image with CEM. Unset knobs take server defaults."""
 
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
-        {"image": EXAMPLE_PNG, "goal": EXAMPLE_PNG, "horizon": 5, "samples": 300, "iterations": 15,
-         "elites": 10, "steps": 1, "seed": 0},
+        {"image": EXAMPLE_PNG, "goal": EXAMPLE_PNG, "horizon": 5, "steps": 1, "seed": 0},
     ]})
 
     image: Image
@@ -61,8 +64,8 @@ class PlanRequest(_Request):
     warm_start: list[list[Finite]] | None = Field(None, description="H x A initial mean in raw units, e.g. "
                                                                     "the previous plan shifted by the executed steps")
     bounds: ActionBounds | None = None
-    cost: Literal["final", "all"] | None = Field(None, description="'final': cost of the last predicted step "
-                                                                   "(paper); 'all': mean over every step")
+    cost: CostMode | None = Field(None, description="'final': cost of the last predicted step (paper); 'all': "
+                                                    "mean over every step; default: the server's (/v1/info)")
     space: CostSpace | None = Field(
         None, description="cosine of the decoder's outputs ('latent'), in the projection head's space "
                           "('projected', the paper's), or distance of the state head's features ('state', models "
@@ -166,6 +169,8 @@ class InfoResponse(_Response):
     defaults: dict[str, int] = Field(default_factory=dict)
     default_space: str | None = Field(None, description="the CEM cost space /v1/plan uses when a request "
                                                         "names none: 'latent' or 'projected'")
+    default_cost: str | None = Field(None, description="the CEM cost mode /v1/plan uses when a request names "
+                                                       "none: 'final' or 'all'")
     limits: dict[str, int | float] = Field(default_factory=dict)
     batching: dict[str, int | float] = Field(default_factory=dict)
     action_mean: list[float] | None = Field(default=None, description="raw-unit mean of the training actions "

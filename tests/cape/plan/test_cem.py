@@ -7,7 +7,17 @@ import torch
 
 from cape import CapeConfig, CapeModel, Context
 from cape.errors import CapeInputError
-from cape.plan.cem import Bounds, CEMConfig, candidate_costs, goal_tokens, plan, plan_images, refit, select_elites
+from cape.plan.cem import (
+    DEFAULTS,
+    Bounds,
+    CEMConfig,
+    candidate_costs,
+    goal_tokens,
+    plan,
+    plan_images,
+    refit,
+    select_elites,
+)
 
 TINY = CapeConfig.preset("tiny")  # horizon 4, action_dim 2, proj_dim 16
 
@@ -25,9 +35,9 @@ def model() -> CapeModel:
 
 @pytest.fixture(scope="module")
 def problems(model) -> tuple[Context, torch.Tensor]:
-    """Eight (image, goal) problems: contexts and goal tokens."""
+    """Eight (image, goal) problems: contexts and goal tokens in the default cost space."""
     with torch.no_grad():
-        return model.context(_images(8, 1)), goal_tokens(model, model.context(_images(8, 2)), "projected")
+        return model.context(_images(8, 1)), goal_tokens(model, model.context(_images(8, 2)), DEFAULTS.space)
 
 
 def _quadratic(target: torch.Tensor):
@@ -151,8 +161,8 @@ def test_unseeded_plan_records_its_seeds_and_leaves_global_rng_alone(model, prob
     assert torch.equal(actions, again)
 
 
-def test_info_fields_bf16_and_plan_images(model):
-    cfg = CEMConfig(horizon=3, samples=32, elites=4, iterations=3, bf16=True, cost="all")
+def test_info_fields_and_plan_images(model):
+    cfg = CEMConfig(horizon=3, samples=32, elites=4, iterations=3, cost="all")
     actions, info = plan_images(model, _images(2, 5), _images(2, 6), cfg, seeds=[0, 1])
     assert actions.shape == (2, 3, 2) and torch.isfinite(actions).all()
     assert info.costs.shape == (2, 3) and info.cost.shape == (2,)
@@ -244,7 +254,7 @@ def test_latent_cost_is_the_cosine_before_the_projection_head(model, cost):
         cos = torch.nn.functional.cosine_similarity(z, zg[:, None, None], dim=-1)  # (2, 7, 3)
         want = 1 - (cos[..., -1] if cost == "final" else cos.mean(-1))
         projected = candidate_costs(model, ctx, goal_tokens(model, goal_ctx, "projected"), cand,
-                                    CEMConfig(horizon=3, cost=cost))
+                                    CEMConfig(horizon=3, cost=cost, space="projected"))
     assert goal.shape == (2, TINY.d_model)
     assert torch.allclose(got, want, atol=1e-5)
     assert not torch.allclose(got, projected, atol=1e-3)  # a different cost, not the paper's under another name
