@@ -24,13 +24,15 @@ from cape.errors import CheckpointError
 from cape.model import CapeModel
 
 DEFAULT_SEED = 1  # not the training data's seed 0
-PREVIEW_CHECKPOINT = Path("runs/demo/model.safetensors")
 
 
-def add_common_args(p: argparse.ArgumentParser, episodes: int) -> None:
+def add_common_args(p: argparse.ArgumentParser, episodes: int, data: bool = True) -> None:
+    """`data=False` for the simulator-based evaluations: they set the simulator to each start and goal state,
+    which a dataset file (frames and actions) does not hold, so they offer no --data."""
     p.add_argument("--checkpoint", type=Path, default=DEMO_CHECKPOINT, help="model (default: the bundled demo)")
-    p.add_argument("--data", type=Path, default=None,
-                   help="native dataset of held-out episodes (default: generate PushT episodes from --seed)")
+    if data:
+        p.add_argument("--data", type=Path, default=None,
+                       help="native dataset of held-out episodes (default: generate PushT episodes from --seed)")
     p.add_argument("--episodes", type=int, default=episodes, help="held-out episodes to evaluate")
     p.add_argument("--seed", type=int, default=DEFAULT_SEED, help="seed of the generated episodes and the planner")
     p.add_argument("--json", type=Path, default=None, help="also write the results here")
@@ -40,21 +42,13 @@ def add_common_args(p: argparse.ArgumentParser, episodes: int) -> None:
                    help="side of generated frames (default: the checkpoint's training data, else 96)")
 
 
-def require_generated(args: argparse.Namespace, command: str) -> None:
-    """The simulator-based evaluations set the simulator to each start and goal state, which a --data file
-    (frames and actions) does not hold: say so instead of ignoring the file."""
-    if args.data is not None:
-        raise ValueError(f"cape eval {command} generates its episodes from --seed: it needs the simulator's states, "
-                         f"which a dataset file does not hold; drop --data {args.data}")
-
-
 def load_model(path: Path, threads: int | None = None, bf16: bool = False) -> CapeModel:
     """The checkpoint in eval mode (weights cast to bf16 with `bf16`); a missing bundled demo gets a hint."""
     if threads:
         torch.set_num_threads(threads)
     if not path.is_file() and path == DEMO_CHECKPOINT:
-        hint = f" (a preview may be at {PREVIEW_CHECKPOINT}: pass --checkpoint)" if PREVIEW_CHECKPOINT.is_file() else ""
-        raise CheckpointError(f"the bundled demo checkpoint {path} is not there yet{hint}")
+        raise CheckpointError(f"the bundled demo checkpoint {path} is missing: reinstall cape, or train a model "
+                              "(docs/training.md) and pass --checkpoint")
     model = load_checkpoint(path).eval()
     return model.cast(torch.bfloat16) if bf16 else model
 

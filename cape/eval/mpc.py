@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from cape.eval.common import add_common_args, data_image_size, load_model, require_generated, write_json
+from cape.eval.common import add_common_args, data_image_size, load_model, write_json
 from cape.eval.episodes import GOAL_STEPS, STRIDE, GoalEpisode, make_episodes
 from cape.eval.policies import (
     CapeMPC,
@@ -60,7 +60,7 @@ class EpisodeResult:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("mpc", help="closed-loop MPC in gym-pusht (DINO-WM protocol) with baselines")
     p.add_argument("--env", default="pusht", choices=["pusht"])
-    add_common_args(p, episodes=50)
+    add_common_args(p, episodes=50, data=False)
     d = MPCOptions()
     p.add_argument("--horizon", type=int, default=d.horizon, help="H: planned actions")
     p.add_argument("--execute", type=int, default=d.execute, help="m: actions executed before replanning")
@@ -205,10 +205,9 @@ def variant_grid(base: MPCOptions, spaces: Sequence[str] = ("projected", "latent
 
 
 def run(args: argparse.Namespace) -> int:
-    require_generated(args, "mpc")
     args.max_steps = args.max_steps or 3 * args.goal_steps
-    model = load_model(args.checkpoint, args.threads, args.bf16)
     opts = options_from(args)
+    model = load_model(args.checkpoint, args.threads, opts.bf16)
     size = data_image_size(model, args.image_size)
     sim = PushTSim(image_size=size, stride=STRIDE)
     episodes = make_episodes(sim, args.seed, args.episodes, size, args.goal_steps)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from cape.eval.common import add_common_args, data_image_size, load_model, require_generated, write_json
+from cape.eval.common import add_common_args, data_image_size, load_model, write_json
 from cape.eval.episodes import GOAL_STEPS, STRIDE, make_episodes
 from cape.eval.ranking import CostRanking, rank_costs
 from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS
@@ -22,7 +22,7 @@ from cape.sim.pusht import PushTSim
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("ranking", help="does the model's cost prefer the recorded actions to a straight line?")
     p.add_argument("--env", default="pusht", choices=["pusht"])
-    add_common_args(p, episodes=200)
+    add_common_args(p, episodes=200, data=False)
     p.add_argument("--space", choices=list(COST_SPACES), default=DEFAULTS.space,
                    help=f"cost space (default: {DEFAULTS.space})")
     p.add_argument("--cost", choices=list(COST_MODES), default=DEFAULTS.cost,
@@ -34,7 +34,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    require_generated(args, "ranking")
     if args.episodes < 1:
         raise ValueError(f"--episodes {args.episodes}: must be >= 1")
     model = load_model(args.checkpoint, args.threads, args.bf16)

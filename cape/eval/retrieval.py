@@ -98,7 +98,7 @@ def retrieval_eval(model: CapeModel, ds: EpisodeSource, episodes: list[int], hor
     ranks: dict[str, dict[int, list[np.ndarray]]] = {"cape": {h: [] for h in horizons},
                                                      "zero_action": {h: [] for h in horizons}}
     for p in range(0, len(episodes), pool_episodes):
-        frames, actions, bounds = _pool(ds, episodes[p:p + pool_episodes])
+        frames, actions, bounds = pool(ds, episodes[p:p + pool_episodes])
         result.pool_sizes.append(len(frames))
         for h in horizons:
             cape, zero = pool_ranks(model, frames, actions, bounds, h)
@@ -116,10 +116,6 @@ def retrieval_eval(model: CapeModel, ds: EpisodeSource, episodes: list[int], hor
 def pool(ds: EpisodeSource, episodes: list[int]) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int]]]:
     """Frames (P, ...) and actions (P, A) of `episodes` back to back (a zero action closes each episode,
     never used: queries need `horizon` real successors), and each episode's [start, end) in the pool."""
-    return _pool(ds, episodes)
-
-
-def _pool(ds: EpisodeSource, episodes: list[int]) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int]]]:
     frames, actions, bounds, n = [], [], [], 0
     for i in episodes:
         ep = ds.episode(i)

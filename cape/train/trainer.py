@@ -15,6 +15,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -117,32 +118,86 @@ def resize_frames(frames: torch.Tensor, size: int) -> torch.Tensor:
     return x.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1)
 
 
+@dataclass(frozen=True)
+class StartingPoint:
+    """Where a run's weights come from, and why that source won (`resolve_start`)."""
+
+    source: Literal["resume", "init", "scratch"]
+    path: Path | None  # the checkpoint loaded; None from scratch
+    reason: str  # one line for the log
+
+
+def resolve_start(out: Path, resume: bool, init: str | Path | None) -> StartingPoint:
+    """The precedence of a run's starting point, in one place.
+
+    1. `resume` with a checkpoint in `out`: continue that run (its weights, optimizer and step). An `init`
+       is not reloaded: the run already holds what it learned from it.
+    2. `init`: fine-tune from that checkpoint (its config and action statistics; the preset is ignored).
+    3. Neither: a new model of the preset, random weights (its encoder pretrained unless `pretrained=False`,
+       which applies to every source: a checkpoint without its frozen encoder loads it the same way).
+    Call it after `check_resume` has finished or dropped an interrupted save in `out`.
+    """
+    saved = out / MODEL_FILE
+    nothing = f" (--resume: no checkpoint in {out} yet)" if resume else ""
+    if resume and saved.exists():
+        kept = f"; --init {init} is where it started, not reloaded" if init is not None else ""
+        return StartingPoint("resume", saved, f"resuming the run in {out}{kept}")
+    if init is not None:
+        return StartingPoint("init", Path(init), f"fine-tuning from --init {init}{nothing}")
+    return StartingPoint("scratch", None, f"a new model from the preset{nothing}")
+
+
+def fit_config_to_data(model_cfg: CapeConfig, ds: Dataset, state_names: tuple[str, ...] | None
+                       ) -> tuple[CapeConfig, list[str]]:
+    """A new model's config with the data's action space (and the state head's features): the preset's
+    are placeholders. Returns the config and one note per field changed, for the log."""
+    notes, fields = [], {}
+    if (model_cfg.action_dim, model_cfg.action_names) != (ds.action_dim, ds.meta.action_names):
+        notes.append(f"preset {model_cfg.name}: actions {list(model_cfg.action_names)} -> the data's "
+                     f"{list(ds.meta.action_names)}")
+        fields.update(action_dim=ds.action_dim, action_names=ds.meta.action_names)
+    if state_names is not None and tuple(model_cfg.state_features) != tuple(state_names):
+        notes.append(f"state head on the data's {len(state_names)} features (--state-weight)")
+        fields.update(state_features=state_names)
+    return (model_cfg.replace(**fields) if fields else model_cfg), notes
+
+
 class Trainer:
     """Owns the model, optimizer, sampler and files of one training run."""
 
     def __init__(self, model_cfg: CapeConfig, data: str | Path, out: str | Path, cfg: TrainConfig,
                  resume: bool = False, pretrained: bool = True, metadata: dict | None = None,
                  init: str | Path | None = None, renormalize_actions: bool = False) -> None:
-        """`init`: fine-tune from this checkpoint (its config and action statistics; `model_cfg` is ignored)
-        instead of starting from random weights; `resume` of an existing run takes precedence.
-        `renormalize_actions`: with `init`, normalise actions with the new data's statistics instead."""
+        """`resume`, `init` and the preset `model_cfg` compete for the starting point: `resolve_start` says
+        which wins. `renormalize_actions`: with `init`, normalise actions with the new data's statistics."""
         self.cfg, self.out, self.renormalize_actions = cfg, Path(out), renormalize_actions
         self.rank, self.world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
         self.device = self._setup_device()
         if resume:
             self._prepare_resume()
+        self.start = resolve_start(self.out, resume, init)
+        self.notes = [f"start: {self.start.reason}"]  # printed once the run is set up (a failure prints its error)
+        self._load_data(data)
+        self.model = self._build_model(model_cfg, pretrained)
+        self.model.set_action_contract(dataset_contract(self.ds))  # fine-tuned: the new data's contract
+        self._build_training()
+        self.metadata = {"data": str(data), "data_info": self.ds.meta.info, "train": asdict(cfg),
+                         **(metadata or {}), "preset": self.model.config.name}  # fine-tuned: the checkpoint's
+        if self.rank == 0:
+            print("\n".join(self.notes), file=sys.stderr)
+
+    def _load_data(self, data: str | Path) -> None:
+        """The dataset, its train/validation split and (with --state-weight) the state targets."""
+        cfg = self.cfg
         self.ds = open_dataset(data)
-        if (model_cfg.action_dim, model_cfg.action_names) != (self.ds.action_dim, self.ds.meta.action_names):
-            model_cfg = model_cfg.replace(action_dim=self.ds.action_dim, action_names=self.ds.meta.action_names)
         torch.manual_seed(cfg.seed)
         self.split: Split = split_episodes(self.ds.num_episodes, cfg.val_fraction, seed=cfg.seed)
         self.targets = (StateTargets(self.ds, self.split.train, cfg.state_derived, cfg.state_motion_weight)
                         if cfg.state_weight > 0 else None)
-        if self.targets is not None:
-            model_cfg = model_cfg.replace(state_features=self.targets.names)
-        self.model = self._build_model(model_cfg, resume, pretrained, init)
-        self.model.set_action_contract(dataset_contract(self.ds))  # fine-tuned: the new data's contract
-        model_cfg = self.model.config  # a resumed or fine-tuned model brings its own
+
+    def _build_training(self) -> None:
+        """Frames, sampler, loss and optimizer for the built model; a resumed run's optimizer state and step."""
+        cfg, model_cfg = self.cfg, self.model.config  # a resumed or fine-tuned model brings its own config
         self.frames = FrameSource(self.model, self.ds)
         self.hard = PushTHardNegatives(self.ds, cfg.seed) if cfg.hard_negatives else None
         if self.hard is not None and self.frames.features:
@@ -154,11 +209,9 @@ class Trainer:
         params = [p for p in self.model.parameters() if p.requires_grad]
         self.opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.step, self.history = 0, []
-        if resume and (self.out / TRAIN_STATE).exists():
+        if self.start.source == "resume" and (self.out / TRAIN_STATE).exists():
             self.step, self.history = load_train_state(self.out / TRAIN_STATE, self.opt)
         self.forward = self._wrap(BranchForward(self.model))
-        self.metadata = {"data": str(data), "data_info": self.ds.meta.info, "train": asdict(cfg),
-                         **(metadata or {}), "preset": self.model.config.name}  # fine-tuned: the checkpoint's
 
     def _prepare_resume(self) -> None:
         """Rank 0 finishes or drops an interrupted save (and trims the log to it) before any rank reads the pair."""
@@ -180,13 +233,14 @@ class Trainer:
             return torch.device("cuda", local)
         return torch.device("cpu")
 
-    def _build_model(self, model_cfg: CapeConfig, resume: bool, pretrained: bool,
-                     init: str | Path | None) -> CapeModel:
-        path = self.out / MODEL_FILE
-        if resume and path.exists():
-            return load_checkpoint(path, pretrained_encoder=pretrained).train()
-        if init is not None:
-            return self._fine_tune_from(Path(init), pretrained)
+    def _build_model(self, model_cfg: CapeConfig, pretrained: bool) -> CapeModel:
+        """The model of `self.start`: the resumed run's, the --init checkpoint's, or a new one of `model_cfg`."""
+        if self.start.source == "resume":
+            return load_checkpoint(self.start.path, pretrained_encoder=pretrained).train()
+        if self.start.source == "init":
+            return self._fine_tune_from(self.start.path, pretrained)
+        model_cfg, notes = fit_config_to_data(model_cfg, self.ds, self.targets.names if self.targets else None)
+        self.notes += [f"config: {line}" for line in notes]
         model = CapeModel(model_cfg, pretrained=pretrained)
         mean, std = action_stats(self.ds, self.split.train)
         model.set_action_stats(torch.from_numpy(mean), torch.from_numpy(std))

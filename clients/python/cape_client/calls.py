@@ -33,7 +33,7 @@ from cape_client.wire import (
 
 T = TypeVar("T")
 M = TypeVar("M", bound=BaseModel)
-Bounds = ActionBounds | Mapping[str, Any] | tuple[Any, Any]
+BoundsLike = ActionBounds | Mapping[str, Any] | tuple[Any, Any]  # what `plan(bounds=...)` takes: `bounds_dict`
 Images = Sequence[ImageLike] | np.ndarray | ImageLike
 
 

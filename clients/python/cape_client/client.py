@@ -20,7 +20,7 @@ import httpx
 import numpy as np
 
 from cape_client import calls
-from cape_client.calls import Bounds, Call, Images
+from cape_client.calls import BoundsLike, Call, Images
 from cape_client.errors import CapeError
 from cape_client.images import ImageFormat, ImageLike
 from cape_client.results import PlanResult, PredictResult, RetrievalResult
@@ -104,7 +104,7 @@ class CapeClient(_Base):
 
     def plan(self, image: ImageLike, goal: ImageLike, *, horizon: int | None = None, samples: int | None = None,
              iterations: int | None = None, elites: int | None = None, steps: int | None = None,
-             seed: int | None = None, warm_start: Any = None, bounds: Bounds | None = None,
+             seed: int | None = None, warm_start: Any = None, bounds: BoundsLike | None = None,
              cost: str | None = None, space: str | None = None) -> PlanResult:
         """CEM from `image` towards `goal`. `.actions` (steps, A) raw units; `.plan` (H, A); `.cost`, `.costs`."""
         return self._run(self._plan_call(image, goal, {
@@ -177,7 +177,7 @@ class AsyncCapeClient(_Base):
     async def plan(self, image: ImageLike, goal: ImageLike, *, horizon: int | None = None,
                    samples: int | None = None, iterations: int | None = None, elites: int | None = None,
                    steps: int | None = None, seed: int | None = None, warm_start: Any = None,
-                   bounds: Bounds | None = None, cost: str | None = None,
+                   bounds: BoundsLike | None = None, cost: str | None = None,
                    space: str | None = None) -> PlanResult:
         return await self._run(self._plan_call(image, goal, {
             "horizon": horizon, "samples": samples, "iterations": iterations, "elites": elites, "steps": steps,
