@@ -54,8 +54,8 @@ def test_flop_count_includes_cpu_attention() -> None:
 def test_iteration_flops_scale_with_samples() -> None:
     model = bench_model("tiny", "cpu")
     ctx, goal = problems(model, 1, 0, "projected")
-    f10 = iteration_flops(model, ctx, goal, CEMConfig(horizon=3, samples=10, elites=2))
-    f20 = iteration_flops(model, ctx, goal, CEMConfig(horizon=3, samples=20, elites=2))
+    f10 = iteration_flops(model, ctx, goal, CEMConfig(horizon=3, samples=10, elites=2, space="projected"))
+    f20 = iteration_flops(model, ctx, goal, CEMConfig(horizon=3, samples=20, elites=2, space="projected"))
     assert f20 == pytest.approx(2 * f10, rel=1e-6) and f10 > 0
 
 

@@ -115,5 +115,7 @@ def test_simulator_evals_refuse_a_data_file(tiny_checkpoint: Path, tmp_path: Pat
     from cape.cli import main
 
     argv = ["eval", command, "--checkpoint", str(tiny_checkpoint), "--data", str(tmp_path / "d.safetensors")]
-    assert main(argv) == 2
-    assert f"cape eval {command} generates its episodes from --seed" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:  # they set the simulator to each state: they offer no --data at all
+        main(argv)
+    assert exc.value.code == 2
+    assert "unrecognized arguments: --data" in capsys.readouterr().err
