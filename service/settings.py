@@ -8,9 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated
 
-from cape_client.wire import COST_MODES as WIRE_COST_MODES
-from cape_client.wire import COST_SPACES as WIRE_COST_SPACES
-from cape_client.wire import CostSpace
+from cape_client.wire import COST_MODE_NAMES, COST_SPACE_NAMES, CostSpace
 from pydantic import Field, PrivateAttr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
@@ -21,8 +19,8 @@ from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS
 from cape.plan.costs import check_declared
 
 # The wire types the cost names the client may send; the planner registers the functions behind them.
-check_declared("cape_client.wire.CostMode", WIRE_COST_MODES, COST_MODES)
-check_declared("cape_client.wire.CostSpace", WIRE_COST_SPACES, COST_SPACES)
+check_declared("cape_client.wire.CostMode", COST_MODE_NAMES, COST_MODES)
+check_declared("cape_client.wire.CostSpace", COST_SPACE_NAMES, COST_SPACES)
 
 MiB = 1024 * 1024
 

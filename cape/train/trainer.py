@@ -40,6 +40,9 @@ from cape.train.run_folder import CURVE_FILE, LOG_FILE, MODEL_FILE, trim_log
 from cape.train.state import TRAIN_STATE, check_resume, load_train_state, save_pair
 from cape.train.state_targets import StateTargets
 
+__all__ = ["FrameSource", "StartingPoint", "TrainConfig", "Trainer", "fit_config_to_data", "plot_curve",
+           "resize_frames", "resolve_start"]
+
 
 @dataclass(frozen=True)
 class TrainConfig:

@@ -34,7 +34,7 @@ import gymnasium as gym
 import numpy as np
 from cape_client import CapeClient, InfoResponse, PlanResult, image_bytes, shift_plan
 from cape_client.mpc import Pad
-from cape_client.wire import COST_MODES, COST_SPACES
+from cape_client.wire import COST_MODE_NAMES, COST_SPACE_NAMES
 from PIL import Image
 from pydantic import BaseModel, Field
 
@@ -344,8 +344,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--horizon", type=int, default=None, help="H (default: the server's, within the model's)")
     p.add_argument("--execute", type=int, default=d.execute, help="m: actions executed per plan (at most H)")
     p.add_argument("--shrink", action=argparse.BooleanOptionalAction, default=d.shrink)
-    p.add_argument("--cost", choices=COST_MODES, default=None, help="cost mode (default: the server's)")
-    p.add_argument("--space", choices=COST_SPACES, default=None,
+    p.add_argument("--cost", choices=COST_MODE_NAMES, default=None, help="cost mode (default: the server's)")
+    p.add_argument("--space", choices=COST_SPACE_NAMES, default=None,
                    help="cost space, sent with every plan (default: the server's, as cape eval mpc's)")
     p.add_argument("--samples", type=int, default=None, help="CEM N (default: the server's)")
     p.add_argument("--elites", type=int, default=None, help="CEM K (default: the server's)")

@@ -24,8 +24,8 @@ Positive = Annotated[int, Field(ge=1)]
 # import that the two agree; this package cannot import cape). "state": models with a state head only.
 CostMode = Literal["final", "all"]
 CostSpace = Literal["latent", "projected", "state"]
-COST_MODES: tuple[str, ...] = get_args(CostMode)
-COST_SPACES: tuple[str, ...] = get_args(CostSpace)
+COST_MODE_NAMES: tuple[str, ...] = get_args(CostMode)
+COST_SPACE_NAMES: tuple[str, ...] = get_args(CostSpace)
 
 # A real 4x4 grey PNG, so the /docs examples can be sent as they are.
 EXAMPLE_PNG = "iVBORw0KGgoAAAANSUhEUgAAAAQAAAAECAIAAAAmkwkpAAAAFElEQVR4nGNsaGhggAEmBiSAmwMATAQBiKsEou0AAAAASUVORK5CYII="
