@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from cape.eval.common import add_common_args, data_image_size, load_model, require_generated, write_json
+from cape.eval.common import add_common_args, data_image_size, load_model, write_json
 from cape.eval.episodes import GOAL_STEPS, STRIDE, GoalEpisode, make_episodes
 from cape.eval.policies import (
     CapeMPC,
@@ -39,7 +39,7 @@ from cape.eval.policies import (
 )
 from cape.eval.ranking import rank_costs
 from cape.eval.stats import mcnemar_p
-from cape.plan.cem import COST_SPACES, model_spaces
+from cape.plan.cem import COST_MODES, COST_SPACES, model_spaces
 from cape.sim.pusht import PushTSim, PushTState, angle_diff, reached
 
 BASELINES = ("do_nothing", "straight_to_goal", "privileged_pusher", "replay")
@@ -60,13 +60,13 @@ class EpisodeResult:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("mpc", help="closed-loop MPC in gym-pusht (DINO-WM protocol) with baselines")
     p.add_argument("--env", default="pusht", choices=["pusht"])
-    add_common_args(p, episodes=50)
+    add_common_args(p, episodes=50, data=False)
     d = MPCOptions()
     p.add_argument("--horizon", type=int, default=d.horizon, help="H: planned actions")
     p.add_argument("--execute", type=int, default=d.execute, help="m: actions executed before replanning")
     p.add_argument("--shrink", action=argparse.BooleanOptionalAction, default=d.shrink,
                    help="plan horizon = steps left to the goal (--goal-steps; at least 1)")
-    p.add_argument("--cost", choices=["final", "all"], default=d.cost)
+    p.add_argument("--cost", choices=list(COST_MODES), default=d.cost)
     p.add_argument("--space", choices=list(COST_SPACES), default=d.space,
                    help="cost space: latent (decoder output, default), projected (the paper's g space) or state "
                         "(the state head's features; models trained with --state-weight)")
@@ -199,16 +199,15 @@ def variant_grid(base: MPCOptions, spaces: Sequence[str] = ("projected", "latent
     """The choices the default was picked from: m in {1, H} x shrink on/off x cost final/all, then the
     other cost spaces (of `spaces`, those the model has) with the default receding-horizon options."""
     grid = [replace(base, execute=m, shrink=s, cost=c)
-            for m in sorted({1, base.horizon}) for s in (True, False) for c in ("final", "all")]
+            for m in sorted({1, base.horizon}) for s in (True, False) for c in COST_MODES]
     grid += [replace(base, space=s) for s in spaces]
     return [v for v in grid if v != base]
 
 
 def run(args: argparse.Namespace) -> int:
-    require_generated(args, "mpc")
     args.max_steps = args.max_steps or 3 * args.goal_steps
-    model = load_model(args.checkpoint, args.threads, args.bf16)
     opts = options_from(args)
+    model = load_model(args.checkpoint, args.threads, opts.bf16)
     size = data_image_size(model, args.image_size)
     sim = PushTSim(image_size=size, stride=STRIDE)
     episodes = make_episodes(sim, args.seed, args.episodes, size, args.goal_steps)
