@@ -42,11 +42,11 @@ def test_readme_python_block_runs(index: int, live: LiveServer, tmp_path: Path,
 def test_the_shipped_frames_are_the_documented_pusht_episode() -> None:
     """clients/examples/{frame,goal}.png: seed 100's first block-moving held-out episode, start and goal,
     pixel for pixel as the generator renders them (so the README's claim about them stays true)."""
+    from cape.envs.pusht import PushT
     from cape.eval.episodes import make_episodes
-    from cape.sim.pusht import PushTSim
 
-    sim = PushTSim(image_size=96, stride=5)
-    ep = next(e for e in make_episodes(sim, 100, 8, 96) if e.block_moving)
+    sim = PushT(image_size=96, hold_steps=5)
+    ep = next(e for e in make_episodes(sim, 100, 8) if e.block_moving)
     sim.set_state(ep.start)
     for name, expected in (("frame", sim.render()), ("goal", ep.goal_frame)):
         path = ROOT / "clients" / "examples" / f"{name}.png"

@@ -7,6 +7,7 @@ import sys
 
 from cape.allocator import keep_freed_memory
 from cape.cli import bench, data, evaluate, plan, serve, train
+from cape.envs import registered
 from cape.errors import CapeError
 from cape.extras import missing_extra, require_extras
 
@@ -14,9 +15,8 @@ from cape.extras import missing_extra, require_extras
 # depends on the checkpoint and is reported when its import fails (cape/extras.py).
 COMMAND_EXTRAS: dict[tuple[str, ...], tuple[str, ...]] = {
     ("serve",): ("serve",), ("bench", "serve"): ("serve",),
-    ("data", "pusht"): ("sim",), ("data", "lerobot"): ("data",),
-    ("eval", "mpc"): ("sim",), ("eval", "ranking"): ("sim",),
-}
+    ("data", "lerobot"): ("data",),
+}  # and a command on an environment (`cape data ENV`, `--env ENV`) needs the extras it registered (cape/envs)
 GENERATES_UNLESS_DATA = {("eval", "retrieval"), ("eval", "actions"), ("eval", "probe")}  # PushT episodes: sim
 
 
@@ -36,10 +36,11 @@ def command_path(args: argparse.Namespace) -> tuple[str, ...]:
 
 def needed_extras(args: argparse.Namespace) -> tuple[str, ...]:
     path = command_path(args)
+    extras = COMMAND_EXTRAS.get(path, ()) + (registered(args.env).extras if getattr(args, "env", None) else ())
     simulates = path in GENERATES_UNLESS_DATA and getattr(args, "data", None) is None
     if simulates or getattr(args, "hard_negatives", False):  # cape train --hard-negatives renders PushT frames
-        return (*COMMAND_EXTRAS.get(path, ()), "sim")
-    return COMMAND_EXTRAS.get(path, ())
+        return (*extras, "sim")
+    return extras
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,22 +1,19 @@
-"""`cape data pusht` and `cape data lerobot`: build native datasets."""
+"""`cape data ENV` (every registered environment, cape/envs) and `cape data lerobot`: build native datasets."""
 
 from __future__ import annotations
 
 import argparse
+from dataclasses import fields
+
+from cape.data.generate import GeneratorConfig
+from cape.envs import env_names, registered
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("data", help="generate or import datasets")
     dsub = p.add_subparsers(dest="data_command", required=True, metavar="SOURCE")
-    g = dsub.add_parser("pusht", help="generate PushT trajectories with the gym-pusht simulator")
-    g.add_argument("--episodes", type=int, default=1000)
-    g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--out", required=True, help="output dataset file (.safetensors)")
-    g.add_argument("--steps", type=int, default=40, help="model steps per episode")
-    g.add_argument("--stride", type=int, default=5, help="simulator steps per model step")
-    g.add_argument("--image-size", type=int, default=96)
-    g.add_argument("--workers", type=int, default=2)
-    g.set_defaults(func=_pusht)
+    for name in env_names():
+        _register_env(dsub, name)
     le = dsub.add_parser("lerobot", help="import a local LeRobot v3 dataset folder")
     le.add_argument("root", help="dataset folder holding meta/info.json")
     le.add_argument("--out", required=True)
@@ -30,12 +27,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     le.set_defaults(func=_lerobot)
 
 
-def _pusht(args: argparse.Namespace) -> int:
-    from cape.data.pusht import GeneratorConfig, generate_dataset
+def _register_env(dsub: argparse._SubParsersAction, name: str) -> None:
+    d = GeneratorConfig()
+    g = dsub.add_parser(name, help=registered(name).summary)
+    g.add_argument("--episodes", type=int, default=d.episodes)
+    g.add_argument("--seed", type=int, default=d.seed)
+    g.add_argument("--out", required=True, help="output dataset file (.safetensors)")
+    g.add_argument("--steps", type=int, default=d.steps, help="model steps per episode")
+    g.add_argument("--stride", type=int, default=d.stride,
+                   help="simulator steps per model step (default: the environment's; PushT: 5)")
+    g.add_argument("--image-size", type=int, default=d.image_size)
+    g.add_argument("--workers", type=int, default=d.workers)
+    g.set_defaults(func=_generate, env=name)
 
-    cfg = GeneratorConfig(episodes=args.episodes, steps=args.steps, stride=args.stride,
-                          image_size=args.image_size, seed=args.seed, workers=args.workers)
-    stats = generate_dataset(cfg, args.out)
+
+def _generate(args: argparse.Namespace) -> int:
+    from cape.data import generate
+
+    cfg = GeneratorConfig(**{f.name: getattr(args, f.name) for f in fields(GeneratorConfig)})
+    stats = generate.generate_dataset(args.env, cfg, args.out)
     print(f"wrote {args.out}: {stats['episodes']} episodes, {stats['frames']} frames; "
           f"block moves in {100 * stats['block_moving_share']:.1f} % of steps")
     return 0

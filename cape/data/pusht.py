@@ -3,49 +3,22 @@
 The policy strings together segments — pushes from varied contact points (with lateral offsets that
 turn the block), goal-directed pushes, holds and random walks — so the block moves and turns, and
 successive segments switch contact. Actions are relative pusher moves in workspace px (DESIGN.md §4).
+`cape data pusht` runs it through cape/data/generate.py, as every environment's (cape/envs/pusht.py).
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
 from collections import deque
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-from cape.data.format import DatasetMeta, write_dataset
-from cape.progress import progress_bar
-from cape.sim.pusht import ACTION_NAMES, ACTION_UNITS, GENERATOR, STATE_NAMES, PushTSim, PushTState
+from cape.envs.base import Trajectory
+from cape.sim.pusht import PushTSim, PushTState
 
 MAX_MOVE = 80.0  # px per model step; the PD controller covers ~96 % of it in 5 sim steps
 SEGMENTS = ("push", "goal_push", "rotate", "hold", "random_walk")
 SEGMENT_P = (0.4, 0.2, 0.15, 0.1, 0.15)
-
-
-@dataclass(frozen=True)
-class GeneratorConfig:
-    episodes: int = 1000
-    steps: int = 40  # model steps (actions) per episode
-    stride: int = 5  # simulator steps per model step (DINO-WM: 5)
-    image_size: int = 96
-    seed: int = 0
-    workers: int = 2
-
-    def __post_init__(self) -> None:
-        for name in ("episodes", "steps", "stride", "workers"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}={getattr(self, name)}: must be >= 1")
-        if not 16 <= self.image_size <= 512:
-            raise ValueError(f"image_size={self.image_size}: must be in [16, 512]")
-
-
-@dataclass(frozen=True)
-class Trajectory:
-    frames: np.ndarray  # (T + 1, S, S, 3) uint8
-    actions: np.ndarray  # (T, 2) float32
-    states: np.ndarray  # (T + 1, 5) float32: agent xy, block xy, block angle
 
 
 Step = Callable[[PushTState], np.ndarray]
@@ -135,53 +108,3 @@ def generate_episode(seed: np.random.SeedSequence | int, steps: int, stride: int
     sim = sim or PushTSim(image_size=image_size, stride=stride)
     start = sim.reset(rng)
     return rollout(sim, start, [], policy=ScriptedPushPolicy(rng), steps=steps)
-
-
-def episode_seeds(seed: int, episodes: int) -> list[np.random.SeedSequence]:
-    return np.random.SeedSequence(seed).spawn(episodes)
-
-
-def block_moving_share(states: np.ndarray, ends: np.ndarray) -> float:
-    """Share of model steps in which the block moves > 1 px or turns > 0.02 rad."""
-    moved, total, start = 0, 0, 0
-    for end in ends:
-        s = states[start:end]
-        dpos = np.linalg.norm(np.diff(s[:, 2:4], axis=0), axis=1)
-        dang = np.abs((np.diff(s[:, 4]) + np.pi) % (2 * np.pi) - np.pi)
-        moved += int(((dpos > 1.0) | (dang > 0.02)).sum())
-        total += len(s) - 1
-        start = end
-    return moved / max(total, 1)
-
-
-_WORKER_SIM: PushTSim | None = None
-
-
-def _worker(args: tuple[np.random.SeedSequence, int, int, int]) -> Trajectory:
-    global _WORKER_SIM
-    seed, steps, stride, size = args
-    if _WORKER_SIM is None:
-        _WORKER_SIM = PushTSim(image_size=size, stride=stride)
-    return generate_episode(seed, steps, stride, size, sim=_WORKER_SIM)
-
-
-def generate_dataset(cfg: GeneratorConfig, out: str | Path, progress: bool = True) -> dict[str, float]:
-    """Generate `cfg.episodes` episodes with `cfg.workers` processes and write them to `out` atomically."""
-    jobs = [(s, cfg.steps, cfg.stride, cfg.image_size) for s in episode_seeds(cfg.seed, cfg.episodes)]
-    ctx = mp.get_context("spawn" if cfg.workers > 1 else "fork")
-    with ctx.Pool(cfg.workers) as pool:
-        trajs = list(progress_bar(pool.imap(_worker, jobs, chunksize=8), total=len(jobs), disable=not progress,
-                                  desc="pusht episodes", unit="ep"))
-    frames = np.concatenate([t.frames for t in trajs])
-    actions = np.concatenate([np.vstack([t.actions, np.zeros((1, 2), np.float32)]) for t in trajs])
-    states = np.concatenate([t.states for t in trajs])
-    ends = np.cumsum([len(t.frames) for t in trajs])
-    share = block_moving_share(states, ends)
-    meta = DatasetMeta(action_names=ACTION_NAMES, action_units=ACTION_UNITS, fps=10.0 / cfg.stride,
-                       frame_stride=cfg.stride, action_relative=True,
-                       action_low=(-MAX_MOVE,) * len(ACTION_NAMES), action_high=(MAX_MOVE,) * len(ACTION_NAMES),
-                       info={"generator": GENERATOR, "seed": cfg.seed, "steps": cfg.steps,
-                             "image_size": cfg.image_size, "block_moving_share": share,
-                             "state_names": list(STATE_NAMES)})
-    write_dataset(out, frames, actions, ends, meta, state=states)
-    return {"episodes": cfg.episodes, "frames": len(frames), "block_moving_share": share}

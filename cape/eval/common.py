@@ -1,7 +1,8 @@
-"""What every `cape eval` command shares: options, the checkpoint, and held-out PushT episodes.
+"""What every `cape eval` command shares: options, the checkpoint, and held-out generated episodes.
 
-Without `--data`, held-out episodes are generated from `--seed` with the PushT generator, so any seed
-is a fresh test set (the demo model trains on `cape data pusht --seed 0`: use another seed).
+Without `--data`, held-out episodes are generated from `--seed` with an environment's scripted policy (PushT's
+unless one is named), so any seed is a fresh test set (the demo model trains on `cape data pusht --seed 0`:
+use another seed).
 """
 
 from __future__ import annotations
@@ -19,9 +20,11 @@ from cape import DEMO_CHECKPOINT
 from cape.atomic import write_text_atomic
 from cape.checkpoint import load_checkpoint
 from cape.data.format import Dataset, Episode, open_dataset
-from cape.data.pusht import Trajectory, episode_seeds, generate_episode
+from cape.data.generate import episode_seeds
+from cape.envs import Trajectory, get_env
 from cape.errors import CheckpointError
 from cape.model import CapeModel
+from cape.sim.pusht import ACTION_UNITS
 
 DEFAULT_SEED = 1  # not the training data's seed 0
 PREVIEW_CHECKPOINT = Path("runs/demo/model.safetensors")
@@ -69,12 +72,10 @@ def data_image_size(model: CapeModel, requested: int | None) -> int:
 
 
 def generate_trajectories(seed: int, episodes: int, steps: int, image_size: int,
-                          stride: int = 5) -> list[Trajectory]:
-    """`episodes` PushT episodes of `steps` model steps, reproducible from `seed`."""
-    from cape.sim.pusht import PushTSim
-
-    sim = PushTSim(image_size=image_size, stride=stride)
-    return [generate_episode(s, steps, stride, image_size, sim=sim) for s in episode_seeds(seed, episodes)]
+                          env: str = "pusht") -> list[Trajectory]:
+    """`episodes` scripted episodes of environment `env`, `steps` model steps each, reproducible from `seed`."""
+    sim = get_env(env)(image_size)
+    return [sim.scripted_episode(s, steps) for s in episode_seeds(seed, episodes)]
 
 
 @dataclass
@@ -82,7 +83,7 @@ class EpisodeList:
     """Generated episodes behind the same `episode(i)` / `num_episodes` interface as a native Dataset."""
 
     trajectories: list[Trajectory]
-    action_units: str = "px of the 512x512 PushT workspace (relative pusher target)"
+    action_units: str = ACTION_UNITS  # the generator's (PushT's)
 
     @property
     def num_episodes(self) -> int:

@@ -20,10 +20,11 @@ from typing import Any
 
 import numpy as np
 
-from cape.data.pusht import GENERATOR, episode_seeds
+from cape.data.generate import episode_seeds
+from cape.envs.pusht import HOLD_STEPS, PushT
 from cape.eval.common import DEFAULT_SEED, write_json
-from cape.eval.episodes import GOAL_STEPS, STRIDE, GoalEpisode, make_episodes
-from cape.sim.pusht import STATE_NAMES, SUCCESS_ANGLE, SUCCESS_POS, T_COM, PushTSim, PushTState, block_points
+from cape.eval.episodes import GOAL_STEPS, GoalEpisode, make_episodes
+from cape.sim.pusht import GENERATOR, STATE_NAMES, SUCCESS_ANGLE, SUCCESS_POS, T_COM, PushTSim, PushTState, block_points
 
 FORMAT = "cape.pusht-episodes/1"
 RESET_TOLERANCE = 1e-9  # px / rad: how close gym-pusht's reset must land to the exported state
@@ -31,6 +32,7 @@ RESET_TOLERANCE = 1e-9  # px / rad: how close gym-pusht's reset must land to the
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("episodes", help="write cape eval mpc's held-out goal episodes to JSON (for runners)")
+    # PushT only: the file is for a gym-pusht runner, and holds gym-pusht's reset vectors
     p.add_argument("--env", default="pusht", choices=["pusht"])
     p.add_argument("--seed", type=int, default=DEFAULT_SEED, help="as cape eval mpc --seed (episodes and planner)")
     p.add_argument("--episodes", type=int, default=50)
@@ -50,8 +52,8 @@ def run(args: argparse.Namespace) -> int:
 
 def export(seed: int, episodes: int, goal_steps: int = GOAL_STEPS, image_size: int = 96) -> dict[str, Any]:
     """The episodes `cape eval mpc --seed seed --episodes episodes --goal-steps goal_steps` plays, as JSON data."""
-    sim = PushTSim(image_size=image_size, stride=STRIDE)
-    eps = make_episodes(sim, seed, episodes, image_size, goal_steps)
+    sim = PushT(image_size=image_size)
+    eps = make_episodes(sim, seed, episodes, goal_steps)
     seeds = episode_seeds(seed, len(eps))  # the generator's seed of each episode
     records = [record(i, seeds[i], ep) for i, ep in enumerate(eps)]
     for r in records:
@@ -62,7 +64,7 @@ def export(seed: int, episodes: int, goal_steps: int = GOAL_STEPS, image_size: i
 
 def protocol(seed: int, episodes: int, goal_steps: int, image_size: int) -> dict[str, Any]:
     return {"generator": GENERATOR, "env": "gym_pusht/PushT-v0", "seed": seed, "episodes": episodes,
-            "goal_steps": goal_steps, "hold_steps": STRIDE, "max_steps": 3 * goal_steps, "image_size": image_size,
+            "goal_steps": goal_steps, "hold_steps": HOLD_STEPS, "max_steps": 3 * goal_steps, "image_size": image_size,
             "state_names": list(STATE_NAMES),
             "success": {"position_px": SUCCESS_POS, "angle_rad": SUCCESS_ANGLE,
                         "rule": "|(agent xy, block xy) - goal| < position_px and block angle error < angle_rad "

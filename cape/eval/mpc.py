@@ -1,15 +1,17 @@
-"""`cape eval mpc --env pusht`: closed-loop MPC in the real gym-pusht simulator, DINO-WM's protocol.
+"""`cape eval mpc --env ENV`: closed-loop MPC in a registered environment's simulator, DINO-WM's protocol.
 
-Each episode: a held-out trajectory generated from `--seed` (PushT generator); start = its first state,
-goal = its state 5 model steps (25 env steps at stride 5) later, goal image = that state rendered.
-Success = `reached(state, goal)` (position error of agent and block together < 20 px, block angle within
-pi/9) at ANY model step within the budget, the episode ending there. DINO-WM tests the final state instead;
-"any step" is what a robot that stops at its goal sees, and the same rule applies to every method below.
+Each episode: a held-out trajectory generated from `--seed` (the environment's scripted policy); start = its
+first state, goal = its state 5 model steps (PushT: 25 env steps at stride 5) later, goal image = that state
+rendered. Success = `Env.reached(state, goal)` (PushT: position error of agent and block together < 20 px,
+block angle within pi/9) at ANY model step within the budget, the episode ending there. DINO-WM tests the
+final state instead; "any step" is what a robot that stops at its goal sees, and the same rule applies to
+every method below.
 
-Methods, on the same episodes: CAPE (CEM MPC with receding horizon), do nothing, drive the pusher straight
-to the goal's pusher position (per-dimension moves clipped to the action scale, 80 px), and replay the 5
+Methods, on the same episodes: CAPE (CEM MPC with receding horizon), the environment's own baselines
+(`Env.baselines`; PushT: do nothing, drive the pusher straight to the goal's pusher position with
+per-dimension moves clipped to the action scale, 80 px, and the privileged pusher), and replay the 5
 recorded actions (a check of the protocol itself: must be ~100 %). The block-moving subset = goals where
-the block moves > 20 px or turns > pi/9 between start and goal.
+the task's objects move (`Env.objects_moved`; PushT: the block moves > 20 px or turns > pi/9).
 
     cape eval mpc --env pusht --checkpoint runs/demo/model.safetensors --episodes 50 --gif episode.gif
 """
@@ -24,25 +26,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from cape_client.mpc import success_rate
 
+from cape.envs import Env, env_names, get_env
 from cape.eval.common import add_common_args, data_image_size, load_model, require_generated, write_json
-from cape.eval.episodes import GOAL_STEPS, STRIDE, GoalEpisode, make_episodes
-from cape.eval.policies import (
-    CapeMPC,
-    DoNothing,
-    MPCOptions,
-    OracleMPC,
-    Policy,
-    PrivilegedPusher,
-    Replay,
-    StraightToGoal,
-)
+from cape.eval.episodes import GOAL_STEPS, GoalEpisode, make_episodes
+from cape.eval.policies import CapeMPC, MPCOptions, OracleMPC, Policy, Replay, spec_bounds
 from cape.eval.ranking import rank_costs
 from cape.eval.stats import mcnemar_p
 from cape.plan.cem import COST_SPACES, model_spaces
-from cape.sim.pusht import PushTSim, PushTState, angle_diff, reached
 
-BASELINES = ("do_nothing", "straight_to_goal", "privileged_pusher", "replay")
+UNPAIRED = ("do_nothing", "replay")  # baselines CAPE is not tested against: neither tries to reach the goal
 
 
 @dataclass
@@ -51,15 +45,18 @@ class EpisodeResult:
     steps: int  # model steps executed (to success, or the budget)
     plans: int = 0
     plan_ms: float = 0.0  # planning time of the whole episode, current-frame encoding included
-    # the last state's distance to the goal: pusher and block position in px, block angle in rad
-    agent_px: float = float("nan")
-    block_px: float = float("nan")
-    angle_rad: float = float("nan")
+    # the last state's distance to the goal (`Env.goal_errors`; PushT: pusher and block px, block angle rad)
+    errors: dict[str, float] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        """The JSON of one episode: the errors beside the other fields, by name."""
+        return {"success": self.success, "steps": self.steps, "plans": self.plans, "plan_ms": self.plan_ms,
+                **self.errors}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("mpc", help="closed-loop MPC in gym-pusht (DINO-WM protocol) with baselines")
-    p.add_argument("--env", default="pusht", choices=["pusht"])
+    p.add_argument("--env", default="pusht", choices=env_names(), help="the environment (cape/envs)")
     add_common_args(p, episodes=50)
     d = MPCOptions()
     p.add_argument("--horizon", type=int, default=d.horizon, help="H: planned actions")
@@ -98,30 +95,23 @@ def options_from(args: argparse.Namespace) -> MPCOptions:
                       space=args.space, goal_steps=args.goal_steps)
 
 
-def run_episode(sim: PushTSim, ep: GoalEpisode, policy: Policy, max_steps: int,
+def run_episode(env: Env, ep: GoalEpisode, policy: Policy, max_steps: int,
                 frames: list[np.ndarray] | None = None) -> EpisodeResult:
     """Play `policy` from the start state until the goal is reached or `max_steps` model steps are spent."""
-    state = sim.set_state(ep.start)
-    frame, t = sim.render(), 0
+    state = env.set_state(ep.start)
+    frame, t = env.render(), 0
     policy.reset(ep)
     _record(frames, frame, ep)
-    while not reached(state, ep.goal) and t < max_steps:
+    while not env.reached(state, ep.goal) and t < max_steps:
         for action in policy.act(frame, t)[:max_steps - t]:
-            state, t = sim.step(action), t + 1
-            frame = sim.render()
+            state, t = env.step(action), t + 1
+            frame = env.render()
             _record(frames, frame, ep)
-            if reached(state, ep.goal):
+            if env.reached(state, ep.goal):
                 break
     plans, ms = policy.cost()
-    agent, block, angle = goal_errors(state, ep.goal)
-    return EpisodeResult(reached(state, ep.goal), t, plans=plans, plan_ms=ms, agent_px=agent, block_px=block,
-                         angle_rad=angle)
-
-
-def goal_errors(state: PushTState, goal: PushTState) -> tuple[float, float, float]:
-    """Pusher and block position errors (px) and the block's angle error (rad) of `state` against `goal`."""
-    return (float(np.linalg.norm(state.agent - goal.agent)), float(np.linalg.norm(state.block - goal.block)),
-            angle_diff(state.angle, goal.angle))
+    return EpisodeResult(env.reached(state, ep.goal), t, plans=plans, plan_ms=ms,
+                         errors=env.goal_errors(state, ep.goal))
 
 
 def _record(frames: list[np.ndarray] | None, frame: np.ndarray, ep: GoalEpisode) -> None:
@@ -135,6 +125,7 @@ def _record(frames: list[np.ndarray] | None, frame: np.ndarray, ep: GoalEpisode)
 @dataclass
 class MethodResult:
     name: str
+    error_names: tuple[str, ...]  # the environment's goal errors (`EnvSpec.error_names`)
     results: list[EpisodeResult] = field(default_factory=list)
 
     def picked(self, mask: Sequence[bool] | None = None) -> list[EpisodeResult]:
@@ -144,8 +135,7 @@ class MethodResult:
         return [r for r, m in zip(self.results, keep, strict=True) if m]
 
     def rate(self, mask: Sequence[bool] | None = None) -> float:
-        picked = [r.success for r in self.picked(mask)]
-        return 100.0 * float(np.mean(picked)) if picked else float("nan")
+        return success_rate([r.success for r in self.picked(mask)])
 
     def mean_steps(self) -> float:
         """Mean model steps to success, over the successful episodes."""
@@ -159,28 +149,28 @@ class MethodResult:
     def median_errors(self, mask: Sequence[bool]) -> dict[str, float]:
         """Median final errors over the episodes in `mask`: where a method leaves the pusher and the block."""
         picked = self.picked(mask)
-        names = ("agent_px", "block_px", "angle_rad")
-        return {n: float(np.median([getattr(r, n) for r in picked])) if picked else float("nan") for n in names}
+        return {n: float(np.median([r.errors[n] for r in picked])) if picked else float("nan")
+                for n in self.error_names}
 
     def ms_per_plan(self) -> float:
         plans = sum(r.plans for r in self.results)
         return sum(r.plan_ms for r in self.results) / plans if plans else 0.0
 
 
-def evaluate(sim: PushTSim, episodes: list[GoalEpisode], policy: Policy, name: str, max_steps: int,
+def evaluate(env: Env, episodes: list[GoalEpisode], policy: Policy, name: str, max_steps: int,
              gif: tuple[int, list[np.ndarray]] | None = None) -> MethodResult:
-    out = MethodResult(name)
+    out = MethodResult(name, env.spec.error_names)
     for i, ep in enumerate(episodes):
         frames = gif[1] if gif is not None and gif[0] == i else None
-        out.results.append(run_episode(sim, ep, policy, max_steps, frames))
+        out.results.append(run_episode(env, ep, policy, max_steps, frames))
     print(f"  {name}: {out.rate():.1f} % of {len(episodes)} episodes", file=sys.stderr)  # progress of long runs
     return out
 
 
-def baselines(sim: PushTSim, episodes: list[GoalEpisode], max_steps: int) -> dict[str, MethodResult]:
-    policies = {"do_nothing": DoNothing(sim), "straight_to_goal": StraightToGoal(sim),
-                "privileged_pusher": PrivilegedPusher(sim), "replay": Replay(sim)}
-    return {name: evaluate(sim, episodes, p, name, max_steps) for name, p in policies.items()}
+def baselines(env: Env, episodes: list[GoalEpisode], max_steps: int) -> dict[str, MethodResult]:
+    """The environment's own baselines, then the replay of the recorded actions."""
+    policies = {**env.baselines(), "replay": Replay(env)}
+    return {name: evaluate(env, episodes, p, name, max_steps) for name, p in policies.items()}
 
 
 def oracle_options(opts: MPCOptions, args: argparse.Namespace) -> MPCOptions:
@@ -189,10 +179,10 @@ def oracle_options(opts: MPCOptions, args: argparse.Namespace) -> MPCOptions:
                    elites=min(opts.elites, args.oracle_samples), init_std=1.0)
 
 
-def oracle(sim: PushTSim, episodes: list[GoalEpisode], opts: MPCOptions, args: argparse.Namespace) -> MethodResult:
-    world = PushTSim(image_size=sim.env.observation_width, stride=sim.stride)
-    policy = OracleMPC(sim, world, oracle_options(opts, args), args.seed)
-    return evaluate(sim, episodes[: args.oracle_episodes], policy, "oracle", args.max_steps)
+def oracle(env: Env, episodes: list[GoalEpisode], opts: MPCOptions, args: argparse.Namespace) -> MethodResult:
+    world = get_env(env.name)(env.image_size, env.hold_steps)  # a second simulator to roll candidates out in
+    policy = OracleMPC(env, world, oracle_options(opts, args), args.seed)
+    return evaluate(env, episodes[: args.oracle_episodes], policy, "oracle", args.max_steps)
 
 
 def variant_grid(base: MPCOptions, spaces: Sequence[str] = ("projected", "latent")) -> list[MPCOptions]:
@@ -209,21 +199,21 @@ def run(args: argparse.Namespace) -> int:
     args.max_steps = args.max_steps or 3 * args.goal_steps
     model = load_model(args.checkpoint, args.threads, args.bf16)
     opts = options_from(args)
-    size = data_image_size(model, args.image_size)
-    sim = PushTSim(image_size=size, stride=STRIDE)
-    episodes = make_episodes(sim, args.seed, args.episodes, size, args.goal_steps)
+    env = get_env(args.env)(data_image_size(model, args.image_size))
+    episodes = make_episodes(env, args.seed, args.episodes, args.goal_steps)
     gif_frames: list[np.ndarray] = []
-    cape = evaluate(sim, episodes, CapeMPC(model, opts, args.seed), "cape", args.max_steps,
+    bounds = spec_bounds(env.spec)
+    cape = evaluate(env, episodes, CapeMPC(model, opts, args.seed, bounds), "cape", args.max_steps,
                     (args.gif_episode, gif_frames) if args.gif else None)
-    base = baselines(sim, episodes, args.max_steps)
+    base = baselines(env, episodes, args.max_steps)
     if args.oracle:
-        base["oracle"] = oracle(sim, episodes, opts, args)
-    variants = [(v, evaluate(sim, episodes, CapeMPC(model, v, args.seed), v.label(), args.max_steps))
+        base["oracle"] = oracle(env, episodes, opts, args)
+    variants = [(v, evaluate(env, episodes, CapeMPC(model, v, args.seed, bounds), v.label(), args.max_steps))
                 for v in (variant_grid(opts, model_spaces(model)) if args.variants else [])]
-    ranking, moving = rank_costs(model, sim, episodes, opts.space, opts.cost), [e.block_moving for e in episodes]
-    print_report(episodes, opts, cape, base, variants, args)
+    ranking, moving = rank_costs(model, env, episodes, opts.space, opts.cost), [e.block_moving for e in episodes]
+    print_report(env, episodes, opts, cape, base, variants, args)
     print(ranking.describe(moving))
-    write_json(args.json, {**report(episodes, opts, cape, base, variants, args),
+    write_json(args.json, {**report(env, episodes, opts, cape, base, variants, args),
                            "cost_ranking": ranking.summary(moving)})
     if args.gif and gif_frames:
         print(f"wrote {save_gif(args.gif, gif_frames)}")
@@ -233,21 +223,21 @@ def run(args: argparse.Namespace) -> int:
 # --- output ------------------------------------------------------------------------------------------
 
 
-def print_report(episodes: list[GoalEpisode], opts: MPCOptions, cape: MethodResult,
+def print_report(env: Env, episodes: list[GoalEpisode], opts: MPCOptions, cape: MethodResult,
                  base: dict[str, MethodResult], variants: list[tuple[MPCOptions, MethodResult]],
                  args: argparse.Namespace) -> None:
-    moving = [e.block_moving for e in episodes]
-    print(f"PushT closed-loop MPC: {len(episodes)} episodes (seed {args.seed}), goal {args.goal_steps} model steps "
-          f"({args.goal_steps * STRIDE} env steps) along a held-out trajectory, budget {args.max_steps} model "
-          f"steps; success = reached at any step")
+    moving, headline = [e.block_moving for e in episodes], env.spec.headline_error
+    print(f"{env.spec.title} closed-loop MPC: {len(episodes)} episodes (seed {args.seed}), goal {args.goal_steps} "
+          f"model steps ({args.goal_steps * env.hold_steps} env steps) along a held-out trajectory, budget "
+          f"{args.max_steps} model steps; success = reached at any step")
     rows = [(f"CAPE ({opts.label()})", cape)] + [(n.replace("_", " "), r) for n, r in base.items()]
     rows += [(f"  variant {v.label()}", r) for v, r in variants]
     w = max(len(label) for label, _ in rows)
     print(f"{'method':<{w}} {'n':>4} {'success %':>9} {f'block-moving % (n={sum(moving)})':>24} {'mean steps':>10} "
-          f"{'plan ms/step':>12} {'ms/plan':>8} {'moving: final block px':>22}")
+          f"{'plan ms/step':>12} {'ms/plan':>8} {'moving: final ' + headline.replace('_', ' '):>22}")
     for label, r in rows:
         print(f"{label:<{w}} {len(r.results):>4} {r.rate():>9.1f} {r.rate(moving):>24.1f} {r.mean_steps():>10.2f} "
-              f"{r.ms_per_step():>12.1f} {r.ms_per_plan():>8.1f} {r.median_errors(moving)['block_px']:>22.1f}")
+              f"{r.ms_per_step():>12.1f} {r.ms_per_plan():>8.1f} {r.median_errors(moving)[headline]:>22.1f}")
     for name, p in paired_tests(cape, base, moving).items():
         print(f"CAPE vs {name.replace('_', ' ')}: McNemar p = {p['all']:.3g} (all), {p['block_moving']:.3g} "
               f"(block-moving)")
@@ -255,10 +245,11 @@ def print_report(episodes: list[GoalEpisode], opts: MPCOptions, cape: MethodResu
 
 def paired_tests(cape: MethodResult, base: dict[str, MethodResult],
                  moving: Sequence[bool]) -> dict[str, dict[str, float]]:
-    """Exact McNemar p of CAPE against each scripted baseline, over all episodes and the block-moving ones."""
+    """Exact McNemar p of CAPE against each baseline that tries to reach the goal (not `UNPAIRED`, nor the
+    oracle), over all episodes and the block-moving ones."""
     ours = [r.success for r in cape.results]
     out = {}
-    for name in ("straight_to_goal", "privileged_pusher"):
+    for name in [n for n in base if n not in (*UNPAIRED, "oracle")]:
         theirs = [r.success for r in base[name].results]
         out[name] = {"all": mcnemar_p(ours, theirs),
                      "block_moving": mcnemar_p(*([x for x, m in zip(v, moving, strict=True) if m]
@@ -266,8 +257,9 @@ def paired_tests(cape: MethodResult, base: dict[str, MethodResult],
     return out
 
 
-def report(episodes: list[GoalEpisode], opts: MPCOptions, cape: MethodResult, base: dict[str, MethodResult],
-           variants: list[tuple[MPCOptions, MethodResult]], args: argparse.Namespace) -> dict[str, Any]:
+def report(env: Env, episodes: list[GoalEpisode], opts: MPCOptions, cape: MethodResult,
+           base: dict[str, MethodResult], variants: list[tuple[MPCOptions, MethodResult]],
+           args: argparse.Namespace) -> dict[str, Any]:
     moving = [e.block_moving for e in episodes]
     return {
         "success_rate": cape.rate(), "episodes": len(episodes),
@@ -280,13 +272,13 @@ def report(episodes: list[GoalEpisode], opts: MPCOptions, cape: MethodResult, ba
         "mean_steps": cape.mean_steps(), "plan_ms_per_step": cape.ms_per_step(),
         "plan_ms_per_plan": cape.ms_per_plan(), "options": asdict(opts),
         "oracle_options": asdict(oracle_options(opts, args)) if "oracle" in base else None,
-        "protocol": {"seed": args.seed, "goal_steps": args.goal_steps, "stride": STRIDE,
+        "protocol": {"seed": args.seed, "goal_steps": args.goal_steps, "stride": env.hold_steps,
                      "max_steps": args.max_steps, "success": "reached at any model step",
                      "checkpoint": str(args.checkpoint),
                      "max_goal_frame_error": max((e.frame_error for e in episodes), default=0.0)},
         "variants": [{"options": asdict(v), "success_rate": r.rate(), "block_moving_success_rate": r.rate(moving),
                       "mean_steps": r.mean_steps(), "plan_ms_per_step": r.ms_per_step()} for v, r in variants],
-        "per_episode": [{"block_moving": e.block_moving, "cape": asdict(c),
+        "per_episode": [{"block_moving": e.block_moving, "cape": c.to_json(),
                          **{n: base[n].results[i].success for n in base if i < len(base[n].results)}}
                         for i, (e, c) in enumerate(zip(episodes, cape.results, strict=True))],
     }

@@ -1,30 +1,31 @@
-"""The methods `cape eval mpc` plays on the same goal episodes: CAPE's MPC, the oracle ceiling, baselines.
+"""The methods `cape eval mpc` plays on the same goal episodes: CAPE's MPC, the oracle ceiling, the replay.
 
-Each returns the next actions to execute (k, 2) in workspace px, from the current frame and model step t.
-Baselines and the oracle see the true state through the simulator they are given; CAPE sees pixels only.
+Each returns the next actions to execute (k, A) in the environment's units, from the current frame and model
+step t. The oracle sees the true state through the environment it is given; CAPE sees pixels only. The
+scripted baselines are the environment's own (`Env.baselines`, e.g. cape/envs/pusht.py).
 
 - `CapeMPC`: CEM on CAPE's predictions, receding horizon (plan H, execute m, replan), warm starts.
 - `OracleMPC`: the same CEM schedule with the real simulator as its world model and the success test's
-  terms as its cost: how far CEM itself can go on the protocol (the ceiling).
-- `StraightToGoal`: the pusher straight to the goal's pusher position; `PrivilegedPusher`: the data
-  generator's goal-directed push, steered by the true block and goal poses; `DoNothing`; `Replay` (the
-  recorded actions: a check of the protocol, ~100 %).
+  terms as its cost (`Env.goal_distance`): how far CEM itself can go on the protocol (the ceiling).
+- `Replay`: the recorded actions (a check of the protocol, ~100 %).
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any
 
 import numpy as np
 import torch
+from cape_client.mpc import plan_schedule, plan_seed
 
-from cape.data.pusht import MAX_MOVE, clipped_move
+from cape.envs import Baseline, Env, EnvSpec, Policy
 from cape.eval.episodes import GOAL_STEPS, GoalEpisode
 from cape.model import CapeModel
 from cape.plan.cem import Bounds, CEMConfig, cem_loop, goal_tokens, plan
-from cape.sim.pusht import SUCCESS_ANGLE, SUCCESS_POS, T_COM, PushTSim, PushTState, angle_diff, block_points
+
+__all__ = ["CapeMPC", "MPCOptions", "OracleMPC", "Policy", "RecedingCEM", "Replay", "spec_bounds"]
 
 
 @dataclass(frozen=True)
@@ -52,91 +53,20 @@ class MPCOptions:
 
     def schedule(self, t: int) -> tuple[int, int]:
         """(horizon, steps to execute) of the plan made at model step t."""
-        horizon = max(1, min(self.horizon, self.goal_steps - t)) if self.shrink else self.horizon
-        return horizon, min(self.execute, horizon)
+        return plan_schedule(self.horizon, self.execute, self.shrink, self.goal_steps, t)
 
 
-class Policy(Protocol):
-    def reset(self, ep: GoalEpisode) -> None: ...
-
-    def act(self, frame: np.ndarray, t: int) -> np.ndarray: ...
-
-    def cost(self) -> tuple[int, float]: ...  # plans made and their total ms in this episode
-
-
-class _Baseline:
-    """Baselines see the true state through the simulator they are given; they cost no planning."""
-
-    def __init__(self, sim: PushTSim) -> None:
-        self.sim = sim
-        self.ep: GoalEpisode | None = None
-
-    def reset(self, ep: GoalEpisode) -> None:
-        self.ep = ep
-
-    def cost(self) -> tuple[int, float]:
-        return 0, 0.0
-
-
-class DoNothing(_Baseline):
-    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
-        return np.zeros((1, 2), np.float32)
-
-
-class StraightToGoal(_Baseline):
-    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
-        return clipped_move(self.sim.state().agent, self.ep.goal.agent)[None].astype(np.float32)
-
-
-class Replay(_Baseline):
+class Replay(Baseline):
     """The recorded actions, then holding still."""
 
     def act(self, frame: np.ndarray, t: int) -> np.ndarray:
-        return self.ep.recorded[t:] if t < len(self.ep.recorded) else np.zeros((1, 2), np.float32)
+        recorded = self.ep.recorded
+        return recorded[t:] if t < len(recorded) else np.zeros((1, recorded.shape[1]), np.float32)
 
 
-class PrivilegedPusher(_Baseline):
-    """The generator's goal-directed push (cape.data.pusht), closed loop on the true poses: get behind the
-    block's centre of mass on the line to the goal's, going round the block rather than through it, push
-    along that line, then drive the pusher to the goal's pusher position. Like the generator, it does not
-    steer the angle."""
-
-    standoff = 95.0  # px behind the centre of mass: just outside the T (its far points are ~75 px out)
-    clearance = 85.0  # px: a path passing closer than this to the centre of mass goes round
-    near = 8.0  # px: block close enough, go for the pusher's goal
-    speed = 40.0  # px per model step while pushing, inside the generator's 15-50
-
-    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
-        s, g = self.sim.state(), self.ep.goal
-        com, goal_com = block_centre(s), block_centre(g)
-        delta = goal_com - com
-        dist = float(np.linalg.norm(delta))
-        if dist < self.near:
-            return clipped_move(s.agent, g.agent)[None].astype(np.float32)
-        direction = delta / dist
-        contact = com - self.standoff * direction
-        rel = com - s.agent
-        along, across = float(np.dot(rel, direction)), abs(float(rel[0] * direction[1] - rel[1] * direction[0]))
-        if across < 20.0 and 0.0 < along < self.standoff + 10.0:  # behind the block, on the line: push
-            return (min(self.speed, dist) * direction)[None].astype(np.float32)
-        return clipped_move(s.agent, self._waypoint(s.agent, com, contact))[None].astype(np.float32)
-
-    def _waypoint(self, agent: np.ndarray, com: np.ndarray, contact: np.ndarray) -> np.ndarray:
-        """`contact`, or, when the straight path would hit the block, a point up to 60° further round a
-        circle about the block, towards the contact's side."""
-        seg = contact - agent
-        u = float(np.clip(np.dot(com - agent, seg) / max(float(np.dot(seg, seg)), 1e-9), 0.0, 1.0))
-        if np.linalg.norm(agent + u * seg - com) >= self.clearance:
-            return contact
-        here = np.arctan2(*(agent - com)[::-1])
-        there = np.arctan2(*(contact - com)[::-1])
-        turn = float(np.clip((there - here + np.pi) % (2 * np.pi) - np.pi, -np.pi / 3, np.pi / 3))
-        return com + 1.1 * self.standoff * np.array([np.cos(here + turn), np.sin(here + turn)])
-
-
-def block_centre(state: PushTState) -> np.ndarray:
-    """The block's centre of mass in workspace px (its pose is the T's origin, on the bar's top edge)."""
-    return block_points(state.block[None], np.array([state.angle]), np.array([T_COM]))[0, 0]
+def spec_bounds(spec: EnvSpec) -> Bounds:
+    """The environment's action range as the planner's bounds (raw units)."""
+    return Bounds(spec.action_low, spec.action_high)
 
 
 class RecedingCEM:
@@ -181,16 +111,16 @@ class RecedingCEM:
         return torch.cat([rest, pad])[None]
 
     def _seed(self, t: int) -> int:
-        return int(np.random.SeedSequence([self.seed, self.episode, t]).generate_state(1)[0])
+        return plan_seed(self.seed, self.episode, t)
 
 
 class CapeMPC(RecedingCEM):
     """CEM on CAPE's predictions: plan from the current frame to the goal frame, execute m, replan."""
 
-    def __init__(self, model: CapeModel, opts: MPCOptions, seed: int) -> None:
+    def __init__(self, model: CapeModel, opts: MPCOptions, seed: int, bounds: Bounds | None = None) -> None:
         super().__init__(opts, seed)
-        self.model = model
-        self.bounds = Bounds.symmetric(MAX_MOVE, model.config.action_dim)
+        # `cape eval mpc` passes the environment's action range (`spec_bounds`); None: the planner's default
+        self.model, self.bounds = model, bounds
 
     def reset(self, ep: GoalEpisode) -> None:
         super().reset(ep)
@@ -206,40 +136,38 @@ class CapeMPC(RecedingCEM):
         return actions[0].numpy(), info.mean[0]
 
 
-def goal_distance(state: PushTState, goal: PushTState) -> float:
-    """The success test's terms as one cost: position error / 20 px + angle error / (pi/9); < 1 is inside."""
-    pos = float(np.linalg.norm(np.concatenate([state.agent - goal.agent, state.block - goal.block])))
-    return pos / SUCCESS_POS + angle_diff(state.angle, goal.angle) / SUCCESS_ANGLE
-
-
 class OracleMPC(RecedingCEM):
-    """CAPE's CEM schedule with the real simulator as the world model and `goal_distance` as the cost.
+    """CAPE's CEM schedule with the real simulator as the world model and `Env.goal_distance` as the cost.
 
-    Candidates live in units of `scale` px (sigma^0 = init_std * scale), bounded by ±80 px as CAPE's.
-    Each candidate is rolled out from the true current state (`PushTSim.advance`): ~0.7 ms per model step,
-    so it runs with fewer samples and iterations than CAPE (its options say which).
+    Candidates live in units of `scale` (default: half the largest action bound; PushT: 40 px, so
+    sigma^0 = init_std * 40 px), bounded by the environment's action range as CAPE's. Each candidate is
+    rolled out from the true current state (`Env.advance`; PushT: ~0.7 ms per model step), so it runs with
+    fewer samples and iterations than CAPE (its options say which).
     """
 
-    def __init__(self, sim: PushTSim, world: PushTSim, opts: MPCOptions, seed: int, scale: float = 40.0) -> None:
+    def __init__(self, env: Env, world: Env, opts: MPCOptions, seed: int, scale: float | None = None) -> None:
         super().__init__(opts, seed)
-        self.sim, self.world, self.scale = sim, world, scale
+        spec = env.spec
+        self.env, self.world = env, world
+        self.low, self.high = torch.tensor(spec.action_low), torch.tensor(spec.action_high)
+        self.scale = scale or max(map(abs, (*spec.action_low, *spec.action_high))) / 2
 
     def plan(self, frame: np.ndarray, cfg: CEMConfig, seed: int,
              warm: torch.Tensor | None) -> tuple[np.ndarray, torch.Tensor]:
-        start = self.sim.state()
-        mu = warm if warm is not None else torch.zeros(1, cfg.horizon, 2)
-        limit = torch.full((2,), MAX_MOVE / self.scale)
-        mean, _, _ = cem_loop(lambda cand: self._costs(start, cand, cfg), mu, cfg, [seed], (-limit, limit))
-        raw = (mean[0] * self.scale).clamp(-MAX_MOVE, MAX_MOVE).numpy()
+        start = self.env.state()
+        mu = warm if warm is not None else torch.zeros(1, cfg.horizon, len(self.low))
+        box = (self.low / self.scale, self.high / self.scale)
+        mean, _, _ = cem_loop(lambda cand: self._costs(start, cand, cfg), mu, cfg, [seed], box)
+        raw = (mean[0] * self.scale).clamp(self.low, self.high).numpy()
         return raw[: cfg.steps or cfg.horizon], mean[0]
 
-    def _costs(self, start: PushTState, cand: torch.Tensor, cfg: CEMConfig) -> torch.Tensor:
-        """cand (1, N, H, 2) in `scale` units -> (1, N) goal distance at the last step (or mean over steps)."""
+    def _costs(self, start: Any, cand: torch.Tensor, cfg: CEMConfig) -> torch.Tensor:
+        """cand (1, N, H, A) in `scale` units -> (1, N) goal distance at the last step (or mean over steps)."""
         out = torch.empty(cand.shape[:2])
         for n, seq in enumerate((cand[0] * self.scale).numpy().astype(np.float64)):
             state, costs = self.world.set_state(start), []
             for action in seq:
                 state = self.world.advance(action)
-                costs.append(goal_distance(state, self.ep.goal))
+                costs.append(self.world.goal_distance(state, self.ep.goal))
             out[0, n] = costs[-1] if cfg.cost == "final" else float(np.mean(costs))
         return out

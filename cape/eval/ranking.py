@@ -1,11 +1,12 @@
 """Does the model's planning cost prefer the actions that reach the goal? A check for `cape eval mpc`.
 
 For each goal episode, CAPE's planning cost (CEM's, in the plan's cost space and mode) of two action
-sequences from the start frame: the recorded actions, which reach the goal, and the pusher's straight line
-to the goal's pusher position, played open loop. The share that matters is taken over the goals the
-straight line does NOT reach (in the simulator): there, a cost that ranks the straight line first pulls CEM
-towards an outcome that fails, whichever candidates it samples. A heuristic of the model's cost, not a
-bound on the planner: CEM searches all sequences, not just these two.
+sequences from the start frame: the recorded actions, which reach the goal, and the environment's straight
+line to the goal (`Env.straight_line`; PushT: the pusher's, to the goal's pusher position), played open
+loop. The share that matters is taken over the goals the straight line does NOT reach (in the simulator):
+there, a cost that ranks the straight line first pulls CEM towards an outcome that fails, whichever
+candidates it samples. A heuristic of the model's cost, not a bound on the planner: CEM searches all
+sequences, not just these two.
 """
 
 from __future__ import annotations
@@ -18,13 +19,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from cape.data.pusht import clipped_move
 from cape.model import CapeModel
 from cape.plan.cem import CEMConfig, candidate_costs, goal_tokens
-from cape.sim.pusht import PushTSim, PushTState, reached
 
 if TYPE_CHECKING:
+    from cape.envs import Env
     from cape.eval.episodes import GoalEpisode
+
+__all__ = ["CostRanking", "rank_costs"]
 
 
 @dataclass(frozen=True)
@@ -71,18 +73,8 @@ class CostRanking:
                 f"{self.recorded_first(moving):.1f} % (n = {self.misses(moving)})")
 
 
-def straight_line(start: PushTState, goal: PushTState, steps: int) -> np.ndarray:
-    """(steps, 2) the straight-to-goal baseline's moves (`clipped_move`), played open loop from `start`."""
-    agent, moves = start.agent.copy(), []
-    for _ in range(steps):
-        move = clipped_move(agent, goal.agent)
-        moves.append(move)
-        agent = agent + move
-    return np.asarray(moves, dtype=np.float32)
-
-
 @torch.no_grad()
-def rank_costs(model: CapeModel, sim: PushTSim, episodes: Sequence[GoalEpisode], space: str,
+def rank_costs(model: CapeModel, env: Env, episodes: Sequence[GoalEpisode], space: str,
                cost: str = "final") -> CostRanking:
     """The model's cost of the recorded and of the straight-line actions, from each episode's start frame.
 
@@ -93,31 +85,31 @@ def rank_costs(model: CapeModel, sim: PushTSim, episodes: Sequence[GoalEpisode],
     if any(len(ep.recorded) > model.config.horizon for ep in episodes):
         return out
     for ep in episodes:
-        line = straight_line(ep.start, ep.goal, len(ep.recorded))
+        line = env.straight_line(ep.start, ep.goal, len(ep.recorded))
         cfg = CEMConfig(horizon=len(ep.recorded), space=space, cost=cost)
-        costs = _costs(model, sim, ep, np.stack([ep.recorded, line]), cfg)
+        costs = _costs(model, env, ep, np.stack([ep.recorded, line]), cfg)
         out.recorded.append(costs[0])
         out.straight.append(costs[1])
-        out.straight_reaches.append(_reaches(sim, ep, line))
+        out.straight_reaches.append(_reaches(env, ep, line))
     return out
 
 
-def _costs(model: CapeModel, sim: PushTSim, ep: GoalEpisode, moves: np.ndarray, cfg: CEMConfig) -> list[float]:
+def _costs(model: CapeModel, env: Env, ep: GoalEpisode, moves: np.ndarray, cfg: CEMConfig) -> list[float]:
     """moves: (S, H, A) raw action sequences -> the planner's cost of each from the episode's start frame."""
-    sim.set_state(ep.start)
-    ctx = model.context(torch.from_numpy(sim.render()[None]))
+    env.set_state(ep.start)
+    ctx = model.context(torch.from_numpy(env.render()[None]))
     goal = goal_tokens(model, model.context(torch.from_numpy(ep.goal_frame[None])), cfg.space)
     cand = model.normalize_actions(torch.from_numpy(moves.astype(np.float32)))[None]  # (1, S, H, A)
     return candidate_costs(model, ctx, goal, cand, cfg)[0].tolist()
 
 
-def _reaches(sim: PushTSim, ep: GoalEpisode, moves: np.ndarray) -> bool:
+def _reaches(env: Env, ep: GoalEpisode, moves: np.ndarray) -> bool:
     """Played open loop from the start state, do `moves` reach the goal at any step (the MPC success rule)?"""
-    state = sim.set_state(ep.start)
-    if reached(state, ep.goal):
+    state = env.set_state(ep.start)
+    if env.reached(state, ep.goal):
         return True
     for move in moves:
-        state = sim.step(move.astype(np.float64))
-        if reached(state, ep.goal):
+        state = env.step(move.astype(np.float64))
+        if env.reached(state, ep.goal):
             return True
     return False

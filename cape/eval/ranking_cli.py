@@ -1,8 +1,9 @@
-"""`cape eval ranking --env pusht`: the cost-ranking check of `cape eval mpc` alone, in seconds.
+"""`cape eval ranking --env ENV`: the cost-ranking check of `cape eval mpc` alone, in seconds.
 
 The same held-out goal episodes as `cape eval mpc` (same `--seed`, same generator), without the closed-loop
-runs: does the model's planning cost rank the recorded actions below the pusher's straight line on the goals
-that line misses? A quick check of a checkpoint before the minutes of an MPC run (cape/eval/ranking.py).
+runs: does the model's planning cost rank the recorded actions below the environment's straight line (PushT:
+the pusher's) on the goals that line misses? A quick check of a checkpoint before the minutes of an MPC run
+(cape/eval/ranking.py).
 
     cape eval ranking --env pusht --checkpoint runs/mine/model.safetensors --episodes 200 --seed 2
 """
@@ -12,16 +13,16 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from cape.envs import env_names, get_env
 from cape.eval.common import add_common_args, data_image_size, load_model, require_generated, write_json
-from cape.eval.episodes import GOAL_STEPS, STRIDE, make_episodes
+from cape.eval.episodes import GOAL_STEPS, make_episodes
 from cape.eval.ranking import CostRanking, rank_costs
 from cape.plan.cem import COST_MODES, COST_SPACES
-from cape.sim.pusht import PushTSim
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("ranking", help="does the model's cost prefer the recorded actions to a straight line?")
-    p.add_argument("--env", default="pusht", choices=["pusht"])
+    p.add_argument("--env", default="pusht", choices=env_names(), help="the environment (cape/envs)")
     add_common_args(p, episodes=200)
     p.add_argument("--space", choices=list(COST_SPACES), default="latent", help="cost space (default: latent)")
     p.add_argument("--cost", choices=list(COST_MODES), default="final", help="final step or all (default: final)")
@@ -36,11 +37,10 @@ def run(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise ValueError(f"--episodes {args.episodes}: must be >= 1")
     model = load_model(args.checkpoint, args.threads, args.bf16)
-    size = data_image_size(model, args.image_size)
-    sim = PushTSim(image_size=size, stride=STRIDE)
-    episodes = make_episodes(sim, args.seed, args.episodes, size, args.goal_steps)
+    env = get_env(args.env)(data_image_size(model, args.image_size))
+    episodes = make_episodes(env, args.seed, args.episodes, args.goal_steps)
     moving = [e.block_moving for e in episodes]
-    ranking = rank_costs(model, sim, episodes, args.space, args.cost)
+    ranking = rank_costs(model, env, episodes, args.space, args.cost)
     print(f"cost ranking: {len(episodes)} goal episodes (seed {args.seed}, {sum(moving)} block-moving), "
           f"space {args.space}, cost {args.cost}")
     print(ranking.describe(moving))

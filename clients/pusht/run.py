@@ -15,9 +15,10 @@ relative); a server that reports none gets PushT's (5 steps, +-80 px, 96 px fram
 
 The episodes are `cape eval mpc --seed 1`'s held-out goals, exported by `cape eval episodes` into
 episodes_seed1.json beside this file (`--episodes-file` for others). Everything else is `cape eval mpc`'s
-protocol: its success test (`reached`), receding-horizon schedule (`schedule`), per-step planner seeds
-(`plan_seed`) and warm starts. With the same checkpoint, the per-episode outcomes match `cape eval mpc`'s
-(tests/clients/test_pusht.py checks it).
+protocol: its success test (`reached`), receding-horizon schedule and per-step planner seeds (`plan_schedule`,
+`plan_seed` and `success_rate` from cape_client.mpc: the very functions cape eval mpc uses) and warm starts.
+With the same checkpoint, the per-episode outcomes match `cape eval mpc`'s (tests/clients/test_pusht.py
+checks it).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ import gym_pusht  # noqa: F401  (registers gym_pusht/PushT-v0 with gymnasium)
 import gymnasium as gym
 import numpy as np
 from cape_client import CapeClient, InfoResponse, PlanResult, image_bytes, shift_plan
-from cape_client.mpc import Pad
+from cape_client.mpc import Pad, plan_schedule, plan_seed, success_rate
 from PIL import Image
 from pydantic import BaseModel, Field
 
@@ -154,17 +155,6 @@ class Options:
                 f"space={self.space}")
 
 
-def schedule(opts: Options, goal_steps: int, t: int) -> tuple[int, int]:
-    """(horizon, steps to execute) of the plan made at model step t (`MPCOptions.schedule`)."""
-    horizon = max(1, min(opts.horizon, goal_steps - t)) if opts.shrink else opts.horizon
-    return horizon, min(opts.execute, horizon)
-
-
-def plan_seed(seed: int, episode: int, t: int) -> int:
-    """One seed per (run seed, episode, model step), as cape eval mpc's: reruns give the same plans."""
-    return int(np.random.SeedSequence([seed, episode, t]).generate_state(1)[0])
-
-
 @dataclass
 class Latency:
     """One plan's times in ms: client round trip, and the server's own total and CEM time."""
@@ -189,8 +179,9 @@ class RemoteMPC:
 
     def act(self, frame: np.ndarray, t: int) -> np.ndarray:
         """(m, 2) relative moves in px."""
-        horizon, steps = schedule(self.opts, self.protocol.goal_steps, t)
-        o, warm = self.opts, self._warm_start(horizon)
+        o = self.opts
+        horizon, steps = plan_schedule(o.horizon, o.execute, o.shrink, self.protocol.goal_steps, t)
+        warm = self._warm_start(horizon)
         result = self.client.plan(frame, self.goal, horizon=horizon, steps=steps, samples=o.samples,
                                   elites=o.elites, iterations=o.iterations, cost=o.cost, space=o.space,
                                   seed=plan_seed(self.protocol.seed, self.episode, t), bounds=self.bounds,
@@ -274,17 +265,13 @@ def print_episode(i: int, ep: Episode, r: EpisodeResult) -> None:
           flush=True)
 
 
-def success_rate(results: list[EpisodeResult], mask: list[bool] | None = None) -> float:
-    picked = [r.success for r, m in zip(results, mask or [True] * len(results), strict=True) if m]
-    return 100.0 * float(np.mean(picked)) if picked else float("nan")
-
-
 def print_summary(results: list[EpisodeResult], data: EpisodesFile) -> None:
     moving = [e.block_moving for e in data.episodes]
     client = np.asarray([x.client for r in results for x in r.latencies])
     server = np.asarray([x.server for r in results for x in r.latencies])
-    print(f"\nsuccess {success_rate(results):.1f} % of {len(results)} episodes; block-moving "
-          f"{success_rate(results, moving):.1f} % (n={sum(moving)})")
+    successes = [r.success for r in results]
+    print(f"\nsuccess {success_rate(successes):.1f} % of {len(results)} episodes; block-moving "
+          f"{success_rate(successes, moving):.1f} % (n={sum(moving)})")
     if client.size:
         steps = sum(r.steps for r in results)
         print(f"latency per step (planning wait, client side): {client.sum() / max(steps, 1):.1f} ms")
@@ -295,10 +282,10 @@ def print_summary(results: list[EpisodeResult], data: EpisodesFile) -> None:
 
 def report(results: list[EpisodeResult], data: EpisodesFile, opts: Options, contract: Contract,
            args: argparse.Namespace, info: InfoResponse) -> dict[str, Any]:
-    moving = [e.block_moving for e in data.episodes]
+    moving, successes = [e.block_moving for e in data.episodes], [r.success for r in results]
     return {
-        "success_rate": success_rate(results), "episodes": len(results),
-        "block_moving_success_rate": success_rate(results, moving), "options": asdict(opts),
+        "success_rate": success_rate(successes), "episodes": len(results),
+        "block_moving_success_rate": success_rate(successes, moving), "options": asdict(opts),
         "contract": asdict(contract), "protocol": {**data.protocol.model_dump(), "max_steps": args.max_steps,
                                                    "episodes_file": str(args.episodes_file), "url": args.url,
                                                    "checkpoint_sha256": info.checkpoint_sha256},

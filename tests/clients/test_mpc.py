@@ -1,10 +1,14 @@
-"""MPCController: queues the planned actions, replans every m steps, warm-starts from the shifted plan."""
+"""MPCController: queues the planned actions, replans every m steps, warm-starts from the shifted plan; and the
+closed-loop protocol's rules that `cape eval mpc` and clients/pusht/run.py share (plan schedule, seeds, rate)."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pytest
 from cape_client import CapeClient, MPCController, shift_plan
+from cape_client.mpc import plan_schedule, plan_seed, success_rate
 
 PLAN = np.arange(8, dtype=np.float32).reshape(4, 2)  # rows [0 1] [2 3] [4 5] [6 7]
 
@@ -76,3 +80,29 @@ def test_controller_without_warm_start_and_default_horizon(server, frames) -> No
             assert ctl.act(f).shape == (2,)
         assert ctl.plans == 3 and ctl.warm_start() is None
         assert ctl.last.plan.shape == (client.info().horizon, 2)  # the server's default horizon
+
+
+@pytest.mark.parametrize(("horizon", "execute", "shrink", "goal_steps", "expected"), [
+    (5, 5, True, 5, [(5, 5), (4, 4), (3, 3), (2, 2), (1, 1), (1, 1), (1, 1)]),  # shrinks to the goal, then 1
+    (5, 2, True, 5, [(5, 2), (4, 2), (3, 2), (2, 2), (1, 1), (1, 1), (1, 1)]),  # executes at most m
+    (3, 1, False, 5, [(3, 1)] * 7),  # a fixed horizon
+    (5, 5, True, 10, [(5, 5)] * 6 + [(4, 4)]),  # a farther goal shrinks later
+])
+def test_plan_schedule(horizon, execute, shrink, goal_steps, expected) -> None:
+    assert [plan_schedule(horizon, execute, shrink, goal_steps, t) for t in range(7)] == expected
+
+
+def test_plan_seed_is_one_per_episode_and_step_and_reproducible() -> None:
+    seeds = {plan_seed(7, episode, t) for episode in range(3) for t in range(20)}
+    assert len(seeds) == 60 and all(0 <= s < 2**32 for s in seeds)
+    assert plan_seed(7, 1, 3) == plan_seed(7, 1, 3) != plan_seed(8, 1, 3)
+    assert plan_seed(7, 1, 3) == int(np.random.SeedSequence([7, 1, 3]).generate_state(1)[0])  # documented rule
+
+
+def test_success_rate_over_a_mask() -> None:
+    successes = [True, False, True, True]
+    assert success_rate(successes) == 75.0
+    assert success_rate(successes, [True, True, False, False]) == 50.0
+    assert math.isnan(success_rate(successes, [False] * 4)) and math.isnan(success_rate([]))
+    with pytest.raises(ValueError):
+        success_rate(successes, [True])  # a mask of another length is a bug, not a subset

@@ -1,11 +1,12 @@
 """The PushT runner (clients/pusht/run.py) plays `cape eval mpc`'s protocol with only cape_client and gym-pusht.
 
-Levels: the exported episodes are cape eval mpc's and gym-pusht's public API lands on them and steps them
-exactly as `PushTSim` does (states and pixels); the runner's defaults, schedule, seeds and success test equal
-cape eval mpc's; the HTTP policy's actions equal the in-process planner's step by step (same checkpoint, same
-seeds, PNG is lossless); and the two command lines give the same per-episode outcomes, the runner with cape
-and torch unimportable (and, slow, in a fresh venv holding only cape-client and gym-pusht). A tiny random
-model mostly fails, so the action-level check is the one with teeth.
+Levels: the exported episodes are cape eval mpc's and gym-pusht's public API lands on them and steps them exactly
+as `PushTSim` does (states and pixels); the runner's defaults and success test equal cape eval mpc's (its
+schedule, seeds and success rate are cape eval mpc's own functions, from cape_client.mpc); the HTTP policy's
+actions equal the in-process planner's step by step (same checkpoint, same seeds, PNG is lossless); and the two
+command lines give the same per-episode outcomes, the runner with cape and torch unimportable (and, slow, in a
+fresh venv holding only cape-client and gym-pusht). A tiny random model mostly fails, so the action-level check is
+the one with teeth.
 """
 
 from __future__ import annotations
@@ -25,11 +26,12 @@ import numpy as np
 import pytest
 from cape_client import CapeClient
 
+from cape.envs.pusht import SPEC, PushT
 from cape.eval.common import load_model
-from cape.eval.episodes import STRIDE, GoalEpisode, make_episodes
+from cape.eval.episodes import GoalEpisode, make_episodes
 from cape.eval.episodes_cli import FORMAT, export
 from cape.eval.mpc import run_episode
-from cape.eval.policies import CapeMPC, MPCOptions
+from cape.eval.policies import CapeMPC, MPCOptions, spec_bounds
 from cape.sim.pusht import PushTSim, PushTState, reached
 from clients.pusht import run as runner
 from tests.clients.conftest import server_settings
@@ -66,12 +68,12 @@ def runner_episodes(data: dict[str, Any]) -> runner.EpisodesFile:
 @pytest.fixture(scope="module")
 def exported() -> tuple[dict[str, Any], list[GoalEpisode]]:
     """`cape eval episodes --seed 3 --episodes 4` and `cape eval mpc`'s own episodes of the same seed."""
-    return export(3, 4), make_episodes(PushTSim(96, STRIDE), 3, 4, 96)
+    return export(3, 4), make_episodes(PushT(96), 3, 4)
 
 
 def test_exported_episodes_are_cape_eval_mpcs(exported: tuple[dict[str, Any], list[GoalEpisode]]) -> None:
     data, episodes = exported
-    assert data["protocol"]["goal_steps"] == 5 and data["protocol"]["hold_steps"] == STRIDE
+    assert data["protocol"]["goal_steps"] == 5 and data["protocol"]["hold_steps"] == SPEC.hold_steps
     for rec, ep in zip(data["episodes"], episodes, strict=True):
         assert rec["start"] == ep.start.vector.tolist() and rec["goal"] == ep.goal.vector.tolist()
         assert rec["block_moving"] == ep.block_moving
@@ -81,7 +83,7 @@ def test_exported_episodes_are_cape_eval_mpcs(exported: tuple[dict[str, Any], li
 def test_gym_pusht_lands_on_the_episodes_and_renders_their_goal_frames(
         exported: tuple[dict[str, Any], list[GoalEpisode]]) -> None:
     data, episodes = exported
-    env, sim = runner.make_env(96), PushTSim(96, STRIDE)
+    env, sim = runner.make_env(96), PushTSim(96, SPEC.hold_steps)
     for ep, goal in zip(runner_episodes(data).episodes, episodes, strict=True):
         np.testing.assert_array_equal(runner.goal_frame(env, ep), goal.goal_frame)
         _, info = env.reset(options={"reset_to_state": ep.start_reset})
@@ -97,7 +99,7 @@ def test_hold_steps_gym_pusht_as_cape_sim_does_pixel_for_pixel(
     """The runner's relative -> absolute mapping and 5-step hold = PushTSim.step, to the last bit and pixel,
     including moves that the table's edge clips."""
     data, episodes = exported
-    env, sim, rng = runner.make_env(96), PushTSim(96, STRIDE), np.random.default_rng(0)
+    env, sim, rng = runner.make_env(96), PushTSim(96, SPEC.hold_steps), np.random.default_rng(0)
     for ep, goal in zip(runner_episodes(data).episodes, episodes, strict=True):
         obs, _ = env.reset(options={"reset_to_state": ep.start_reset})
         sim.set_state(goal.start)
@@ -123,24 +125,12 @@ def test_defaults_and_pusht_facts_equal_cape_eval_mpcs() -> None:
     opts = runner.Options()
     assert {f.name: getattr(opts, f.name) for f in dataclasses.fields(opts)} == {
         f.name: getattr(MPCOptions(), f.name) for f in dataclasses.fields(opts)}
-    assert runner.PUSHT.hold_steps == STRIDE and runner.PUSHT.high == (MAX_MOVE, MAX_MOVE) == tuple(
+    assert runner.PUSHT.hold_steps == SPEC.hold_steps and runner.PUSHT.high == (MAX_MOVE, MAX_MOVE) == tuple(
         -x for x in runner.PUSHT.low)
 
 
 def as_runner(opts: MPCOptions) -> runner.Options:
     return runner.Options(**{f.name: getattr(opts, f.name) for f in dataclasses.fields(runner.Options)})
-
-
-@pytest.mark.parametrize("opts", [MPCOptions(), MPCOptions(horizon=3, execute=1, shrink=False),
-                                  MPCOptions(horizon=5, execute=2, shrink=True), MPCOptions(goal_steps=10)])
-def test_schedule_and_seeds_equal_cape_mpc(tiny_checkpoint: Path, opts: MPCOptions) -> None:
-    cape_mpc = CapeMPC(load_model(tiny_checkpoint), opts, seed=7)
-    for episode in range(2):
-        cape_mpc.episode = episode
-        for t in range(16):
-            cfg = cape_mpc.config(t)
-            assert runner.schedule(as_runner(opts), opts.goal_steps, t) == (cfg.horizon, cfg.steps)
-            assert runner.plan_seed(7, episode, t) == cape_mpc._seed(t)
 
 
 def test_success_test_equals_cape_eval_mpcs() -> None:
@@ -194,8 +184,9 @@ class Recorder:
 def test_http_runner_plans_and_plays_what_cape_eval_mpc_does(
         fp32_server: LiveServer, tiny_checkpoint: Path, exported: tuple[dict[str, Any], list[GoalEpisode]]) -> None:
     data, episodes = runner_episodes(exported[0]), exported[1]
-    opts, sim = MPCOptions(**SMALL), PushTSim(image_size=96, stride=STRIDE)
-    local = Recorder(CapeMPC(load_model(tiny_checkpoint, threads=1), opts, seed=3))  # as the server's worker
+    opts, sim = MPCOptions(**SMALL), PushT(image_size=96)
+    local = Recorder(CapeMPC(load_model(tiny_checkpoint, threads=1), opts, seed=3,  # as the server's worker
+                             bounds=spec_bounds(SPEC)))
     env = runner.make_env(96)
     with CapeClient(fp32_server.url) as client:
         remote = Recorder(runner.RemoteMPC(client, as_runner(opts), runner.PUSHT, data.protocol, pad="zero"))

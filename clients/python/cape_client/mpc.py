@@ -10,6 +10,10 @@ the request: the previous plan (H x A, raw units) shifted by the steps executed 
 zeros (`pad="zero"`, the default: raw zero, which is the CEM prior's mean when actions are zero-mean, and
 "hold still" for relative actions such as PushT's), with its own last row (`pad="last"`), or with a vector
 you give (e.g. your data's action mean).
+
+The closed-loop protocol's rules live here too, torch-free, so that `cape eval mpc` (in process) and a
+runner that has only this package (clients/pusht/run.py) play one protocol: `plan_schedule` (the shrinking
+horizon), `plan_seed` (one planner seed per episode and step) and `success_rate`.
 """
 
 from __future__ import annotations
@@ -25,6 +29,25 @@ from cape_client.images import ImageLike, image_bytes
 from cape_client.results import PlanResult
 
 Pad = Literal["zero", "last"] | Sequence[float] | np.ndarray
+
+
+def plan_schedule(horizon: int, execute: int, shrink: bool, goal_steps: int, t: int) -> tuple[int, int]:
+    """(horizon, steps to execute) of the plan made at model step t: plan `horizon` actions, shrunk with
+    `shrink` to the steps left to a goal `goal_steps` ahead (at least 1), and execute up to `execute`."""
+    planned = max(1, min(horizon, goal_steps - t)) if shrink else horizon
+    return planned, min(execute, planned)
+
+
+def plan_seed(seed: int, episode: int, t: int) -> int:
+    """The planner seed of model step t of episode `episode` in a run seeded `seed`: reruns give the same plans."""
+    return int(np.random.SeedSequence([seed, episode, t]).generate_state(1)[0])
+
+
+def success_rate(successes: Sequence[bool], mask: Sequence[bool] | None = None) -> float:
+    """% of the episodes in `mask` (all when None) that succeeded; NaN when none is picked."""
+    keep = mask if mask is not None else [True] * len(successes)
+    picked = [s for s, m in zip(successes, keep, strict=True) if m]
+    return 100.0 * float(np.mean(picked)) if picked else float("nan")
 
 
 def shift_plan(plan: np.ndarray, executed: int, horizon: int | None = None, pad: Pad = "zero") -> np.ndarray:

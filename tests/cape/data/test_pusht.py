@@ -11,7 +11,9 @@ pytest.importorskip("gym_pusht")
 
 from cape.cli import main
 from cape.data import open_dataset
-from cape.data.pusht import Trajectory, block_moving_share, episode_seeds, generate_episode, rollout
+from cape.data.generate import episode_seeds, moving_share
+from cape.data.pusht import Trajectory, generate_episode, rollout
+from cape.envs.pusht import PushT
 from cape.sim.pusht import ACTION_NAMES, PushTSim, PushTState
 
 pytestmark = pytest.mark.integration
@@ -41,7 +43,7 @@ def test_documented_shapes(episodes: list[Trajectory]) -> None:
 def test_block_moves_often(episodes: list[Trajectory]) -> None:
     states = np.concatenate([t.states for t in episodes])
     ends = np.cumsum([len(t.states) for t in episodes])
-    assert block_moving_share(states, ends) > 0.25
+    assert moving_share(PushT(SIZE, STRIDE), states, ends) > 0.25
 
 
 def test_same_seed_same_episode(episodes: list[Trajectory]) -> None:

@@ -21,9 +21,8 @@ def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def sim():
-    """A 32 px gym-pusht simulator at the protocol's stride (skips where gym-pusht is not installed)."""
+    """The PushT environment at 32 px and the protocol's stride (skips where gym-pusht is not installed)."""
     pytest.importorskip("gym_pusht")
-    from cape.eval.episodes import STRIDE
-    from cape.sim.pusht import PushTSim
+    from cape.envs.pusht import PushT
 
-    return PushTSim(image_size=32, stride=STRIDE)
+    return PushT(image_size=32)

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from cape.cli import main
-from cape.eval.episodes import STRIDE, make_episodes
+from cape.envs.pusht import PushT
+from cape.eval.episodes import make_episodes
 from cape.eval.episodes_cli import check_reset, reset_to_state
-from cape.sim.pusht import PushTSim, PushTState
+from cape.sim.pusht import PushTState
 
 
 def test_writes_the_episodes_cape_eval_mpc_plays(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -19,7 +20,7 @@ def test_writes_the_episodes_cape_eval_mpc_plays(tmp_path: Path, capsys: pytest.
     assert main(["eval", "episodes", "--seed", "2", "--episodes", "3", "--goal-steps", "4", "--out", str(out)]) == 0
     assert f"wrote {out}" in capsys.readouterr().out
     data = json.loads(out.read_text())
-    episodes = make_episodes(PushTSim(96, STRIDE), 2, 3, 96, goal_steps=4)
+    episodes = make_episodes(PushT(96), 2, 3, goal_steps=4)
     assert data["protocol"]["seed"] == 2 and data["protocol"]["goal_steps"] == 4 and data["protocol"]["max_steps"] == 12
     assert [e["goal"] for e in data["episodes"]] == [e.goal.vector.tolist() for e in episodes]
     assert [e["seed"] for e in data["episodes"]] == [{"entropy": 2, "spawn_key": [i]} for i in range(3)]
@@ -32,7 +33,7 @@ def test_no_episodes_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[st
 
 
 def test_a_reset_vector_that_misses_its_state_is_caught() -> None:
-    sim = PushTSim(96, STRIDE)
+    sim = PushT(96)
     state = PushTState(np.array([100.0, 200.0, 250.0, 260.0, 1.2]))
     check_reset(sim, reset_to_state(state), state.vector.tolist())  # lands
     with pytest.raises(RuntimeError, match=r"lands .* away"):

@@ -14,30 +14,33 @@ pytest.importorskip("gym_pusht")
 
 from cape import load_checkpoint
 from cape.cli import main
-from cape.eval.episodes import GOAL_STEPS, STRIDE, is_block_moving, make_episodes
-from cape.eval.mpc import baselines, goal_errors
+from cape.envs.pusht import PushT, goal_errors, is_block_moving
+from cape.eval.episodes import GOAL_STEPS, make_episodes
+from cape.eval.mpc import baselines
 from cape.eval.policies import CapeMPC, MPCOptions
-from cape.sim.pusht import SUCCESS_ANGLE, SUCCESS_POS, PushTSim, PushTState
+from cape.sim.pusht import SUCCESS_ANGLE, SUCCESS_POS, PushTState
 
 pytestmark = pytest.mark.integration
 
 
-def test_replay_reaches_every_goal_and_goal_frames_match(sim: PushTSim) -> None:
-    episodes = make_episodes(sim, seed=5, episodes=8, image_size=32)
+def test_replay_reaches_every_goal_and_goal_frames_match(sim: PushT) -> None:
+    episodes = make_episodes(sim, seed=5, episodes=8)
     assert all(e.frame_error == 0.0 for e in episodes)  # rendering the goal state gives the recorded frame
     assert all(e.recorded.shape == (GOAL_STEPS, 2) for e in episodes)
     results = baselines(sim, episodes, max_steps=3 * GOAL_STEPS)
     assert all(r.success for r in results["replay"].results)
     assert all(r.steps <= GOAL_STEPS for r in results["replay"].results)
     for r in results["replay"].results:  # the final errors are those of a reached goal
-        assert np.hypot(r.agent_px, r.block_px) < SUCCESS_POS and r.angle_rad < SUCCESS_ANGLE
+        errors = r.errors
+        assert np.hypot(errors["agent_px"], errors["block_px"]) < SUCCESS_POS and errors["angle_rad"] < SUCCESS_ANGLE
     assert results["do_nothing"].rate() <= results["replay"].rate()
 
 
 def test_goal_errors() -> None:
     state = PushTState(np.array([100.0, 100.0, 200.0, 200.0, 0.1]))
     goal = PushTState(np.array([103.0, 104.0, 200.0, 188.0, 2 * np.pi - 0.1]))
-    assert goal_errors(state, goal) == pytest.approx((5.0, 12.0, 0.2))  # the angle error wraps around
+    expected = {"agent_px": 5.0, "block_px": 12.0, "angle_rad": 0.2}  # the angle error wraps around
+    assert goal_errors(state, goal) == pytest.approx(expected)
 
 
 def test_block_moving() -> None:
@@ -96,5 +99,5 @@ def test_variant_grid_and_cost_space(tiny_checkpoint: Path) -> None:
     model = load_checkpoint(tiny_checkpoint)
     for space, dim in (("latent", model.config.d_model), ("projected", model.config.proj_dim)):
         mpc = CapeMPC(model, MPCOptions(space=space), seed=0)
-        mpc.reset(make_episodes(PushTSim(image_size=32, stride=STRIDE), 3, 1, 32)[0])
+        mpc.reset(make_episodes(PushT(image_size=32), 3, 1)[0])
         assert mpc.goal.shape == (1, dim) and mpc.config(0).space == space

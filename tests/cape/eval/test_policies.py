@@ -11,27 +11,28 @@ import pytest
 pytest.importorskip("gym_pusht")
 
 from cape.cli import main
-from cape.eval.episodes import STRIDE, make_episodes
+from cape.envs.pusht import PrivilegedPusher, PushT, block_centre, goal_distance
+from cape.eval.episodes import make_episodes
 from cape.eval.mpc import evaluate
-from cape.eval.policies import MPCOptions, OracleMPC, PrivilegedPusher, block_centre, goal_distance
+from cape.eval.policies import MPCOptions, OracleMPC
 from cape.eval.stats import mcnemar_p
-from cape.sim.pusht import PushTSim, PushTState, reached
+from cape.sim.pusht import PushTState, reached
 
 pytestmark = pytest.mark.integration
 
 
-def test_advance_is_step_without_the_reward(sim: PushTSim) -> None:
-    other = PushTSim(image_size=32, stride=STRIDE)
+def test_advance_is_step_without_the_reward(sim: PushT) -> None:
+    other = PushT(image_size=32)
     rng = np.random.default_rng(0)
     other.set_state(sim.reset(rng))
     for action in rng.uniform(-80, 80, (15, 2)):
         assert np.array_equal(sim.step(action).vector, other.advance(action).vector)
 
 
-def test_oracle_reaches_goals_with_the_true_dynamics(sim: PushTSim) -> None:
-    episodes = make_episodes(sim, seed=7, episodes=4, image_size=32)
+def test_oracle_reaches_goals_with_the_true_dynamics(sim: PushT) -> None:
+    episodes = make_episodes(sim, seed=7, episodes=4)
     opts = MPCOptions(samples=32, elites=6, iterations=4)
-    oracle = OracleMPC(sim, PushTSim(image_size=32, stride=STRIDE), opts, seed=0)
+    oracle = OracleMPC(sim, PushT(image_size=32), opts, seed=0)
     result = evaluate(sim, episodes, oracle, "oracle", max_steps=15)
     assert result.rate() >= 75.0 and all(r.plans >= 1 for r in result.results)
 
@@ -44,10 +45,10 @@ def test_goal_distance_is_below_one_only_inside_the_success_test() -> None:
     assert goal_distance(far, goal) > 1 and not reached(far, goal)
 
 
-def test_privileged_pusher_moves_the_block_towards_its_goal(sim: PushTSim) -> None:
+def test_privileged_pusher_moves_the_block_towards_its_goal(sim: PushT) -> None:
     start = PushTState(np.array([120.0, 150.0, 250.0, 250.0, 0.0]))  # the T's bar on top, its flat face free
     goal = PushTState(np.array([250.0, 250.0, 250.0, 330.0, 0.0]))
-    episodes = make_episodes(sim, seed=7, episodes=1, image_size=32)
+    episodes = make_episodes(sim, seed=7, episodes=1)
     ep = type(episodes[0])(start, goal, episodes[0].goal_frame, episodes[0].recorded, True, 0.0)
     pusher = PrivilegedPusher(sim)
     pusher.reset(ep)
@@ -58,13 +59,13 @@ def test_privileged_pusher_moves_the_block_towards_its_goal(sim: PushTSim) -> No
     assert np.linalg.norm(block_centre(state) - block_centre(goal)) < 0.5 * before
 
 
-def test_longer_goals_and_schedule(sim: PushTSim) -> None:
-    episodes = make_episodes(sim, seed=7, episodes=2, image_size=32, goal_steps=10)
+def test_longer_goals_and_schedule(sim: PushT) -> None:
+    episodes = make_episodes(sim, seed=7, episodes=2, goal_steps=10)
     assert all(e.recorded.shape == (10, 2) for e in episodes)
     opts = MPCOptions(horizon=5, execute=5, goal_steps=10)
     assert [opts.schedule(t)[0] for t in (0, 5, 8, 9, 12)] == [5, 5, 2, 1, 1]
     with pytest.raises(ValueError, match="goal_steps=0"):
-        make_episodes(sim, seed=7, episodes=1, image_size=32, goal_steps=0)
+        make_episodes(sim, seed=7, episodes=1, goal_steps=0)
 
 
 def test_mcnemar_exact() -> None:

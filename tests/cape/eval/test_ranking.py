@@ -14,10 +14,11 @@ pytest.importorskip("gym_pusht")
 
 from cape import load_checkpoint
 from cape.data.pusht import MAX_MOVE
-from cape.eval.episodes import STRIDE, make_episodes
-from cape.eval.ranking import CostRanking, rank_costs, straight_line
+from cape.envs.pusht import PushT, straight_line
+from cape.eval.episodes import make_episodes
+from cape.eval.ranking import CostRanking, rank_costs
 from cape.plan.cem import CEMConfig, candidate_costs, goal_tokens
-from cape.sim.pusht import PushTSim, PushTState
+from cape.sim.pusht import PushTState
 
 
 def test_straight_line_reaches_the_goal_pusher_in_clipped_moves() -> None:
@@ -55,8 +56,8 @@ def _planner_cost(model, sim, ep, moves: np.ndarray, cost: str) -> float:
 @pytest.mark.parametrize("cost", ["final", "all"])
 def test_rank_costs_are_the_planners_costs(tiny_checkpoint: Path, cost: str) -> None:
     model = load_checkpoint(tiny_checkpoint)
-    sim = PushTSim(image_size=32, stride=STRIDE)
-    episodes = make_episodes(sim, seed=4, episodes=3, image_size=32)
+    sim = PushT(image_size=32)
+    episodes = make_episodes(sim, seed=4, episodes=3)
     ranking = rank_costs(model, sim, episodes, "latent", cost)
     assert len(ranking.recorded) == len(ranking.straight) == len(ranking.straight_reaches) == 3
     for i, ep in enumerate(episodes):  # recompute both costs the way CEM would
@@ -70,8 +71,8 @@ def test_straight_reaches_is_the_simulators_verdict(tiny_checkpoint: Path) -> No
     from cape.sim.pusht import reached
 
     model = load_checkpoint(tiny_checkpoint)
-    sim = PushTSim(image_size=32, stride=STRIDE)
-    episodes = make_episodes(sim, seed=4, episodes=6, image_size=32)
+    sim = PushT(image_size=32)
+    episodes = make_episodes(sim, seed=4, episodes=6)
     ranking = rank_costs(model, sim, episodes, "latent")
     for ep, hit in zip(episodes, ranking.straight_reaches, strict=True):
         moves = straight_line(ep.start, ep.goal, 5)
@@ -84,8 +85,8 @@ def test_a_model_shorter_than_the_goal_is_not_ranked() -> None:
     from cape import CapeConfig, CapeModel
 
     model = CapeModel(CapeConfig.preset("tiny")).eval()  # horizon 4 < the goal's 5 steps
-    sim = PushTSim(image_size=16, stride=STRIDE)
-    ranking = rank_costs(model, sim, make_episodes(sim, seed=4, episodes=2, image_size=16), "latent")
+    sim = PushT(image_size=16)
+    ranking = rank_costs(model, sim, make_episodes(sim, seed=4, episodes=2), "latent")
     assert ranking.recorded == [] and math.isnan(ranking.recorded_first([True, False]))
     assert ranking.summary([True, False])["straight_misses"] == 0
     assert "not measured" in ranking.describe([True, False])
@@ -102,8 +103,8 @@ def test_eval_ranking_command_matches_the_mpc_episodes(tiny_checkpoint: Path, tm
     assert main(argv) == 0
     assert "straight line misses" in capsys.readouterr().out
     data = json.loads(out.read_text())
-    model, sim = load_checkpoint(tiny_checkpoint), PushTSim(image_size=32, stride=STRIDE)
-    episodes = make_episodes(sim, seed=4, episodes=4, image_size=32)  # the checkpoint's data_info size
+    model, sim = load_checkpoint(tiny_checkpoint), PushT(image_size=32)
+    episodes = make_episodes(sim, seed=4, episodes=4)  # the checkpoint's data_info size
     expected = rank_costs(model, sim, episodes, "latent").summary([e.block_moving for e in episodes])
     assert data["episodes"] == 4 and data["straight_misses"] == expected["straight_misses"]
     assert data["median_cost"] == pytest.approx(expected["median_cost"])

@@ -12,7 +12,7 @@ pytest.importorskip("gym_pusht")
 
 from cape.config import CapeConfig
 from cape.data import open_dataset
-from cape.data.pusht import GeneratorConfig, generate_dataset
+from cape.data.generate import GeneratorConfig, generate_dataset
 from cape.errors import CapeInputError
 from cape.train.hard_negatives import PushTHardNegatives
 from cape.train.trainer import TrainConfig, Trainer
@@ -23,7 +23,8 @@ pytestmark = pytest.mark.integration
 @pytest.fixture(scope="module")
 def pusht_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("pusht") / "p.safetensors"
-    generate_dataset(GeneratorConfig(episodes=4, steps=8, image_size=32, workers=1, seed=3), out, progress=False)
+    cfg = GeneratorConfig(episodes=4, steps=8, image_size=32, workers=1, seed=3)
+    generate_dataset("pusht", cfg, out, progress=False)
     return out
 
 

@@ -1,0 +1,165 @@
+"""What an environment gives CAPE's data and evaluation commands: the `Env` protocol and its facts.
+
+An environment is a simulator at model-step granularity (one `step` = one model action, held for the
+contract's `hold_steps` simulator steps) together with what the closed-loop protocol asks of it: the success
+test against a goal state, the goal errors reported per episode, whether the task's objects moved, a scripted
+policy that generates training data, and its own baselines. `cape data ENV`, `cape eval mpc --env ENV` and
+`cape eval ranking --env ENV` use nothing else, so a new environment is one module that implements this and
+calls `cape.envs.register_env` (docs/design.md).
+
+States are the environment's own type; all the generic code reads is `state.vector`, the (S,) float64 vector
+in `EnvSpec.state_names` order that datasets record in their `state` column.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from cape.contract import ActionContract
+
+if TYPE_CHECKING:
+    from cape.eval.episodes import GoalEpisode
+
+__all__ = ["Baseline", "DoNothing", "Env", "EnvSpec", "EnvState", "Policy", "Trajectory"]
+
+
+class EnvState(Protocol):
+    """An environment's state: anything with its (S,) float64 vector in `EnvSpec.state_names` order."""
+
+    @property
+    def vector(self) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """One generated episode: T actions and the T + 1 frames and states around them."""
+
+    frames: np.ndarray  # (T + 1, S, S, 3) uint8
+    actions: np.ndarray  # (T, A) float32, in the contract's units
+    states: np.ndarray  # (T + 1, state dim) float32, in `EnvSpec.state_names` order
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """The facts of an environment that do not depend on an instance (frame size, hold steps)."""
+
+    title: str  # how reports name it
+    generator: str  # the `generator` its datasets record in their metadata (keys cape.state.DERIVED)
+    state_names: tuple[str, ...]
+    action_names: tuple[str, ...]
+    action_units: str
+    action_relative: bool  # True: an action moves from the current pose; False: an absolute target
+    action_low: tuple[float, ...]  # (A,) the actions' range: the planner's bounds and the data's
+    action_high: tuple[float, ...]
+    sim_hz: float  # simulator steps per second: a model step lasts hold_steps / sim_hz s
+    hold_steps: int  # default simulator steps per model step (`cape data ENV --stride`)
+    error_names: tuple[str, ...]  # the keys of `Env.goal_errors`, in report order
+    headline_error: str  # the goal error the mpc table prints for the moving subset (one of error_names)
+
+    def __post_init__(self) -> None:
+        dims = {len(self.action_names), len(self.action_low), len(self.action_high)}
+        if len(dims) != 1 or not self.action_names:
+            raise ValueError(f"{self.title}: action_names, action_low and action_high must be non-empty and of one "
+                             f"length, got {len(self.action_names)}, {len(self.action_low)}, {len(self.action_high)}")
+        if self.headline_error not in self.error_names:
+            raise ValueError(f"{self.title}: headline_error {self.headline_error!r} is not one of {self.error_names}")
+        if self.hold_steps < 1 or self.sim_hz <= 0:
+            raise ValueError(f"{self.title}: hold_steps={self.hold_steps} must be >= 1 and sim_hz={self.sim_hz} > 0")
+
+    def contract(self, hold_steps: int | None = None) -> ActionContract:
+        """The action contract of the data generated with `hold_steps` (default: the spec's)."""
+        hold = hold_steps or self.hold_steps
+        return ActionContract(self.action_units, self.action_relative, hold, self.sim_hz / hold,
+                              self.action_low, self.action_high)
+
+
+@runtime_checkable
+class Env(Protocol):
+    """A simulator at model-step granularity, with the closed-loop protocol's tests and policies."""
+
+    name: str  # the registry's key (`--env` choice)
+    spec: EnvSpec
+    image_size: int  # side of the rendered frames
+    hold_steps: int  # simulator steps per model step
+
+    def reset(self, rng: np.random.Generator) -> Any:
+        """A random start state, drawn from `rng`, set in the simulator."""
+
+    def set_state(self, state: Any) -> Any:
+        """Place the simulator exactly at `state`; returns the state it landed on."""
+
+    def state(self) -> Any: ...
+
+    def state_from(self, vector: np.ndarray) -> Any:
+        """The state of a (S,) vector in `spec.state_names` order."""
+
+    def step(self, action: np.ndarray) -> Any:
+        """Execute one model action (contract units) for `hold_steps` simulator steps; the new state."""
+
+    def advance(self, action: np.ndarray) -> Any:
+        """`step` for planners that roll the simulator out many times: the same dynamics, no extras."""
+
+    def render(self) -> np.ndarray:
+        """The current frame (image_size, image_size, 3) uint8."""
+
+    def reached(self, state: Any, goal: Any) -> bool:
+        """The success test of `state` against the goal state."""
+
+    def goal_errors(self, state: Any, goal: Any) -> dict[str, float]:
+        """The distance terms to the goal reported per episode (`spec.error_names`)."""
+
+    def goal_distance(self, state: Any, goal: Any) -> float:
+        """The success test's terms as one cost, < 1 inside the success region (the oracle's cost)."""
+
+    def objects_moved(self, start: Any, goal: Any) -> bool:
+        """Whether the task's objects (not the actuator) move between `start` and `goal` beyond the success
+        test's tolerance: the episodes of the "block-moving" subset."""
+
+    def moving_steps(self, states: np.ndarray) -> np.ndarray:
+        """(T + 1, S) state vectors of one episode -> (T,) bool: the task's objects move in that step."""
+
+    def scripted_episode(self, seed: np.random.SeedSequence | int, steps: int) -> Trajectory:
+        """One episode of the scripted data policy from a random start: what `cape data ENV` records."""
+
+    def straight_line(self, start: Any, goal: Any, steps: int) -> np.ndarray:
+        """(steps, A) the straight-to-goal baseline's actions, played open loop from `start`."""
+
+    def baselines(self) -> dict[str, Policy]:
+        """The environment's own scripted policies for `cape eval mpc`, by report name (do nothing first)."""
+
+
+class Policy(Protocol):
+    """What `cape eval mpc` plays: the next actions (k, A) from the current frame and model step t."""
+
+    def reset(self, ep: GoalEpisode) -> None: ...
+
+    def act(self, frame: np.ndarray, t: int) -> np.ndarray: ...
+
+    def cost(self) -> tuple[int, float]: ...  # plans made and their total ms in this episode
+
+
+class Baseline:
+    """A scripted policy: it sees the true state through the environment it is given and costs no planning."""
+
+    def __init__(self, env: Env) -> None:
+        self.env = env
+        self.ep: GoalEpisode | None = None
+
+    def reset(self, ep: GoalEpisode) -> None:
+        self.ep = ep
+
+    def cost(self) -> tuple[int, float]:
+        return 0, 0.0
+
+    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
+        raise NotImplementedError
+
+
+class DoNothing(Baseline):
+    """Zero actions: holding still, for a relative action contract."""
+
+    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
+        return np.zeros((1, len(self.env.spec.action_names)), np.float32)
