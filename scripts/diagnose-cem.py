@@ -16,8 +16,8 @@ import numpy as np
 import torch
 
 from cape import load_checkpoint
+from cape.envs.pusht import PushT, goal_distance
 from cape.eval.episodes import GoalEpisode, make_episodes
-from cape.eval.policies import goal_distance
 from cape.model import CapeModel
 from cape.plan.cem import Bounds, CEMConfig, goal_tokens, plan, space_distance
 from cape.sim.pusht import GENERATOR, STATE_NAMES, PushTSim, PushTState
@@ -82,8 +82,8 @@ def main() -> None:
     p.add_argument("--iterations", type=int, default=15)
     args = p.parse_args()
     torch.set_num_threads(1)
-    model, sim = load_checkpoint(args.checkpoint), PushTSim(image_size=96, stride=5)
-    eps = [e for e in make_episodes(sim, args.seed, args.episodes, 96) if e.block_moving]
+    model, sim = load_checkpoint(args.checkpoint), PushT(image_size=96)
+    eps = [e for e in make_episodes(sim, args.seed, args.episodes) if e.block_moving]
     rows = [one_goal(model, sim, ep, i, args.iterations) for i, ep in enumerate(eps)]
     print(f"{len(rows)} block-moving goals of seed {args.seed}, J = {args.iterations}")
     for key in rows[0]:
