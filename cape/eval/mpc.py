@@ -55,7 +55,7 @@ class EpisodeResult:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("mpc", help="closed-loop MPC in gym-pusht (DINO-WM protocol) with baselines")
+    p = sub.add_parser("mpc", help="closed-loop MPC in a simulator (--env; DINO-WM protocol) with baselines")
     p.add_argument("--env", default="pusht", choices=env_names(), help="the environment (cape/envs)")
     add_common_args(p, episodes=50)
     d = MPCOptions()
