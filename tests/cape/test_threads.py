@@ -90,7 +90,7 @@ def test_parse_threads(value: object, expected: object) -> None:
 
 @pytest.mark.parametrize("value", ["0", "-1", "many", 0])
 def test_parse_threads_refuses(value: object) -> None:
-    with pytest.raises(ValueError, match="CAPE_THREADS.*'auto' or a thread count >= 1"):
+    with pytest.raises(ValueError, match=r"CAPE_THREADS.*'auto' or a thread count >= 1"):
         parse_threads(value, "CAPE_THREADS")  # type: ignore[arg-type]
 
 
