@@ -19,11 +19,13 @@ import cape
 from cape.checkpoint import load_checkpoint
 from cape.model import CapeModel
 from service import errors, logs
-from service.deps import API_KEY, error_response_doc
+from service.auth import API_KEY
+from service.errors import error_response_doc
 from service.examples import RESPONSE_EXAMPLES
 from service.metrics import Metrics
 from service.middleware import BodyLimit, RequestContext
-from service.routers import health, info, model, plan
+from service.routers import routers
+from service.routers.plan import form_schema
 from service.settings import Settings
 from service.worker import Loader, Worker
 
@@ -37,8 +39,8 @@ With API keys configured, /v1 needs `Authorization: Bearer <key>`.
 """
 
 
-def load_model(settings: Settings) -> CapeModel:
-    """The default loader: the checkpoint named by the settings, on their device."""
+def default_loader(settings: Settings) -> CapeModel:
+    """The checkpoint named by the settings, on their device."""
     return load_checkpoint(settings.checkpoint, device=settings.device)
 
 
@@ -46,7 +48,7 @@ def create_app(settings: Settings | None = None, *, loader: Loader | None = None
     """`loader` replaces checkpoint loading (tests use it to hold the server in its loading state)."""
     settings = settings or Settings()
     metrics = Metrics()
-    worker = Worker(settings, loader or load_model, metrics)
+    worker = Worker(settings, loader or default_loader, metrics)
 
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
@@ -59,9 +61,8 @@ def create_app(settings: Settings | None = None, *, loader: Loader | None = None
     app = FastAPI(title="CAPE planning service", version=cape.__version__, description=DESCRIPTION,
                   lifespan=lifespan, generate_unique_id_function=_operation_id)
     app.state.settings, app.state.worker = settings, worker
-    for r in (plan.router, model.router, info.router):  # /v1: declares the Bearer key in OpenAPI
-        app.include_router(r, dependencies=[Security(API_KEY)])
-    app.include_router(health.router)
+    for router in routers():  # /v1 declares the Bearer key in OpenAPI; health and metrics are open
+        app.include_router(router, dependencies=[Security(API_KEY)] if router.prefix == "/v1" else [])
     errors.install(app)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(RequestContext, metrics=metrics, enabled=settings.access_log)  # outermost
@@ -102,7 +103,7 @@ def _add_plan_bodies(schemas: dict[str, Any]) -> None:
     defs = PlanRequest.model_json_schema(ref_template="#/components/schemas/{model}")
     schemas.update(defs.pop("$defs", {}))
     schemas["PlanRequest"] = defs
-    schemas["PlanForm"] = plan.form_schema()
+    schemas["PlanForm"] = form_schema(PlanRequest)
 
 
 def _error_component(status: int) -> dict[str, Any]:

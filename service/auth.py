@@ -5,12 +5,18 @@ from __future__ import annotations
 import hmac
 
 from fastapi import Request
+from fastapi.security import HTTPBearer
 
 from service.errors import ApiError
 
+# Declares `Authorization: Bearer <key>` in OpenAPI, so /docs and generated clients send it; require_api_key
+# does the check, and decides whether a key is needed at all.
+API_KEY = HTTPBearer(auto_error=False, scheme_name="bearer",
+                     description="an API key from CAPE_API_KEYS; not needed when the server has none")
+
 
 def require_api_key(request: Request) -> None:
-    """Checked by every /v1 route before its body is read (service.deps.V1Route); health and metrics are open."""
+    """Checked by every /v1 route before its body is read (service.bridge.V1Route); health and metrics are open."""
     keys: list[str] = request.app.state.settings.api_keys
     if not keys:
         return

@@ -1,4 +1,6 @@
-"""The torch side of the service: batches of jobs -> results. Only the worker thread calls this module.
+"""The torch side of the service: batches of jobs -> their wire answers. Only the worker thread calls this module.
+
+A batch of jobs of kind K (service.jobs) runs in `Engine.K_batch`, which returns one `response` model per job.
 
 - /plan: each request's context and goal token are computed on its own image (batch of one), so they are
   bit-identical to an unbatched request; then all requests of the batch run CEM in lockstep in one
@@ -10,20 +12,21 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict, defaultdict
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
 import torch
+from cape_client.wire import EncodeResponse, PlanResponse, PredictResponse, RetrieveResponse, RetrieveResult
+from pydantic import BaseModel
 
 from cape.model import CapeModel, Context
 from cape.plan.cem import Bounds, CEMConfig, candidate_costs, goal_tokens, plan
 from service.images import Frame
-from service.jobs import EncodeJob, PlanJob, PredictJob, RetrieveJob
+from service.jobs import EncodeJob, Job, PlanJob, PredictJob, RetrieveJob
 from service.metrics import Metrics
 
 _CHUNK = 64  # images per encoder forward: bounds peak memory on large /retrieve requests
-Result = dict[str, Any]
 
 
 class Engine:
@@ -33,9 +36,10 @@ class Engine:
         self.cache_size = goal_cache_size
         self.parameters = model.dynamics_parameters()  # for /v1/info, so that route touches no torch object
         self._goals: OrderedDict[tuple[str, str], torch.Tensor] = OrderedDict()  # (digest, space) -> (1, p); LRU
-        self.runners: dict[str, Callable[[list[Any]], list[Result]]] = {
-            "plan": self.plan_batch, "encode": self.encode_batch,
-            "predict": self.predict_batch, "retrieve": self.retrieve_batch}
+
+    def run(self, jobs: Sequence[Job[Any, Any]]) -> list[BaseModel]:
+        """One batch of jobs of one kind -> one answer each, by the kind's method (`plan` -> `plan_batch`)."""
+        return getattr(self, f"{jobs[0].kind}_batch")(jobs)
 
     @property
     def device(self) -> torch.device:
@@ -43,7 +47,7 @@ class Engine:
 
     # --- /plan ------------------------------------------------------------------------------------------
 
-    def plan_batch(self, jobs: list[PlanJob]) -> list[Result]:
+    def plan_batch(self, jobs: list[PlanJob]) -> list[PlanResponse]:
         t0, cfg = time.perf_counter(), jobs[0].cfg  # the batcher groups jobs of one CEMConfig
         ctxs = [self.model.context(_batch([j.image])) for j in jobs]
         goals = [self.goal_token(j.goal, cfg.space) for j in jobs]
@@ -55,9 +59,10 @@ class Engine:
         self.metrics.cem_iterations.inc(len(jobs) * cfg.iterations)
         self.metrics.plan_forwards.inc(cfg.iterations + 1)
         timing = {"encode": encode_ms, "plan": info.timing_ms["plan"]}
-        return [{"actions": info.plan[b, : j.steps].tolist(), "plan": info.plan[b].tolist(), "cost": costs[b],
-                 "costs": info.costs[b].tolist(), "timing_ms": dict(timing), "seed": j.seed,
-                 "horizon": cfg.horizon, "batch_size": len(jobs)} for b, j in enumerate(jobs)]
+        return [PlanResponse(
+            actions=info.plan[b, : j.steps].tolist(), plan=info.plan[b].tolist(), cost=costs[b],
+            costs=info.costs[b].tolist(), timing_ms=dict(timing), seed=j.seed, horizon=cfg.horizon,
+            batch_size=len(jobs)) for b, j in enumerate(jobs)]
 
     def _final_costs(self, ctxs: list[Context], goals: list[torch.Tensor], mean: torch.Tensor,
                      cfg: CEMConfig) -> list[float]:
@@ -98,16 +103,16 @@ class Engine:
 
     # --- /encode, /predict, /retrieve ------------------------------------------------------------------
 
-    def encode_batch(self, jobs: list[EncodeJob]) -> list[Result]:
+    def encode_batch(self, jobs: list[EncodeJob]) -> list[EncodeResponse]:
         frames = [f for j in jobs for f in j.frames]
         emb = self.embed(frames).tolist()
         out, start = [], 0
         for j in jobs:
-            out.append({"embeddings": emb[start : start + len(j.frames)]})
+            out.append(EncodeResponse(embeddings=emb[start : start + len(j.frames)]))
             start += len(j.frames)
         return out
 
-    def predict_batch(self, jobs: list[PredictJob]) -> list[Result]:
+    def predict_batch(self, jobs: list[PredictJob]) -> list[PredictResponse]:
         n_max = max(j.actions.shape[0] for j in jobs)
         acts = torch.zeros(len(jobs), n_max, *jobs[0].actions.shape[1:], device=self.device)
         for b, j in enumerate(jobs):  # padding candidates are independent of the real ones (per-candidate attn)
@@ -115,15 +120,15 @@ class Engine:
         u = self.model.project(self.model.predict(self.contexts([j.image for j in jobs]), acts)).float()
         return [self._prediction(u[b, : j.actions.shape[0]], j) for b, j in enumerate(jobs)]
 
-    def _prediction(self, u: torch.Tensor, job: PredictJob) -> Result:
+    def _prediction(self, u: torch.Tensor, job: PredictJob) -> PredictResponse:
         """u: (N, H, p) -> predictions, and costs 1 - cos(final prediction, goal) when a goal is given."""
-        out: Result = {"predictions": u.tolist(), "costs": None}
+        costs = None
         if job.goal is not None:
             goal = self.goal_token(job.goal, "projected").float()[0]
-            out["costs"] = (1.0 - (u[:, -1] * goal).sum(-1)).tolist()
-        return out
+            costs = (1.0 - (u[:, -1] * goal).sum(-1)).tolist()
+        return PredictResponse(predictions=u.tolist(), costs=costs)
 
-    def retrieve_batch(self, jobs: list[RetrieveJob]) -> list[Result]:
+    def retrieve_batch(self, jobs: list[RetrieveJob]) -> list[RetrieveResponse]:
         acts = torch.stack([self._normalised(j.actions) for j in jobs])[:, None]  # (B, 1, H, A)
         z = self.model.predict(self.contexts([j.image for j in jobs]), acts)[:, 0, -1]
         queries = self.model.project(z).float()  # (B, p)
@@ -133,8 +138,9 @@ class Engine:
             scores = keys[start : start + len(j.candidates)] @ queries[b]
             start += len(j.candidates)
             top = scores.topk(min(j.k, scores.shape[0]))
-            out.append({"results": [{"index": int(i), "score": float(s)}
-                                    for s, i in zip(top.values, top.indices, strict=True)]})
+            out.append(RetrieveResponse(results=[
+                RetrieveResult(index=int(i), score=float(s))
+                for s, i in zip(top.values, top.indices, strict=True)]))
         return out
 
     # --- shared ------------------------------------------------------------------------------------------

@@ -1,4 +1,5 @@
-"""Error answers: every client mistake is a 4xx `{"error": {"code", "message", "field"}}`.
+"""Error answers: every client mistake is a 4xx `{"error": {"code", "message", "field"}}` (an `ErrorBody`),
+and the OpenAPI documentation of each error a route can give.
 
 Unexpected exceptions never reach the wire as tracebacks: `service.middleware` logs them and answers a
 plain 500 (it sits outside every route, so it also catches what the handlers here do not).
@@ -23,6 +24,47 @@ _STATUS_CODES = {400: "bad_request", 401: "unauthorized", 403: "forbidden", 404:
                  422: "invalid_request", 429: "too_many_requests", 503: "unavailable", 504: "timeout"}
 
 
+# Each error answer the routes can give: (description, an example's code, message and field).
+_ERROR_DOCS: dict[int, tuple[str, str, str, str | None]] = {
+    400: ("malformed body", "malformed_json", "malformed JSON body: Expecting value: line 1 column 10 (char 9)",
+          "body"),
+    401: ("missing or wrong API key (only when the server has keys)", "unauthorized",
+          "missing or invalid API key (send Authorization: Bearer <key>)", "Authorization"),
+    404: ("no such path", "not_found", "Not Found", None),
+    405: ("the path exists, the method does not", "method_not_allowed", "Method Not Allowed", None),
+    413: ("body or image above the limits", "body_too_large",
+          "request body (Content-Length 40000000) exceeds the server limit max_body_bytes=33554432", "body"),
+    415: ("a Content-Type this route does not parse", "unsupported_media_type",
+          "Content-Type 'text/plain': send application/json", "Content-Type"),
+    422: ("invalid field (the body names it)", "invalid_request",
+          "samples: Input should be greater than or equal to 1", "samples"),
+    503: ("not ready, the queue full, or the estimated wait beyond the deadline (Retry-After)", "not_ready",
+          "the model is still loading; retry shortly", None),
+    504: ("the request's deadline passed", "timeout", "the request took longer than request_timeout_s=30.0", None),
+}
+
+
+def error_body(code: str, message: str, field: str | None = None, request_id: str | None = None) -> ErrorBody:
+    return ErrorBody(error=ErrorDetail(code=code, message=message, field=field, request_id=request_id))
+
+
+def error_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI `responses` entries for `statuses`: the ErrorBody schema and an example answer."""
+    return {s: error_response_doc(s) for s in statuses}
+
+
+def error_response_doc(status: int) -> dict[str, Any]:
+    description, code, message, field = _ERROR_DOCS[status]
+    example = error_body(code, message, field, "5f0c2a7e9b1d4c3e").model_dump()
+    return {"model": ErrorBody, "description": description, "content": {"application/json": {"example": example}}}
+
+
+# What every /v1 route can answer (the API key, readiness), and what routes with a body that queue a job add.
+# GET /v1/info has no body and runs no job, so it answers neither 400/413/422 nor 504.
+ERRORS = error_responses(401, 503)
+BODY_ERRORS = error_responses(400, 413, 422, 504)
+
+
 class ApiError(StarletteHTTPException):
     """A deliberate error answer. An HTTPException subclass, so FastAPI re-raises it unchanged even from
     inside body parsing (where the streamed body-size check fires)."""
@@ -35,8 +77,7 @@ class ApiError(StarletteHTTPException):
 
 def error_response(request: Request | None, status: int, code: str, message: str, field: str | None = None,
                    headers: dict[str, str] | None = None) -> JSONResponse:
-    rid = _request_id(request)
-    body = ErrorBody(error=ErrorDetail(code=code, message=message, field=field, request_id=rid))
+    body = error_body(code, message, field, _request_id(request))
     return JSONResponse(body.model_dump(), status_code=status, headers=headers)
 
 

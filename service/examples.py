@@ -16,8 +16,11 @@ from cape_client.wire import (
     PredictResponse,
     ReadyResponse,
     RetrieveResponse,
+    ServerLimits,
 )
 from pydantic import BaseModel
+
+from service.settings import Settings
 
 _PLAN = [[12.4, -3.1], [8.0, 1.6], [0.9, 4.2], [-2.5, 3.0], [-1.2, 0.4]]
 
@@ -36,8 +39,7 @@ RESPONSE_EXAMPLES: dict[type[BaseModel], dict[str, Any]] = {
         "checkpoint_sha256": "b330e4f75dcfce83bb42176e3247b7225545d6493dc0da060ecbc780c38296fc", "model": "demo",
         "embedding_dim": 128, "parameters": 1834720, "device": "cpu", "dtype": "fp32", "version": "0.1.0",
         "defaults": {"horizon": 5, "samples": 300, "iterations": 15, "elites": 10}, "default_space": "latent",
-        "limits": {"max_body_bytes": 33554432, "max_samples": 2000, "max_iterations": 100,
-                   "request_timeout_s": 30.0},
+        "limits": {k: Settings.model_fields[k].default for k in ServerLimits.model_fields},  # the defaults
         "batching": {"max_batch": 8, "max_wait_ms": 5.0, "queue_size": 64},
         "action_mean": [0.116, 0.221], "action_std": [33.84, 34.36],
         "action_contract": {"names": ["dx", "dy"], "units": "px", "relative": True, "hold_steps": 5, "fps": 2.0,

@@ -10,13 +10,11 @@ from __future__ import annotations
 import base64
 import binascii
 import hashlib
-import io
 import re
 import threading
 from dataclasses import dataclass
 
 import numpy as np
-from PIL import Image
 
 from cape.images import DecodeOptions, ImageError, ImageTooLargeError, PixelBudget, decode_image
 from service.errors import ApiError
@@ -81,14 +79,3 @@ def decode_bytes(raw: bytes, field: str, limits: ImageLimits, budget: PixelBudge
 
 def _too_large(field: str, got: str, limit: str) -> ApiError:
     return ApiError(413, "image_too_large", f"{field}: image of {got} exceeds the server limit {limit}", field)
-
-
-def encode_png(array: np.ndarray) -> bytes:
-    """(h, w, 3) uint8 -> PNG bytes (tests, benchmarks and examples)."""
-    buf = io.BytesIO()
-    Image.fromarray(np.asarray(array, dtype=np.uint8)).save(buf, format="PNG")
-    return buf.getvalue()
-
-
-def to_b64(data: bytes) -> str:
-    return base64.b64encode(data).decode("ascii")

@@ -1,20 +1,72 @@
-"""Validated work items the routes hand to the worker. Jobs with equal `key` can run as one batch."""
+"""Validated work items the routes hand to the worker, one type per kind of work. Jobs with equal `key` can run
+as one batch.
+
+A job type is everything the server needs to know about an endpoint's work besides its route and its torch
+code: its `kind` (the worker's queue and metrics label; a batch of kind K runs in `Engine.K_batch`), the wire
+`response` its engine method returns per job (the route's response_model: service.bridge reads the kind from it),
+and `build`: the wire request -> the job, checking every server limit and model shape before any work is queued.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Hashable
 from dataclasses import dataclass
+from typing import Any, ClassVar, Generic, Self, TypeVar
 
 import numpy as np
+from cape_client.wire import (
+    EncodeRequest,
+    EncodeResponse,
+    PlanRequest,
+    PlanResponse,
+    PredictRequest,
+    PredictResponse,
+    RetrieveRequest,
+    RetrieveResponse,
+)
+from pydantic import BaseModel
 
+from cape.config import CapeConfig
 from cape.plan.cem import CEMConfig
+from service.errors import ApiError
 from service.images import Frame
+from service.settings import Settings
+from service.validation import BoundsTuple, Decoder, array, bounds_of, check_horizon, check_limit, seed_of
 
-BoundsTuple = tuple[tuple[float, ...], tuple[float, ...]]
+R = TypeVar("R", bound=BaseModel)
+A = TypeVar("A", bound=BaseModel)
+
+
+class Job(Generic[R, A]):
+    """The protocol of a job type (see the module docstring); subclasses are frozen dataclasses."""
+
+    kind: ClassVar[str]
+    response: ClassVar[type[BaseModel]]
+
+    @classmethod
+    def build(cls, req: R, cfg: CapeConfig, settings: Settings) -> Self:
+        raise NotImplementedError(f"{cls.__name__}.build: turn its wire request into the job")
+
+    @property
+    def key(self) -> Hashable:
+        return (self.kind,)
+
+
+def job_types() -> list[type[Job[Any, Any]]]:
+    return Job.__subclasses__()
+
+
+def job_kind(response: Any) -> str | None:
+    """The kind of the job whose answer is `response` (a route's response_model); None: the route queues none."""
+    return next((t.kind for t in job_types() if t.response is response), None)
 
 
 @dataclass(frozen=True, eq=False)
-class PlanJob:
+class PlanJob(Job[PlanRequest, PlanResponse]):
+    kind: ClassVar[str] = "plan"
+    response: ClassVar[type[BaseModel]] = PlanResponse
+
     image: Frame
     goal: Frame
     cfg: CEMConfig  # steps=None: each job slices its own steps from the shared plan
@@ -26,31 +78,71 @@ class PlanJob:
     @property
     def key(self) -> Hashable:
         # plan() runs B problems in lockstep only with one config and one set of bounds.
-        return ("plan", self.cfg, self.bounds)
+        return (self.kind, self.cfg, self.bounds)
+
+    @classmethod
+    def build(cls, req: PlanRequest, cfg: CapeConfig, settings: Settings) -> PlanJob:
+        H = req.horizon or min(settings.default_horizon, cfg.horizon)
+        if cfg.horizon < H:
+            raise ApiError(422, "limit_exceeded", f"horizon={H} exceeds the model's max horizon {cfg.horizon}",
+                           "horizon")
+        samples = req.samples or settings.default_samples
+        iterations = req.iterations or settings.default_iterations
+        check_limit("samples", samples, "max_samples", settings.max_samples)
+        check_limit("iterations", iterations, "max_iterations", settings.max_iterations)
+        elites = req.elites or min(settings.default_elites, samples)
+        # CEMConfig checks elites <= samples and steps <= horizon itself (CapeInputError with the field -> 422).
+        cem = CEMConfig(horizon=H, samples=samples, elites=elites, iterations=iterations, steps=req.steps,
+                        cost=req.cost or "final", space=req.space or settings.default_space)
+        warm = None if req.warm_start is None else array(req.warm_start, "warm_start", (H, cfg.action_dim))
+        decode = Decoder(settings, cfg)
+        return cls(image=decode(req.image, "image"), goal=decode(req.goal, "goal"),
+                   cfg=dataclasses.replace(cem, steps=None), seed=seed_of(req.seed),
+                   steps=req.steps or H, warm_start=warm, bounds=bounds_of(req.bounds, cfg.action_dim))
 
 
 @dataclass(frozen=True, eq=False)
-class EncodeJob:
+class EncodeJob(Job[EncodeRequest, EncodeResponse]):
+    kind: ClassVar[str] = "encode"
+    response: ClassVar[type[BaseModel]] = EncodeResponse
+
     frames: list[Frame]
 
-    @property
-    def key(self) -> Hashable:
-        return ("encode",)
+    @classmethod
+    def build(cls, req: EncodeRequest, cfg: CapeConfig, settings: Settings) -> EncodeJob:
+        check_limit("images", len(req.images), "max_images", settings.max_images)
+        decode = Decoder(settings, cfg)
+        return cls([decode(img, f"images.{i}") for i, img in enumerate(req.images)])
 
 
 @dataclass(frozen=True, eq=False)
-class PredictJob:
+class PredictJob(Job[PredictRequest, PredictResponse]):
+    kind: ClassVar[str] = "predict"
+    response: ClassVar[type[BaseModel]] = PredictResponse
+
     image: Frame
     actions: np.ndarray  # (N, H, A) raw units
     goal: Frame | None
 
     @property
     def key(self) -> Hashable:
-        return ("predict", self.actions.shape[1])  # candidate counts may differ: they are padded
+        return (self.kind, self.actions.shape[1])  # candidate counts may differ: they are padded
+
+    @classmethod
+    def build(cls, req: PredictRequest, cfg: CapeConfig, settings: Settings) -> PredictJob:
+        acts = array(req.actions, "actions", (None, None, cfg.action_dim))
+        check_limit("actions", acts.shape[0], "max_samples", settings.max_samples)
+        check_horizon(acts.shape[1], cfg)
+        decode = Decoder(settings, cfg)
+        image = decode(req.image, "image")
+        return cls(image, acts, None if req.goal is None else decode(req.goal, "goal"))
 
 
 @dataclass(frozen=True, eq=False)
-class RetrieveJob:
+class RetrieveJob(Job[RetrieveRequest, RetrieveResponse]):
+    kind: ClassVar[str] = "retrieve"
+    response: ClassVar[type[BaseModel]] = RetrieveResponse
+
     image: Frame
     actions: np.ndarray  # (H, A) raw units
     candidates: list[Frame]
@@ -58,7 +150,16 @@ class RetrieveJob:
 
     @property
     def key(self) -> Hashable:
-        return ("retrieve", self.actions.shape[0])
+        return (self.kind, self.actions.shape[0])
 
-
-Job = PlanJob | EncodeJob | PredictJob | RetrieveJob
+    @classmethod
+    def build(cls, req: RetrieveRequest, cfg: CapeConfig, settings: Settings) -> RetrieveJob:
+        acts = array(req.actions, "actions", (None, cfg.action_dim))
+        check_horizon(acts.shape[0], cfg)
+        check_limit("candidates", len(req.candidates), "max_candidates", settings.max_candidates)
+        if req.k > len(req.candidates):
+            raise ApiError(422, "invalid_request", f"k={req.k} is more than the {len(req.candidates)} candidates",
+                           "k")
+        decode = Decoder(settings, cfg)
+        image = decode(req.image, "image")
+        return cls(image, acts, [decode(c, f"candidates.{i}") for i, c in enumerate(req.candidates)], req.k)

@@ -16,9 +16,10 @@ import time
 import uuid
 from typing import Any
 
+from cape_client.wire import ErrorBody
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.errors import ApiError
+from service.errors import ApiError, error_body
 from service.metrics import Metrics
 
 access_log = logging.getLogger("cape.access")
@@ -115,18 +116,17 @@ def _request_id(scope: Scope) -> str:
     return uuid.uuid4().hex
 
 
-def _internal(rid: str) -> dict[str, Any]:
-    return {"error": {"code": "internal", "message": "internal server error (logged with request id "
-                      f"{rid})", "field": None, "request_id": rid}}
+def _internal(rid: str) -> ErrorBody:
+    return error_body("internal", f"internal server error (logged with request id {rid})", None, rid)
 
 
-def _too_large(limit: int, got: str, rid: str | None) -> dict[str, Any]:
-    return {"error": {"code": "body_too_large", "message": f"request body ({got}) exceeds the server limit "
-                      f"max_body_bytes={limit}", "field": "body", "request_id": rid}}
+def _too_large(limit: int, got: str, rid: str | None) -> ErrorBody:
+    return error_body("body_too_large", f"request body ({got}) exceeds the server limit max_body_bytes={limit}",
+                      "body", rid)
 
 
-async def _send_json(send: Send, status: int, body: dict[str, Any]) -> None:
-    data = json.dumps(body).encode()
+async def _send_json(send: Send, status: int, body: ErrorBody) -> None:
+    data = json.dumps(body.model_dump()).encode()
     await send({"type": "http.response.start", "status": status,
                 "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(data)).encode())]})
     await send({"type": "http.response.body", "body": data})

@@ -1,25 +1,24 @@
-"""Wire requests -> jobs, checking every server limit and model shape before any work is queued.
+"""The checks that turn wire requests into jobs (service.jobs): server limits, shapes, images, bounds, seeds.
 
-Each check raises an `ApiError` that names the field and the limit, so a client mistake is a 4xx here and
-never reaches the worker as a 500.
+Each check raises an `ApiError` that names the field and the limit, so a client mistake is a 4xx before any
+work is queued and never reaches the worker as a 500.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import secrets
 from typing import Any
 
 import numpy as np
-from cape_client.wire import EncodeRequest, PlanRequest, PredictRequest, RetrieveRequest
+from cape_client.wire import ActionBounds
 
 from cape.config import CapeConfig
 from cape.images import PixelBudget
-from cape.plan.cem import CEMConfig
 from service.errors import ApiError
 from service.images import Frame, ImageLimits, decode_b64
-from service.jobs import BoundsTuple, EncodeJob, PlanJob, PredictJob, RetrieveJob
 from service.settings import Settings
+
+BoundsTuple = tuple[tuple[float, ...], tuple[float, ...]]
 
 
 def limits(settings: Settings, cfg: CapeConfig) -> ImageLimits:
@@ -42,51 +41,6 @@ def check_limit(field: str, value: int, setting: str, limit: int) -> None:
         raise ApiError(422, "limit_exceeded", f"{field}={value} exceeds the server limit {setting}={limit}", field)
 
 
-def plan_job(req: PlanRequest, cfg: CapeConfig, settings: Settings) -> PlanJob:
-    H = req.horizon or min(settings.default_horizon, cfg.horizon)
-    if cfg.horizon < H:
-        raise ApiError(422, "limit_exceeded", f"horizon={H} exceeds the model's max horizon {cfg.horizon}", "horizon")
-    samples = req.samples or settings.default_samples
-    iterations = req.iterations or settings.default_iterations
-    check_limit("samples", samples, "max_samples", settings.max_samples)
-    check_limit("iterations", iterations, "max_iterations", settings.max_iterations)
-    elites = req.elites or min(settings.default_elites, samples)
-    # CEMConfig checks elites <= samples and steps <= horizon itself (CapeInputError with the field -> 422).
-    cem = CEMConfig(horizon=H, samples=samples, elites=elites, iterations=iterations, steps=req.steps,
-                    cost=req.cost or "final", space=req.space or settings.default_space)
-    warm = None if req.warm_start is None else array(req.warm_start, "warm_start", (H, cfg.action_dim))
-    decode = Decoder(settings, cfg)
-    return PlanJob(image=decode(req.image, "image"), goal=decode(req.goal, "goal"),
-                   cfg=dataclasses.replace(cem, steps=None), seed=_seed(req.seed),
-                   steps=req.steps or H, warm_start=warm, bounds=_bounds(req, cfg.action_dim))
-
-
-def encode_job(req: EncodeRequest, cfg: CapeConfig, settings: Settings) -> EncodeJob:
-    check_limit("images", len(req.images), "max_images", settings.max_images)
-    decode = Decoder(settings, cfg)
-    return EncodeJob([decode(img, f"images.{i}") for i, img in enumerate(req.images)])
-
-
-def predict_job(req: PredictRequest, cfg: CapeConfig, settings: Settings) -> PredictJob:
-    acts = array(req.actions, "actions", (None, None, cfg.action_dim))
-    check_limit("actions", acts.shape[0], "max_samples", settings.max_samples)
-    _check_horizon(acts.shape[1], cfg)
-    decode = Decoder(settings, cfg)
-    image = decode(req.image, "image")
-    return PredictJob(image, acts, None if req.goal is None else decode(req.goal, "goal"))
-
-
-def retrieve_job(req: RetrieveRequest, cfg: CapeConfig, settings: Settings) -> RetrieveJob:
-    acts = array(req.actions, "actions", (None, cfg.action_dim))
-    _check_horizon(acts.shape[0], cfg)
-    check_limit("candidates", len(req.candidates), "max_candidates", settings.max_candidates)
-    if req.k > len(req.candidates):
-        raise ApiError(422, "invalid_request", f"k={req.k} is more than the {len(req.candidates)} candidates", "k")
-    decode = Decoder(settings, cfg)
-    image = decode(req.image, "image")
-    return RetrieveJob(image, acts, [decode(c, f"candidates.{i}") for i, c in enumerate(req.candidates)], req.k)
-
-
 def array(rows: Any, field: str, shape: tuple[int | None, ...]) -> np.ndarray:
     """Nested lists -> float32 array of `shape` (None = any length >= 1); ragged or misshapen -> 422."""
     try:
@@ -105,17 +59,17 @@ def array(rows: Any, field: str, shape: tuple[int | None, ...]) -> np.ndarray:
     return out
 
 
-def _check_horizon(horizon: int, cfg: CapeConfig) -> None:
+def check_horizon(horizon: int, cfg: CapeConfig) -> None:
     if horizon > cfg.horizon:
         raise ApiError(422, "limit_exceeded", f"actions have horizon {horizon}, above the model's max horizon "
                        f"{cfg.horizon}", "actions")
 
 
-def _bounds(req: PlanRequest, action_dim: int) -> BoundsTuple | None:
-    if req.bounds is None:
+def bounds_of(bounds: ActionBounds | None, action_dim: int) -> BoundsTuple | None:
+    if bounds is None:
         return None
-    low = array(req.bounds.low, "bounds.low", (action_dim,))
-    high = array(req.bounds.high, "bounds.high", (action_dim,))
+    low = array(bounds.low, "bounds.low", (action_dim,))
+    high = array(bounds.high, "bounds.high", (action_dim,))
     bad = np.nonzero(low > high)[0]
     if bad.size:
         i = int(bad[0])
@@ -123,6 +77,6 @@ def _bounds(req: PlanRequest, action_dim: int) -> BoundsTuple | None:
     return tuple(low.tolist()), tuple(high.tolist())
 
 
-def _seed(seed: int | None) -> int:
+def seed_of(seed: int | None) -> int:
     """A drawn seed is returned in the answer, so any plan can be reproduced."""
     return secrets.randbelow(2**31) if seed is None else seed

@@ -25,11 +25,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import torch
+from pydantic import BaseModel
 
 from cape.allocator import keep_freed_memory
 from cape.model import CapeModel
 from service.engine import Engine, warmup_jobs
-from service.jobs import Job
+from service.jobs import Job, PlanJob
 from service.metrics import Metrics, RecentTimes
 from service.settings import Settings
 
@@ -60,7 +61,7 @@ class NotReadyError(Exception):
 @dataclass(eq=False)
 class _Work:
     kind: str
-    job: Job
+    job: Job[Any, Any]
     deadline: float  # time.monotonic()
     enqueued: float = field(default_factory=time.monotonic)
     future: cf.Future = field(default_factory=cf.Future)
@@ -128,15 +129,15 @@ class Worker:
         with self._cond:
             self._count_arrival(kind, -1)
 
-    def submit(self, kind: str, job: Job, timeout_s: float, *, arrived: bool = False) -> cf.Future:
-        """Enqueue `job`; the future resolves to its result (a dict) or raises its exception.
+    def submit(self, job: Job[Any, Any], timeout_s: float, *, arrived: bool = False) -> cf.Future:
+        """Enqueue `job`; the future resolves to its answer (its kind's `response` model) or raises its exception.
 
         `arrived`: the request was counted by `admit`; it stops counting here, atomically with queueing.
         """
-        work = _Work(kind, job, time.monotonic() + timeout_s)
+        work = _Work(job.kind, job, time.monotonic() + timeout_s)
         with self._cond:
             if arrived:
-                self._count_arrival(kind, -1)
+                self._count_arrival(job.kind, -1)
             if not self.ready.is_set():
                 raise NotReadyError(self.load_error or "the model is still loading")
             if len(self._queue) >= self.settings.queue_size:
@@ -209,10 +210,9 @@ class Worker:
             if choice.dtype == "bf16":
                 model.cast(torch.bfloat16)  # bf16 weights: faster than autocast, which re-casts on every call
             engine = Engine(model, goal_cache_size=self.settings.goal_cache_size, metrics=Metrics())
-            plan_job, encode_job = warmup_jobs(model, self.settings.default_space)
             with torch.inference_mode():
-                engine.plan_batch([plan_job])
-                engine.encode_batch([encode_job])
+                for job in warmup_jobs(model, self.settings.default_space):
+                    engine.run([job])
             engine.clear_cache()
             engine.metrics = self.metrics  # warm-up does not count in the served metrics
         except Exception as exc:
@@ -262,7 +262,7 @@ class Worker:
         started = time.monotonic()
         self._running = (started, self._job_ms.get(live[0].kind, 0.0) * len(live))
         try:
-            results = self._execute(live[0].kind, [w.job for w in live])
+            results = self._execute([w.job for w in live])
         except Exception as exc:
             if len(live) == 1:
                 live[0].future.set_exception(exc)
@@ -286,20 +286,21 @@ class Worker:
     def _run_one(self, work: _Work) -> None:
         started = time.monotonic()
         try:
-            self._deliver(work, self._execute(work.kind, [work.job])[0], started)
+            self._deliver(work, self._execute([work.job])[0], started)
         except Exception as exc:
             work.future.set_exception(exc)
 
-    def _deliver(self, work: _Work, result: dict[str, Any], started: float) -> None:
-        if "timing_ms" in result:
-            result["timing_ms"]["queue"] = 1000 * (started - work.enqueued)
-            if work.kind == "plan":  # queue wait + encode + CEM: what a plan costs a caller now
-                self.recent_plan_ms.add(sum(result["timing_ms"][k] for k in ("queue", "encode", "plan")))
+    def _deliver(self, work: _Work, result: BaseModel, started: float) -> None:
+        timing: dict[str, float] | None = getattr(result, "timing_ms", None)
+        if timing is not None:
+            timing["queue"] = 1000 * (started - work.enqueued)
+            if work.kind == PlanJob.kind:  # queue wait + encode + CEM: what a plan costs a caller now
+                self.recent_plan_ms.add(sum(timing[k] for k in ("queue", "encode", "plan")))
         work.future.set_result(result)
 
-    def _execute(self, kind: str, jobs: list[Any]) -> list[dict[str, Any]]:
+    def _execute(self, jobs: list[Job[Any, Any]]) -> list[BaseModel]:
         assert self.engine is not None  # the loop runs only after a successful load
-        return self.engine.runners[kind](jobs)
+        return self.engine.run(jobs)
 
     def _claim(self, work: _Work) -> bool:
         """Mark `work` running; False when its caller gave up (cancelled) or its deadline passed in the queue."""

@@ -5,8 +5,8 @@
         --low -20 -20 --high 20 20 --json p.json
 
 The server's planner and CEM defaults (N = 300, K = min(10, N), J = 15, cost on the final step in the
-latent space); the horizon defaults to the model's. `--json` writes the fields of the server's /v1/plan
-answer (actions, plan, cost, costs, timing_ms, seed, horizon).
+latent space); the horizon defaults to the model's. `--json` writes the server's /v1/plan answer (a
+`PlanResponse`: actions, plan, cost, costs, timing_ms, seed, horizon; no batch_size, nothing is batched).
 """
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ from __future__ import annotations
 import argparse
 import secrets
 from pathlib import Path
-from typing import Any
 
 import torch
+from cape_client.wire import PlanResponse
 
 from cape import DEMO_CHECKPOINT
 from cape.dtype import DEFAULT_DTYPE, DTYPE_REQUESTS, DtypeChoice, choose_dtype
@@ -110,29 +110,29 @@ def _bounds(low: list[float] | None, high: list[float] | None) -> Bounds | None:
     return Bounds(low, high)  # checks matching lengths, finiteness and low <= high; plan() checks the dims
 
 
-def _result(actions: list[list[float]], info: PlanInfo, seed: int, horizon: int) -> dict[str, Any]:
-    """The server's /v1/plan answer fields for one problem."""
-    return {"actions": actions, "plan": info.plan[0].tolist(), "cost": float(info.cost[0]),
-            "costs": info.costs[0].tolist(), "timing_ms": dict(info.timing_ms), "seed": seed, "horizon": horizon}
+def _result(actions: list[list[float]], info: PlanInfo, seed: int, horizon: int) -> PlanResponse:
+    """The server's /v1/plan answer for one problem."""
+    return PlanResponse(actions=actions, plan=info.plan[0].tolist(), cost=float(info.cost[0]),
+                        costs=info.costs[0].tolist(), timing_ms=dict(info.timing_ms), seed=seed, horizon=horizon)
 
 
-def _print(args: argparse.Namespace, cfg: CEMConfig, result: dict[str, Any], names: tuple[str, ...],
+def _print(args: argparse.Namespace, cfg: CEMConfig, result: PlanResponse, names: tuple[str, ...],
            dtype: DtypeChoice) -> None:
-    t = result["timing_ms"]
+    t = result.timing_ms
     print(f"{args.image} -> {args.goal} ({args.checkpoint.name}): H = {cfg.horizon}, N = {cfg.samples}, "
-          f"K = {cfg.elites}, J = {cfg.iterations}, space {cfg.space}, seed {result['seed']}")
+          f"K = {cfg.elites}, J = {cfg.iterations}, space {cfg.space}, seed {result.seed}")
     print(f"dtype {dtype.dtype} ({dtype.reason})")
-    print(f"cost {result['cost']:.4f} (best candidate: {result['costs'][0]:.4f} at iteration 1, "
-          f"{result['costs'][-1]:.4f} at {cfg.iterations}); encode {t['encode']:.1f} ms, plan {t['plan']:.1f} ms")
+    print(f"cost {result.cost:.4f} (best candidate: {result.costs[0]:.4f} at iteration 1, "
+          f"{result.costs[-1]:.4f} at {cfg.iterations}); encode {t['encode']:.1f} ms, plan {t['plan']:.1f} ms")
     print("step  " + "  ".join(f"{n:>9}" for n in names))
-    executed = len(result["actions"])
-    for i, row in enumerate(result["plan"], start=1):
+    executed = len(result.actions)
+    for i, row in enumerate(result.plan, start=1):
         mark = "  <- execute" if i <= executed else ""
         print(f"{i:>4}  " + "  ".join(f"{v:9.3f}" for v in row) + mark)
 
 
-def _write(path: Path, result: dict[str, Any]) -> None:
-    try:  # write_json: atomic, and NaN as null
-        write_json(path, result)
+def _write(path: Path, result: PlanResponse) -> None:
+    try:  # write_json: atomic, and NaN as null; fields left unset (batch_size) are not written
+        write_json(path, result.model_dump(exclude_unset=True))
     except OSError as exc:
         raise CapeInputError(f"--json {path}: cannot write it ({exc.strerror or exc})", "json") from exc

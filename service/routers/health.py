@@ -7,7 +7,7 @@ from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from service.deps import worker_of
+from service.bridge import worker_of
 from service.examples import METRICS, READY_LOADING
 
 router = APIRouter(tags=["health"])

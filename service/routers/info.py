@@ -2,19 +2,20 @@
 
 from __future__ import annotations
 
-from cape_client.wire import ActionContract, InfoResponse
+from typing import TypeVar
+
+from cape_client.wire import ActionContract, Batching, InfoResponse, PlanDefaults, ServerLimits
 from fastapi import APIRouter, Request
+from pydantic import BaseModel
 
 import cape
 from cape.model import CapeModel
-from service.deps import ERRORS, V1Route, settings_of, worker_of
+from service.bridge import V1Route, settings_of, worker_of
+from service.errors import ERRORS
+from service.settings import Settings
 
+M = TypeVar("M", bound=BaseModel)
 router = APIRouter(prefix="/v1", tags=["info"], route_class=V1Route, responses=ERRORS)  # checks key, readiness
-
-_LIMITS = ("max_body_bytes", "max_image_bytes", "max_image_pixels", "max_request_pixels", "max_samples",
-           "max_iterations", "max_candidates", "max_images", "request_timeout_s",
-           # connections (service.connections)
-           "max_header_bytes", "header_timeout_s", "body_timeout_s", "keep_alive_s", "max_connections")
 
 
 @router.get("/info", response_model=InfoResponse, summary="Model card and server limits")
@@ -29,11 +30,9 @@ async def info(request: Request) -> InfoResponse:
         checkpoint_sha256=checkpoint.sha256 if checkpoint else "", model=cfg.name, embedding_dim=cfg.proj_dim,
         parameters=engine.parameters, device=s.device, dtype=s.dtype_choice.dtype,
         dtype_reason=s.dtype_choice.reason, version=cape.__version__,
-        defaults={"horizon": min(s.default_horizon, cfg.horizon), "samples": s.default_samples,
-                  "iterations": s.default_iterations, "elites": s.default_elites},
-        default_space=s.default_space,
-        limits={k: getattr(s, k) for k in _LIMITS},
-        batching={"max_batch": s.max_batch, "max_wait_ms": s.max_wait_ms, "queue_size": s.queue_size},
+        defaults=PlanDefaults(horizon=min(s.default_horizon, cfg.horizon), samples=s.default_samples,
+                              iterations=s.default_iterations, elites=s.default_elites),
+        default_space=s.default_space, limits=from_settings(ServerLimits, s), batching=from_settings(Batching, s),
         action_mean=engine.model.action_mean.tolist(), action_std=engine.model.action_std.tolist(),
         action_contract=_contract(engine.model), recent_plan_ms=worker_of(request).recent_plan_ms.summary())
 
@@ -41,3 +40,8 @@ async def info(request: Request) -> InfoResponse:
 def _contract(model: CapeModel) -> ActionContract | None:
     c = model.action_contract
     return None if c is None else ActionContract(names=list(model.config.action_names), **c.to_dict())
+
+
+def from_settings(model: type[M], settings: Settings) -> M:
+    """The settings of the same names as the model's fields (CAPE_MAX_SAMPLES -> limits.max_samples)."""
+    return model(**{k: getattr(settings, k) for k in model.model_fields})

@@ -11,53 +11,66 @@ import base64
 import json
 from typing import Any, Literal
 
-from cape_client.wire import PlanRequest, PlanResponse
+from cape_client.wire import ImageField, PlanRequest, PlanResponse
 from fastapi import APIRouter, Request
 from fastapi.concurrency import run_in_threadpool
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 from starlette.datastructures import UploadFile
 
-from service.deps import (
-    BODY_ERRORS,
-    ERRORS,
-    V1Route,
-    elapsed_ms,
-    error_responses,
-    model_config,
-    run_job,
-    settings_of,
-)
-from service.errors import ApiError, body_validation_error
-from service.validation import plan_job
+from service.bridge import V1Route, elapsed_ms, model_config, run_job, settings_of
+from service.errors import BODY_ERRORS, ERRORS, ApiError, body_validation_error, error_responses
+from service.jobs import PlanJob
 
 Body = Literal["json", "multipart"]
 # V1Route checks the key, readiness and admission before the body is read.
 router = APIRouter(prefix="/v1", tags=["plan"], route_class=V1Route,
                    responses={**ERRORS, **BODY_ERRORS, **error_responses(415)})
-# multipart file parts; their bytes become the base64 strings the JSON body carries
-_FILES = {"image": "the current camera frame", "goal": "the goal image"}
-_JSON_FIELDS = {"warm_start": "H x A raw units", "bounds": '{"low": [...], "high": [...]}'}  # nested: JSON text
 _MAX_FORM_PART = 1024 * 1024
 _JSON_HINT = "send application/json (image files: multipart/form-data to /v1/plan/form)"
 _FORM_HINT = "send multipart/form-data (base64 images in JSON: application/json to /v1/plan)"
 _SUMMARY = "Plan actions from an image towards a goal image (CEM, batched across requests)"
 
 
-def form_schema() -> dict[str, Any]:
-    """PlanRequest as multipart parts: the images as files, nested values as JSON text, the rest as is."""
-    props = PlanRequest.model_json_schema()["properties"]
-    parts: dict[str, Any] = {k: {"type": "string", "format": "binary", "description": f"{what}, a PNG or JPEG file"}
-                             for k, what in _FILES.items()}
-    parts |= {k: _non_null(v) for k, v in props.items() if k not in _FILES and k not in _JSON_FIELDS}
-    parts |= {k: {"type": "string", "description": f"JSON text: {what}"} for k, what in _JSON_FIELDS.items()}
-    return {"type": "object", "title": "PlanForm", "required": list(_FILES), "properties": parts,
-            "description": "PlanRequest as multipart/form-data (curl -F): unset parts take server defaults."}
+def file_fields(model: type[BaseModel]) -> list[str]:
+    """The image fields (wire.ImageField): multipart parts carry them as files, whose bytes become the base64
+    strings of the JSON body."""
+    return [k for k, f in model.model_fields.items() if any(m is ImageField for m in f.metadata)]
+
+
+def json_fields(model: type[BaseModel]) -> list[str]:
+    """Fields whose values nest (lists, objects): a multipart part carries them as JSON text."""
+    props = model.model_json_schema()["properties"]
+    return [k for k, v in props.items() if _non_null(v).get("type", "object") in ("array", "object")]
+
+
+def form_schema(model: type[BaseModel] = PlanRequest) -> dict[str, Any]:
+    """`model` as multipart parts, derived from its JSON schema: the images as files, nested values as JSON
+    text, the rest as they are. Every field is a part; unset parts take server defaults."""
+    props, files, nested = model.model_json_schema()["properties"], file_fields(model), json_fields(model)
+    parts = {name: _form_part(prop, model.model_fields[name].description or name,
+                              "file" if name in files else "json" if name in nested else "value")
+             for name, prop in props.items()}
+    return {"type": "object", "title": f"{model.__name__.removesuffix('Request')}Form",
+            "required": [k for k, f in model.model_fields.items() if f.is_required()], "properties": parts,
+            "description": f"{model.__name__} as multipart/form-data (curl -F): unset parts take server defaults."}
+
+
+def _form_part(prop: dict[str, Any], what: str, kind: Literal["file", "json", "value"]) -> dict[str, Any]:
+    part = _non_null(prop)
+    if kind == "file":
+        part = {"type": "string", "format": "binary", "description": f"{what}, a PNG or JPEG file"}
+    elif kind == "json":
+        part = {"type": "string", "description": f"JSON text: {what}"}
+    return {**part, **({"title": prop["title"]} if "title" in prop else {})}
 
 
 def _non_null(prop: dict[str, Any]) -> dict[str, Any]:
     """`X | None` (anyOf [X, null]) -> X: an unset form part is simply absent."""
     branches = [b for b in prop.get("anyOf", [prop]) if b.get("type") != "null"]
     return {**branches[0], **{k: v for k, v in prop.items() if k in ("description", "title")}}
+
+
+_FILES, _JSON_FIELDS = frozenset(file_fields(PlanRequest)), frozenset(json_fields(PlanRequest))
 
 
 def _body(ctype: str, schema: str) -> dict[str, Any]:
@@ -78,13 +91,12 @@ async def plan_form(request: Request) -> PlanResponse:
 
 
 async def _plan(request: Request, req: PlanRequest) -> PlanResponse:
-    settings = settings_of(request)
     t0 = elapsed_ms(request)
-    job = await run_in_threadpool(plan_job, req, model_config(request), settings)  # image decoding: off the loop
+    job = await run_in_threadpool(PlanJob.build, req, model_config(request), settings_of(request))  # off the loop
     decode_ms = elapsed_ms(request) - t0
     result = await run_job(request, job)
-    result["timing_ms"].update(decode=decode_ms, total=elapsed_ms(request))
-    return PlanResponse(**result)
+    result.timing_ms.update(decode=decode_ms, total=elapsed_ms(request))
+    return result
 
 
 def _kind(ctype: str) -> Body | None:
@@ -111,7 +123,7 @@ async def _parse(request: Request, accepted: tuple[Body, ...]) -> PlanRequest:
 async def _json(request: Request) -> Any:
     if not await request.body():
         raise ApiError(422, "invalid_request", "empty body: send a JSON object with image and goal", "body")
-    return await request.json()  # service.deps.BodyRequest: malformed JSON is 400 malformed_json
+    return await request.json()  # service.bridge.BodyRequest: malformed JSON is 400 malformed_json
 
 
 async def _form(request: Request) -> dict[str, Any]:

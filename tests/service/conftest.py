@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from service import Settings
-from service.images import encode_png, to_b64
 from service.worker import Loader
 from tests.support.live import IsolatedSettings, LiveServer, tiny_checkpoint_at
+from tests.support.pngs import encode_png, to_b64
 
 MiB = 1024 * 1024
 

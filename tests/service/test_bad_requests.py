@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from service.images import encode_png, to_b64
+from tests.support.pngs import encode_png, to_b64
 
 pytestmark = pytest.mark.integration
 

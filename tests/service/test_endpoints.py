@@ -20,7 +20,7 @@ def test_health_ready_info(server, tiny_checkpoint):
     assert (info.encoder, info.image_size, info.action_dim, info.horizon) == ("conv", 16, 2, 4)
     assert info.action_names == ["dx", "dy"]
     assert info.checkpoint_sha256 == file_sha256(tiny_checkpoint)
-    assert info.limits["max_samples"] == 256 and info.batching["max_batch"] == 8
+    assert info.limits.max_samples == 256 and info.batching.max_batch == 8
 
 
 def test_plan_json(server, b64):
@@ -144,7 +144,7 @@ def test_unexpected_error_is_plain_500_and_server_keeps_serving(server, b64, mon
     def boom(jobs):
         raise RuntimeError("secret internal detail")
 
-    monkeypatch.setitem(server.worker.engine.runners, "encode", boom)
+    monkeypatch.setattr(server.worker.engine, "encode_batch", boom)
     r = server.client.post("/v1/encode", json={"images": [b64[0]]})
     assert r.status_code == 500
     assert r.json()["error"]["code"] == "internal"

@@ -21,10 +21,10 @@ from PIL import Image
 
 from cape import CapeConfig, load_checkpoint
 from service import images
-from service.images import encode_png, to_b64
-from service.validation import encode_job, plan_job, predict_job, retrieve_job
+from service.jobs import EncodeJob, PlanJob, PredictJob, RetrieveJob
 from tests.service.conftest import server_settings
 from tests.support.image_cases import SERVER_ACCEPTED, SERVER_REFUSED, ImageCase
+from tests.support.pngs import encode_png, to_b64
 
 pytestmark = pytest.mark.integration
 
@@ -77,10 +77,10 @@ def test_large_frames_are_resized_to_the_model_input_as_they_are_decoded(tiny_ch
     b64 = [to_b64(encode_png(rng.integers(0, 256, (side, 140, 3), dtype=np.uint8))) for _ in range(4)]
     cfg, s = CapeConfig.preset("tiny"), server_settings(tiny_checkpoint)
     acts = [[0.0, 0.0]] * 2
-    jobs = [plan_job(PlanRequest(image=b64[0], goal=b64[1]), cfg, s),
-            encode_job(EncodeRequest(images=b64[:3]), cfg, s),
-            predict_job(PredictRequest(image=b64[0], actions=[acts], goal=b64[2]), cfg, s),
-            retrieve_job(RetrieveRequest(image=b64[0], actions=acts, candidates=b64[1:4], k=2), cfg, s)]
+    jobs = [PlanJob.build(PlanRequest(image=b64[0], goal=b64[1]), cfg, s),
+            EncodeJob.build(EncodeRequest(images=b64[:3]), cfg, s),
+            PredictJob.build(PredictRequest(image=b64[0], actions=[acts], goal=b64[2]), cfg, s),
+            RetrieveJob.build(RetrieveRequest(image=b64[0], actions=acts, candidates=b64[1:4], k=2), cfg, s)]
     frames = [jobs[0].image, jobs[0].goal, *jobs[1].frames, jobs[2].image, jobs[2].goal, jobs[3].image,
               *jobs[3].candidates]
     assert {f.array.shape for f in frames} == {(16, 16, 3)}

@@ -117,16 +117,17 @@ def read_until_closed(sock: socket.socket, timeout: float) -> tuple[bytes, float
 
 
 class WorkerHold:
-    """Wraps the worker's runner of `kind`: each batch waits while held, then sleeps `delay_s`, then runs.
+    """Wraps the engine's method for `kind` (`Engine.<kind>_batch`): each batch waits while held, then sleeps
+    `delay_s`, then runs.
 
     Lets a test fill the queue, or make each job cost a known time, without burning CPU on slow plans."""
 
     def __init__(self, live: LiveServer, kind: str = "plan", delay_s: float = 0.0) -> None:
-        runners = live.worker.engine.runners
-        self._run, self.delay_s, self.started = runners[kind], delay_s, 0
+        engine, method = live.worker.engine, f"{kind}_batch"
+        self._run, self.delay_s, self.started = getattr(engine, method), delay_s, 0
         self._open = threading.Event()
         self._open.set()
-        runners[kind] = self._runner
+        setattr(engine, method, self._runner)  # Engine.run looks the method up on the instance
 
     def _runner(self, jobs: list[Any]) -> list[Any]:
         self.started += len(jobs)

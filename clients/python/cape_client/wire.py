@@ -11,14 +11,25 @@ Field names are fixed by the service issue: add fields freely, rename none.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
 # Non-finite numbers are client mistakes: JSON `NaN`/`Infinity` literals parse, then fail here (422).
 Finite = Annotated[float, Field(allow_inf_nan=False)]
-Image = Annotated[str, Field(min_length=1, description="base64 PNG or JPEG bytes; a data:image/...;base64, "
-                                                       "prefix is accepted")]
+_IMAGE_NOTE = "base64 PNG or JPEG bytes; a data:image/...;base64, prefix is accepted"
+
+
+class ImageField:
+    """Marks the fields that carry an image: a multipart form (POST /v1/plan/form) sends them as files."""
+
+
+def _image_note(schema: dict[str, Any]) -> None:
+    """The encoding rule after a field's own description ("the goal image: base64 PNG ..."), or alone."""
+    schema["description"] = f"{schema['description']}: {_IMAGE_NOTE}" if "description" in schema else _IMAGE_NOTE
+
+
+Image = Annotated[str, Field(min_length=1, json_schema_extra=_image_note), ImageField]
 Positive = Annotated[int, Field(ge=1)]
 # where /v1/plan measures the cost (cape.plan.cem.COST_SPACES); "state": models with a state head only
 CostSpace = Literal["latent", "projected", "state"]
@@ -50,8 +61,8 @@ class PlanRequest(_Request):
          "elites": 10, "steps": 1, "seed": 0},
     ]})
 
-    image: Image
-    goal: Image
+    image: Image = Field(description="the current camera frame")
+    goal: Image = Field(description="the goal image")
     horizon: Positive | None = Field(None, description="H, planned steps; at most the model's horizon")
     samples: Positive | None = Field(None, description="N candidate sequences per CEM iteration")
     iterations: Positive | None = Field(None, description="J CEM iterations")
@@ -60,7 +71,8 @@ class PlanRequest(_Request):
     seed: Annotated[int, Field(ge=0, lt=2**63)] | None = Field(None, description="same seed, same plan")
     warm_start: list[list[Finite]] | None = Field(None, description="H x A initial mean in raw units, e.g. "
                                                                     "the previous plan shifted by the executed steps")
-    bounds: ActionBounds | None = None
+    bounds: ActionBounds | None = Field(None, description='{"low": [...], "high": [...]}, per-dimension action '
+                                                          "limits in raw units (default: the action contract's)")
     cost: Literal["final", "all"] | None = Field(None, description="'final': cost of the last predicted step "
                                                                    "(paper); 'all': mean over every step")
     space: CostSpace | None = Field(
@@ -147,6 +159,43 @@ class ActionContract(_Response):
                                                            "were resized to `image_size`")
 
 
+class PlanDefaults(_Response):
+    """The CEM knobs /v1/plan uses where a request leaves them out (CAPE_DEFAULT_*; horizon capped by the model's)."""
+
+    horizon: int
+    samples: int
+    iterations: int
+    elites: int
+
+
+class ServerLimits(_Response):
+    """The server's limits (CAPE_<NAME>): a request above one is answered 4xx naming it. Sizes in bytes or pixels,
+    times in seconds; the connection limits (max_header_bytes to max_connections) are enforced below the app."""
+
+    max_body_bytes: int
+    max_image_bytes: int
+    max_image_pixels: int
+    max_request_pixels: int = Field(description="decoded pixels of all the images of one request")
+    max_samples: int = Field(description="N of /v1/plan, and candidate sequences of /v1/predict")
+    max_iterations: int
+    max_candidates: int = Field(description="candidates of /v1/retrieve")
+    max_images: int = Field(description="images of /v1/encode")
+    request_timeout_s: float
+    max_header_bytes: int
+    header_timeout_s: float
+    body_timeout_s: float
+    keep_alive_s: float
+    max_connections: int
+
+
+class Batching(_Response):
+    """How the worker batches: up to `max_batch` requests of one kind, waiting at most `max_wait_ms` for more."""
+
+    max_batch: int
+    max_wait_ms: float
+    queue_size: int = Field(description="requests queued or on their way before 503 queue_full")
+
+
 class InfoResponse(_Response):
     encoder: str
     image_size: int
@@ -163,11 +212,11 @@ class InfoResponse(_Response):
                                      "requested, or auto's pick (bf16 on CUDA and on CPUs with native bf16 "
                                      "matmul, fp32 elsewhere)")
     version: str | None = None
-    defaults: dict[str, int] = Field(default_factory=dict)
+    defaults: PlanDefaults
     default_space: str | None = Field(None, description="the CEM cost space /v1/plan uses when a request "
                                                         "names none: 'latent' or 'projected'")
-    limits: dict[str, int | float] = Field(default_factory=dict)
-    batching: dict[str, int | float] = Field(default_factory=dict)
+    limits: ServerLimits
+    batching: Batching
     action_mean: list[float] | None = Field(default=None, description="raw-unit mean of the training actions "
                                             "(the CEM prior's centre; pad warm starts with it)")
     action_std: list[float] | None = Field(default=None, description="raw-unit std of the training actions")

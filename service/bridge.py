@@ -1,10 +1,13 @@
-"""What the routes share: the checks made before a body is read, readiness, the model's config, and handing
-a job to the worker (withdrawn when its client hangs up).
+"""The bridge from a request to the worker: the checks made before a body is read, readiness, the model's
+config, and handing a job to the worker (withdrawn when its client hangs up).
 
 FastAPI reads and parses a declared body before any dependency runs, so the /v1 routes use `V1Route`: it
 checks the API key, readiness and (routes that queue a job) admission first, then lets FastAPI read the body
 through `BodyRequest` — one rule for every route: JSON that does not parse (nested too deep too) is 400
 `malformed_json`, and a client that hangs up mid-body is 499 `client_disconnect`, not a 500.
+
+Which job a route queues is read from its `response_model`: the job whose `answer` it is (`service.jobs`), so
+a route declares it once, in its decorator.
 """
 
 from __future__ import annotations
@@ -15,67 +18,23 @@ import math
 import time
 from collections.abc import AsyncGenerator, Callable, Coroutine
 from concurrent.futures import Future
-from typing import Any
+from typing import Any, TypeVar
 
-from cape_client.wire import ErrorBody
 from fastapi import Request, Response
+from fastapi.concurrency import run_in_threadpool
 from fastapi.routing import APIRoute
-from fastapi.security import HTTPBearer
+from pydantic import BaseModel
 from starlette.requests import ClientDisconnect
 
 from cape.config import CapeConfig
 from service.auth import require_api_key
 from service.errors import ApiError
-from service.jobs import Job
+from service.jobs import Job, job_kind
 from service.settings import Settings
 from service.worker import BusyError, NotReadyError, QueueFullError, Worker
 
-# The job each POST /v1 route queues (the worker's runner): admission estimates its wait before the body.
-JOB_KINDS = {"/v1/plan": "plan", "/v1/plan/form": "plan", "/v1/encode": "encode", "/v1/predict": "predict",
-             "/v1/retrieve": "retrieve"}
 # nginx's "client closed request": the client hung up before its answer (not an error of the server's).
 CLIENT_GONE = 499
-
-# Each error answer the routes can give: (description, an example's code, message and field). Every error
-# body is ErrorBody; service.errors and service.middleware write them.
-_ERROR_DOCS: dict[int, tuple[str, str, str, str | None]] = {
-    400: ("malformed body", "malformed_json", "malformed JSON body: Expecting value: line 1 column 10 (char 9)",
-          "body"),
-    401: ("missing or wrong API key (only when the server has keys)", "unauthorized",
-          "missing or invalid API key (send Authorization: Bearer <key>)", "Authorization"),
-    404: ("no such path", "not_found", "Not Found", None),
-    405: ("the path exists, the method does not", "method_not_allowed", "Method Not Allowed", None),
-    413: ("body or image above the limits", "body_too_large",
-          "request body (Content-Length 40000000) exceeds the server limit max_body_bytes=33554432", "body"),
-    415: ("a Content-Type this route does not parse", "unsupported_media_type",
-          "Content-Type 'text/plain': send application/json", "Content-Type"),
-    422: ("invalid field (the body names it)", "invalid_request",
-          "samples: Input should be greater than or equal to 1", "samples"),
-    503: ("not ready, the queue full, or the estimated wait beyond the deadline (Retry-After)", "not_ready",
-          "the model is still loading; retry shortly", None),
-    504: ("the request's deadline passed", "timeout", "the request took longer than request_timeout_s=30.0", None),
-}
-
-
-def error_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
-    """OpenAPI `responses` entries for `statuses`: the ErrorBody schema and an example answer."""
-    return {s: error_response_doc(s) for s in statuses}
-
-
-def error_response_doc(status: int) -> dict[str, Any]:
-    description, code, message, field = _ERROR_DOCS[status]
-    example = {"error": {"code": code, "message": message, "field": field, "request_id": "5f0c2a7e9b1d4c3e"}}
-    return {"model": ErrorBody, "description": description, "content": {"application/json": {"example": example}}}
-
-
-# What every /v1 route can answer (the API key, readiness), and what routes with a body that queue a job add.
-# GET /v1/info has no body and runs no job, so it answers neither 400/413/422 nor 504.
-ERRORS = error_responses(401, 503)
-BODY_ERRORS = error_responses(400, 413, 422, 504)
-# Declares `Authorization: Bearer <key>` in OpenAPI, so /docs and generated clients send it; require_api_key
-# (service.auth) does the check, and decides whether a key is needed at all.
-API_KEY = HTTPBearer(auto_error=False, scheme_name="bearer",
-                     description="an API key from CAPE_API_KEYS; not needed when the server has none")
 
 
 def settings_of(request: Request) -> Settings:
@@ -162,7 +121,7 @@ class V1Route(APIRoute):
     """A /v1 route: the key, readiness and admission are checked before FastAPI reads the body."""
 
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
-        handler, kind = super().get_route_handler(), JOB_KINDS.get(self.path)
+        handler, kind = super().get_route_handler(), job_kind(self.response_model)
 
         async def checked(request: Request) -> Response:
             request = BodyRequest(request.scope, request.receive)
@@ -180,20 +139,29 @@ class V1Route(APIRoute):
         return checked
 
 
-async def run_job(request: Request, job: Job) -> dict[str, Any]:
-    """Queue `job` on the worker and await its result, within what is left of the request's deadline.
+A = TypeVar("A", bound=BaseModel)
+
+
+async def answer(request: Request, job_type: type[Job[Any, A]], body: BaseModel) -> A:
+    """Validate `body` into a job (image decoding: off the event loop), run it, and return its answer."""
+    job = await run_in_threadpool(job_type.build, body, model_config(request), settings_of(request))
+    return await run_job(request, job)
+
+
+async def run_job(request: Request, job: Job[Any, A]) -> A:
+    """Queue `job` on the worker and await its answer, within what is left of the request's deadline.
 
     A client that hung up (while its images were decoded, or while its job waited) gets no job run for it:
     it is not queued, or it is withdrawn from the queue.
     """
-    worker, kind = worker_of(request), JOB_KINDS[request.scope["route"].path]
+    worker = worker_of(request)
     if await request.is_disconnected():
         worker.metrics.abandoned.inc()
         raise client_gone()
     remaining = max(remaining_s(request), 0.001)
     arrived = bool(request.scope["state"].pop("arriving", None))  # set by admission (V1Route)
     try:
-        future = worker.submit(kind, job, remaining, arrived=arrived)
+        future = worker.submit(job, remaining, arrived=arrived)
     except BusyError as exc:
         raise await busy(request, exc) from exc
     except NotReadyError as exc:
@@ -201,7 +169,7 @@ async def run_job(request: Request, job: Job) -> dict[str, Any]:
     return await _outcome(request, worker, future, remaining)
 
 
-async def _outcome(request: Request, worker: Worker, future: Future, remaining: float) -> dict[str, Any]:
+async def _outcome(request: Request, worker: Worker, future: Future, remaining: float) -> Any:
     """The job's result; or, first, the client's hang-up (499) or the deadline (504), which withdraw it."""
     result, hang_up = asyncio.wrap_future(future), asyncio.ensure_future(_hang_up(request))
     withdrawn = False

@@ -1,4 +1,5 @@
-"""POST /v1/encode, /v1/predict, /v1/retrieve: the model's building blocks, batched by the worker."""
+"""POST /v1/encode, /v1/predict, /v1/retrieve: the model's embeddings (state tokens, predictions, a ranking of
+candidates by them), batched by the worker."""
 
 from __future__ import annotations
 
@@ -11,30 +12,28 @@ from cape_client.wire import (
     RetrieveResponse,
 )
 from fastapi import APIRouter, Request
-from fastapi.concurrency import run_in_threadpool
 
-from service.deps import BODY_ERRORS, ERRORS, V1Route, model_config, run_job, settings_of
-from service.validation import encode_job, predict_job, retrieve_job
+from service.bridge import V1Route, answer
+from service.errors import BODY_ERRORS, ERRORS
+from service.jobs import EncodeJob, PredictJob, RetrieveJob
 
-# V1Route checks the key, readiness and admission before FastAPI reads the body.
+# V1Route checks the key, readiness and admission before FastAPI reads the body. The tag names the generated
+# clients' module (api.model.encode): it stays "model".
 router = APIRouter(prefix="/v1", tags=["model"], route_class=V1Route, responses={**ERRORS, **BODY_ERRORS})
 
 
 @router.post("/encode", response_model=EncodeResponse, summary="Projected state tokens of images")
 async def encode(body: EncodeRequest, request: Request) -> EncodeResponse:
-    job = await run_in_threadpool(encode_job, body, model_config(request), settings_of(request))
-    return EncodeResponse(**await run_job(request, job))
+    return await answer(request, EncodeJob, body)
 
 
 @router.post("/predict", response_model=PredictResponse,
              summary="Projected predictions of action sequences, and their cost to a goal")
 async def predict(body: PredictRequest, request: Request) -> PredictResponse:
-    job = await run_in_threadpool(predict_job, body, model_config(request), settings_of(request))
-    return PredictResponse(**await run_job(request, job))
+    return await answer(request, PredictJob, body)
 
 
 @router.post("/retrieve", response_model=RetrieveResponse,
              summary="Rank candidate images by how well they match the predicted future")
 async def retrieve(body: RetrieveRequest, request: Request) -> RetrieveResponse:
-    job = await run_in_threadpool(retrieve_job, body, model_config(request), settings_of(request))
-    return RetrieveResponse(**await run_job(request, job))
+    return await answer(request, RetrieveJob, body)
