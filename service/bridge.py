@@ -120,8 +120,13 @@ async def admit(request: Request, kind: str) -> None:
 class V1Route(APIRoute):
     """A /v1 route: the key, readiness and admission are checked before FastAPI reads the body."""
 
+    @property
+    def kind(self) -> str | None:
+        """The kind of job the route queues (admission counts it before the body): its answer's job's."""
+        return job_kind(self.response_model)
+
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
-        handler, kind = super().get_route_handler(), job_kind(self.response_model)
+        handler, kind = super().get_route_handler(), self.kind
 
         async def checked(request: Request) -> Response:
             request = BodyRequest(request.scope, request.receive)

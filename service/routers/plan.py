@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import base64
 import json
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from cape_client.wire import ImageField, PlanRequest, PlanResponse
 from fastapi import APIRouter, Request
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, ValidationError
+from pydantic.fields import FieldInfo
 from starlette.datastructures import UploadFile
 
 from service.bridge import V1Route, elapsed_ms, model_config, run_job, settings_of
@@ -32,9 +33,13 @@ _SUMMARY = "Plan actions from an image towards a goal image (CEM, batched across
 
 
 def file_fields(model: type[BaseModel]) -> list[str]:
-    """The image fields (wire.ImageField): multipart parts carry them as files, whose bytes become the base64
-    strings of the JSON body."""
-    return [k for k, f in model.model_fields.items() if any(m is ImageField for m in f.metadata)]
+    """The image fields (wire.ImageField, also `Image | None`): multipart parts carry them as files, whose bytes
+    become the base64 strings of the JSON body."""
+    def is_image(f: FieldInfo) -> bool:
+        return ImageField in f.metadata or any(ImageField in getattr(a, "__metadata__", ())
+                                               for a in get_args(f.annotation))
+
+    return [k for k, f in model.model_fields.items() if is_image(f)]
 
 
 def json_fields(model: type[BaseModel]) -> list[str]:

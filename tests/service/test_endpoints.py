@@ -23,6 +23,18 @@ def test_health_ready_info(server, tiny_checkpoint):
     assert info.limits.max_samples == 256 and info.batching.max_batch == 8
 
 
+
+def test_info_sub_objects_keep_their_wire_keys(server):
+    """The typed defaults, limits and batching send the keys the untyped dicts sent, in the same order."""
+    body = server.client.get("/v1/info").json()
+    assert list(body["defaults"]) == ["horizon", "samples", "iterations", "elites"]
+    assert list(body["limits"]) == ["max_body_bytes", "max_image_bytes", "max_image_pixels", "max_request_pixels",
+                                    "max_samples", "max_iterations", "max_candidates", "max_images",
+                                    "request_timeout_s", "max_header_bytes", "header_timeout_s", "body_timeout_s",
+                                    "keep_alive_s", "max_connections"]
+    assert body["batching"] == {"max_batch": 8, "max_wait_ms": 20.0, "queue_size": 16}
+
+
 def test_plan_json(server, b64):
     r = server.client.post("/v1/plan", json={"image": b64[0], "goal": b64[3], "horizon": 3, "steps": 2,
                                              "seed": 7, **PLAN})

@@ -54,3 +54,15 @@ def test_wire_cost_spaces_are_the_planners() -> None:
     from cape.plan.cem import COST_SPACES
 
     assert set(get_args(CostSpace)) == set(COST_SPACES)
+
+
+def test_info_sub_objects_are_the_settings_of_their_names():
+    """/v1/info's limits and batching are read from the settings by field name, with the settings' own types
+    (an int setting stays an int on the wire)."""
+    from cape_client.wire import Batching, ServerLimits
+
+    from service.settings import Settings
+
+    for model in (ServerLimits, Batching):
+        for name, field in model.model_fields.items():
+            assert Settings.model_fields[name].annotation is field.annotation, (model.__name__, name)

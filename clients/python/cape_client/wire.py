@@ -212,11 +212,11 @@ class InfoResponse(_Response):
                                      "requested, or auto's pick (bf16 on CUDA and on CPUs with native bf16 "
                                      "matmul, fp32 elsewhere)")
     version: str | None = None
-    defaults: PlanDefaults
+    defaults: PlanDefaults | None = None  # None only from a server that does not send them
     default_space: str | None = Field(None, description="the CEM cost space /v1/plan uses when a request "
                                                         "names none: 'latent' or 'projected'")
-    limits: ServerLimits
-    batching: Batching
+    limits: ServerLimits | None = None
+    batching: Batching | None = None
     action_mean: list[float] | None = Field(default=None, description="raw-unit mean of the training actions "
                                             "(the CEM prior's centre; pad warm starts with it)")
     action_std: list[float] | None = Field(default=None, description="raw-unit std of the training actions")

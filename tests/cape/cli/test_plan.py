@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cape_client.wire import PlanResponse
 from PIL import Image
 
 from cape import CapeConfig, CapeModel, save_checkpoint
@@ -43,6 +44,9 @@ def test_plan_prints_the_plan_and_writes_the_server_fields(files, capsys):
     assert np.array(result["plan"]).shape == (4, 2) and result["actions"] == result["plan"][:2]
     assert len(result["costs"]) == 2 and result["seed"] == 3 and result["horizon"] == 4
     assert 0.0 <= result["cost"] <= 2.0 and {"encode", "plan"} <= set(result["timing_ms"])  # 1 - cos
+    # The server's answer model, less batch_size (nothing is batched here), in its field order.
+    assert list(result) == [f for f in PlanResponse.model_fields if f != "batch_size"]
+    assert PlanResponse.model_validate(result).seed == 3
 
 
 def test_a_seed_makes_the_plan_reproducible(files):
