@@ -19,7 +19,7 @@ EXTRAS: dict[str, tuple[str, ...]] = {
     "data": ("pyarrow", "av"),
     "dinov2": ("transformers",),
     # python-multipart is left out: its module was renamed (multipart -> python_multipart) across versions
-    "serve": ("fastapi", "uvicorn", "pydantic", "pydantic_settings", "prometheus_client", "httpx"),
+    "serve": ("fastapi", "uvicorn", "pydantic_settings", "prometheus_client"),
 }
 
 

@@ -22,9 +22,10 @@ COPY pyproject.toml README.md ./
 COPY cape ./cape
 COPY service ./service
 COPY clients/python ./clients/python
-# The project itself: its dependency versions are pinned in pyproject.toml.
+# The project itself (cape_client, from clients/python, included): its dependency versions are pinned in
+# pyproject.toml.
 # hadolint ignore=DL3013
-RUN pip install ".[serve]" ./clients/python \
+RUN pip install ".[serve]" \
     && useradd --create-home --uid 10001 cape \
     && mkdir -p /models \
     && chown cape /models
