@@ -25,7 +25,7 @@ class EpisodeSource(Protocol):
 
 
 @dataclass
-class RetrievalResult:
+class RetrievalHits:
     # hits[method][h][k] = Hit@k in percent; method is "cape" or "zero_action"
     hits: dict[str, dict[int, dict[int, float]]] = field(default_factory=dict)
     queries: dict[int, int] = field(default_factory=dict)  # queries per horizon
@@ -92,9 +92,9 @@ def _ranks(queries: torch.Tensor, keys: torch.Tensor, own: torch.Tensor, target:
 
 
 def retrieval_eval(model: CapeModel, ds: EpisodeSource, episodes: list[int], horizons: tuple[int, ...] = (1, 3, 5),
-                   ks: tuple[int, ...] = (1, 5, 10), pool_episodes: int = 10) -> RetrievalResult:
+                   ks: tuple[int, ...] = (1, 5, 10), pool_episodes: int = 10) -> RetrievalHits:
     """Hit@k over pools of `pool_episodes` held-out episodes each (paper: 10 episodes, ~420 frames)."""
-    result = RetrievalResult()
+    result = RetrievalHits()
     ranks: dict[str, dict[int, list[np.ndarray]]] = {"cape": {h: [] for h in horizons},
                                                      "zero_action": {h: [] for h in horizons}}
     for p in range(0, len(episodes), pool_episodes):

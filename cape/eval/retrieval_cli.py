@@ -17,7 +17,7 @@ import numpy as np
 
 from cape.eval.common import add_common_args, held_out, load_model, write_json
 from cape.eval.retrieval import (
-    RetrievalResult,
+    RetrievalHits,
     pool,
     query_starts,
     retrieval_eval,
@@ -70,7 +70,7 @@ def describe_source(args: argparse.Namespace, model: CapeModel, source: Any, epi
     return used
 
 
-def print_table(result: RetrievalResult, used: str, pool_episodes: int) -> None:
+def print_table(result: RetrievalHits, used: str, pool_episodes: int) -> None:
     sizes = "/".join(str(s) for s in result.pool_sizes)
     print(f"future-state retrieval: {used}; pools of {pool_episodes} episodes "
           f"({sizes} frames), own frame removed; Hit@k in %")
@@ -81,7 +81,7 @@ def print_table(result: RetrievalResult, used: str, pool_episodes: int) -> None:
         print(f"{h:>4}  {n:>7}  " + "  ".join(f"{c:>16.1f}" for c in cells))
 
 
-def to_json(result: RetrievalResult, args: argparse.Namespace, episodes: int) -> dict[str, Any]:
+def to_json(result: RetrievalHits, args: argparse.Namespace, episodes: int) -> dict[str, Any]:
     """Hit@k keyed by method, then horizon ("1", "3", "5"), then "hit@k" (percent)."""
     out: dict[str, Any] = {m: {str(h): {f"hit@{k}": v for k, v in per_k.items()} for h, per_k in per_h.items()}
                            for m, per_h in result.hits.items()}

@@ -21,7 +21,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from cape_client import CapeClient, CapeError, MPCController
+from cape_client import CapeClient, CapeClientError, MPCController
 
 
 class FakeCamera:
@@ -150,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
         t1 = time.perf_counter()
         try:
             action = controller.act(frame)                      # 2. plan (or the next queued action)
-        except CapeError as exc:                                # a robot must have a safe fallback
+        except CapeClientError as exc:                          # a robot must have a safe fallback
             print(f"step {step}: planning failed ({exc}); holding still")
             action = np.zeros(info.action_dim, dtype=np.float32)
         t2 = time.perf_counter()

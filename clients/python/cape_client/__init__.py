@@ -4,7 +4,7 @@ This package never imports torch or cape, so a robot needs only httpx, numpy, pi
 """
 
 from cape_client.client import AsyncCapeClient, CapeClient
-from cape_client.errors import CapeAPIError, CapeConnectionError, CapeError, CapeRequestError, CapeTimeoutError
+from cape_client.errors import CapeAPIError, CapeClientError, CapeConnectionError, CapeRequestError, CapeTimeoutError
 from cape_client.images import image_b64, image_bytes
 from cape_client.mpc import AsyncMPCController, MPCController, shift_plan
 from cape_client.results import PlanResult, PredictResult, RetrievalResult
@@ -40,8 +40,8 @@ __all__ = [
     "Batching",
     "CapeAPIError",
     "CapeClient",
+    "CapeClientError",
     "CapeConnectionError",
-    "CapeError",
     "CapeRequestError",
     "CapeTimeoutError",
     "EncodeRequest",

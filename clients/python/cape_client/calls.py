@@ -14,7 +14,7 @@ from typing import Any, Generic, TypeVar
 import numpy as np
 from pydantic import BaseModel, ValidationError
 
-from cape_client.errors import CapeError, CapeRequestError
+from cape_client.errors import CapeClientError, CapeRequestError
 from cape_client.images import ImageFormat, ImageLike, image_b64
 from cape_client.results import PlanResult, PredictResult, RetrievalResult
 from cape_client.wire import (
@@ -141,7 +141,7 @@ def parse_model(model: type[M], raw: bytes) -> M:
     try:
         return model.model_validate_json(raw)
     except ValidationError as exc:  # a server of another contract version, or a proxy's page
-        raise CapeError(f"unexpected answer from the server for {model.__name__}: {exc.errors()[0]['msg']} "
+        raise CapeClientError(f"unexpected answer from the server for {model.__name__}: {exc.errors()[0]['msg']} "
                         f"(body starts {raw[:120]!r})") from None
 
 

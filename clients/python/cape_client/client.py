@@ -21,7 +21,7 @@ import numpy as np
 
 from cape_client import calls
 from cape_client.calls import Bounds, Call, Images
-from cape_client.errors import CapeError
+from cape_client.errors import CapeClientError
 from cape_client.images import ImageFormat, ImageLike
 from cape_client.results import PlanResult, PredictResult, RetrievalResult
 from cape_client.transport import RetryPolicy, result_bytes
@@ -83,11 +83,11 @@ class CapeClient(_Base):
             return False
 
     def wait_ready(self, timeout: float = 60.0, interval: float = 0.25) -> None:
-        """Block until /readyz says ready; CapeError after `timeout` seconds."""
+        """Block until /readyz says ready; CapeClientError after `timeout` seconds."""
         end = time.monotonic() + timeout
         while not self.ready():
             if time.monotonic() > end:
-                raise CapeError(f"{self.base_url} not ready after {timeout:.0f} s")
+                raise CapeClientError(f"{self.base_url} not ready after {timeout:.0f} s")
             time.sleep(interval)
 
     def encode(self, images: Images) -> np.ndarray:
@@ -162,7 +162,7 @@ class AsyncCapeClient(_Base):
         end = time.monotonic() + timeout
         while not await self.ready():
             if time.monotonic() > end:
-                raise CapeError(f"{self.base_url} not ready after {timeout:.0f} s")
+                raise CapeClientError(f"{self.base_url} not ready after {timeout:.0f} s")
             await asyncio.sleep(interval)
 
     async def encode(self, images: Images) -> np.ndarray:

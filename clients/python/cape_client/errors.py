@@ -1,4 +1,4 @@
-"""Exceptions of the CAPE client. Everything the SDK raises on purpose is a `CapeError`.
+"""Exceptions of the CAPE client. Everything the SDK raises on purpose is a `CapeClientError`.
 
 - `CapeAPIError`: the server answered with an error status; `.status`, `.code`, `.message`, `.field` come
   from its `{"error": {...}}` body, so a robot log says what was wrong and where.
@@ -12,11 +12,11 @@ The builtin bases (ConnectionError, TimeoutError, ValueError) let generic handle
 from __future__ import annotations
 
 
-class CapeError(Exception):
+class CapeClientError(Exception):
     """Base class of every error the CAPE client raises on purpose."""
 
 
-class CapeAPIError(CapeError):
+class CapeAPIError(CapeClientError):
     """An error answer from the server (4xx/5xx), with the server's code, message and offending field."""
 
     def __init__(self, status: int, code: str, message: str, field: str | None = None,
@@ -27,15 +27,15 @@ class CapeAPIError(CapeError):
         super().__init__(f"HTTP {status} {code}: {message}{where}{rid}")
 
 
-class CapeConnectionError(CapeError, ConnectionError):
+class CapeConnectionError(CapeClientError, ConnectionError):
     """The server could not be reached (after retries)."""
 
 
-class CapeTimeoutError(CapeError, TimeoutError):
+class CapeTimeoutError(CapeClientError, TimeoutError):
     """The server did not answer within the client's timeout."""
 
 
-class CapeRequestError(CapeError, ValueError):
+class CapeRequestError(CapeClientError, ValueError):
     """A request the client could check and refuse before sending; `.field` names the argument."""
 
     def __init__(self, message: str, field: str | None = None) -> None:

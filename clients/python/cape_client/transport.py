@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import httpx
 
-from cape_client.errors import CapeAPIError, CapeConnectionError, CapeError, CapeTimeoutError
+from cape_client.errors import CapeAPIError, CapeClientError, CapeConnectionError, CapeTimeoutError
 from cape_client.wire import ErrorBody
 
 RETRY_STATUSES = frozenset({429, 503})
@@ -71,7 +71,7 @@ def retry_after(response: httpx.Response) -> float | None:
 
 
 def result_bytes(outcome: Outcome, url: str, attempts: int) -> bytes:
-    """The answer body of a successful outcome; otherwise the matching CapeError is raised."""
+    """The answer body of a successful outcome; otherwise the matching CapeClientError is raised."""
     if isinstance(outcome, httpx.TimeoutException) and not isinstance(outcome, httpx.ConnectTimeout):
         raise CapeTimeoutError(f"{url}: no answer within the client timeout ({type(outcome).__name__})") \
             from outcome
@@ -83,7 +83,7 @@ def result_bytes(outcome: Outcome, url: str, attempts: int) -> bytes:
     raise api_error(outcome)
 
 
-def api_error(response: httpx.Response) -> CapeError:
+def api_error(response: httpx.Response) -> CapeClientError:
     """An error answer -> CapeAPIError with the server's code, message and field (or the raw text)."""
     rid = response.headers.get("x-request-id")
     try:
