@@ -2,9 +2,10 @@
 as one batch.
 
 A job type is everything the server needs to know about an endpoint's work besides its route and its torch
-code: its `kind` (the worker's queue and metrics label; a batch of kind K runs in `Engine.K_batch`), the wire
-`response` its engine method returns per job (the route's response_model: service.bridge reads the kind from it),
-and `build`: the wire request -> the job, checking every server limit and model shape before any work is queued.
+code: `Job[Request, Response]` names the wire models, its `kind` is the worker's queue and metrics label (a
+batch of kind K runs in `Engine.K_batch`, one `Response` per job; a route whose response_model is `Response`
+queues this kind: service.bridge), and `build` turns the request into the job, checking every server limit and
+model shape before any work is queued.
 """
 
 from __future__ import annotations
@@ -12,19 +13,10 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Hashable
 from dataclasses import dataclass
-from typing import Any, ClassVar, Generic, Self, TypeVar
+from typing import Any, ClassVar, Generic, Self, TypeVar, get_args, get_origin
 
 import numpy as np
-from cape_client.wire import (
-    EncodeRequest,
-    EncodeResponse,
-    PlanRequest,
-    PlanResponse,
-    PredictRequest,
-    PredictResponse,
-    RetrieveRequest,
-    RetrieveResponse,
-)
+from cape_client import wire
 from pydantic import BaseModel
 
 from cape.config import CapeConfig
@@ -42,7 +34,13 @@ class Job(Generic[R, A]):
     """The protocol of a job type (see the module docstring); subclasses are frozen dataclasses."""
 
     kind: ClassVar[str]
-    response: ClassVar[type[BaseModel]]
+    response: ClassVar[type[BaseModel]]  # the answer type A of Job[R, A]
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        for base in getattr(cls, "__orig_bases__", ()):
+            if get_origin(base) is Job:
+                cls.response = get_args(base)[1]
 
     @classmethod
     def build(cls, req: R, cfg: CapeConfig, settings: Settings) -> Self:
@@ -63,9 +61,8 @@ def job_kind(response: Any) -> str | None:
 
 
 @dataclass(frozen=True, eq=False)
-class PlanJob(Job[PlanRequest, PlanResponse]):
+class PlanJob(Job[wire.PlanRequest, wire.PlanResponse]):
     kind: ClassVar[str] = "plan"
-    response: ClassVar[type[BaseModel]] = PlanResponse
 
     image: Frame
     goal: Frame
@@ -81,7 +78,7 @@ class PlanJob(Job[PlanRequest, PlanResponse]):
         return (self.kind, self.cfg, self.bounds)
 
     @classmethod
-    def build(cls, req: PlanRequest, cfg: CapeConfig, settings: Settings) -> PlanJob:
+    def build(cls, req: wire.PlanRequest, cfg: CapeConfig, settings: Settings) -> PlanJob:
         H = req.horizon or min(settings.default_horizon, cfg.horizon)
         if cfg.horizon < H:
             raise ApiError(422, "limit_exceeded", f"horizon={H} exceeds the model's max horizon {cfg.horizon}",
@@ -102,23 +99,21 @@ class PlanJob(Job[PlanRequest, PlanResponse]):
 
 
 @dataclass(frozen=True, eq=False)
-class EncodeJob(Job[EncodeRequest, EncodeResponse]):
+class EncodeJob(Job[wire.EncodeRequest, wire.EncodeResponse]):
     kind: ClassVar[str] = "encode"
-    response: ClassVar[type[BaseModel]] = EncodeResponse
 
     frames: list[Frame]
 
     @classmethod
-    def build(cls, req: EncodeRequest, cfg: CapeConfig, settings: Settings) -> EncodeJob:
+    def build(cls, req: wire.EncodeRequest, cfg: CapeConfig, settings: Settings) -> EncodeJob:
         check_limit("images", len(req.images), "max_images", settings.max_images)
         decode = Decoder(settings, cfg)
         return cls([decode(img, f"images.{i}") for i, img in enumerate(req.images)])
 
 
 @dataclass(frozen=True, eq=False)
-class PredictJob(Job[PredictRequest, PredictResponse]):
+class PredictJob(Job[wire.PredictRequest, wire.PredictResponse]):
     kind: ClassVar[str] = "predict"
-    response: ClassVar[type[BaseModel]] = PredictResponse
 
     image: Frame
     actions: np.ndarray  # (N, H, A) raw units
@@ -129,7 +124,7 @@ class PredictJob(Job[PredictRequest, PredictResponse]):
         return (self.kind, self.actions.shape[1])  # candidate counts may differ: they are padded
 
     @classmethod
-    def build(cls, req: PredictRequest, cfg: CapeConfig, settings: Settings) -> PredictJob:
+    def build(cls, req: wire.PredictRequest, cfg: CapeConfig, settings: Settings) -> PredictJob:
         acts = array(req.actions, "actions", (None, None, cfg.action_dim))
         check_limit("actions", acts.shape[0], "max_samples", settings.max_samples)
         check_horizon(acts.shape[1], cfg)
@@ -139,9 +134,8 @@ class PredictJob(Job[PredictRequest, PredictResponse]):
 
 
 @dataclass(frozen=True, eq=False)
-class RetrieveJob(Job[RetrieveRequest, RetrieveResponse]):
+class RetrieveJob(Job[wire.RetrieveRequest, wire.RetrieveResponse]):
     kind: ClassVar[str] = "retrieve"
-    response: ClassVar[type[BaseModel]] = RetrieveResponse
 
     image: Frame
     actions: np.ndarray  # (H, A) raw units
@@ -153,7 +147,7 @@ class RetrieveJob(Job[RetrieveRequest, RetrieveResponse]):
         return (self.kind, self.actions.shape[0])
 
     @classmethod
-    def build(cls, req: RetrieveRequest, cfg: CapeConfig, settings: Settings) -> RetrieveJob:
+    def build(cls, req: wire.RetrieveRequest, cfg: CapeConfig, settings: Settings) -> RetrieveJob:
         acts = array(req.actions, "actions", (None, cfg.action_dim))
         check_horizon(acts.shape[0], cfg)
         check_limit("candidates", len(req.candidates), "max_candidates", settings.max_candidates)
