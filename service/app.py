@@ -39,8 +39,8 @@ With API keys configured, /v1 needs `Authorization: Bearer <key>`.
 """
 
 
-def default_loader(settings: Settings) -> CapeModel:
-    """The checkpoint named by the settings, on their device."""
+def load_settings_checkpoint(settings: Settings) -> CapeModel:
+    """The default loader: the checkpoint named by the settings, on their device."""
     return load_checkpoint(settings.checkpoint, device=settings.device)
 
 
@@ -48,7 +48,7 @@ def create_app(settings: Settings | None = None, *, loader: Loader | None = None
     """`loader` replaces checkpoint loading (tests use it to hold the server in its loading state)."""
     settings = settings or Settings()
     metrics = Metrics()
-    worker = Worker(settings, loader or default_loader, metrics)
+    worker = Worker(settings, loader or load_settings_checkpoint, metrics)
 
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:

@@ -5,8 +5,8 @@
         --low -20 -20 --high 20 20 --json p.json
 
 The server's planner and CEM defaults (N = 300, K = min(10, N), J = 15, cost on the final step in the
-latent space); the horizon defaults to the model's. `--json` writes the server's /v1/plan answer (a
-`PlanResponse`: actions, plan, cost, costs, timing_ms, seed, horizon; no batch_size, nothing is batched).
+latent space); the horizon defaults to the model's. `--json` writes the fields of the server's /v1/plan
+answer (actions, plan, cost, costs, timing_ms, seed, horizon).
 """
 
 from __future__ import annotations

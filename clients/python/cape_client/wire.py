@@ -11,7 +11,7 @@ Field names are fixed by the service issue: add fields freely, rename none.
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -24,7 +24,7 @@ class ImageField:
     """Marks the fields that carry an image: a multipart form (POST /v1/plan/form) sends them as files."""
 
 
-def _image_note(schema: dict[str, Any]) -> None:
+def _image_note(schema: dict[str, object]) -> None:
     """The encoding rule after a field's own description ("the goal image: base64 PNG ..."), or alone."""
     schema["description"] = f"{schema['description']}: {_IMAGE_NOTE}" if "description" in schema else _IMAGE_NOTE
 
