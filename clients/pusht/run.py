@@ -313,9 +313,11 @@ def save_gif(path: Path, frames: list[np.ndarray], scale: int = 2, ms: int = 300
 def options(args: argparse.Namespace, info: InfoResponse) -> Options:
     """The command line's knobs; the server's defaults for those it leaves out (its horizon: within the model's)."""
     d = info.defaults
-    return Options(horizon=args.horizon or d["horizon"], execute=args.execute, shrink=args.shrink,
-                   cost=args.cost or info.default_cost, samples=args.samples or d["samples"],
-                   elites=args.elites or d["elites"], iterations=args.iterations or d["iterations"],
+    if d is None:
+        raise SystemExit("the server's /v1/info sends no CEM defaults (an older server?): update the server")
+    return Options(horizon=args.horizon or d.horizon, execute=args.execute, shrink=args.shrink,
+                   cost=args.cost or info.default_cost, samples=args.samples or d.samples,
+                   elites=args.elites or d.elites, iterations=args.iterations or d.iterations,
                    warm_start=not args.no_warm_start, space=args.space or info.default_space)
 
 

@@ -20,7 +20,19 @@ def test_health_ready_info(server, tiny_checkpoint):
     assert (info.encoder, info.image_size, info.action_dim, info.horizon) == ("conv", 16, 2, 4)
     assert info.action_names == ["dx", "dy"]
     assert info.checkpoint_sha256 == file_sha256(tiny_checkpoint)
-    assert info.limits["max_samples"] == 256 and info.batching["max_batch"] == 8
+    assert info.limits.max_samples == 256 and info.batching.max_batch == 8
+
+
+
+def test_info_sub_objects_keep_their_wire_keys(server):
+    """The typed defaults, limits and batching send the keys the untyped dicts sent, in the same order."""
+    body = server.client.get("/v1/info").json()
+    assert list(body["defaults"]) == ["horizon", "samples", "iterations", "elites"]
+    assert list(body["limits"]) == ["max_body_bytes", "max_image_bytes", "max_image_pixels", "max_request_pixels",
+                                    "max_samples", "max_iterations", "max_candidates", "max_images",
+                                    "request_timeout_s", "max_header_bytes", "header_timeout_s", "body_timeout_s",
+                                    "keep_alive_s", "max_connections"]
+    assert body["batching"] == {"max_batch": 8, "max_wait_ms": 20.0, "queue_size": 16}
 
 
 def test_plan_json(server, b64):
@@ -144,7 +156,7 @@ def test_unexpected_error_is_plain_500_and_server_keeps_serving(server, b64, mon
     def boom(jobs):
         raise RuntimeError("secret internal detail")
 
-    monkeypatch.setitem(server.worker.engine.runners, "encode", boom)
+    monkeypatch.setattr(server.worker.engine, "encode_batch", boom)
     r = server.client.post("/v1/encode", json={"images": [b64[0]]})
     assert r.status_code == 500
     assert r.json()["error"]["code"] == "internal"

@@ -4,7 +4,7 @@ This package never imports torch or cape, so a robot needs only httpx, numpy, pi
 """
 
 from cape_client.client import AsyncCapeClient, CapeClient
-from cape_client.errors import CapeAPIError, CapeConnectionError, CapeError, CapeRequestError, CapeTimeoutError
+from cape_client.errors import CapeAPIError, CapeClientError, CapeConnectionError, CapeRequestError, CapeTimeoutError
 from cape_client.images import image_b64, image_bytes
 from cape_client.mpc import AsyncMPCController, MPCController, shift_plan
 from cape_client.results import PlanResult, PredictResult, RetrievalResult
@@ -12,12 +12,15 @@ from cape_client.transport import RetryPolicy
 from cape_client.wire import (
     ActionBounds,
     ActionContract,
+    Batching,
     EncodeRequest,
     EncodeResponse,
     ErrorBody,
     ErrorDetail,
     HealthResponse,
+    ImageField,
     InfoResponse,
+    PlanDefaults,
     PlanRequest,
     PlanResponse,
     PredictRequest,
@@ -26,6 +29,7 @@ from cape_client.wire import (
     RetrieveRequest,
     RetrieveResponse,
     RetrieveResult,
+    ServerLimits,
 )
 
 __all__ = [
@@ -33,10 +37,11 @@ __all__ = [
     "ActionContract",
     "AsyncCapeClient",
     "AsyncMPCController",
+    "Batching",
     "CapeAPIError",
     "CapeClient",
+    "CapeClientError",
     "CapeConnectionError",
-    "CapeError",
     "CapeRequestError",
     "CapeTimeoutError",
     "EncodeRequest",
@@ -44,8 +49,10 @@ __all__ = [
     "ErrorBody",
     "ErrorDetail",
     "HealthResponse",
+    "ImageField",
     "InfoResponse",
     "MPCController",
+    "PlanDefaults",
     "PlanRequest",
     "PlanResponse",
     "PlanResult",
@@ -58,6 +65,7 @@ __all__ = [
     "RetrieveResponse",
     "RetrieveResult",
     "RetryPolicy",
+    "ServerLimits",
     "image_b64",
     "image_bytes",
     "shift_plan",
