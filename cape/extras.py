@@ -19,6 +19,8 @@ EXTRAS: dict[str, tuple[str, ...]] = {
     "data": ("pyarrow", "av"),
     "dinov2": ("transformers",),
     # python-multipart is left out: its module was renamed (multipart -> python_multipart) across versions
+    # cape bench engines: OpenVINO, ONNX Runtime and torch.onnx.export's dependencies (onnx, onnxscript)
+    "engines": ("openvino", "onnxruntime", "onnx", "onnxscript"),
     "serve": ("fastapi", "uvicorn", "pydantic", "pydantic_settings", "prometheus_client", "httpx"),
 }
 

@@ -13,7 +13,7 @@ from cape.extras import missing_extra, require_extras
 # The extras each command needs, checked before it starts (before any worker pool); the DINOv2 extra
 # depends on the checkpoint and is reported when its import fails (cape/extras.py).
 COMMAND_EXTRAS: dict[tuple[str, ...], tuple[str, ...]] = {
-    ("serve",): ("serve",), ("bench", "serve"): ("serve",),
+    ("serve",): ("serve",), ("bench", "serve"): ("serve",), ("bench", "engines"): ("engines",),
     ("data", "pusht"): ("sim",), ("data", "lerobot"): ("data",),
     ("eval", "mpc"): ("sim",), ("eval", "ranking"): ("sim",),
 }

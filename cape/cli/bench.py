@@ -1,11 +1,12 @@
-"""`cape bench predict | plan | serve`: speed tables (medians of several runs, ratios within one run)."""
+"""`cape bench predict | plan | serve | engines`: speed tables (medians of several runs, ratios within one run)."""
 
 from __future__ import annotations
 
 import argparse
 import importlib
 
-BENCHES = {"predict": "cape.bench.predict", "plan": "cape.bench.plan", "serve": "cape.bench.serve"}
+BENCHES = {"predict": "cape.bench.predict", "plan": "cape.bench.plan", "serve": "cape.bench.serve",
+           "engines": "cape.bench.engines"}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
