@@ -10,7 +10,8 @@ Engines (ENGINES), each given the same thread count:
 - eager: the model itself, in the row's dtype (bf16 weights via `CapeModel.cast`, as CAPE_DTYPE=bf16).
 - openvino: `openvino.convert_model` of the fp32 module (no ONNX file), compiled with an explicit
   INFERENCE_PRECISION_HINT (OpenVINO defaults to bf16 on AMX CPUs, which would compare bf16 with fp32).
-- openvino-compile: `torch.compile(backend="openvino")` of the same module, same OpenVINO config.
+- openvino-compile: `torch.compile(backend="openvino")` of the same module, same OpenVINO config, one static
+  graph per N (its dynamic-shape path falls back to inductor, see `_openvino_compile`).
 - onnxruntime / onnxruntime-legacy: `torch.onnx.export` (dynamo exporter / TorchScript exporter) of the
   module in the row's dtype, run by ONNX Runtime's CPU provider. ORT has no precision hint: a bf16 row
   is a bf16 graph, which its CPU kernels may not implement (the row then records the error).
@@ -126,12 +127,27 @@ def _openvino(target: EngineTarget) -> Forward:
 
 
 def _openvino_compile(target: EngineTarget) -> Forward:
+    """dynamic=False: one OpenVINO graph per N (CEM uses two). With dynamic=True (openvino 2026.5, torch 2.13)
+    the backend's make_fx fails ("vr must not be None for symbol s22") and it silently runs inductor instead,
+    so every new N is checked to have compiled an OpenVINO graph."""
     import openvino.torch  # noqa: F401  (registers the "openvino" torch.compile backend)
+    from openvino.frontend.pytorch.torchdynamo import execute as ov_execute
 
-    kv = target.kv()
+    kv, seen = target.kv(), set()
     options = {"device": "CPU", "config": openvino_config(target)}
-    compiled = torch.compile(FinalStep(target.fp32).eval(), backend="openvino", dynamic=True, options=options)
-    return lambda cand: compiled(cand, kv)
+    compiled = torch.compile(FinalStep(target.fp32).eval(), backend="openvino", dynamic=False, options=options)
+
+    def forward(cand: torch.Tensor) -> torch.Tensor:
+        graphs = len(ov_execute.compiled_cache)
+        z = compiled(cand, kv).clone()  # the backend returns views of OpenVINO's reused output buffer
+        if cand.shape[1] not in seen:
+            seen.add(cand.shape[1])
+            if len(ov_execute.compiled_cache) == graphs:
+                raise RuntimeError(f"torch.compile(backend='openvino') compiled no OpenVINO graph for N = "
+                                   f"{cand.shape[1]}: it fell back to inductor (see its debug log)")
+        return z
+
+    return forward
 
 
 def _onnx_file(target: EngineTarget, dynamo: bool, folder: Path) -> Path:

@@ -30,8 +30,16 @@ import torch
 
 from cape.bench.engine_backends import ENGINES, EngineTarget, Forward
 from cape.bench.plan import cpu_environment
-from cape.bench.predict import add_common, bench_model, environment, median_ms, print_table, random_context, \
-    setup, write_json
+from cape.bench.predict import (
+    add_common,
+    bench_model,
+    environment,
+    median_ms,
+    print_table,
+    random_context,
+    setup,
+    write_json,
+)
 from cape.dtype import TORCH_DTYPES
 from cape.model import CapeModel
 from cape.plan.cem import COST_SPACES, CEMConfig, CostFn, PlanInfo, goal_tokens, plan, space_distance, state_tokens
@@ -140,8 +148,11 @@ def measure(name: str, prob: Problem, repeats: int) -> Measured:
     return Measured(build_s, fwd_ms, plan_ms, z, info, frozenset(top.tolist()))
 
 
+def max_abs(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a.float() - b.float()).abs().max())
+
+
 def row(name: str, prob: Problem, got: Measured, ref: Measured) -> dict[str, Any]:
-    max_abs = lambda a, b: float((a.float() - b.float()).abs().max())  # noqa: E731
     return {"engine": name, "dtype": prob.target.dtype, "threads": prob.target.threads, "status": "ok",
             "build_s": got.build_s, "fwd_ms": got.fwd_ms, "fwd_ratio": got.fwd_ms / ref.fwd_ms,
             "plan_ms": got.plan_ms, "plan_ratio": got.plan_ms / ref.plan_ms, "same_elites": got.elites == ref.elites,
@@ -209,6 +220,8 @@ def versions() -> dict[str, str | None]:
 
 
 def _run(args: argparse.Namespace) -> int:
+    if args.device != "cpu":
+        raise ValueError(f"--device {args.device}: cape bench engines measures CPU inference engines (use cpu)")
     setup(args)
     fp32 = bench_model(args.preset, "cpu")
     if args.horizon > fp32.config.horizon:
