@@ -18,9 +18,9 @@ EXTRAS: dict[str, tuple[str, ...]] = {
     "sim": ("gym_pusht", "gymnasium", "pymunk", "pygame", "shapely", "cv2", "imageio"),
     "data": ("pyarrow", "av"),
     "dinov2": ("transformers",),
-    # python-multipart is left out: its module was renamed (multipart -> python_multipart) across versions
     # cape bench engines: OpenVINO, ONNX Runtime and torch.onnx.export's dependencies (onnx, onnxscript)
     "engines": ("openvino", "onnxruntime", "onnx", "onnxscript"),
+    # python-multipart is left out: its module was renamed (multipart -> python_multipart) across versions
     "serve": ("fastapi", "uvicorn", "pydantic", "pydantic_settings", "prometheus_client", "httpx"),
 }
 

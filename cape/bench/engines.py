@@ -41,13 +41,13 @@ from cape.bench.predict import (
     write_json,
 )
 from cape.dtype import TORCH_DTYPES
+from cape.extras import EXTRAS
 from cape.model import CapeModel
 from cape.plan.cem import COST_SPACES, CEMConfig, CostFn, PlanInfo, goal_tokens, plan, space_distance, state_tokens
 
 __all__ = ["engine_costs", "register"]
 
 REFERENCE = "eager"
-ENGINE_PACKAGES = ("openvino", "onnxruntime", "onnx", "onnxscript")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -211,7 +211,7 @@ def versions() -> dict[str, str | None]:
     from importlib.metadata import PackageNotFoundError, version
 
     found: dict[str, str | None] = {}
-    for package in ENGINE_PACKAGES:
+    for package in EXTRAS["engines"]:  # module names that are also the distributions' names
         try:
             found[package] = version(package)
         except PackageNotFoundError:
