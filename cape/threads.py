@@ -17,6 +17,7 @@ install one; a number keeps torch's count fixed, as before.
 
 from __future__ import annotations
 
+import argparse
 import os
 import threading
 import time
@@ -26,11 +27,12 @@ from dataclasses import dataclass, field
 
 import torch
 
-__all__ = ["AUTO", "AdaptiveThreads", "ThreadSetting", "active", "controller_for", "parse_threads", "timed",
-           "use_threads"]
+__all__ = ["AUTO", "DEFAULT_THREADS", "AdaptiveThreads", "ThreadSetting", "active", "controller_for", "describe",
+           "install", "parse_threads", "threads_arg", "timed", "use_threads"]
 
 AUTO = "auto"
 ThreadSetting = int | str  # a fixed count, or AUTO
+DEFAULT_THREADS: ThreadSetting = AUTO  # the server's and every command's default (docs/benchmarks.md)
 
 
 @dataclass(frozen=True)
@@ -166,6 +168,32 @@ def parse_threads(value: str | int | None, where: str) -> ThreadSetting | None:
     if count < 1:
         raise ValueError(f"{where}={value!r}: use 'auto' or a thread count >= 1")
     return count
+
+
+def threads_arg(value: str) -> ThreadSetting:
+    """argparse type of every `--threads`: 'auto' or a count >= 1."""
+    try:
+        setting = parse_threads(value, "--threads")
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    assert setting is not None
+    return setting
+
+
+def install(setting: ThreadSetting | None) -> AdaptiveThreads | None:
+    """For the whole process (a CLI command, the server's worker): a fixed count now, or AUTO's controller."""
+    global _ACTIVE
+    _ACTIVE = controller_for(setting)
+    return _ACTIVE
+
+
+def describe(setting: ThreadSetting | None = None) -> str:
+    """What costed forwards run with: 'auto (now N)' under a controller, else the fixed count (tables, /v1/info).
+
+    torch's count is per thread, so a caller on another thread than the planner's passes the setting."""
+    if _ACTIVE is not None:
+        return f"{AUTO} (now {_ACTIVE.current})"
+    return str(setting if setting not in (None, AUTO) else torch.get_num_threads())
 
 
 def controller_for(setting: ThreadSetting | None) -> AdaptiveThreads | None:

@@ -17,6 +17,7 @@ from cape.device import DeviceError, check_device
 from cape.dtype import DEFAULT_DTYPE, DTYPE_REQUESTS, DtypeChoice, DtypeRequest, choose_dtype
 from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS
 from cape.plan.costs import check_declared
+from cape.threads import DEFAULT_THREADS, ThreadSetting, parse_threads
 
 # The wire types the cost names the client may send; the planner registers the functions behind them.
 check_declared("cape_client.wire.CostMode", COST_MODE_NAMES, COST_MODES)
@@ -32,9 +33,10 @@ class Settings(BaseSettings):
     device: str = "cpu"
     # auto: bf16 on CUDA and on CPUs with native bf16 matmul, fp32 elsewhere (cape/dtype.py); see dtype_choice.
     dtype: DtypeRequest = DEFAULT_DTYPE
-    # torch intra-op threads of the worker; None = torch's default. On a shared CPU, fewer threads than cores
-    # avoids oversubscription (measured here: 2 threads beside a training job ran CEM ~100x slower than 1).
-    threads: int | None = Field(None, ge=1)
+    # torch intra-op threads of the worker: auto = a count chosen per CEM iteration from measured speed, so a
+    # busy neighbour on a shared CPU does not stall every OpenMP barrier (cape/threads.py, docs/benchmarks.md);
+    # a number fixes it (bit-exact replays across runs); None = torch's default.
+    threads: ThreadSetting | None = DEFAULT_THREADS
     # Loopback by default: exposing the server is a deliberate choice (--host 0.0.0.0).
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
@@ -103,6 +105,13 @@ class Settings(BaseSettings):
             return value.strip().lower()
         raise ValueError(f"CAPE_DTYPE={value!r} is not one of {', '.join(DTYPE_REQUESTS)} (fix: unset it for auto, "
                          "which picks bf16 on CUDA and on CPUs with native bf16 matmul, fp32 elsewhere)")
+
+    @field_validator("threads", mode="before")
+    @classmethod
+    def _known_threads(cls, value: object) -> object:
+        """'auto' or a count >= 1, refused with the choices otherwise."""
+        return parse_threads(value.strip().lower() if isinstance(value, str) else value,  # type: ignore[arg-type]
+                             "CAPE_THREADS")
 
     @field_validator("api_keys", mode="before")
     @classmethod

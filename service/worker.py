@@ -27,6 +27,7 @@ from typing import Any
 import torch
 from pydantic import BaseModel
 
+from cape import threads
 from cape.allocator import keep_freed_memory
 from cape.model import CapeModel
 from service.engine import Engine, warmup_jobs
@@ -201,8 +202,7 @@ class Worker:
         """Load the checkpoint and warm up, in this thread (it owns the model from here on)."""
         try:
             keep_freed_memory()  # also when the app is served without the `cape` command
-            if self.settings.threads:
-                torch.set_num_threads(self.settings.threads)  # from this thread: it runs every forward
+            threads.install(self.settings.threads)  # from this thread: it runs every forward
             choice = self.settings.dtype_choice  # CAPE_DTYPE, auto resolved (cape/dtype.py)
             log.info(f"dtype {choice.dtype}: {choice.reason}",
                      extra={"dtype": choice.dtype, "dtype_reason": choice.reason})

@@ -32,6 +32,7 @@ from typing import Any
 import torch
 from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
+from cape import threads
 from cape.bench.predict import (
     HORIZONS,
     add_common,
@@ -172,7 +173,7 @@ def cpu_environment() -> dict[str, Any]:
 
 def _conditions(args: argparse.Namespace) -> dict[str, int]:
     """What each row was measured beside: spinning neighbours and torch's intra-op threads."""
-    return {"neighbours": args.neighbours, "threads": torch.get_num_threads()}
+    return {"neighbours": args.neighbours, "threads": threads.describe(args.threads)}
 
 
 # --- tables ----------------------------------------------------------------------------------------------

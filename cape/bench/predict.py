@@ -24,6 +24,7 @@ from cape.atomic import write_text_atomic
 from cape.config import CapeConfig
 from cape.model import CapeModel, Context
 from cape.plan.cem import DEFAULTS
+from cape.threads import install, threads_arg
 
 HORIZONS = (1, 3, 5)
 
@@ -42,7 +43,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def add_common(p: argparse.ArgumentParser) -> None:
     """Options every `cape bench` speed table shares."""
     p.add_argument("--device", default="cpu", help="cpu | cuda")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument("--threads", type=threads_arg, default=None,
+                   help="torch CPU threads: a count (default: torch's) or 'auto' (cape/threads.py)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", type=Path, default=None, help="also write the table as JSON here")
 
@@ -84,8 +86,7 @@ def _sync() -> None:
 
 
 def setup(args: argparse.Namespace) -> None:
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    install(args.threads)
     torch.manual_seed(args.seed)
 
 

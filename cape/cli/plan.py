@@ -24,6 +24,7 @@ from cape.errors import CapeInputError
 from cape.eval.common import load_model, write_json
 from cape.images import read_frame
 from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS, Bounds, CEMConfig, PlanInfo, default_elites, plan_images
+from cape.threads import DEFAULT_THREADS, threads_arg
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -50,7 +51,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--bf16", dest="dtype", action="store_const", const="bf16", default=DEFAULT_DTYPE,
                    help=argparse.SUPPRESS)  # older spelling of --dtype bf16
     p.add_argument("--device", default="cpu", help="cpu | cuda (default: cpu)")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument("--threads", type=threads_arg, default=DEFAULT_THREADS,
+                   help="torch CPU threads: 'auto' (default: chosen per CEM iteration from measured speed, as the "
+                        "server's CAPE_THREADS) or a fixed count (bit-exact replays of a --seed)")
     p.add_argument("--json", type=Path, default=None, help="also write the plan here")
     p.set_defaults(func=_run)
 
@@ -78,8 +81,6 @@ def _run(args: argparse.Namespace) -> int:
 def _check_options(args: argparse.Namespace) -> None:
     if args.seed is not None and not 0 <= args.seed < 2**63:
         raise CapeInputError(f"--seed {args.seed}: must be in [0, 2**63), as the server's", "seed")
-    if args.threads is not None and args.threads < 1:
-        raise CapeInputError(f"--threads {args.threads}: must be >= 1", "threads")
     _check_device(args.device)
     if args.json is not None:
         _check_output(args.json)

@@ -25,6 +25,7 @@ from cape.envs import Trajectory, get_env
 from cape.errors import CheckpointError
 from cape.model import CapeModel
 from cape.sim.pusht import ACTION_UNITS
+from cape.threads import ThreadSetting, install, threads_arg
 
 DEFAULT_SEED = 1  # not the training data's seed 0
 
@@ -39,16 +40,16 @@ def add_common_args(p: argparse.ArgumentParser, episodes: int, data: bool = True
     p.add_argument("--episodes", type=int, default=episodes, help="held-out episodes to evaluate")
     p.add_argument("--seed", type=int, default=DEFAULT_SEED, help="seed of the generated episodes and the planner")
     p.add_argument("--json", type=Path, default=None, help="also write the results here")
-    p.add_argument("--threads", type=int, default=None,
-                   help="torch CPU threads (1 is fastest on a 2-core machine that is busy with another job)")
+    p.add_argument("--threads", type=threads_arg, default=None,
+                   help="torch CPU threads: a count (default: torch's; fixed, so figures replay exactly) or 'auto' "
+                        "(chosen per CEM iteration from measured speed, calm beside a busy neighbour)")
     p.add_argument("--image-size", type=int, default=None,
                    help="side of generated frames (default: the checkpoint's training data, else 96)")
 
 
-def load_model(path: Path, threads: int | None = None, bf16: bool = False) -> CapeModel:
+def load_model(path: Path, threads: ThreadSetting | None = None, bf16: bool = False) -> CapeModel:
     """The checkpoint in eval mode (weights cast to bf16 with `bf16`); a missing bundled demo gets a hint."""
-    if threads:
-        torch.set_num_threads(threads)
+    install(threads)
     if not path.is_file() and path == DEMO_CHECKPOINT:
         raise CheckpointError(f"the bundled demo checkpoint {path} is missing: reinstall cape, or train a model "
                               "(docs/training.md) and pass --checkpoint")

@@ -37,6 +37,7 @@ from cape.plan.costs import (
     space_width,
     state_tokens,
 )
+from cape.threads import timed
 
 __all__ = ["COST_MODES", "COST_SPACES", "DEFAULTS", "Bounds", "CEMConfig", "CostFn", "PlanInfo", "candidate_costs",
            "cem_loop", "default_bounds", "default_elites", "goal_tokens", "model_spaces", "plan", "plan_images",
@@ -116,7 +117,8 @@ def plan(model: CapeModel, ctx: Context, goal: torch.Tensor, cfg: CEMConfig, *, 
     dev = ctx.tokens.device
     seeds = list(seeds) if seeds is not None else [secrets.randbits(63) for _ in range(ctx.batch)]
     lo, hi = _normalised_bounds(model, bounds, dev)
-    costs = cost_fn or (lambda cand: candidate_costs(model, ctx, goal, cand, cfg))
+    # the active thread controller (CAPE_THREADS=auto, --threads auto) times every costed iteration
+    costs = timed(cost_fn or (lambda cand: candidate_costs(model, ctx, goal, cand, cfg)))
     mu, sigma, best = cem_loop(costs, _initial_mean(model, ctx, cfg, warm_start), cfg, seeds, (lo, hi))
     final = costs(mu[:, None])[:, 0]
     raw = _clip_raw(model.denormalize_actions(mu), bounds)

@@ -9,6 +9,7 @@ from fastapi import APIRouter, Request
 from pydantic import BaseModel
 
 import cape
+from cape import threads
 from cape.model import CapeModel
 from cape.plan.cem import DEFAULTS
 from service.bridge import V1Route, settings_of, worker_of
@@ -30,7 +31,7 @@ async def info(request: Request) -> InfoResponse:
         action_names=list(cfg.action_names), horizon=cfg.horizon,
         checkpoint_sha256=checkpoint.sha256 if checkpoint else "", model=cfg.name, embedding_dim=cfg.proj_dim,
         parameters=engine.parameters, device=s.device, dtype=s.dtype_choice.dtype,
-        dtype_reason=s.dtype_choice.reason, version=cape.__version__,
+        dtype_reason=s.dtype_choice.reason, threads=threads.describe(s.threads), version=cape.__version__,
         defaults=PlanDefaults(horizon=min(s.default_horizon, cfg.horizon), samples=s.default_samples,
                               iterations=s.default_iterations, elites=s.default_elites),
         default_space=s.default_space, default_cost=DEFAULTS.cost,

@@ -211,6 +211,8 @@ class InfoResponse(_Response):
     parameters: int | None = None
     device: str | None = None
     dtype: str | None = None
+    threads: str | None = Field(None, description="torch threads of the planner: 'auto (now N)' with CAPE_THREADS="
+                                                  "auto (a count chosen per CEM iteration) or the fixed count")
     dtype_reason: str | None = Field(None, description="why the server runs in `dtype`: CAPE_DTYPE as "
                                      "requested, or auto's pick (bf16 on CUDA and on CPUs with native bf16 "
                                      "matmul, fp32 elsewhere)")

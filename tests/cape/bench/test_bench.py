@@ -99,7 +99,7 @@ def test_bench_plan_with_a_neighbour_records_it_and_kills_it(tmp_path: Path, mon
     assert started[0].returncode is not None  # killed and reaped before the table was printed
     data = json.loads(out.read_text())
     assert [r["neighbours"] for r in data["plan"] + data["lockstep"]] == [1, 1]
-    assert all(r["threads"] == 1 for r in data["plan"] + data["lockstep"])
+    assert all(r["threads"] == "1" for r in data["plan"] + data["lockstep"])
     env = data["environment"]
     assert set(env["cpu_flags"] or {}) >= {"amx_bf16", "amx_tile", "avx512_bf16", "avx512f", "avx2"} \
         or env.get("cpu_info_error")

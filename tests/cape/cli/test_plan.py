@@ -82,12 +82,19 @@ def test_the_bundled_demo_checkpoint_is_the_default(tmp_path, capsys):
     (["--elites", "30"], "elites=30"),
     (["--horizon", "0"], "horizon=0"),
     (["--seed", "-1"], "--seed -1: must be in [0, 2**63)"),
-    (["--threads", "0"], "--threads 0: must be >= 1"),
     (["--device", "bogus"], "--device 'bogus': not a torch device"),
 ])
 def test_bad_options_exit_2_with_a_message(files, capsys, extra, needle):
     assert run(files, *extra) == 2
     assert needle in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("value", ["0", "-2", "many"])
+def test_bad_threads_exit_2_with_the_choices(files, capsys, value):
+    with pytest.raises(SystemExit) as exit_info:
+        run(files, "--threads", value)
+    assert exit_info.value.code == 2
+    assert f"--threads={value!r}: use 'auto' or a thread count >= 1" in capsys.readouterr().err
 
 
 def test_elites_default_to_at_most_the_samples(files, capsys):
