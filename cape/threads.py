@@ -40,7 +40,7 @@ class _Tuning:
     first_probe: int = 8  # iterations before the first probe of a neighbouring count
     longest_gap: int = 512  # probes that keep losing back off to at most this many iterations apart
     margin: float = 0.95  # a probe must be this much faster (per unit of work) to take over
-    drift: float = 1.5  # the current count this much slower than its best -> probe at once
+    drift: float = 2.0  # the current count's mean this much above its level since the last probe -> probe now
     smoothing: float = 0.3  # weight of a new timing in the running mean
 
 
@@ -52,7 +52,7 @@ class AdaptiveThreads:
     tuning: _Tuning = field(default_factory=_Tuning)
     current: int = 0
     _mean: dict[tuple[int, int], float] = field(default_factory=dict)  # (work, threads) -> s per unit
-    _best: dict[tuple[int, int], float] = field(default_factory=dict)
+    _level: dict[tuple[int, int], float] = field(default_factory=dict)  # lowest mean since the last probe
     _gap: int = 0
     _until_probe: int = 0
     _probe_index: int = 0
@@ -87,10 +87,10 @@ class AdaptiveThreads:
         with self._lock:
             key = (work, threads)
             old = self._mean.get(key)
-            self._best[key] = min(self._best.get(key, per_unit), per_unit)
             if threads == self.current:
-                self._mean[key] = per_unit if old is None else old + self.tuning.smoothing * (per_unit - old)
-                self._after_current(work, per_unit)
+                self._mean[key] = mean = per_unit if old is None else old + self.tuning.smoothing * (per_unit - old)
+                self._level[key] = min(self._level.get(key, mean), mean)
+                self._after_current(key)
             else:
                 self._mean[key] = per_unit  # a probe's last timing is news; its mean from long ago is not
                 self._after_probe(work, threads)
@@ -104,10 +104,11 @@ class AdaptiveThreads:
         self._probe_index += 1
         return options[self._probe_index % len(options)]
 
-    def _after_current(self, work: int, per_unit: float) -> None:
+    def _after_current(self, key: tuple[int, int]) -> None:
         self._until_probe -= 1
-        # Slower than before means a neighbour took cores: then fewer threads, not more, can help.
-        if self.current > 1 and per_unit > self.tuning.drift * self._best[(work, self.current)]:
+        # Much slower than before means a neighbour took cores: then fewer threads, not more, can help.
+        # The level is the smoothed time, not the fastest single one, so jitter alone does not probe.
+        if self.current > 1 and self._mean[key] > self.tuning.drift * self._level[key]:
             self._until_probe = -1
 
     def _after_probe(self, work: int, threads: int) -> None:
@@ -117,6 +118,7 @@ class AdaptiveThreads:
             self._gap = self.tuning.first_probe
         else:
             self._gap = min(2 * self._gap, self.tuning.longest_gap)
+        self._level.pop((work, self.current), None)  # the current count's level starts again from here
         self._until_probe = self._gap
 
 

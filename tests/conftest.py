@@ -1,7 +1,7 @@
 """Shared test setup.
 
 HF_HUB_OFFLINE is set before anything imports huggingface_hub/transformers: without it a missing
-DINOv2 download retries for ~23 s instead of failing at once (DESIGN.md §2).
+DINOv2 download retries for ~23 s instead of failing at once (docs/design.md §2).
 """
 
 import os

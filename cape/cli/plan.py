@@ -21,7 +21,7 @@ from cape_client.wire import PlanResponse
 from cape import DEMO_CHECKPOINT
 from cape.dtype import DEFAULT_DTYPE, DTYPE_REQUESTS, DtypeChoice, choose_dtype
 from cape.errors import CapeInputError
-from cape.eval.common import load_model, write_json
+from cape.eval.cli_support import load_model, write_json
 from cape.images import read_frame
 from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS, Bounds, CEMConfig, PlanInfo, default_elites, plan_images
 from cape.threads import DEFAULT_THREADS, threads_arg

@@ -2,7 +2,7 @@
 
 The policy strings together segments — pushes from varied contact points (with lateral offsets that
 turn the block), goal-directed pushes, holds and random walks — so the block moves and turns, and
-successive segments switch contact. Actions are relative pusher moves in workspace px (DESIGN.md §4).
+successive segments switch contact. Actions are relative pusher moves in workspace px (docs/design.md §4).
 `cape data pusht` runs it through cape/data/generate.py, as every environment's (cape/envs/pusht.py).
 """
 

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from cape.data.pusht import MAX_MOVE
-from cape.eval.common import action_units, add_common_args, held_out, load_model, write_json
+from cape.eval.cli_support import action_units, add_common_args, held_out, load_model, write_json
 from cape.model import CapeModel
 from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS, Bounds, CEMConfig, plan_images
 from cape.sim.pusht import ACTION_UNITS, WORKSPACE

@@ -22,7 +22,7 @@ import numpy as np
 
 from cape.data.generate import episode_seeds
 from cape.envs.pusht import HOLD_STEPS, PushT
-from cape.eval.common import DEFAULT_SEED, write_json
+from cape.eval.cli_support import DEFAULT_SEED, write_json
 from cape.eval.episodes import GOAL_STEPS, GoalEpisode, make_episodes
 from cape.sim.pusht import GENERATOR, STATE_NAMES, SUCCESS_ANGLE, SUCCESS_POS, T_COM, PushTSim, PushTState, block_points
 

@@ -29,7 +29,7 @@ import numpy as np
 from cape_client.mpc import success_rate
 
 from cape.envs import Env, env_names, get_env
-from cape.eval.common import add_common_args, data_image_size, load_model, write_json
+from cape.eval.cli_support import add_common_args, data_image_size, load_model, write_json
 from cape.eval.episodes import GOAL_STEPS, GoalEpisode, make_episodes
 from cape.eval.policies import CapeMPC, MPCOptions, OracleMPC, Policy, Replay, spec_bounds
 from cape.eval.ranking import rank_costs

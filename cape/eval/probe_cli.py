@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import argparse
 
-from cape.eval.common import add_common_args, held_out, load_model, write_json
+from cape.eval.cli_support import add_common_args, held_out, load_model, write_json
 from cape.eval.probe import SITES, run_probe
 from cape.sim.pusht import GENERATOR, STATE_NAMES
 from cape.state import dataset_state_names

@@ -14,7 +14,7 @@ import argparse
 from typing import Any
 
 from cape.envs import env_names, get_env
-from cape.eval.common import add_common_args, data_image_size, load_model, write_json
+from cape.eval.cli_support import add_common_args, data_image_size, load_model, write_json
 from cape.eval.episodes import GOAL_STEPS, make_episodes
 from cape.eval.ranking import CostRanking, rank_costs
 from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS

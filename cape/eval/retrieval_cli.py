@@ -1,4 +1,4 @@
-"""`cape eval retrieval`: future-state retrieval (paper Appendix C, DESIGN.md §6).
+"""`cape eval retrieval`: future-state retrieval (paper Appendix C, docs/design.md §6).
 
 Query: the prediction from (o_t, a_{t:t+h-1}); keys: the empty-action state tokens of every frame of a
 pool of held-out episodes (paper: 10 episodes, ~420 frames; here 10 generated episodes of 41 frames);
@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from cape.eval.common import add_common_args, held_out, load_model, write_json
+from cape.eval.cli_support import add_common_args, held_out, load_model, write_json
 from cape.eval.retrieval import (
     RetrievalHits,
     pool,

@@ -27,7 +27,7 @@ import pytest
 from cape_client import CapeClient
 
 from cape.envs.pusht import SPEC, PushT
-from cape.eval.common import load_model
+from cape.eval.cli_support import load_model
 from cape.eval.episodes import GoalEpisode, make_episodes
 from cape.eval.episodes_cli import FORMAT, export
 from cape.eval.mpc import run_episode

@@ -1,4 +1,4 @@
-"""The images, without a Docker engine (DESIGN.md §8): hadolint on both Dockerfiles, the CPU image's
+"""The images, without a Docker engine (docs/design.md §8): hadolint on both Dockerfiles, the CPU image's
 entrypoint run as written with the image's environment, and the compose/Kubernetes files' shape.
 
 A small reader below takes the Dockerfile apart (continuations joined, ENV as a dict, exec-form

@@ -12,7 +12,7 @@ pytest.importorskip("gym_pusht")
 
 from cape.cli import main
 from cape.eval.actions import draw_pairs, score
-from cape.eval.common import EpisodeList, generate_trajectories
+from cape.eval.cli_support import EpisodeList, generate_trajectories
 
 
 def test_score_hand_computed() -> None:

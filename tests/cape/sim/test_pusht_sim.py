@@ -21,7 +21,7 @@ def sim() -> PushTSim:
 
 @pytest.mark.parametrize("angle", [0.0, 1.3, -2.9])
 def test_set_state_is_exact(sim: PushTSim, angle: float) -> None:
-    """gym-pusht's reset_to_state drifts up to ~90 px for rotated blocks (DESIGN.md §8); set_state must not."""
+    """gym-pusht's reset_to_state drifts up to ~90 px for rotated blocks (docs/design.md §8); set_state must not."""
     want = np.array([80.0, 420.0, 300.0, 250.0, angle])  # pusher far from the block: nothing collides
     got = sim.set_state(PushTState(want)).vector
     np.testing.assert_allclose(got[:4], want[:4], atol=1e-6)

@@ -1,4 +1,4 @@
-"""What every `cape eval` command shares: options, the checkpoint, and held-out generated episodes.
+"""The command-line plumbing every `cape eval` command shares: options, the checkpoint, held-out episodes.
 
 Without `--data`, held-out episodes are generated from `--seed` with an environment's scripted policy (PushT's
 unless one is named), so any seed is a fresh test set (the demo model trains on `cape data pusht --seed 0`:
