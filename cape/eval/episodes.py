@@ -23,6 +23,11 @@ __all__ = ["GOAL_STEPS", "GoalEpisode", "make_episodes"]
 GOAL_STEPS = 5  # model steps from start to goal (DINO-WM: 25 env steps at frame stride 5)
 
 
+def step_budget(goal_steps: int) -> int:
+    """Model steps an episode may take: three times the goal's distance (DINO-WM: 15 for 5-step goals)."""
+    return 3 * goal_steps
+
+
 @dataclass(frozen=True)
 class GoalEpisode:
     start: Any  # the environment's state (`cape.envs.EnvState`: `.vector`)

@@ -23,7 +23,7 @@ import numpy as np
 from cape.data.generate import episode_seeds
 from cape.envs.pusht import HOLD_STEPS, PushT
 from cape.eval.cli_support import DEFAULT_SEED, write_json
-from cape.eval.episodes import GOAL_STEPS, GoalEpisode, make_episodes
+from cape.eval.episodes import GOAL_STEPS, GoalEpisode, make_episodes, step_budget
 from cape.sim.pusht import GENERATOR, STATE_NAMES, SUCCESS_ANGLE, SUCCESS_POS, T_COM, PushTSim, PushTState, block_points
 
 FORMAT = "cape.pusht-episodes/1"
@@ -64,7 +64,8 @@ def export(seed: int, episodes: int, goal_steps: int = GOAL_STEPS, image_size: i
 
 def protocol(seed: int, episodes: int, goal_steps: int, image_size: int) -> dict[str, Any]:
     return {"generator": GENERATOR, "env": "gym_pusht/PushT-v0", "seed": seed, "episodes": episodes,
-            "goal_steps": goal_steps, "hold_steps": HOLD_STEPS, "max_steps": 3 * goal_steps, "image_size": image_size,
+            "goal_steps": goal_steps, "hold_steps": HOLD_STEPS, "max_steps": step_budget(goal_steps),
+            "image_size": image_size,
             "state_names": list(STATE_NAMES),
             "success": {"position_px": SUCCESS_POS, "angle_rad": SUCCESS_ANGLE,
                         "rule": "|(agent xy, block xy) - goal| < position_px and block angle error < angle_rad "

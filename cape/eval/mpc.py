@@ -30,7 +30,7 @@ from cape_client.mpc import success_rate
 
 from cape.envs import Env, env_names, get_env
 from cape.eval.cli_support import add_common_args, data_image_size, load_model, write_json
-from cape.eval.episodes import GOAL_STEPS, GoalEpisode, make_episodes
+from cape.eval.episodes import GOAL_STEPS, GoalEpisode, make_episodes, step_budget
 from cape.eval.policies import CapeMPC, MPCOptions, OracleMPC, Policy, Replay, spec_bounds
 from cape.eval.ranking import rank_costs
 from cape.eval.stats import mcnemar_p
@@ -195,7 +195,7 @@ def variant_grid(base: MPCOptions, spaces: Sequence[str] = ("projected", "latent
 
 
 def run(args: argparse.Namespace) -> int:
-    args.max_steps = args.max_steps or 3 * args.goal_steps
+    args.max_steps = args.max_steps or step_budget(args.goal_steps)
     opts = options_from(args)
     model = load_model(args.checkpoint, args.threads, opts.bf16)
     env = get_env(args.env)(data_image_size(model, args.image_size))
