@@ -1,4 +1,4 @@
-"""The CAPE HTTP planning service (DESIGN.md §7): `create_app(Settings())`, or `cape serve`."""
+"""The CAPE HTTP planning service (docs/design.md §7): `create_app(Settings())`, or `cape serve`."""
 
 from service.app import create_app
 from service.settings import Settings

@@ -1,6 +1,6 @@
 """The CAPE service wire contract: every request, answer and error body, as pydantic models.
 
-The server validates requests with these very classes, so the contract is written once (DESIGN.md §7).
+The server validates requests with these very classes, so the contract is written once (docs/design.md §7).
 Field names are fixed by the service issue: add fields freely, rename none.
 
 - Images are base64 strings of PNG or JPEG bytes; a `data:image/...;base64,` prefix is accepted.
