@@ -45,11 +45,13 @@ def test_eager_cost_function_plans_bit_for_bit_as_plan() -> None:
 
 
 def test_missing_engines_exit_2_with_a_one_line_hint(monkeypatch, capsys) -> None:
+    """Whichever of the extra's modules is missing first is named (CI has none of them, a dev box may have all)."""
     real = extras._importable
-    monkeypatch.setattr(extras, "_importable", lambda module: module != "onnxruntime" and real(module))
+    missing = ("openvino", "onnxruntime")
+    monkeypatch.setattr(extras, "_importable", lambda module: module not in missing and real(module))
     assert main(TINY) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "`engines` extra" in err[0] and "'onnxruntime'" in err[0]
+    assert len(err) == 1 and "`engines` extra" in err[0] and "'openvino' is not installed" in err[0]
 
 
 def run_tiny(tmp_path: Path, capsys, *argv: str) -> tuple[str, list[dict]]:
