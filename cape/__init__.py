@@ -9,8 +9,13 @@ from cape.model import CapeModel, Context
 
 # The bundled demo checkpoint (trained on generated PushT data; see docs/training.md).
 DEMO_CHECKPOINT = Path(__file__).resolve().parent / "assets" / "demo.safetensors"
+# The models a server serves when neither CAPE_CHECKPOINT nor CAPE_CHECKPOINTS is set (scripts/serve, the
+# docker image), by name; the first is the default. The Meta-World arm model joins as
+# "arm": assets/arm_demo.safetensors once it is trained and bundled (docs/service.md, "Several models").
+BUNDLED_MODELS: dict[str, Path] = {"pusht": DEMO_CHECKPOINT}
 
 __all__ = [
+    "BUNDLED_MODELS",
     "DEMO_CHECKPOINT",
     "CapeConfig",
     "CapeModel",

@@ -28,10 +28,11 @@ from starlette.requests import ClientDisconnect
 
 from cape.config import CapeConfig
 from service.auth import require_api_key
+from service.engine import Engine
 from service.errors import ApiError
 from service.jobs import Job, job_kind
 from service.settings import Settings
-from service.worker import BusyError, NotReadyError, QueueFullError, Worker
+from service.worker import BusyError, NotReadyError, QueueFullError, UnknownModelError, Worker
 
 # nginx's "client closed request": the client hung up before its answer (not an error of the server's).
 CLIENT_GONE = 499
@@ -53,8 +54,22 @@ def require_ready(request: Request) -> None:
                        {"Retry-After": "1"})
 
 
-def model_config(request: Request) -> CapeConfig:
-    return worker_of(request).model.config
+def engine_of(request: Request, name: str | None) -> Engine:
+    """The engine of the model a request names (its `model` field; None: the default), or 404 unknown_model.
+
+    The served name becomes the request's `model` metrics label (service.middleware)."""
+    try:
+        served, engine = worker_of(request).engine_for(name)
+    except UnknownModelError as exc:
+        raise ApiError(404, "unknown_model", str(exc), "model") from exc
+    except NotReadyError as exc:
+        raise ApiError(503, "not_ready", str(exc), None, {"Retry-After": "1"}) from exc
+    request.scope["state"]["model"] = served
+    return engine
+
+
+def model_config(request: Request, name: str | None = None) -> CapeConfig:
+    return engine_of(request, name).model.config
 
 
 def elapsed_ms(request: Request) -> float:
@@ -148,13 +163,16 @@ A = TypeVar("A", bound=BaseModel)
 
 
 async def answer(request: Request, job_type: type[Job[Any, A]], body: BaseModel) -> A:
-    """Validate `body` into a job (image decoding: off the event loop), run it, and return its answer."""
-    job = await run_in_threadpool(job_type.build, body, model_config(request), settings_of(request))
-    return await run_job(request, job)
+    """Validate `body` into a job for the model it names (image decoding: off the event loop), run it, and
+    return its answer."""
+    engine = engine_of(request, getattr(body, "model", None))
+    job = await run_in_threadpool(job_type.build, body, engine.model.config, settings_of(request))
+    return await run_job(request, job, engine.name)
 
 
-async def run_job(request: Request, job: Job[Any, A]) -> A:
-    """Queue `job` on the worker and await its answer, within what is left of the request's deadline.
+async def run_job(request: Request, job: Job[Any, A], model: str | None = None) -> A:
+    """Queue `job` for `model` (None: the default) on the worker and await its answer, within what is left of
+    the request's deadline.
 
     A client that hung up (while its images were decoded, or while its job waited) gets no job run for it:
     it is not queued, or it is withdrawn from the queue.
@@ -166,7 +184,7 @@ async def run_job(request: Request, job: Job[Any, A]) -> A:
     remaining = max(remaining_s(request), 0.001)
     arrived = bool(request.scope["state"].pop("arriving", None))  # set by admission (V1Route)
     try:
-        future = worker.submit(job, remaining, arrived=arrived)
+        future = worker.submit(job, remaining, arrived=arrived, model=model)
     except BusyError as exc:
         raise await busy(request, exc) from exc
     except NotReadyError as exc:

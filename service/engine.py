@@ -25,14 +25,16 @@ from cape.plan.cem import Bounds, CEMConfig, candidate_costs, goal_tokens, plan
 from service.images import Frame
 from service.jobs import EncodeJob, Job, PlanJob, PredictJob, RetrieveJob
 from service.metrics import Metrics
+from service.settings import DEFAULT_MODEL_NAME
 
 _CHUNK = 64  # images per encoder forward: bounds peak memory on large /retrieve requests
 
 
 class Engine:
-    def __init__(self, model: CapeModel, *, goal_cache_size: int, metrics: Metrics) -> None:
+    def __init__(self, model: CapeModel, *, goal_cache_size: int, metrics: Metrics,
+                 name: str = DEFAULT_MODEL_NAME) -> None:
         # The model's own dtype decides the precision (CAPE_DTYPE=bf16 casts its weights at load time).
-        self.model, self.metrics = model, metrics
+        self.model, self.name, self.metrics = model, name, metrics  # name: the served one, the metrics' label
         self.cache_size = goal_cache_size
         self.parameters = model.dynamics_parameters()  # for /v1/info, so that route touches no torch object
         self._goals: OrderedDict[tuple[str, str], torch.Tensor] = OrderedDict()  # (digest, space) -> (1, p); LRU
@@ -55,9 +57,10 @@ class Engine:
         _, info = plan(self.model, cat_contexts(ctxs), torch.cat(goals), cfg, bounds=_bounds(jobs[0]),
                        warm_start=self._warm(jobs), seeds=[j.seed for j in jobs])
         costs = self._final_costs(ctxs, goals, info.mean, cfg) if len(jobs) > 1 else info.cost.tolist()
-        self.metrics.plans.inc(len(jobs))
-        self.metrics.cem_iterations.inc(len(jobs) * cfg.iterations)
-        self.metrics.plan_forwards.inc(cfg.iterations + 1)
+        m = self.metrics
+        m.plans.labels(model=self.name).inc(len(jobs))
+        m.cem_iterations.labels(model=self.name).inc(len(jobs) * cfg.iterations)
+        m.plan_forwards.labels(model=self.name).inc(cfg.iterations + 1)
         timing = {"encode": encode_ms, "plan": info.timing_ms["plan"]}
         return [PlanResponse(
             actions=info.plan[b, : j.steps].tolist(), plan=info.plan[b].tolist(), cost=costs[b],
@@ -87,7 +90,7 @@ class Engine:
         every step."""
         key = (frame.digest, space)
         hit = self._goals.get(key)
-        self.metrics.goal_cache.labels(result="hit" if hit is not None else "miss").inc()
+        self.metrics.goal_cache.labels(result="hit" if hit is not None else "miss", model=self.name).inc()
         if hit is not None:
             self._goals.move_to_end(key)
             return hit

@@ -12,6 +12,7 @@ from cape_client.wire import (
     EncodeResponse,
     HealthResponse,
     InfoResponse,
+    ModelsResponse,
     PlanResponse,
     PredictResponse,
     ReadyResponse,
@@ -46,10 +47,12 @@ RESPONSE_EXAMPLES: dict[type[BaseModel], dict[str, Any]] = {
         "action_mean": [0.116, 0.221], "action_std": [33.84, 34.36],
         "action_contract": {"names": ["dx", "dy"], "units": "px", "relative": True, "hold_steps": 5, "fps": 2.0,
                             "low": [-80.0, -80.0], "high": [80.0, 80.0], "frame_size": [96, 96]},
-        "recent_plan_ms": {"count": 100.0, "p50": 612.0, "p95": 890.5, "last": 615.2}},
+        "recent_plan_ms": {"count": 100.0, "p50": 612.0, "p95": 890.5, "last": 615.2}, "name": "pusht"},
     HealthResponse: {"status": "ok"},
     ReadyResponse: {"status": "ready", "detail": None},
 }
+RESPONSE_EXAMPLES[ModelsResponse] = {"default": "pusht", "models": [
+    {"name": "pusht", "default": True, "info": RESPONSE_EXAMPLES[InfoResponse]}]}
 READY_LOADING = {"status": "loading", "detail": None}  # /readyz's 503 answer
 METRICS = ('# TYPE cape_plans_total counter\ncape_plans_total 42.0\n'
            '# TYPE cape_queue_depth gauge\ncape_queue_depth 0.0\n')

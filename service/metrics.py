@@ -16,25 +16,33 @@ class Metrics:
     def __init__(self) -> None:
         r = self.registry = CollectorRegistry()
         self.latency = Histogram("cape_request_duration_seconds", "HTTP request latency per endpoint",
-                                 ["endpoint", "method"], buckets=_LATENCY_BUCKETS, registry=r)
-        self.requests = Counter("cape_requests", "HTTP requests answered", ["endpoint", "method", "status"],
+                                 ["endpoint", "method", "model"], buckets=_LATENCY_BUCKETS, registry=r)
+        self.requests = Counter("cape_requests", "HTTP requests answered", ["endpoint", "method", "status", "model"],
                                 registry=r)
-        self.batch_size = Histogram("cape_batch_size", "requests run together in one worker batch", ["kind"],
+        self.batch_size = Histogram("cape_batch_size", "requests run together in one worker batch", ["kind", "model"],
                                     buckets=_BATCH_BUCKETS, registry=r)
-        self.batches = Counter("cape_batches", "worker batches run", ["kind"], registry=r)
+        self.batches = Counter("cape_batches", "worker batches run", ["kind", "model"], registry=r)
         self.queue_depth = Gauge("cape_queue_depth", "requests waiting for the worker", registry=r)
-        self.plans = Counter("cape_plans", "plans answered", registry=r)
-        self.cem_iterations = Counter("cape_cem_iterations", "CEM iterations run, summed over plans", registry=r)
+        self.plans = Counter("cape_plans", "plans answered", ["model"], registry=r)
+        self.cem_iterations = Counter("cape_cem_iterations", "CEM iterations run, summed over plans", ["model"],
+                                      registry=r)
         # One per batched model call: fewer than plans x (iterations + 1) when requests run in lockstep.
-        self.plan_forwards = Counter("cape_plan_forward_passes", "batched CEM forward passes", registry=r)
+        self.plan_forwards = Counter("cape_plan_forward_passes", "batched CEM forward passes", ["model"],
+                                     registry=r)
         self.rejected = Counter("cape_queue_rejected", "requests refused because the queue was full", registry=r)
         self.overloaded = Counter("cape_overloaded", "requests refused because the estimated wait exceeded "
                                   "their deadline", registry=r)
         self.abandoned = Counter("cape_abandoned", "jobs not run because their client hung up (before they were "
                                  "queued, or while they waited)", registry=r)
         self.timeouts = Counter("cape_request_timeouts", "requests past their deadline", registry=r)
-        self.goal_cache = Counter("cape_goal_cache", "goal-encoding cache lookups", ["result"], registry=r)
-        self.ready = Gauge("cape_ready", "1 once the model is loaded and warmed up", registry=r)
+        self.goal_cache = Counter("cape_goal_cache", "goal-encoding cache lookups", ["result", "model"],
+                                  registry=r)
+        self.ready = Gauge("cape_ready", "1 once every model is loaded and warmed up", registry=r)
+
+    def add_model(self, name: str) -> None:
+        """The per-model plan counters at 0, so a served model's series exist before its first plan."""
+        for counter in (self.plans, self.cem_iterations, self.plan_forwards):
+            counter.labels(model=name)
 
 
 class RecentTimes:

@@ -61,13 +61,15 @@ class RequestContext:
         # Only matched routes become labels: arbitrary 404 paths must not grow the metric's cardinality.
         endpoint = getattr(route, "path", None) or "unmatched"
         method = scope.get("method", "")
-        self.metrics.latency.labels(endpoint=endpoint, method=method).observe(seconds)
-        self.metrics.requests.labels(endpoint=endpoint, method=method, status=str(status)).inc()
+        model = scope.get("state", {}).get("model", "")  # set once a /v1 route knows which model answers
+        self.metrics.latency.labels(endpoint=endpoint, method=method, model=model).observe(seconds)
+        self.metrics.requests.labels(endpoint=endpoint, method=method, status=str(status), model=model).inc()
         if self.enabled:
             client = scope.get("client") or ("", 0)
             access_log.info(json.dumps({"event": "access", "request_id": rid, "method": method,
                                         "path": scope.get("path"), "endpoint": endpoint, "status": status,
-                                        "duration_ms": round(1000 * seconds, 2), "client": client[0]}))
+                                        "duration_ms": round(1000 * seconds, 2), "client": client[0],
+                                        **({"model": model} if model else {})}))
 
 
 class BodyLimit:

@@ -1,18 +1,24 @@
 """Service settings from the environment (prefix CAPE_), through pydantic-settings.
 
     CAPE_CHECKPOINT=model.safetensors CAPE_API_KEYS=key1,key2 CAPE_MAX_BATCH=8 cape serve --port 8000
+    CAPE_CHECKPOINTS=pusht=pusht.safetensors,arm=arm.safetensors cape serve     # several models, one server
+
+`model_paths` is what is served: CAPE_CHECKPOINTS by name; else CAPE_CHECKPOINT as the one model "default";
+else the bundled models (cape.BUNDLED_MODELS).
 """
 
 from __future__ import annotations
 
+import re
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Self
 
-from cape_client.wire import COST_MODE_NAMES, COST_SPACE_NAMES, CostSpace
-from pydantic import Field, PrivateAttr, field_validator
+from cape_client.wire import COST_MODE_NAMES, COST_SPACE_NAMES, MODEL_NAME_PATTERN, CostSpace
+from pydantic import Field, PrivateAttr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from cape import DEMO_CHECKPOINT
+from cape import BUNDLED_MODELS, DEMO_CHECKPOINT
 from cape.device import DeviceError, check_device
 from cape.dtype import DEFAULT_DTYPE, DTYPE_REQUESTS, DtypeChoice, DtypeRequest, choose_dtype
 from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS
@@ -24,12 +30,17 @@ check_declared("cape_client.wire.CostMode", COST_MODE_NAMES, COST_MODES)
 check_declared("cape_client.wire.CostSpace", COST_SPACE_NAMES, COST_SPACES)
 
 MiB = 1024 * 1024
+DEFAULT_MODEL_NAME = "default"  # the name of CAPE_CHECKPOINT's model: stable whatever the file is called
+_CHECKPOINTS_EXAMPLE = "CAPE_CHECKPOINTS=pusht=/models/pusht.safetensors,arm=/models/arm.safetensors"
 
 
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="CAPE_", extra="ignore")
 
     checkpoint: Path = DEMO_CHECKPOINT
+    # Several models: "name=path,name=path", in the order /v1/models lists them; the first is the default.
+    # Exclusive with CAPE_CHECKPOINT (one model, named "default").
+    checkpoints: Annotated[dict[str, Path], NoDecode] = Field(default_factory=dict)
     device: str = "cpu"
     # auto: bf16 on CUDA and on CPUs with native bf16 matmul, fp32 elsewhere (cape/dtype.py); see dtype_choice.
     dtype: DtypeRequest = DEFAULT_DTYPE
@@ -93,6 +104,38 @@ class Settings(BaseSettings):
         self._dtype_choice = choose_dtype(self.dtype, self.device)
 
     @property
+    def model_paths(self) -> dict[str, Path]:
+        """The served models by name, the default first (see the module docstring)."""
+        if self.checkpoints:
+            return dict(self.checkpoints)
+        if "checkpoint" in self.model_fields_set:
+            return {DEFAULT_MODEL_NAME: self.checkpoint}
+        return dict(BUNDLED_MODELS)
+
+    def for_model(self, name: str) -> Self:
+        """These settings as a one-model server of `name`'s checkpoint: what a loader reads it from."""
+        return self.model_copy(update={"checkpoint": self.model_paths[name], "checkpoints": {}})
+
+    @model_validator(mode="after")
+    def _one_way_to_name_models(self) -> Self:
+        if self.checkpoints and "checkpoint" in self.model_fields_set:
+            raise ValueError(f"CAPE_CHECKPOINT={str(self.checkpoint)!r} and CAPE_CHECKPOINTS are both set (fix: "
+                             f"unset CAPE_CHECKPOINT and name its file in the list, e.g. "
+                             f"CAPE_CHECKPOINTS=default={self.checkpoint},arm=/models/arm.safetensors)")
+        return self
+
+    @field_validator("checkpoints", mode="before")
+    @classmethod
+    def _named_checkpoints(cls, value: object) -> object:
+        """"pusht=a.safetensors, arm=b.safetensors" -> {"pusht": ..., "arm": ...}, names checked."""
+        if isinstance(value, str):
+            return parse_checkpoints(value)
+        if isinstance(value, Mapping):
+            for name in value:
+                check_model_name(name)
+        return value
+
+    @property
     def dtype_choice(self) -> DtypeChoice:
         """The dtype the model runs in (CAPE_DTYPE, with auto resolved for this device and CPU) and why."""
         return self._dtype_choice
@@ -139,3 +182,26 @@ class Settings(BaseSettings):
             return check_device(value)
         except DeviceError as exc:
             raise ValueError(f"CAPE_DEVICE: {exc}") from exc
+
+
+def parse_checkpoints(text: str) -> dict[str, str]:
+    """CAPE_CHECKPOINTS' "NAME=PATH,NAME=PATH" -> {NAME: PATH}, in order; "" -> {} (unset)."""
+    entries = [e.strip() for e in text.split(",") if e.strip()]
+    if not entries and text:
+        raise ValueError(f"CAPE_CHECKPOINTS={text!r} names no model (fix: unset it, or {_CHECKPOINTS_EXAMPLE})")
+    paths: dict[str, str] = {}
+    for entry in entries:
+        name, sep, path = (part.strip() for part in entry.partition("="))
+        if not sep or not path:
+            raise ValueError(f"CAPE_CHECKPOINTS entry {entry!r} is not NAME=PATH (fix: {_CHECKPOINTS_EXAMPLE})")
+        if name in paths:
+            raise ValueError(f"CAPE_CHECKPOINTS names {name!r} twice (fix: one entry per name)")
+        paths[check_model_name(name)] = path
+    return paths
+
+
+def check_model_name(name: object) -> str:
+    if not isinstance(name, str) or not re.match(MODEL_NAME_PATTERN, name):
+        raise ValueError(f"CAPE_CHECKPOINTS model name {name!r} is not a short identifier (fix: 1 to 32 letters, "
+                         "digits, '_' or '-', starting with a letter or digit, e.g. pusht or arm_v2)")
+    return name

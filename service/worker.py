@@ -1,4 +1,10 @@
-"""One thread owns the model and the device and runs every torch call; routes only enqueue and await.
+"""One thread owns the models and the device and runs every torch call; routes only enqueue and await.
+
+Several models (CAPE_CHECKPOINTS) share this one thread and its queue: a job carries its model's name, and only
+jobs of the same model are batched (the batch key includes it). One thread, not one per model: the models share
+the CPU cores (or the GPU) anyway, so a second thread would only make two batches contend for them, and
+admission's wait estimate, the bounded queue and the adaptive thread count (cape.threads) stay one of each
+(measured: docs/service.md, "Several models").
 
 The queue is bounded (full -> `QueueFullError`, answered 503 with Retry-After). The batcher takes the oldest
 job, then gathers queued jobs with the same key (same kind and, for /plan, the same CEM config), at most
@@ -59,9 +65,18 @@ class NotReadyError(Exception):
     """The model is not loaded and warmed up (yet, or its load failed)."""
 
 
+class UnknownModelError(LookupError):
+    """A request named a model this server does not serve; the message names the ones it does."""
+
+    def __init__(self, name: str, known: list[str]) -> None:
+        super().__init__(f"no model named {name!r} on this server (it serves {', '.join(map(repr, known))}; "
+                         "fix: send one of them as `model`, or leave it out for the first; GET /v1/models)")
+
+
 @dataclass(eq=False)
 class _Work:
     kind: str
+    model: str
     job: Job[Any, Any]
     deadline: float  # time.monotonic()
     enqueued: float = field(default_factory=time.monotonic)
@@ -71,7 +86,8 @@ class _Work:
 class Worker:
     def __init__(self, settings: Settings, loader: Loader, metrics: Metrics) -> None:
         self.settings, self.loader, self.metrics = settings, loader, metrics
-        self.engine: Engine | None = None
+        self.names = list(settings.model_paths)  # the default first
+        self.engines: dict[str, Engine] = {}  # filled by the worker thread; complete once `ready` is set
         self.ready = threading.Event()
         self.load_error: str | None = None
         self._queue: deque[_Work] = deque()
@@ -80,18 +96,31 @@ class Worker:
         self._cond = threading.Condition()
         self._stopping = False
         self._thread = threading.Thread(target=self._main, name="cape-worker", daemon=True)
-        self.recent_plan_ms = RecentTimes()
-        # Per-job run time of each kind's recent batches (ms; the worker thread writes, admission reads) and
-        # the batch running now (monotonic start, expected ms): what admission's wait estimate is made of.
-        self._recent_job_ms: dict[str, RecentTimes] = {}
-        self._job_ms: dict[str, float] = {}
+        self.recent_plan_ms = {name: RecentTimes() for name in self.names}
+        # Per-job run time of each (model, kind)'s recent batches (ms; the worker thread writes, admission
+        # reads) and the batch running now (monotonic start, expected ms): what admission's wait estimate is
+        # made of.
+        self._recent_job_ms: dict[tuple[str, str], RecentTimes] = {}
+        self._job_ms: dict[tuple[str, str], float] = {}
         self._running: tuple[float, float] | None = None
 
     @property
+    def engine(self) -> Engine | None:
+        """The default model's engine (None until every model is loaded)."""
+        return self.engines.get(self.names[0]) if self.ready.is_set() else None
+
+    @property
     def model(self) -> CapeModel:
-        if self.engine is None:
+        return self.engine_for(None)[1].model
+
+    def engine_for(self, name: str | None) -> tuple[str, Engine]:
+        """The served name and engine of model `name` (None: the default); UnknownModelError, NotReadyError."""
+        name = self.names[0] if name is None else name
+        if name not in self.names:
+            raise UnknownModelError(name, self.names)
+        if not self.ready.is_set():
             raise NotReadyError(self.load_error or "the model is still loading")
-        return self.engine.model
+        return name, self.engines[name]
 
     def start(self) -> None:
         self._thread.start()
@@ -119,7 +148,7 @@ class Worker:
                 self.metrics.rejected.inc()
                 raise QueueFullError(f"the queue is full ({self.settings.queue_size} requests waiting or on "
                                      "their way)", ahead_ms / 1000)
-            if (wait_ms := ahead_ms + self._job_ms.get(kind, 0.0)) > 1000 * budget_s:
+            if (wait_ms := ahead_ms + self._kind_ms(kind)) > 1000 * budget_s:
                 self.metrics.overloaded.inc()
                 raise OverloadedError(f"the estimated wait ({wait_ms / 1000:.1f} s) exceeds the request's "
                                       f"deadline ({budget_s:.1f} s left)", ahead_ms / 1000)
@@ -130,12 +159,14 @@ class Worker:
         with self._cond:
             self._count_arrival(kind, -1)
 
-    def submit(self, job: Job[Any, Any], timeout_s: float, *, arrived: bool = False) -> cf.Future:
-        """Enqueue `job`; the future resolves to its answer (its kind's `response` model) or raises its exception.
+    def submit(self, job: Job[Any, Any], timeout_s: float, *, arrived: bool = False,
+               model: str | None = None) -> cf.Future:
+        """Enqueue `job` for `model` (None: the default); the future resolves to its answer (its kind's
+        `response` model) or raises its exception.
 
         `arrived`: the request was counted by `admit`; it stops counting here, atomically with queueing.
         """
-        work = _Work(job.kind, job, time.monotonic() + timeout_s)
+        work = _Work(job.kind, model or self.names[0], job, time.monotonic() + timeout_s)
         with self._cond:
             if arrived:
                 self._count_arrival(job.kind, -1)
@@ -173,11 +204,14 @@ class Worker:
         if delta < 0:
             self._cond.notify_all()  # the batcher may be waiting for it
 
+    def _kind_ms(self, kind: str) -> float:
+        """A job of `kind` whose model is not known yet (admission comes before the body): the slowest model's."""
+        return max((ms for (_, k), ms in self._job_ms.items() if k == kind), default=0.0)
+
     def _backlog_ms(self) -> float:
         """Estimated ms until the worker is through with what is queued, arriving and running (lock held)."""
-        cost = self._job_ms
-        queued = sum(cost.get(w.kind, 0.0) for w in self._queue)
-        arriving = sum(cost.get(k, 0.0) * n for k, n in self._arriving_kinds.items())
+        queued = sum(self._job_ms.get((w.model, w.kind), 0.0) for w in self._queue)
+        arriving = sum(self._kind_ms(k) * n for k, n in self._arriving_kinds.items())
         running = 0.0
         if (now := self._running) is not None:
             running = max(now[1] - 1000 * (time.monotonic() - now[0]), 0.0)
@@ -199,31 +233,39 @@ class Worker:
                             w.future.set_exception(exc)
 
     def _load(self) -> bool:
-        """Load the checkpoint and warm up, in this thread (it owns the model from here on)."""
+        """Load every model and warm it up, in this thread (it owns them from here on); ready once all are."""
+        name = self.names[0]
         try:
             keep_freed_memory()  # also when the app is served without the `cape` command
             threads.install(self.settings.threads)  # from this thread: it runs every forward
             choice = self.settings.dtype_choice  # CAPE_DTYPE, auto resolved (cape/dtype.py)
             log.info(f"dtype {choice.dtype}: {choice.reason}",
                      extra={"dtype": choice.dtype, "dtype_reason": choice.reason})
-            model = self.loader(self.settings)
-            if choice.dtype == "bf16":
-                model.cast(torch.bfloat16)  # bf16 weights: faster than autocast, which re-casts on every call
-            engine = Engine(model, goal_cache_size=self.settings.goal_cache_size, metrics=Metrics())
-            with torch.inference_mode():
-                for job in warmup_jobs(model, self.settings.default_space):
-                    engine.run([job])
-            engine.clear_cache()
-            engine.metrics = self.metrics  # warm-up does not count in the served metrics
+            for name in self.names:
+                self.engines[name] = self._load_one(name, choice.dtype == "bf16")
         except Exception as exc:
-            log.exception("loading the model failed")
-            self.load_error = f"loading the model failed: {exc}"
+            log.exception("loading the model failed", extra={"model": name})
+            which = f" {name!r}" if len(self.names) > 1 else ""
+            self.load_error = f"loading the model{which} failed: {exc}"
             return False
-        self.engine = engine
         self.ready.set()
         self.metrics.ready.set(1)
-        log.info("model ready", extra={"checkpoint": str(self.settings.checkpoint)})
         return True
+
+    def _load_one(self, name: str, bf16: bool) -> Engine:
+        settings = self.settings.for_model(name)
+        model = self.loader(settings)
+        if bf16:
+            model.cast(torch.bfloat16)  # bf16 weights: faster than autocast, which re-casts on every call
+        engine = Engine(model, name=name, goal_cache_size=self.settings.goal_cache_size, metrics=Metrics())
+        with torch.inference_mode():
+            for job in warmup_jobs(model, self.settings.default_space):
+                engine.run([job])
+        engine.clear_cache()
+        engine.metrics = self.metrics  # warm-up does not count in the served metrics
+        self.metrics.add_model(name)
+        log.info("model ready", extra={"model": name, "checkpoint": str(settings.checkpoint)})
+        return engine
 
     def _next_batch(self) -> list[_Work] | None:
         with self._cond:
@@ -245,11 +287,11 @@ class Worker:
 
     def _take_matching(self, batch: list[_Work]) -> None:
         """Move queued jobs with the batch's key into it, oldest first (caller holds the lock)."""
-        key = batch[0].job.key
+        model, key = batch[0].model, batch[0].job.key
         for work in list(self._queue):
             if len(batch) >= self.settings.max_batch:
                 return
-            if work.job.key == key:
+            if work.model == model and work.job.key == key:  # models never share a forward
                 self._queue.remove(work)
                 batch.append(work)
 
@@ -257,12 +299,13 @@ class Worker:
         live = [w for w in batch if self._claim(w)]
         if not live:
             return
-        self.metrics.batch_size.labels(kind=live[0].kind).observe(len(live))
-        self.metrics.batches.labels(kind=live[0].kind).inc()
-        started = time.monotonic()
-        self._running = (started, self._job_ms.get(live[0].kind, 0.0) * len(live))
+        labels = {"kind": live[0].kind, "model": live[0].model}
+        self.metrics.batch_size.labels(**labels).observe(len(live))
+        self.metrics.batches.labels(**labels).inc()
+        started, cost_key = time.monotonic(), (live[0].model, live[0].kind)
+        self._running = (started, self._job_ms.get(cost_key, 0.0) * len(live))
         try:
-            results = self._execute([w.job for w in live])
+            results = self._execute(live[0].model, [w.job for w in live])
         except Exception as exc:
             if len(live) == 1:
                 live[0].future.set_exception(exc)
@@ -273,20 +316,20 @@ class Worker:
             return
         finally:
             self._running = None
-        self._record_cost(live[0].kind, 1000 * (time.monotonic() - started) / len(live))
+        self._record_cost(cost_key, 1000 * (time.monotonic() - started) / len(live))
         for w, r in zip(live, results, strict=True):
             self._deliver(w, r, started)
 
-    def _record_cost(self, kind: str, ms_per_job: float) -> None:
+    def _record_cost(self, key: tuple[str, str], ms_per_job: float) -> None:
         """The median of the recent batches: one slow batch (a cold cache, a GC) does not shut the door."""
-        recent = self._recent_job_ms.setdefault(kind, RecentTimes(size=20))
+        recent = self._recent_job_ms.setdefault(key, RecentTimes(size=20))
         recent.add(ms_per_job)
-        self._job_ms[kind] = recent.summary()["p50"]
+        self._job_ms[key] = recent.summary()["p50"]
 
     def _run_one(self, work: _Work) -> None:
         started = time.monotonic()
         try:
-            self._deliver(work, self._execute([work.job])[0], started)
+            self._deliver(work, self._execute(work.model, [work.job])[0], started)
         except Exception as exc:
             work.future.set_exception(exc)
 
@@ -295,12 +338,11 @@ class Worker:
         if timing is not None:
             timing["queue"] = 1000 * (started - work.enqueued)
             if work.kind == PlanJob.kind:  # queue wait + encode + CEM: what a plan costs a caller now
-                self.recent_plan_ms.add(sum(timing[k] for k in ("queue", "encode", "plan")))
+                self.recent_plan_ms[work.model].add(sum(timing[k] for k in ("queue", "encode", "plan")))
         work.future.set_result(result)
 
-    def _execute(self, jobs: list[Job[Any, Any]]) -> list[BaseModel]:
-        assert self.engine is not None  # the loop runs only after a successful load
-        return self.engine.run(jobs)
+    def _execute(self, model: str, jobs: list[Job[Any, Any]]) -> list[BaseModel]:
+        return self.engines[model].run(jobs)  # the loop runs only after every model loaded
 
     def _claim(self, work: _Work) -> bool:
         """Mark `work` running; False when its caller gave up (cancelled) or its deadline passed in the queue."""

@@ -1,7 +1,7 @@
 """`cape serve`: start the HTTP planning service (see service/ and docs/service.md).
 
 Settings come from the environment (CAPE_*, see service/settings.py); --host, --port, --checkpoint and
---dtype override them.
+--dtype override them. Several models: CAPE_CHECKPOINTS=pusht=PATH,arm=PATH (docs/service.md).
 """
 
 from __future__ import annotations
@@ -39,8 +39,10 @@ def _serve(args: argparse.Namespace) -> int:
     overrides = {k: v for k in ("host", "port", "checkpoint", "dtype") if (v := getattr(args, k)) is not None}
     settings = _settings(overrides)
     # Fail before binding the port: a server that can never become ready helps nobody.
-    check_checkpoint_path(Path(settings.checkpoint), "pass --checkpoint PATH or set CAPE_CHECKPOINT; the "
-                          "bundled demo checkpoint ships with trained releases")
+    fix = ("pass --checkpoint PATH or set CAPE_CHECKPOINT; the bundled demo checkpoint ships with trained releases"
+           if not settings.checkpoints else "correct its CAPE_CHECKPOINTS entry")
+    for name, path in settings.model_paths.items():
+        check_checkpoint_path(Path(path), fix if len(settings.model_paths) == 1 else f"{fix} for {name!r}")
     serve(settings)
     return 0
 

@@ -1,10 +1,20 @@
-"""GET /v1/info: the model card a client needs (image size, action dim and names, horizon, checkpoint)."""
+"""GET /v1/info: the model card a client needs (image size, action dim and names, horizon, checkpoint), of the
+default model or of `?model=NAME`; GET /v1/models: every served model with its card."""
 
 from __future__ import annotations
 
 from typing import TypeVar
 
-from cape_client.wire import ActionContract, Batching, InfoResponse, PlanDefaults, ServerLimits
+from cape_client.wire import (
+    MODEL_NAME_PATTERN,
+    ActionContract,
+    Batching,
+    InfoResponse,
+    ModelEntry,
+    ModelsResponse,
+    PlanDefaults,
+    ServerLimits,
+)
 from fastapi import APIRouter, Request
 from pydantic import BaseModel
 
@@ -12,7 +22,8 @@ import cape
 from cape import threads
 from cape.model import CapeModel
 from cape.plan.cem import DEFAULTS
-from service.bridge import V1Route, settings_of, worker_of
+from service.bridge import V1Route, engine_of, settings_of, worker_of
+from service.engine import Engine
 from service.errors import ERRORS
 from service.settings import Settings
 
@@ -20,10 +31,29 @@ M = TypeVar("M", bound=BaseModel)
 router = APIRouter(prefix="/v1", tags=["info"], route_class=V1Route, responses=ERRORS)  # checks key, readiness
 
 
-@router.get("/info", response_model=InfoResponse, summary="Model card and server limits")
+# `?model=` is read by hand and documented here: a declared parameter would add FastAPI's 422 to the route, and
+# any name that is not served (a malformed one too) is simply 404 unknown_model.
+_MODEL_QUERY = {"parameters": [{"name": "model", "in": "query", "required": False, "schema": {
+    "type": "string", "pattern": MODEL_NAME_PATTERN}, "description": "which served model (GET /v1/models); "
+    "default: the first"}]}
+
+
+@router.get("/info", response_model=InfoResponse, summary="Model card and server limits",
+            openapi_extra=_MODEL_QUERY)
 async def info(request: Request) -> InfoResponse:
-    engine, s = worker_of(request).engine, settings_of(request)
-    assert engine is not None  # require_ready ran first
+    return model_card(request, engine_of(request, request.query_params.get("model")))
+
+
+@router.get("/models", response_model=ModelsResponse, summary="The served models, each with its model card")
+async def models(request: Request) -> ModelsResponse:
+    names = worker_of(request).names
+    return ModelsResponse(default=names[0], models=[
+        ModelEntry(name=n, default=i == 0, info=model_card(request, engine_of(request, n)))
+        for i, n in enumerate(names)])
+
+
+def model_card(request: Request, engine: Engine) -> InfoResponse:
+    s = settings_of(request)
     cfg = engine.model.config
     checkpoint = getattr(engine.model, "checkpoint_info", None)
     return InfoResponse(
@@ -37,7 +67,8 @@ async def info(request: Request) -> InfoResponse:
         default_space=s.default_space, default_cost=DEFAULTS.cost,
         limits=from_settings(ServerLimits, s), batching=from_settings(Batching, s),
         action_mean=engine.model.action_mean.tolist(), action_std=engine.model.action_std.tolist(),
-        action_contract=_contract(engine.model), recent_plan_ms=worker_of(request).recent_plan_ms.summary())
+        action_contract=_contract(engine.model), name=engine.name,
+        recent_plan_ms=worker_of(request).recent_plan_ms[engine.name].summary())
 
 
 def _contract(model: CapeModel) -> ActionContract | None:

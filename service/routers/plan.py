@@ -18,7 +18,7 @@ from pydantic import BaseModel, ValidationError
 from pydantic.fields import FieldInfo
 from starlette.datastructures import UploadFile
 
-from service.bridge import V1Route, elapsed_ms, model_config, run_job, settings_of
+from service.bridge import V1Route, elapsed_ms, engine_of, run_job, settings_of
 from service.errors import BODY_ERRORS, ERRORS, ApiError, body_validation_error, error_responses
 from service.jobs import PlanJob
 
@@ -96,10 +96,10 @@ async def plan_form(request: Request) -> PlanResponse:
 
 
 async def _plan(request: Request, req: PlanRequest) -> PlanResponse:
-    t0 = elapsed_ms(request)
-    job = await run_in_threadpool(PlanJob.build, req, model_config(request), settings_of(request))  # off the loop
+    t0, engine = elapsed_ms(request), engine_of(request, req.model)
+    job = await run_in_threadpool(PlanJob.build, req, engine.model.config, settings_of(request))  # off the loop
     decode_ms = elapsed_ms(request) - t0
-    result = await run_job(request, job)
+    result = await run_job(request, job, engine.name)
     result.timing_ms.update(decode=decode_ms, total=elapsed_ms(request))
     return result
 

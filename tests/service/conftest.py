@@ -21,14 +21,22 @@ from tests.support.pngs import encode_png, to_b64
 MiB = 1024 * 1024
 
 
+# Small limits so every limit can be hit cheaply; one torch thread (the CPU is shared).
+_TEST_LIMITS: dict[str, Any] = {
+    "threads": 1, "max_batch": 8, "max_wait_ms": 20, "queue_size": 16,
+    "request_timeout_s": 60, "max_body_bytes": 1 * MiB, "max_image_bytes": 256 * 1024,
+    "max_image_pixels": 512 * 512, "max_samples": 256, "max_iterations": 10, "max_candidates": 8,
+    "max_images": 4, "default_samples": 32, "default_iterations": 3, "default_elites": 8}
+
+
 def server_settings(checkpoint: Path, **overrides: Any) -> Settings:
-    """Small limits so every limit can be hit cheaply; one torch thread (the CPU is shared)."""
-    base: dict[str, Any] = {
-        "checkpoint": checkpoint, "threads": 1, "max_batch": 8, "max_wait_ms": 20, "queue_size": 16,
-        "request_timeout_s": 60, "max_body_bytes": 1 * MiB, "max_image_bytes": 256 * 1024,
-        "max_image_pixels": 512 * 512, "max_samples": 256, "max_iterations": 10, "max_candidates": 8,
-        "max_images": 4, "default_samples": 32, "default_iterations": 3, "default_elites": 8}
-    return IsolatedSettings(**{**base, **overrides})
+    """The test limits, serving one checkpoint (CAPE_CHECKPOINT)."""
+    return IsolatedSettings(**{"checkpoint": checkpoint, **_TEST_LIMITS, **overrides})
+
+
+def models_settings(checkpoints: dict[str, Path], **overrides: Any) -> Settings:
+    """The test limits, serving several checkpoints by name (CAPE_CHECKPOINTS), the first the default."""
+    return IsolatedSettings(**{"checkpoints": checkpoints, **_TEST_LIMITS, **overrides})
 
 
 

@@ -41,7 +41,8 @@ def test_every_operation_has_one_request_content_type(schema):
 
 def test_operation_ids_are_the_handler_names(schema):
     ids = {op["operationId"] for _, _, op in operations(schema)}
-    assert {"plan", "plan_form", "encode", "predict", "retrieve", "info", "healthz", "readyz", "metrics"} == ids
+    assert {"plan", "plan_form", "encode", "predict", "retrieve", "info", "models", "healthz", "readyz",
+            "metrics"} == ids
 
 
 def test_bearer_scheme_declared_on_v1_routes_only_and_optional_on_an_open_server(schema, tiny_checkpoint):

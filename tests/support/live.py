@@ -86,11 +86,20 @@ def until(check: Callable[[], bool], timeout: float, message: str) -> None:
     raise AssertionError(message)
 
 
-def tiny_checkpoint_at(path: Path) -> Path:
+def tiny_checkpoint_at(path: Path, **config: Any) -> Path:
+    """A tiny random model at `path`; `config` overrides preset fields (e.g. another action_dim)."""
+    import dataclasses
+
     import torch
 
     torch.manual_seed(0)
-    return save_checkpoint(CapeModel(CapeConfig.preset("tiny")), path)
+    return save_checkpoint(CapeModel(dataclasses.replace(CapeConfig.preset("tiny"), **config)), path)
+
+
+def tiny_arm_checkpoint_at(path: Path) -> Path:
+    """A tiny model with 4-D actions (Meta-World's dx, dy, dz, gripper): served beside the 2-D one, a request
+    routed to the wrong model fails on the action shapes."""
+    return tiny_checkpoint_at(path, action_dim=4, action_names=("dx", "dy", "dz", "gripper"))
 
 
 def connect(live: LiveServer) -> socket.socket:

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
 import numpy as np
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel, TypeAdapter, ValidationError
 
 from cape_client.errors import CapeClientError, CapeRequestError
 from cape_client.images import ImageFormat, ImageLike, image_b64
@@ -23,6 +23,8 @@ from cape_client.wire import (
     EncodeResponse,
     HealthResponse,
     InfoResponse,
+    ModelName,
+    ModelsResponse,
     PlanRequest,
     PlanResponse,
     PredictRequest,
@@ -56,40 +58,59 @@ class Encoder:
         return image_b64(image, self.fmt, quality=self.quality, field=field)
 
 
-def info() -> Call[InfoResponse]:
-    return Call("GET", "/v1/info", lambda raw, _: parse_model(InfoResponse, raw))
+def info(model: str | None = None) -> Call[InfoResponse]:
+    path = "/v1/info" if model is None else f"/v1/info?model={model}"  # a ModelName needs no URL escaping
+    return Call("GET", path, lambda raw, _: parse_model(InfoResponse, raw))
+
+
+def models() -> Call[ModelsResponse]:
+    return Call("GET", "/v1/models", lambda raw, _: parse_model(ModelsResponse, raw))
+
+
+def model_name(model: str | None) -> str | None:
+    """`model` checked against the wire's name rule (CapeRequestError), so a typo fails before any request."""
+    if model is None:
+        return None
+    try:
+        return TypeAdapter(ModelName).validate_python(model)
+    except ValidationError as exc:
+        raise CapeRequestError(f"model: {exc.errors()[0]['msg']}", "model") from None
 
 
 def health() -> Call[HealthResponse]:
     return Call("GET", "/healthz", lambda raw, _: parse_model(HealthResponse, raw))
 
 
-def encode(enc: Encoder, images: Images) -> Call[np.ndarray]:
+def encode(enc: Encoder, images: Images, model: str | None = None) -> Call[np.ndarray]:
     items = image_list(images)
-    body = validated(EncodeRequest, {"images": [enc(im, f"images.{i}") for i, im in enumerate(items)]})
+    body = validated(EncodeRequest, {"images": [enc(im, f"images.{i}") for i, im in enumerate(items)],
+                                     "model": model})
     return Call("POST", "/v1/encode", _parse_encode, body)
 
 
-def predict(enc: Encoder, image: ImageLike, actions: Any, goal: ImageLike | None) -> Call[PredictResult]:
+def predict(enc: Encoder, image: ImageLike, actions: Any, goal: ImageLike | None,
+            model: str | None = None) -> Call[PredictResult]:
     acts = np.asarray(actions, dtype=np.float64)
     if acts.ndim == 2:  # one (H, A) sequence: the wire wants N x H x A
         acts = acts[None]
     body = validated(PredictRequest, {"image": enc(image, "image"), "actions": acts.tolist(),
-                                      "goal": None if goal is None else enc(goal, "goal")})
+                                      "goal": None if goal is None else enc(goal, "goal"), "model": model})
     return Call("POST", "/v1/predict", lambda raw, ms: PredictResult.from_wire(
         parse_model(PredictResponse, raw), ms), body)
 
 
-def retrieve(enc: Encoder, image: ImageLike, actions: Any, candidates: Images, k: int) -> Call[RetrievalResult]:
+def retrieve(enc: Encoder, image: ImageLike, actions: Any, candidates: Images, k: int,
+             model: str | None = None) -> Call[RetrievalResult]:
     cands = image_list(candidates)
     body = validated(RetrieveRequest, {"image": enc(image, "image"), "actions": np.asarray(actions).tolist(),
                                        "candidates": [enc(c, f"candidates.{i}") for i, c in enumerate(cands)],
-                                       "k": k})
+                                       "k": k, "model": model})
     return Call("POST", "/v1/retrieve", lambda raw, ms: RetrievalResult.from_wire(
         parse_model(RetrieveResponse, raw), ms), body)
 
 
 def plan(enc: Encoder, image: ImageLike, goal: ImageLike, options: Mapping[str, Any]) -> Call[PlanResult]:
+    """`options`: the wire's knobs (and `model`); None values are left out."""
     data: dict[str, Any] = {"image": enc(image, "image"), "goal": enc(goal, "goal")}
     data.update({k: plain(v) for k, v in options.items() if v is not None})
     if "bounds" in data:

@@ -4,6 +4,8 @@
     result = client.plan(frame, goal_frame, horizon=5, steps=1, seed=0)
     robot.send(result.actions[0])          # raw units, (A,)
 
+    arm = CapeClient("http://127.0.0.1:8000", model="arm")   # a server of several models: `client.models()`
+
 Images: numpy (H, W, 3) uint8, PIL images, paths or PNG/JPEG bytes (see `cape_client.images`).
 Option names are the wire contract's (`horizon`, `samples`, `iterations`, `elites`, `steps`, `seed`,
 `warm_start`, `bounds`, `cost`, `space`); left out, the server's defaults apply (see `info().defaults`).
@@ -25,7 +27,7 @@ from cape_client.errors import CapeClientError
 from cape_client.images import ImageFormat, ImageLike
 from cape_client.results import PlanResult, PredictResult, RetrievalResult
 from cape_client.transport import RetryPolicy, result_bytes
-from cape_client.wire import HealthResponse, InfoResponse
+from cape_client.wire import HealthResponse, InfoResponse, ModelEntry
 
 T = TypeVar("T")
 __version__ = "0.1.0"
@@ -38,12 +40,14 @@ class _Base:
     def __init__(self, base_url: str, api_key: str | None = None, *, timeout: float | httpx.Timeout = DEFAULT_TIMEOUT,
                  retries: int = 3, backoff: float = 0.25, max_backoff: float = 8.0,
                  image_format: ImageFormat = "png", jpeg_quality: int = 90,
-                 headers: Mapping[str, str] | None = None) -> None:
+                 headers: Mapping[str, str] | None = None, model: str | None = None) -> None:
+        """`model`: the served model every call goes to (its name from `models()`); None: the server's default."""
         if image_format not in ("png", "jpeg"):
             raise ValueError(f"image_format must be 'png' or 'jpeg', got {image_format!r}")
         self.base_url = base_url.rstrip("/")
         self.retry = RetryPolicy(retries=retries, backoff=backoff, max_backoff=max_backoff)
         self.encoder = calls.Encoder(image_format, jpeg_quality)
+        self.model = calls.model_name(model)
         self._http_args: dict[str, Any] = {"base_url": self.base_url, "timeout": timeout,
                                            "headers": self._headers(api_key, headers)}
 
@@ -55,10 +59,11 @@ class _Base:
         return {**headers, **(extra or {})}
 
     def _plan_call(self, image: ImageLike, goal: ImageLike, options: dict[str, Any]) -> Call[PlanResult]:
-        return calls.plan(self.encoder, image, goal, options)
+        return calls.plan(self.encoder, image, goal, {**options, "model": self.model})
 
     def __repr__(self) -> str:  # never the API key
-        return f"{type(self).__name__}({self.base_url!r})"
+        model = "" if self.model is None else f", model={self.model!r}"
+        return f"{type(self).__name__}({self.base_url!r}{model})"
 
 
 class CapeClient(_Base):
@@ -70,7 +75,11 @@ class CapeClient(_Base):
 
     def info(self) -> InfoResponse:
         """The model card: encoder, image size, action dim and names, max horizon, checkpoint sha256, defaults."""
-        return self._run(calls.info())
+        return self._run(calls.info(self.model))
+
+    def models(self) -> list[ModelEntry]:
+        """The server's models: name, `default` (the one calls without `model` get) and card (`.info`)."""
+        return self._run(calls.models()).models
 
     def health(self) -> HealthResponse:
         return self._run(calls.health())
@@ -92,15 +101,15 @@ class CapeClient(_Base):
 
     def encode(self, images: Images) -> np.ndarray:
         """Images -> (n, D) projected state tokens (unit vectors)."""
-        return self._run(calls.encode(self.encoder, images))
+        return self._run(calls.encode(self.encoder, images, self.model))
 
     def predict(self, image: ImageLike, actions: Any, goal: ImageLike | None = None) -> PredictResult:
         """actions (N, H, A) or one (H, A) sequence, raw units -> predictions (N, H, D) and, with a goal, costs (N,)."""
-        return self._run(calls.predict(self.encoder, image, actions, goal))
+        return self._run(calls.predict(self.encoder, image, actions, goal, self.model))
 
     def retrieve(self, image: ImageLike, actions: Any, candidates: Images, k: int = 5) -> RetrievalResult:
         """Rank `candidates` by how well they match the predicted outcome of `actions` (H, A) from `image`."""
-        return self._run(calls.retrieve(self.encoder, image, actions, candidates, k))
+        return self._run(calls.retrieve(self.encoder, image, actions, candidates, k, self.model))
 
     def plan(self, image: ImageLike, goal: ImageLike, *, horizon: int | None = None, samples: int | None = None,
              iterations: int | None = None, elites: int | None = None, steps: int | None = None,
@@ -147,7 +156,10 @@ class AsyncCapeClient(_Base):
         self._http = httpx.AsyncClient(**self._http_args)
 
     async def info(self) -> InfoResponse:
-        return await self._run(calls.info())
+        return await self._run(calls.info(self.model))
+
+    async def models(self) -> list[ModelEntry]:
+        return (await self._run(calls.models())).models
 
     async def health(self) -> HealthResponse:
         return await self._run(calls.health())
@@ -166,13 +178,13 @@ class AsyncCapeClient(_Base):
             await asyncio.sleep(interval)
 
     async def encode(self, images: Images) -> np.ndarray:
-        return await self._run(calls.encode(self.encoder, images))
+        return await self._run(calls.encode(self.encoder, images, self.model))
 
     async def predict(self, image: ImageLike, actions: Any, goal: ImageLike | None = None) -> PredictResult:
-        return await self._run(calls.predict(self.encoder, image, actions, goal))
+        return await self._run(calls.predict(self.encoder, image, actions, goal, self.model))
 
     async def retrieve(self, image: ImageLike, actions: Any, candidates: Images, k: int = 5) -> RetrievalResult:
-        return await self._run(calls.retrieve(self.encoder, image, actions, candidates, k))
+        return await self._run(calls.retrieve(self.encoder, image, actions, candidates, k, self.model))
 
     async def plan(self, image: ImageLike, goal: ImageLike, *, horizon: int | None = None,
                    samples: int | None = None, iterations: int | None = None, elites: int | None = None,

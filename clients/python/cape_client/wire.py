@@ -31,6 +31,11 @@ def _image_note(schema: dict[str, object]) -> None:
 
 Image = Annotated[str, Field(min_length=1, json_schema_extra=_image_note), ImageField]
 Positive = Annotated[int, Field(ge=1)]
+# A served model's name (CAPE_CHECKPOINTS="pusht=PATH,arm=PATH"): a short identifier, so it fits a URL query,
+# a Prometheus label and a shell variable as it is. The server's settings check names with this pattern too.
+MODEL_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_-]{0,31}$"
+ModelName = Annotated[str, Field(pattern=MODEL_NAME_PATTERN, description="which served model answers (GET "
+                                 "/v1/models); default: the server's first")]
 # The cost modes and spaces /v1/plan serves: the names of cape.plan.costs' registries (the service checks at
 # import that the two agree; this package cannot import cape). "state": models with a state head only.
 CostMode = Literal["final", "all"]
@@ -82,6 +87,7 @@ class PlanRequest(_Request):
         None, description="cosine of the decoder's outputs ('latent'), in the projection head's space "
                           "('projected', the paper's), or distance of the state head's features ('state', models "
                           "trained with a state head); default: the server's CAPE_DEFAULT_SPACE")
+    model: ModelName | None = None
 
 
 class PlanResponse(_Response):
@@ -99,6 +105,7 @@ class EncodeRequest(_Request):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"images": [EXAMPLE_PNG]}]})
 
     images: list[Image] = Field(min_length=1)
+    model: ModelName | None = None
 
 
 class EncodeResponse(_Response):
@@ -114,6 +121,7 @@ class PredictRequest(_Request):
     image: Image
     actions: list[list[list[Finite]]] = Field(description="N x H x A action sequences, raw units")
     goal: Image | None = None
+    model: ModelName | None = None
 
 
 class PredictResponse(_Response):
@@ -131,6 +139,7 @@ class RetrieveRequest(_Request):
     actions: list[list[Finite]] = Field(description="H x A, raw units")
     candidates: list[Image] = Field(min_length=1)
     k: Positive = Field(5, description="how many ranked candidates to return (at most len(candidates))")
+    model: ModelName | None = None
 
 
 class RetrieveResult(_Response):
@@ -232,6 +241,24 @@ class InfoResponse(_Response):
     recent_plan_ms: dict[str, float] = Field(default_factory=dict, description="the server's last plans (up "
                                              "to 100): count, p50, p95 and last, in ms of queue wait + "
                                              "encoding + CEM; lower `iterations`/`samples` when they are high")
+    name: str | None = Field(None, description="the name the server serves this model under: the `model` field "
+                                               "of requests (GET /v1/models lists them)")
+
+
+class ModelEntry(_Response):
+    """One served model: its name (a request's `model`), whether requests without one get it, and its card."""
+
+    name: str
+    default: bool = Field(description="true for the model requests without a `model` field get (the first)")
+    info: InfoResponse = Field(description="what GET /v1/info?model=NAME answers: image size, action dim and "
+                                           "names, horizon, checkpoint sha256, dtype, action_contract, ...")
+
+
+class ModelsResponse(_Response):
+    """GET /v1/models: every model this server serves, in CAPE_CHECKPOINTS order (the first is the default)."""
+
+    models: list[ModelEntry]
+    default: str = Field(description="the name of the model requests without a `model` field get")
 
 
 class HealthResponse(_Response):
