@@ -30,8 +30,9 @@ RUN pip install ".[serve]" \
     && mkdir -p /models \
     && chown cape /models
 
-# Mount another checkpoint at /models and select it with CAPE_CHECKPOINT=/models/<file>.safetensors;
-# unset, the server runs the bundled demo checkpoint.
+# Mount another checkpoint at /models and select it with CAPE_CHECKPOINT=/models/<file>.safetensors, or
+# serve several by name: CAPE_CHECKPOINTS=pusht=/models/a.safetensors,arm=/models/b.safetensors (the first is
+# the default); unset, the server runs the bundled models (cape.BUNDLED_MODELS: the PushT demo as "pusht").
 VOLUME ["/models"]
 USER 10001
 EXPOSE 8000

@@ -12,6 +12,7 @@ services:
       CAPE_MAX_BATCH: "8"
       CAPE_MAX_WAIT_MS: "5"
       # CAPE_CHECKPOINT: /models/my_robot.safetensors
+      # CAPE_CHECKPOINTS: pusht=/models/pusht.safetensors,arm=/models/arm.safetensors   # several models
       # CAPE_API_KEYS: change-me
     volumes:
       - ./models:/models:ro
