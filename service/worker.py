@@ -1,10 +1,10 @@
 """One thread owns the models and the device and runs every torch call; routes only enqueue and await.
 
 Several models (CAPE_CHECKPOINTS) share this one thread and its queue: a job carries its model's name, and only
-jobs of the same model are batched (the batch key includes it). One thread, not one per model: the models share
-the CPU cores (or the GPU) anyway, so a second thread would only make two batches contend for them, and
-admission's wait estimate, the bounded queue and the adaptive thread count (cape.threads) stay one of each
-(measured: docs/service.md, "Several models").
+jobs of the same model are batched (the batch key includes it). One thread, not one per model: admission comes
+before the body that names the model, the adaptive thread count (cape.threads) is one controller per process,
+and the models share the CPU cores anyway, so the bounded queue and the wait estimate stay true of what they
+share (measured, with its caveats: docs/service.md, "Several models").
 
 The queue is bounded (full -> `QueueFullError`, answered 503 with Retry-After). The batcher takes the oldest
 job, then gathers queued jobs with the same key (same kind and, for /plan, the same CEM config), at most

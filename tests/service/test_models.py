@@ -130,6 +130,7 @@ def test_an_unknown_model_is_404_naming_the_known_ones(two, method, path, body):
     message = _error(r, 404, "unknown_model")
     assert "'nope'" in message and "'pusht'" in message and "'arm'" in message
     assert r.json()["error"]["field"] == "model"
+    assert two.worker._arriving == 0  # admitted before the body was read, then released
 
 
 def test_a_malformed_model_name_is_422(two, b64):
