@@ -1,7 +1,7 @@
 """The app factory: `create_app(Settings())` -> FastAPI. `serve(settings)` runs it under uvicorn.
 
-The lifespan starts the worker thread, which loads the checkpoint once and warms up (a tiny plan) before
-/readyz turns 200; until then /v1 answers 503 with Retry-After. The server accepts connections meanwhile, so
+The lifespan starts the worker thread, which loads each served checkpoint once (`Settings.model_paths`) and
+warms it up (a tiny plan) before /readyz turns 200; until then /v1 answers 503 with Retry-After. The server accepts connections meanwhile, so
 orchestrators can tell "alive but loading" (/healthz 200, /readyz 503) from "dead".
 """
 
@@ -45,7 +45,8 @@ def load_settings_checkpoint(settings: Settings) -> CapeModel:
 
 
 def create_app(settings: Settings | None = None, *, loader: Loader | None = None) -> FastAPI:
-    """`loader` replaces checkpoint loading (tests use it to hold the server in its loading state)."""
+    """`loader` replaces checkpoint loading, called once per model with `settings.for_model(name)` (tests use
+    it to hold the server in its loading state)."""
     settings = settings or Settings()
     metrics = Metrics()
     worker = Worker(settings, loader or load_settings_checkpoint, metrics)
