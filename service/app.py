@@ -1,8 +1,9 @@
 """The app factory: `create_app(Settings())` -> FastAPI. `serve(settings)` runs it under uvicorn.
 
 The lifespan starts the worker thread, which loads each served checkpoint once (`Settings.model_paths`) and
-warms it up (a tiny plan) before /readyz turns 200; until then /v1 answers 503 with Retry-After. The server accepts connections meanwhile, so
-orchestrators can tell "alive but loading" (/healthz 200, /readyz 503) from "dead".
+warms it up (a tiny plan) before /readyz turns 200; until then /v1 answers 503 with Retry-After. The server
+accepts connections meanwhile, so orchestrators can tell "alive but loading" (/healthz 200, /readyz 503) from
+"dead".
 """
 
 from __future__ import annotations
