@@ -17,6 +17,7 @@ from cape.errors import CapeError
 EXTRAS: dict[str, tuple[str, ...]] = {
     "sim": ("gym_pusht", "gymnasium", "pymunk", "pygame", "shapely", "cv2", "imageio"),
     "data": ("pyarrow", "av"),
+    "arm": ("metaworld", "mujoco", "gymnasium", "scipy", "packaging"),
     "dinov2": ("transformers",),
     # cape bench engines: OpenVINO, ONNX Runtime and torch.onnx.export's dependencies (onnx, onnxscript)
     "engines": ("openvino", "onnxruntime", "onnx", "onnxscript"),

@@ -7,6 +7,7 @@ from dataclasses import fields
 
 from cape.data.generate import GeneratorConfig
 from cape.envs import env_names, registered
+from cape.envs.metaworld import TASK_ENVS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -14,6 +15,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     dsub = p.add_subparsers(dest="data_command", required=True, metavar="SOURCE")
     for name in env_names():
         _register_env(dsub, name)
+    _register_task_alias(dsub)
     le = dsub.add_parser("lerobot", help="import a local LeRobot v3 dataset folder")
     le.add_argument("root", help="dataset folder holding meta/info.json")
     le.add_argument("--out", required=True)
@@ -27,9 +29,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     le.set_defaults(func=_lerobot)
 
 
-def _register_env(dsub: argparse._SubParsersAction, name: str) -> None:
+def _register_env(dsub: argparse._SubParsersAction, name: str, help_: str | None = None) -> argparse.ArgumentParser:
     d = GeneratorConfig()
-    g = dsub.add_parser(name, help=registered(name).summary)
+    g = dsub.add_parser(name, help=help_ or registered(name).summary)
     g.add_argument("--episodes", type=int, default=d.episodes)
     g.add_argument("--seed", type=int, default=d.seed)
     g.add_argument("--out", required=True, help="output dataset file (.safetensors)")
@@ -39,6 +41,22 @@ def _register_env(dsub: argparse._SubParsersAction, name: str) -> None:
     g.add_argument("--image-size", type=int, default=d.image_size)
     g.add_argument("--workers", type=int, default=d.workers)
     g.set_defaults(func=_generate, env=name)
+    return g
+
+
+class _TaskEnv(argparse.Action):
+    """`cape data metaworld --task push-v3`: the environment of the task (`TASK_ENVS`)."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: object,
+                 option_string: str | None = None) -> None:
+        namespace.env = TASK_ENVS[str(values)]
+
+
+def _register_task_alias(dsub: argparse._SubParsersAction) -> None:
+    """The issue's spelling of the Meta-World environments: one command, the task as an option."""
+    g = _register_env(dsub, "metaworld", f"generate Meta-World trajectories (--task: {', '.join(TASK_ENVS)})")
+    g.add_argument("--task", required=True, choices=list(TASK_ENVS), action=_TaskEnv)
+    g.set_defaults(env=None)
 
 
 def _generate(args: argparse.Namespace) -> int:

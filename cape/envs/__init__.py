@@ -39,8 +39,9 @@ _discovered = False
 
 def register_env(name: str, factory: EnvFactory, summary: str = "", extras: tuple[str, ...] = ()) -> None:
     """Make `factory` the environment `name` (`--env name`, `cape data name`)."""
-    if not name.isidentifier() or name != name.lower():
-        raise ValueError(f"environment name {name!r}: must be a lower-case identifier (it is a command-line choice)")
+    if not name.replace("-", "_").isidentifier() or name != name.lower():
+        raise ValueError(f"environment name {name!r}: must be a lower-case identifier, hyphens allowed (it is a "
+                         "command-line choice)")
     known = _REGISTRY.get(name)
     if known is not None and known.factory is not factory:
         raise ValueError(f"environment {name!r} is already registered ({known.factory!r}): pick another name")

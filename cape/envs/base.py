@@ -40,6 +40,15 @@ class Trajectory:
     frames: np.ndarray  # (T + 1, S, S, 3) uint8
     actions: np.ndarray  # (T, A) float32, in the contract's units
     states: np.ndarray  # (T + 1, state dim) float32, in `EnvSpec.state_names` order
+    # the T + 1 full simulator states, for an environment whose vector does not determine its state (an arm's
+    # joints, MuJoCo's velocities); None: `Env.state_from(vector)` restores a state exactly
+    sim_states: tuple[Any, ...] | None = None
+
+    def state_at(self, env: Env, i: int) -> Any:
+        """The environment's state at frame `i`, exactly as it was recorded."""
+        if self.sim_states is not None:
+            return self.sim_states[i]
+        return env.state_from(self.states[i].astype(np.float64))
 
 
 @dataclass(frozen=True)

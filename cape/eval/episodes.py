@@ -40,7 +40,7 @@ def make_episodes(env: Env, seed: int, episodes: int, goal_steps: int = GOAL_STE
     out = []
     for s in episode_seeds(seed, episodes):
         traj = env.scripted_episode(s, goal_steps)
-        start, goal = (env.state_from(traj.states[i].astype(np.float64)) for i in (0, -1))
+        start, goal = traj.state_at(env, 0), traj.state_at(env, -1)
         env.set_state(goal)
         goal_frame = env.render()
         error = float(np.abs(goal_frame.astype(np.int16) - traj.frames[-1].astype(np.int16)).max())
