@@ -4,7 +4,7 @@
 The simulator (cape/sim/metaworld.py): 4-D actions in [-1, 1] (end-effector dx, dy, dz: 1 cm of the hand's
 mocap target per unit and env step; gripper effort, -1 open .. +1 closed), each held for `HOLD_STEPS` = 5
 Meta-World env steps (80 Hz; a model step is 62.5 ms, 16 per second, and moves the hand up to 5 cm per axis);
-frames from the fixed `corner3` camera; states are the full MuJoCo state, recorded as (hand xyz, gripper,
+frames from a fixed camera over the workspace; states are the full MuJoCo state, recorded as (hand xyz, gripper,
 object xyz).
 
 Success against a goal state: reach, the hand within `SUCCESS_HAND` = 5 cm of the goal's hand; push, the

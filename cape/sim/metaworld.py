@@ -10,9 +10,9 @@ controls, warm start) plus the task's object and goal positions (`obj_init_pos`,
 `set_state` then the same actions reproduce the frames and states exactly. Its `vector` is what datasets
 record: `STATE_NAMES` (hand xyz in m, gripper opening in [0, 1], object xyz in m).
 
-Frames come from the fixed camera `CAMERA` (rotated 180 degrees: Meta-World's corner cameras are mounted
-upside down), without shadows or multisampling (llvmpipe renders a 96 px frame in ~15 ms instead of ~130 ms
-with the model's 4096 px shadow map). The puck is drawn yellow (it is red like the arm otherwise) and
+Frames come from a fixed camera of its own (`CAMERA_LOOKAT` and the angles below), without shadows or
+multisampling (llvmpipe renders a 96 px frame in ~15-25 ms instead of ~130 ms with the model's 4096 px
+shadow map). The puck is drawn yellow (it is red like the arm otherwise) and
 Meta-World's own goal marker is hidden: a CAPE goal is an image, the marker would be a second goal.
 """
 
@@ -28,14 +28,18 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ACTION_NAMES", "ACTION_SCALE", "CAMERA", "ENV_HZ", "STATE_NAMES", "TASKS", "MetaWorldSim",
+__all__ = ["ACTION_NAMES", "ACTION_SCALE", "CAMERA_LOOKAT", "ENV_HZ", "STATE_NAMES", "TASKS", "MetaWorldSim",
            "MetaWorldState", "TaskInfo"]
 
 ACTION_NAMES = ("dx", "dy", "dz", "gripper")
 ACTION_SCALE = 0.01  # m of mocap motion per unit action per env step (Meta-World's `action_scale`)
 ENV_HZ = 80.0  # Meta-World env steps per second (5 MuJoCo steps of 2.5 ms)
 STATE_NAMES = ("hand_x", "hand_y", "hand_z", "gripper", "object_x", "object_y", "object_z")
-CAMERA = "corner3"  # the whole table, the hand and the puck in view (corner2 shows them at ~4 px)
+# The fixed camera: from the table's +x side, 1.3 m from the middle of the workspace and 40 degrees above
+# it, 45 degree field of view: the hand's and the puck's whole ranges in view, the puck ~6 px wide at 96 px
+# (Meta-World's corner cameras show the whole room, the puck at ~2 px, and are mounted upside down).
+CAMERA_LOOKAT = (0.0, 0.7, 0.05)  # m
+CAMERA_DISTANCE, CAMERA_AZIMUTH, CAMERA_ELEVATION = 1.31, 180.0, -40.4  # m, degrees
 PUCK_RGBA = (1.0, 0.85, 0.1, 1.0)
 HAND_START_LOW, HAND_START_HIGH = (-0.15, 0.5, 0.12), (0.15, 0.75, 0.25)  # m: above the puck's top
 MIN_GOAL_DIST = 0.15  # m: Meta-World's own rejection of goals too close to the object (its reset loops on it)
@@ -73,10 +77,11 @@ class MetaWorldState:
         return self.vector[4:7]
 
 
+if "mujoco" not in sys.modules:  # mujoco reads it once, on import: headless EGL unless the user chose a backend
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+
 def _import_metaworld() -> Any:
-    """metaworld, with headless EGL rendering unless the user chose a backend (read when mujoco is imported)."""
-    if "mujoco" not in sys.modules:
-        os.environ.setdefault("MUJOCO_GL", "egl")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # gymnasium/metaworld import-time deprecation notes
         import metaworld.envs
@@ -184,15 +189,20 @@ class MetaWorldSim:
             return np.clip(self.expert.get_action(obs), -1.0, 1.0).astype(np.float64)
 
     def render(self) -> np.ndarray:
-        """The current frame (image_size, image_size, 3) uint8 from `CAMERA`."""
+        """The current frame (image_size, image_size, 3) uint8 from the fixed camera."""
         if self._renderer is None:
             self._open_renderer()
-        self._renderer.update_scene(self.env.data, camera=CAMERA)
+        self._renderer.update_scene(self.env.data, camera=self._camera)
         self._renderer.scene.flags[self._mj.mjtRndFlag.mjRND_SHADOW] = 0
-        return np.ascontiguousarray(np.rot90(self._renderer.render(), 2))
+        return self._renderer.render()
 
     def _open_renderer(self) -> None:
         self._renderer = self._mj.Renderer(self.env.model, self.image_size, self.image_size)
+        self._camera = self._mj.MjvCamera()
+        self._camera.type = self._mj.mjtCamera.mjCAMERA_FREE
+        self._camera.lookat[:] = CAMERA_LOOKAT
+        self._camera.distance, self._camera.azimuth = CAMERA_DISTANCE, CAMERA_AZIMUTH
+        self._camera.elevation = CAMERA_ELEVATION
         if not _OPEN:  # registered after mujoco's EGL teardown, so it runs before it (atexit is LIFO)
             atexit.register(_close_all)
         _OPEN.add(self)
