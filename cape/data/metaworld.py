@@ -23,14 +23,15 @@ import numpy as np
 from cape.envs.base import Trajectory
 from cape.sim.metaworld import ACTION_SCALE, MetaWorldSim
 
-__all__ = ["APPROACH_GAP", "EXPERT_NOISE", "MIXES", "SEGMENT_STEPS", "WANDER_HIGH", "WANDER_LOW", "Mix",
+__all__ = ["APPROACH_GAP", "EXPERT_NOISE", "MIXES", "MODES", "SEGMENT_STEPS", "WANDER_HIGH", "WANDER_LOW", "Mix",
            "ScriptedArmPolicy", "generate_episode"]
 
 SEGMENT_STEPS = (4, 12)  # model steps per segment, drawn uniformly (inclusive)
-EXPERT_NOISE = 0.3  # std of the noise on the expert's hand moves (action units)
+EXPERT_NOISE = 0.1  # std of the noise on the expert's hand moves (action units)
 WANDER_LOW, WANDER_HIGH = np.array([-0.25, 0.45, 0.06]), np.array([0.25, 0.9, 0.3])  # m: hand waypoints
 APPROACH_GAP = (0.06, 0.12)  # m from the puck's centre: beyond its 2 cm radius and the fingers
 MOVE_NOISE = 0.1  # std of the noise on waypoint moves (action units)
+MODES = ("expert", "wander", "approach")
 
 
 @dataclass(frozen=True)
@@ -40,19 +41,26 @@ class Mix:
     expert: float
     wander: float
     approach: float
+    first: str | None = None  # the first segment's mode (None: drawn like the others)
 
     def __post_init__(self) -> None:
         weights = (self.expert, self.wander, self.approach)
         if min(weights) < 0 or sum(weights) <= 0:
             raise ValueError(f"mode weights {weights}: must be >= 0 and not all 0")
+        if self.first not in (None, *MODES):
+            raise ValueError(f"first={self.first!r}: must be None or one of {MODES}")
 
-    def draw(self, rng: np.random.Generator) -> str:
+    def draw(self, rng: np.random.Generator, first: bool = False) -> str:
+        if first and self.first is not None:
+            return self.first
         w = np.array([self.expert, self.wander, self.approach])
-        return str(rng.choice(["expert", "wander", "approach"], p=w / w.sum()))
+        return str(rng.choice(MODES, p=w / w.sum()))
 
 
+# Push starts with the expert: it needs ~10 model steps to get behind the puck and lower the hand, so
+# held-out goals a few model steps ahead (`cape eval mpc --goal-steps`) would otherwise seldom move the puck.
 MIXES = {"reach-v3": Mix(expert=0.45, wander=0.4, approach=0.15),
-         "push-v3": Mix(expert=0.55, wander=0.2, approach=0.25)}  # pushing takes the expert several segments
+         "push-v3": Mix(expert=0.55, wander=0.2, approach=0.25, first="expert")}
 
 
 class ScriptedArmPolicy:
@@ -60,7 +68,7 @@ class ScriptedArmPolicy:
 
     def __init__(self, rng: np.random.Generator, mix: Mix) -> None:
         self.rng, self.mix = rng, mix
-        self.left, self.mode = 0, "expert"
+        self.left, self.mode = 0, ""  # no segment yet
         self.target, self.gain, self.grip = np.zeros(3), 1.0, 0.0
 
     def act(self, sim: MetaWorldSim) -> np.ndarray:
@@ -78,7 +86,8 @@ class ScriptedArmPolicy:
     def _new_segment(self, sim: MetaWorldSim) -> None:
         rng = self.rng
         self.left = int(rng.integers(SEGMENT_STEPS[0], SEGMENT_STEPS[1] + 1))
-        self.mode, self.gain = self.mix.draw(rng), float(rng.uniform(0.3, 0.9))  # share of the gap per step
+        self.mode = self.mix.draw(rng, first=self.mode == "")
+        self.gain = float(rng.uniform(0.3, 0.9))  # share of the gap closed per model step
         self.grip = float(rng.uniform(-1.0, 1.0))
         if self.mode == "wander":
             self.target = rng.uniform(WANDER_LOW, WANDER_HIGH)

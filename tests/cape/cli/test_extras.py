@@ -66,6 +66,13 @@ def test_sim_commands_name_the_sim_extra(argv: list[str], extra: str, tmp_path: 
     assert not (tmp_path / "p.safetensors").exists()
 
 
+@pytest.mark.parametrize("argv", [["data", "metaworld-push"], ["data", "metaworld", "--task", "reach-v3"]])
+def test_arm_commands_name_the_arm_extra(argv: list[str], tmp_path: Path) -> None:
+    proc = run_without("metaworld", *argv, "--episodes", "2", "--out", str(tmp_path / "a.safetensors"))
+    assert_one_line_naming(proc, "cape " + " ".join(argv[:2]), "arm")
+    assert not (tmp_path / "a.safetensors").exists()
+
+
 def test_lerobot_import_names_the_data_extra(tmp_path: Path) -> None:
     proc = run_without("pyarrow,av", "data", "lerobot", str(tmp_path), "--out", str(tmp_path / "x.safetensors"))
     assert_one_line_naming(proc, "cape data lerobot", "data")
