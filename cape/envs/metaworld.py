@@ -21,13 +21,14 @@ from cape.envs import register_env
 from cape.envs.base import Baseline, DoNothing, EnvSpec, Policy, Trajectory
 from cape.sim.metaworld import ACTION_NAMES, ACTION_SCALE, ENV_HZ, STATE_NAMES, MetaWorldSim, MetaWorldState
 
-__all__ = ["HOLD_STEPS", "SPECS", "STEP_MOVE", "SUCCESS_HAND", "SUCCESS_OBJECT", "TASK_ENVS", "MetaWorldPush",
-           "MetaWorldReach", "StraightToGoal", "hand_move"]
+__all__ = ["HAND_SHAPING", "HOLD_STEPS", "SPECS", "STEP_MOVE", "SUCCESS_HAND", "SUCCESS_OBJECT", "TASK_ENVS",
+           "MetaWorldPush", "MetaWorldReach", "StraightToGoal", "hand_move"]
 
 HOLD_STEPS = 5  # Meta-World env steps per model step: expert push solves in ~40 model steps (200 env steps)
 SUCCESS_HAND = 0.05  # m: reach's success radius (Meta-World reach-v3: tcp within 5 cm of its goal)
 SUCCESS_OBJECT = 0.05  # m: push's success radius (Meta-World push-v3: TARGET_RADIUS)
 STEP_MOVE = 0.002  # m: a puck moving more than this in one model step is moving
+HAND_SHAPING = 0.2  # push's oracle cost: weight of the hand-to-puck distance while the puck is off its goal
 TASK_ENVS = {"reach-v3": "metaworld-reach", "push-v3": "metaworld-push"}  # `cape data metaworld --task`
 UNITS = ("end-effector move (dx, dy, dz: 1 cm per unit per env step, held for the hold steps) and gripper "
          "effort (-1 open .. +1 closed), each in [-1, 1]")
@@ -105,7 +106,13 @@ class MetaWorldPush(_MetaWorld):
         return bool(np.linalg.norm(state.object - goal.object) < SUCCESS_OBJECT)
 
     def goal_distance(self, state: MetaWorldState, goal: MetaWorldState) -> float:
-        return float(np.linalg.norm(state.object - goal.object)) / SUCCESS_OBJECT
+        """The puck's distance / 5 cm, plus, while the puck is outside the success radius, `HAND_SHAPING` x
+        the hand's distance to the puck / 5 cm: the puck's term alone is flat until the hand touches it, so a
+        short-horizon search (the oracle) would never find the puck. Still < 1 exactly inside the region."""
+        puck = float(np.linalg.norm(state.object - goal.object)) / SUCCESS_OBJECT
+        if puck < 1.0:
+            return puck
+        return puck + HAND_SHAPING * float(np.linalg.norm(state.hand - state.object)) / SUCCESS_OBJECT
 
 
 def hand_move(hand: np.ndarray, target: np.ndarray, hold_steps: int) -> np.ndarray:

@@ -66,6 +66,10 @@ def test_success_against_a_goal_equal_to_the_start_and_a_far_one(reach: MetaWorl
         assert not env.objects_moved(start, start)
     far = reach.state_from(start.vector + np.r_[0, 0, 2 * SUCCESS_HAND, 0, 0, 0, 0])
     assert not reach.reached(start, far) and push.reached(start, far)  # push only asks for the puck
+    assert reach.goal_distance(start, far) == pytest.approx(2.0) and push.goal_distance(start, far) < 1.0
+    pushed = push.state_from(start.vector + np.r_[0, 0, 0, 0, 2 * SUCCESS_HAND, 0, 0])
+    assert not push.reached(start, pushed) and push.objects_moved(start, pushed)
+    assert push.goal_distance(start, pushed) > 2.0  # the puck's 2 plus the hand's distance to it (shaping)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
