@@ -209,16 +209,15 @@ class MetaWorldSim:
 
     def close(self) -> None:
         """Free the GL context (also done at exit: mujoco's EGL finalisers would print tracebacks after it)."""
-        if getattr(self, "_renderer", None) is not None:  # also from __del__ of a half-built instance
+        if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
         _OPEN.discard(self)
 
-    def __del__(self) -> None:
-        self.close()
 
-
-_OPEN: weakref.WeakSet[MetaWorldSim] = weakref.WeakSet()  # simulators holding a GL context
+# Simulators holding a GL context. One collected while the interpreter runs frees its context itself
+# (mujoco's Renderer.__del__); the ones still alive at exit are closed by `_close_all`.
+_OPEN: weakref.WeakSet[MetaWorldSim] = weakref.WeakSet()
 
 
 def _close_all() -> None:
