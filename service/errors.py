@@ -60,10 +60,12 @@ def error_response_doc(status: int) -> dict[str, Any]:
     return {"model": ErrorBody, "description": description, "content": {"application/json": {"example": example}}}
 
 
-# What every /v1 route can answer (the API key, readiness), and what routes with a body that queue a job add.
+# What every /v1 route can answer (the API key, readiness), what a route that names a served model adds (404
+# unknown_model), and what routes with a body that queue a job add (each names a model in its body).
 # GET /v1/info has no body and runs no job, so it answers neither 400/413/422 nor 504.
 ERRORS = error_responses(401, 503)
-BODY_ERRORS = error_responses(400, 413, 422, 504)
+MODEL_ERRORS = error_responses(404)
+BODY_ERRORS = {**MODEL_ERRORS, **error_responses(400, 413, 422, 504)}
 
 
 class ApiError(StarletteHTTPException):

@@ -24,7 +24,7 @@ from cape.model import CapeModel
 from cape.plan.cem import DEFAULTS
 from service.bridge import V1Route, engine_of, settings_of, worker_of
 from service.engine import Engine
-from service.errors import ERRORS
+from service.errors import ERRORS, MODEL_ERRORS
 from service.settings import Settings
 
 M = TypeVar("M", bound=BaseModel)
@@ -39,7 +39,7 @@ _MODEL_QUERY = {"parameters": [{"name": "model", "in": "query", "required": Fals
 
 
 @router.get("/info", response_model=InfoResponse, summary="Model card and server limits",
-            openapi_extra=_MODEL_QUERY)
+            openapi_extra=_MODEL_QUERY, responses=MODEL_ERRORS)
 async def info(request: Request) -> InfoResponse:
     return model_card(request, engine_of(request, request.query_params.get("model")))
 

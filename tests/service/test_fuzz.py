@@ -126,7 +126,7 @@ def run_source(strategy: st.SearchStrategy, session: requests.Session, url: str,
 def test_fuzz_every_operation_gives_no_server_error_and_conforms(fuzz_server, b64):
     schema = schemathesis.openapi.from_url(f"{fuzz_server.url}/openapi.json")
     operations = [result.ok() for result in schema.get_all_operations()]
-    assert len(operations) == 9
+    assert len(operations) == 10  # /v1/models included
     tally = Tally(deadline=time.monotonic() + TIME_BUDGET_S)
     with requests.Session() as session:
         for operation in operations:

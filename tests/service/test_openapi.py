@@ -60,14 +60,14 @@ def test_bearer_scheme_declared_on_v1_routes_only_and_optional_on_an_open_server
 def test_get_routes_document_no_body_errors(schema):
     gets = {path: set(op["responses"]) for path, m, op in operations(schema) if m == "get"}
     assert gets and all(not codes & BODY_STATUSES for codes in gets.values()), gets
-    assert gets["/v1/info"] == {"200", "401", "503"}
+    assert gets["/v1/info"] == {"200", "401", "404", "503"}  # 404: ?model= names no served model
     assert gets["/healthz"] == {"200"} and gets["/readyz"] == {"200", "503"}
 
 
 def test_post_routes_document_their_errors(schema):
     posts = {path: set(op["responses"]) for path, m, op in operations(schema) if m == "post"}
     for path, codes in posts.items():
-        assert {"200", "401", "503", "504"} | BODY_STATUSES <= codes, path
+        assert {"200", "401", "404", "503", "504"} | BODY_STATUSES <= codes, path  # 404: unknown `model`
         assert ("415" in codes) == path.startswith("/v1/plan"), path  # only the hand-parsed bodies answer 415
 
 
