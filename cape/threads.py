@@ -50,7 +50,8 @@ class AdaptiveThreads:
 
     most: int
     tuning: _Tuning = field(default_factory=_Tuning)
-    current: int = 0
+    current: int = field(init=False, default=0)  # starts at `most`; always one of `ladder()`
+    _ladder: tuple[int, ...] = field(init=False, default=())
     _mean: dict[tuple[int, int], float] = field(default_factory=dict)  # (work, threads) -> s per unit
     _level: dict[tuple[int, int], float] = field(default_factory=dict)  # lowest mean since the last probe
     _gap: int = 0
@@ -61,23 +62,19 @@ class AdaptiveThreads:
     def __post_init__(self) -> None:
         if self.most < 1:
             raise ValueError(f"AdaptiveThreads(most={self.most}): must be >= 1 (the cores torch may use)")
-        self.current = self.current or self.most
+        self.current = self.most
+        self._ladder = tuple(sorted({self.most, *(2**i for i in range(self.most.bit_length()) if 2**i < self.most)}))
         self._gap = self._until_probe = self.tuning.first_probe
 
     def ladder(self) -> list[int]:
         """The counts tried: 1, 2, 4, ... up to `most`, and `most` itself."""
-        counts = {self.most}
-        n = 1
-        while n < self.most:
-            counts.add(n)
-            n *= 2
-        return sorted(counts)
+        return list(self._ladder)
 
     def choose(self, work: int) -> int:
         """The count for the next `work` units: the current one, or a neighbour when a probe is due."""
         with self._lock:
             # a probe is compared with the current count on the same work, so that must be timed first
-            if self._until_probe > 0 or len(self.ladder()) == 1 or (work, self.current) not in self._mean:
+            if self._until_probe > 0 or len(self._ladder) == 1 or (work, self.current) not in self._mean:
                 return self.current
             return self._neighbour(fewer=self._until_probe < 0)
 
@@ -96,8 +93,8 @@ class AdaptiveThreads:
                 self._after_probe(work, threads)
 
     def _neighbour(self, fewer: bool) -> int:
-        ladder = self.ladder()
-        i = ladder.index(self.current) if self.current in ladder else len(ladder) - 1
+        ladder = self._ladder
+        i = ladder.index(self.current)
         if fewer and i > 0:
             return ladder[i - 1]
         options = [ladder[j] for j in (i - 1, i + 1) if 0 <= j < len(ladder)]

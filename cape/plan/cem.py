@@ -117,9 +117,10 @@ def plan(model: CapeModel, ctx: Context, goal: torch.Tensor, cfg: CEMConfig, *, 
     dev = ctx.tokens.device
     seeds = list(seeds) if seeds is not None else [secrets.randbits(63) for _ in range(ctx.batch)]
     lo, hi = _normalised_bounds(model, bounds, dev)
-    # the active thread controller (CAPE_THREADS=auto, --threads auto) times every costed iteration
-    costs = timed(cost_fn or (lambda cand: candidate_costs(model, ctx, goal, cand, cfg)))
-    mu, sigma, best = cem_loop(costs, _initial_mean(model, ctx, cfg, warm_start), cfg, seeds, (lo, hi))
+    costs = cost_fn or (lambda cand: candidate_costs(model, ctx, goal, cand, cfg))
+    # the active thread controller (CAPE_THREADS=auto, --threads auto) times the N-candidate iterations only:
+    # the final one-candidate cost is another work size, where a probe would teach it nothing
+    mu, sigma, best = cem_loop(timed(costs), _initial_mean(model, ctx, cfg, warm_start), cfg, seeds, (lo, hi))
     final = costs(mu[:, None])[:, 0]
     raw = _clip_raw(model.denormalize_actions(mu), bounds)
     info = PlanInfo(plan=raw, mean=mu, std=sigma, cost=final, costs=best, seeds=seeds,
