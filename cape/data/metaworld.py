@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cape.envs.base import Trajectory
-from cape.sim.metaworld import ACTION_SCALE, MetaWorldSim
+from cape_client.metaworld import ACTION_SCALE, MetaWorldSim
 
 __all__ = ["APPROACH_GAP", "EXPERT_NOISE", "MIXES", "MODES", "SEGMENT_STEPS", "WANDER_HIGH", "WANDER_LOW", "Mix",
            "ScriptedArmPolicy", "generate_episode"]

@@ -16,11 +16,11 @@ import pkgutil
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from cape.envs.base import Baseline, DoNothing, Env, EnvSpec, EnvState, Policy, Trajectory
+from cape.envs.base import Baseline, DoNothing, Env, EnvSpec, EnvState, Policy, RunnerExport, Trajectory
 from cape.errors import CapeInputError
 
-__all__ = ["Baseline", "DoNothing", "Env", "EnvFactory", "EnvSpec", "EnvState", "Policy", "Registered", "Trajectory",
-           "env_names", "get_env", "register_env", "registered"]
+__all__ = ["Baseline", "DoNothing", "Env", "EnvFactory", "EnvSpec", "EnvState", "Policy", "Registered", "RunnerExport",
+           "Trajectory", "env_names", "get_env", "register_env", "registered"]
 
 EnvFactory = Callable[..., Env]  # (image_size: int, hold_steps: int | None = None) -> Env
 

@@ -23,7 +23,7 @@ from cape.contract import ActionContract
 if TYPE_CHECKING:
     from cape.eval.episodes import GoalEpisode
 
-__all__ = ["Baseline", "DoNothing", "Env", "EnvSpec", "EnvState", "Policy", "Trajectory"]
+__all__ = ["Baseline", "DoNothing", "Env", "EnvSpec", "EnvState", "Policy", "RunnerExport", "Trajectory"]
 
 
 class EnvState(Protocol):
@@ -138,6 +138,20 @@ class Env(Protocol):
 
     def baselines(self) -> dict[str, Policy]:
         """The environment's own scripted policies for `cape eval mpc`, by report name (do nothing first)."""
+
+
+@runtime_checkable
+class RunnerExport(Protocol):
+    """An environment whose held-out episodes a runner outside cape replays (`cape eval episodes --env`):
+    what the file holds beyond the generic protocol (seeds, goal steps, budget, hold steps, planner seeds)."""
+
+    episodes_format: str  # the file's `format`, versioned: "cape.<env>-episodes/<n>"
+
+    def runner_protocol(self) -> dict[str, Any]:
+        """The environment's protocol entries: the simulator the runner drives (`env`) and the success rule."""
+
+    def runner_episode(self, ep: GoalEpisode) -> dict[str, Any]:
+        """The episode's start and goal in the form the runner resets its simulator to (checked here)."""
 
 
 class Policy(Protocol):

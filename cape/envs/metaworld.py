@@ -1,11 +1,11 @@
 """Meta-World reach-v3 and push-v3 (the Sawyer arm, MuJoCo) as CAPE environments: `metaworld-reach`,
 `metaworld-push` (also `cape data metaworld --task reach-v3 | push-v3`).
 
-The simulator (cape/sim/metaworld.py): 4-D actions in [-1, 1] (end-effector dx, dy, dz: 1 cm of the hand's
-mocap target per unit and env step; gripper effort, -1 open .. +1 closed), each held for `HOLD_STEPS` = 5
-Meta-World env steps (80 Hz; a model step is 62.5 ms, 16 per second, and moves the hand up to 5 cm per axis);
-frames from a fixed camera over the workspace; states are the full MuJoCo state, recorded as (hand xyz, gripper,
-object xyz).
+The simulator (`cape_client.metaworld`, in clients/python: the runner needs it without torch): 4-D actions in [-1,
+1] (end-effector dx, dy, dz: 1 cm of the hand's mocap target per unit and env step; gripper effort, -1 open .. +1
+closed), each held for `HOLD_STEPS` = 5 Meta-World env steps (80 Hz; a model step is 62.5 ms, 16 per second, and
+moves the hand up to 5 cm per axis); frames from a fixed camera over the workspace; states are the full MuJoCo
+state, recorded as (hand xyz, gripper, object xyz).
 
 Success against a goal state: reach, the hand within `SUCCESS_HAND` = 5 cm of the goal's hand; push, the
 puck within `SUCCESS_OBJECT` = 5 cm of the goal's puck (Meta-World's own radii, against its goal sites). The
@@ -15,11 +15,24 @@ the hand straight to the goal's hand position (`StraightToGoal`), gripper effort
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 import numpy as np
+from cape_client.metaworld import (
+    ACTION_NAMES,
+    ACTION_SCALE,
+    ENV_HZ,
+    STATE_NAMES,
+    MetaWorldSim,
+    MetaWorldState,
+    StateRecord,
+)
+
+if TYPE_CHECKING:
+    from cape.eval.episodes import GoalEpisode
 
 from cape.envs import register_env
 from cape.envs.base import Baseline, DoNothing, EnvSpec, Policy, Trajectory
-from cape.sim.metaworld import ACTION_NAMES, ACTION_SCALE, ENV_HZ, STATE_NAMES, MetaWorldSim, MetaWorldState
 
 __all__ = ["HAND_SHAPING", "HOLD_STEPS", "SPECS", "STEP_MOVE", "SUCCESS_HAND", "SUCCESS_OBJECT", "TASK_ENVS",
            "MetaWorldPush", "MetaWorldReach", "StraightToGoal", "hand_move"]
@@ -88,9 +101,24 @@ class _MetaWorld(MetaWorldSim):
     def baselines(self) -> dict[str, Policy]:
         return {"do_nothing": DoNothing(self), "straight_to_goal": StraightToGoal(self)}
 
+    # --- the runner's episodes file (`cape.envs.RunnerExport`; clients/metaworld/run.py reads it) ------
+
+    episodes_format = "cape.metaworld-episodes/1"
+    success_part: str  # what the success test measures: "hand" or "object" (MetaWorldState's property)
+
+    def runner_protocol(self) -> dict[str, Any]:
+        return {"env": f"Meta-World {self.task_name} (cape_client.metaworld.MetaWorldSim)", "task": self.task_name,
+                "success": {"part": self.success_part, "radius_m": SUCCESS_HAND if self.success_part == "hand"
+                            else SUCCESS_OBJECT, "rule": f"|{self.success_part} - goal's| < radius_m at any model "
+                                                         "step within max_steps"}}
+
+    def runner_episode(self, ep: GoalEpisode) -> dict[str, Any]:
+        """The full MuJoCo states of start and goal: `MetaWorldSim.set_state` lands on them exactly."""
+        return {"start": StateRecord.of(ep.start).model_dump(), "goal": StateRecord.of(ep.goal).model_dump()}
+
 
 class MetaWorldReach(_MetaWorld):
-    task_name, name, spec = "reach-v3", "metaworld-reach", SPECS["reach-v3"]
+    task_name, name, spec, success_part = "reach-v3", "metaworld-reach", SPECS["reach-v3"], "hand"
 
     def reached(self, state: MetaWorldState, goal: MetaWorldState) -> bool:
         return bool(np.linalg.norm(state.hand - goal.hand) < SUCCESS_HAND)
@@ -100,7 +128,7 @@ class MetaWorldReach(_MetaWorld):
 
 
 class MetaWorldPush(_MetaWorld):
-    task_name, name, spec = "push-v3", "metaworld-push", SPECS["push-v3"]
+    task_name, name, spec, success_part = "push-v3", "metaworld-push", SPECS["push-v3"], "object"
 
     def reached(self, state: MetaWorldState, goal: MetaWorldState) -> bool:
         return bool(np.linalg.norm(state.object - goal.object) < SUCCESS_OBJECT)

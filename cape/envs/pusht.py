@@ -13,6 +13,8 @@ Baselines, seeing the true state: do nothing; drive the pusher straight to the g
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 import numpy as np
 
 from cape.data.pusht import MAX_MOVE, clipped_move, generate_episode
@@ -33,11 +35,15 @@ from cape.sim.pusht import (
     reached,
 )
 
+if TYPE_CHECKING:
+    from cape.eval.episodes import GoalEpisode
+
 __all__ = ["HOLD_STEPS", "SPEC", "PrivilegedPusher", "PushT", "StraightToGoal", "block_centre", "goal_distance",
-           "goal_errors", "is_block_moving", "straight_line"]
+           "goal_errors", "is_block_moving", "reset_to_state", "straight_line"]
 
 HOLD_STEPS = 5  # simulator steps per model step (DINO-WM's frame stride)
 STEP_MOVE_PX, STEP_TURN_RAD = 1.0, 0.02  # a block moving more than this in one model step is moving
+RESET_TOLERANCE = 1e-9  # px / rad: how close gym-pusht's reset must land to an exported state
 
 SPEC = EnvSpec(title="PushT", generator=GENERATOR, state_names=STATE_NAMES, action_names=ACTION_NAMES,
                action_units=ACTION_UNITS, action_relative=True, action_low=(-MAX_MOVE,) * len(ACTION_NAMES),
@@ -85,6 +91,35 @@ class PushT(PushTSim):
     def baselines(self) -> dict[str, Policy]:
         return {"do_nothing": DoNothing(self), "straight_to_goal": StraightToGoal(self),
                 "privileged_pusher": PrivilegedPusher(self)}
+
+    # --- the runner's episodes file (`cape.envs.RunnerExport`; clients/pusht/run.py reads it) ---------
+
+    episodes_format = "cape.pusht-episodes/1"
+
+    def runner_protocol(self) -> dict[str, Any]:
+        return {"env": "gym_pusht/PushT-v0",
+                "success": {"position_px": SUCCESS_POS, "angle_rad": SUCCESS_ANGLE,
+                            "rule": "|(agent xy, block xy) - goal| < position_px and block angle error < angle_rad "
+                                    "at any model step within max_steps"}}
+
+    def runner_episode(self, ep: GoalEpisode) -> dict[str, Any]:
+        """The poses and the `reset_to_state` vectors landing on them: gym-pusht's public reset sets the
+        block's position before its angle, which turns the block about its centre of mass, so a pose is not
+        where that reset lands. With the vectors the runner needs neither the T's geometry nor gym-pusht's
+        internals (each is checked here to `RESET_TOLERANCE`)."""
+        out = {}
+        for key, state in (("start", ep.start), ("goal", ep.goal)):
+            out[key], out[f"{key}_reset"] = state.vector.tolist(), reset_to_state(state)
+            self.check_reset(out[f"{key}_reset"], out[key])
+        return out
+
+    def check_reset(self, vector: list[float], state: list[float]) -> None:
+        """Reset gym-pusht through its public option and check where it lands (pose as `state()`)."""
+        self.env.reset(options={"reset_to_state": vector})
+        error = float(np.abs(self.state().vector - np.asarray(state)).max())
+        if error > RESET_TOLERANCE:
+            raise RuntimeError(f"gym-pusht's reset_to_state {vector} lands {error:.3g} away from {state}: has its "
+                               "reset order changed? (see cape/envs/pusht.py)")
 
 
 def goal_errors(state: PushTState, goal: PushTState) -> dict[str, float]:
@@ -160,6 +195,14 @@ class PrivilegedPusher(Baseline):
         there = np.arctan2(*(contact - com)[::-1])
         turn = float(np.clip((there - here + np.pi) % (2 * np.pi) - np.pi, -np.pi / 3, np.pi / 3))
         return com + 1.1 * self.standoff * np.array([np.cos(here + turn), np.sin(here + turn)])
+
+
+def reset_to_state(state: PushTState) -> list[float]:
+    """The `reset_to_state` that lands gym-pusht on `state`: the block position shifted so that turning it
+    about its centre of mass (T_COM in the block's frame) afterwards brings its origin to `state.block`."""
+    com = np.asarray([T_COM])
+    block = block_points(state.block[None] - com, np.array([state.angle]), com)[0, 0]
+    return [*state.agent.tolist(), *block.tolist(), state.angle]
 
 
 def block_centre(state: PushTState) -> np.ndarray:

@@ -25,11 +25,12 @@ from typing import Any
 import numpy as np
 import pytest
 from cape_client import CapeClient
+from cape_client import runner as loop
 
 from cape.envs.pusht import SPEC, PushT
 from cape.eval.cli_support import load_model
 from cape.eval.episodes import GoalEpisode, make_episodes
-from cape.eval.episodes_cli import FORMAT, export
+from cape.eval.episodes_cli import export
 from cape.eval.mpc import run_episode
 from cape.eval.policies import CapeMPC, MPCOptions, spec_bounds
 from cape.plan.cem import CEMConfig
@@ -85,8 +86,9 @@ def test_gym_pusht_lands_on_the_episodes_and_renders_their_goal_frames(
         exported: tuple[dict[str, Any], list[GoalEpisode]]) -> None:
     data, episodes = exported
     env, sim = runner.make_env(96), PushTSim(96, SPEC.hold_steps)
+    world = runner.PushTWorld(runner.PUSHT, runner_episodes(data).protocol.success)
     for ep, goal in zip(runner_episodes(data).episodes, episodes, strict=True):
-        np.testing.assert_array_equal(runner.goal_frame(env, ep), goal.goal_frame)
+        np.testing.assert_array_equal(world.goal_frame(ep), goal.goal_frame)
         _, info = env.reset(options={"reset_to_state": ep.start_reset})
         np.testing.assert_allclose(pose(info), sim.set_state(goal.start).vector, rtol=0, atol=1e-9)
 
@@ -115,8 +117,8 @@ def test_shipped_episodes_file_is_cape_eval_mpc_seed_1() -> None:
     fresh = export(1, 8)
     assert shipped["episodes"][:8] == fresh["episodes"]
     assert shipped["protocol"] == {**fresh["protocol"], "episodes": len(shipped["episodes"])}
-    assert 20 <= len(shipped["episodes"]) <= 100 and shipped["format"] == FORMAT
-    loaded = runner.load_episodes(runner.EPISODES_FILE, 3)
+    assert 20 <= len(shipped["episodes"]) <= 100 and shipped["format"] == PushT.episodes_format
+    loaded = loop.load_episodes(runner.EpisodesFile, runner.EPISODES_FILE, 3)
     assert loaded.protocol.seed == 1 and [e.index for e in loaded.episodes] == [0, 1, 2]
 
 
@@ -131,15 +133,15 @@ def test_defaults_and_pusht_facts_equal_cape_eval_mpcs() -> None:
                         checkpoint_sha256="0" * 64, default_space=s.default_space, default_cost=CEMConfig.cost,
                         defaults={"horizon": s.default_horizon, "samples": s.default_samples,
                                   "iterations": s.default_iterations, "elites": s.default_elites})
-    opts = runner.options(runner.parse_args([]), info)
+    opts = loop.options(loop.parse_args([], "", runner.EPISODES_FILE), info)
     assert {f.name: getattr(opts, f.name) for f in dataclasses.fields(opts)} == {
         f.name: getattr(MPCOptions(), f.name) for f in dataclasses.fields(opts)}
     assert runner.PUSHT.hold_steps == SPEC.hold_steps and runner.PUSHT.high == (MAX_MOVE, MAX_MOVE) == tuple(
         -x for x in runner.PUSHT.low)
 
 
-def as_runner(opts: MPCOptions) -> runner.Options:
-    return runner.Options(**{f.name: getattr(opts, f.name) for f in dataclasses.fields(runner.Options)})
+def as_runner(opts: MPCOptions) -> loop.Options:
+    return loop.Options(**{f.name: getattr(opts, f.name) for f in dataclasses.fields(loop.Options)})
 
 
 def test_success_test_equals_cape_eval_mpcs() -> None:
@@ -162,10 +164,12 @@ def test_an_absolute_action_contract_is_refused() -> None:
     info = InfoResponse(encoder="x", image_size=64, action_dim=2, action_names=["x", "y"], horizon=5,
                         checkpoint_sha256="0" * 64, action_contract={"names": ["x", "y"], "relative": False})
     with pytest.raises(SystemExit, match="absolute"):
-        runner.contract_of(info)
+        loop.contract_of(info, runner.PUSHT)
     info = info.model_copy(update={"action_contract": info.action_contract.model_copy(
         update={"relative": True, "hold_steps": 3, "low": [-5.0, -6.0], "high": [5.0, 6.0], "frame_size": [64, 64]})})
-    assert runner.contract_of(info) == runner.Contract(3, (-5.0, -6.0), (5.0, 6.0), 64)
+    assert loop.contract_of(info, runner.PUSHT) == loop.Contract(3, (-5.0, -6.0), (5.0, 6.0), 64, "px")
+    with pytest.raises(SystemExit, match="no full action contract"):  # the arm's runner has no fallback
+        loop.contract_of(info.model_copy(update={"action_contract": None}))
 
 
 class Recorder:
@@ -196,12 +200,12 @@ def test_http_runner_plans_and_plays_what_cape_eval_mpc_does(
     opts, sim = MPCOptions(**SMALL), PushT(image_size=96)
     local = Recorder(CapeMPC(load_model(tiny_checkpoint, threads=1), opts, seed=3,  # as the server's worker
                              bounds=spec_bounds(SPEC)))
-    env = runner.make_env(96)
+    world = runner.PushTWorld(runner.PUSHT, data.protocol.success)
     with CapeClient(fp32_server.url) as client:
-        remote = Recorder(runner.RemoteMPC(client, as_runner(opts), runner.PUSHT, data.protocol, pad="zero"))
+        remote = Recorder(loop.RemoteMPC(client, as_runner(opts), runner.PUSHT, data.protocol, pad="zero"))
         for ep, goal in zip(data.episodes, episodes, strict=True):
             a = run_episode(sim, goal, local, max_steps=8)
-            b = runner.run_episode(env, ep, remote, runner.PUSHT, data.protocol, max_steps=8)
+            b = loop.run_episode(world, ep, remote, max_steps=8)
             assert (a.success, a.steps, a.plans) == (b.success, b.steps, len(b.latencies))
     assert len(local.actions) == len(remote.actions) > 2
     for x, y in zip(local.actions, remote.actions, strict=True):

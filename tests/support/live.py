@@ -97,9 +97,19 @@ def tiny_checkpoint_at(path: Path, **config: Any) -> Path:
 
 
 def tiny_arm_checkpoint_at(path: Path) -> Path:
-    """A tiny model with 4-D actions (Meta-World's dx, dy, dz, gripper): served beside the 2-D one, a request
-    routed to the wrong model fails on the action shapes."""
-    return tiny_checkpoint_at(path, action_dim=4, action_names=("dx", "dy", "dz", "gripper"))
+    """A tiny model with 4-D actions (Meta-World's dx, dy, dz, gripper) and Meta-World's action contract (96 px
+    frames): served beside the 2-D one, a request routed to the wrong model fails on the action shapes."""
+    import dataclasses
+
+    import torch
+
+    from cape.envs.metaworld import SPECS
+
+    torch.manual_seed(0)
+    config = dataclasses.replace(CapeConfig.preset("tiny"), action_dim=4, action_names=("dx", "dy", "dz", "gripper"))
+    model = CapeModel(config)
+    model.set_action_contract(dataclasses.replace(SPECS["push-v3"].contract(), frame_size=(96, 96)))
+    return save_checkpoint(model, path)
 
 
 def connect(live: LiveServer) -> socket.socket:

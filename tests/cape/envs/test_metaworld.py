@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import cape.sim.metaworld  # noqa: F401  first: it picks headless EGL before mujoco is imported
+import cape_client.metaworld  # noqa: F401  first: it picks headless EGL before mujoco is imported
 
 pytest.importorskip("metaworld")
 
@@ -17,7 +17,7 @@ from cape.cli import main
 from cape.data import open_dataset
 from cape.envs import Env, get_env
 from cape.envs.metaworld import SUCCESS_HAND, MetaWorldPush, MetaWorldReach
-from cape.sim.metaworld import STATE_NAMES
+from cape_client.metaworld import STATE_NAMES
 
 pytestmark = pytest.mark.integration
 SIZE = 32  # small frames: these check the simulator, not the picture

@@ -9,9 +9,8 @@ import numpy as np
 import pytest
 
 from cape.cli import main
-from cape.envs.pusht import PushT
+from cape.envs.pusht import PushT, reset_to_state
 from cape.eval.episodes import make_episodes
-from cape.eval.episodes_cli import check_reset, reset_to_state
 from cape.sim.pusht import PushTState
 
 
@@ -35,6 +34,6 @@ def test_no_episodes_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[st
 def test_a_reset_vector_that_misses_its_state_is_caught() -> None:
     sim = PushT(96)
     state = PushTState(np.array([100.0, 200.0, 250.0, 260.0, 1.2]))
-    check_reset(sim, reset_to_state(state), state.vector.tolist())  # lands
+    sim.check_reset(reset_to_state(state), state.vector.tolist())  # lands
     with pytest.raises(RuntimeError, match=r"lands .* away"):
-        check_reset(sim, state.vector.tolist(), state.vector.tolist())  # the naive vector turns the block away
+        sim.check_reset(state.vector.tolist(), state.vector.tolist())  # the naive vector turns the block away

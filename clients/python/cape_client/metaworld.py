@@ -27,9 +27,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from pydantic import BaseModel, Field
 
 __all__ = ["ACTION_NAMES", "ACTION_SCALE", "CAMERA_LOOKAT", "ENV_HZ", "STATE_NAMES", "TASKS", "MetaWorldSim",
-           "MetaWorldState", "TaskInfo"]
+           "MetaWorldState", "StateRecord", "TaskInfo"]
 
 ACTION_NAMES = ("dx", "dy", "dz", "gripper")
 ACTION_SCALE = 0.01  # m of mocap motion per unit action per env step (Meta-World's `action_scale`)
@@ -75,6 +76,27 @@ class MetaWorldState:
     @property
     def object(self) -> np.ndarray:
         return self.vector[4:7]
+
+
+class StateRecord(BaseModel):
+    """A `MetaWorldState` as JSON (`cape eval episodes --env metaworld-*` writes them; the arm's runner reads
+    them): float64 values survive the round trip exactly (JSON floats are shortest-repr doubles)."""
+
+    vector: list[float] = Field(min_length=len(STATE_NAMES), max_length=len(STATE_NAMES))
+    physics: list[float] = Field(min_length=1, description="mj_getState(mjSTATE_INTEGRATION) of the task's model")
+    target: list[float] = Field(min_length=3, max_length=3)
+    obj_init: list[float] = Field(min_length=3, max_length=3)
+
+    @classmethod
+    def of(cls, state: MetaWorldState) -> StateRecord:
+        if state.physics is None or state.target is None or state.obj_init is None:
+            raise ValueError("a state record needs the full simulator state (MetaWorldSim.state()), not a bare vector")
+        return cls(vector=state.vector.tolist(), physics=state.physics.tolist(), target=state.target.tolist(),
+                   obj_init=state.obj_init.tolist())
+
+    def state(self) -> MetaWorldState:
+        return MetaWorldState(np.asarray(self.vector), np.asarray(self.physics), np.asarray(self.target),
+                              np.asarray(self.obj_init))
 
 
 if "mujoco" not in sys.modules:  # mujoco reads it once, on import: headless EGL unless the user chose a backend
@@ -150,6 +172,9 @@ class MetaWorldSim:
         env = self.env
         if state.physics is None:
             return self._settle(state.vector)
+        if state.physics.shape != self._physics.shape:
+            raise ValueError(f"a {self.task} state has {self._physics.size} physics values, got {state.physics.size}: "
+                             "a state recorded with another task or MuJoCo version")
         self._mj.mj_setState(env.model, env.data, state.physics, self._spec)
         env._target_pos, env.obj_init_pos = state.target.copy(), state.obj_init.copy()
         env.model.site("goal").pos = env._target_pos

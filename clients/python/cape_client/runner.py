@@ -1,0 +1,358 @@
+"""Closed-loop episodes through a CAPE server, for runners that have only this package and a simulator.
+
+`cape eval mpc` plays held-out goal episodes in process; `cape eval episodes` exports them to a JSON file; a
+runner (clients/pusht/run.py, clients/metaworld/run.py) replays that file through the HTTP API with the same
+protocol: the receding-horizon schedule, the per-step planner seeds and the warm starts of `cape_client.mpc`.
+What differs per simulator is a `World`: the goal frame of an episode, its start, and one model step (the
+plan's action -> the simulator's command, held for the contract's hold steps) with the success test.
+
+    world = MyWorld(...)                                   # goal_frame / start / step
+    data = load_episodes(MyEpisodesFile, path, count)
+    return run(parse_args(argv, default_file), data, lambda contract: world, fallback=None)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Protocol, TypeVar
+
+import numpy as np
+from PIL import Image
+from pydantic import BaseModel, Field
+
+from cape_client.client import CapeClient
+from cape_client.images import image_bytes
+from cape_client.mpc import Pad, plan_schedule, plan_seed, shift_plan, success_rate
+from cape_client.results import PlanResult
+from cape_client.wire import COST_MODE_NAMES, COST_SPACE_NAMES, InfoResponse
+
+__all__ = ["Contract", "EpisodeProtocol", "EpisodeRecord", "EpisodeResult", "Latency", "Options", "RemoteMPC",
+           "World", "contract_of", "load_episodes", "options", "parse_args", "play", "run", "run_episode",
+           "save_gif"]
+
+
+# --- the action contract, as the server reports it -----------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Contract:
+    hold_steps: int  # simulator steps each action is held
+    low: tuple[float, ...]  # per-dimension bounds of an action (the plan's CEM bounds)
+    high: tuple[float, ...]
+    frame: int  # side of the frames the model was trained on
+    units: str = ""
+
+    def __post_init__(self) -> None:
+        if self.hold_steps < 1 or self.frame < 8 or len(self.low) != len(self.high):
+            raise ValueError(f"bad action contract {self}: hold_steps >= 1, frame >= 8, one low/high per dim")
+
+
+def contract_of(info: InfoResponse, fallback: Contract | None = None) -> Contract:
+    """The server's action contract; `fallback`'s facts for what it does not report (None: all required)."""
+    c = info.action_contract
+    if c is None and fallback is not None:
+        return fallback
+    if c is None or (fallback is None and None in (c.hold_steps, c.low, c.high, c.frame_size)):
+        raise SystemExit("the server's model reports no full action contract (hold_steps, low, high, frame_size): "
+                         "serve a checkpoint trained by a current `cape train`")
+    if c.relative is False:
+        raise SystemExit("this model plans absolute targets: send them to env.step as they are, not as moves")
+    f = fallback
+    return Contract(hold_steps=c.hold_steps or f.hold_steps, low=tuple(c.low or f.low), high=tuple(c.high or f.high),
+                    frame=c.frame_size[0] if c.frame_size else f.frame, units=c.units or (f.units if f else ""))
+
+
+# --- the episodes file (`cape eval episodes` writes it) -------------------------------------------------
+
+
+class EpisodeProtocol(BaseModel):
+    seed: int
+    goal_steps: int = Field(ge=1)
+    max_steps: int = Field(ge=1)
+
+
+class EpisodeRecord(BaseModel):
+    index: int = Field(ge=0, description="position in cape eval mpc's run: part of the planner seed")
+    block_moving: bool
+
+
+class EpisodesFileLike(Protocol):
+    protocol: EpisodeProtocol
+    episodes: Sequence[EpisodeRecord]
+
+
+F = TypeVar("F", bound=BaseModel)
+
+
+def load_episodes(model: type[F], path: Path, count: int | None) -> F:
+    """The file validated as `model`, cut to its first `count` episodes (None or 0: all)."""
+    data = model.model_validate_json(path.read_bytes())
+    return data.model_copy(update={"episodes": data.episodes[:count]}) if count else data
+
+
+# --- the planner: CAPE over HTTP, cape eval mpc's receding horizon --------------------------------------
+
+
+@dataclass(frozen=True)
+class Options:
+    """cape eval mpc's defaults (`MPCOptions`): plan H, execute m, replan; shrink H to the goal's steps.
+
+    The CEM knobs left None take the server's defaults (its /v1/info, which reports cape's): `options` fills
+    them in, so this torch-free runner never retypes them."""
+
+    horizon: int | None = None
+    execute: int = 5
+    shrink: bool = True
+    cost: str | None = None
+    samples: int | None = None
+    elites: int | None = None
+    iterations: int | None = None
+    warm_start: bool = True
+    space: str | None = None
+
+    def label(self) -> str:
+        return (f"H={self.horizon} m={self.execute} shrink={'on' if self.shrink else 'off'} cost={self.cost} "
+                f"space={self.space}")
+
+
+@dataclass
+class Latency:
+    """One plan's times in ms: client round trip, and the server's own total and CEM time."""
+
+    client: float
+    server: float
+    plan: float
+
+
+class RemoteMPC:
+    """Receding-horizon CEM on the server: plan from the frame, execute m moves, replan warm-started."""
+
+    def __init__(self, client: CapeClient, opts: Options, contract: Contract, protocol: EpisodeProtocol,
+                 pad: Pad) -> None:
+        self.client, self.opts, self.protocol, self.pad = client, opts, protocol, pad
+        self.bounds = (list(contract.low), list(contract.high))
+
+    def reset(self, goal: np.ndarray, episode: int) -> None:
+        self.goal, self.episode = image_bytes(goal), episode  # encoded once; the server caches its token
+        self.last: PlanResult | None = None
+        self.latencies: list[Latency] = []
+
+    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
+        """(m, A) actions in the contract's units."""
+        o = self.opts
+        horizon, steps = plan_schedule(o.horizon, o.execute, o.shrink, self.protocol.goal_steps, t)
+        result = self.client.plan(frame, self.goal, horizon=horizon, steps=steps, samples=o.samples,
+                                  elites=o.elites, iterations=o.iterations, cost=o.cost, space=o.space,
+                                  seed=plan_seed(self.protocol.seed, self.episode, t), bounds=self.bounds,
+                                  warm_start=self._warm_start(horizon))
+        self.last = result
+        self.latencies.append(Latency(result.latency_ms, result.timing_ms.get("total", 0.0),
+                                      result.timing_ms.get("plan", 0.0)))
+        return result.actions
+
+    def _warm_start(self, horizon: int) -> np.ndarray | None:
+        if self.last is None or not self.opts.warm_start:
+            return None
+        return shift_plan(self.last.plan, len(self.last.actions), horizon, self.pad)
+
+
+class Policy(Protocol):
+    latencies: list[Latency]
+
+    def reset(self, goal: np.ndarray, episode: int) -> None: ...
+
+    def act(self, frame: np.ndarray, t: int) -> np.ndarray: ...
+
+
+def warm_pad(info: InfoResponse) -> Pad:
+    """cape eval mpc pads warm starts with the CEM prior's mean: the action mean in raw units (`action_mean`),
+    or raw zero from a server that does not report it (exact for zero-mean actions)."""
+    return np.asarray(info.action_mean, dtype=np.float32) if info.action_mean is not None else "zero"
+
+
+# --- the episode loop -----------------------------------------------------------------------------------
+
+
+E_contra = TypeVar("E_contra", bound=EpisodeRecord, contravariant=True)
+
+
+class World(Protocol[E_contra]):
+    """The simulator side of a runner: frames (S, S, 3) uint8 at the contract's frame size."""
+
+    def goal_frame(self, ep: E_contra) -> np.ndarray: ...
+
+    def start(self, ep: E_contra) -> tuple[np.ndarray, bool]:
+        """Reset to the episode's start: its frame, and whether the goal is already reached."""
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, bool]:
+        """One model step of `action` (A,): the new frame, and whether the goal is reached."""
+
+
+@dataclass
+class EpisodeResult:
+    success: bool
+    steps: int  # model steps executed (to success, or the budget)
+    latencies: list[Latency] = field(default_factory=list)
+
+
+def run_episode(world: World[Any], ep: EpisodeRecord, policy: Policy, max_steps: int,
+                frames: list[np.ndarray] | None = None) -> EpisodeResult:
+    """Play from the start until the goal is reached or `max_steps` model steps are spent (cape eval mpc's)."""
+    goal = world.goal_frame(ep)
+    frame, done = world.start(ep)
+    policy.reset(goal, ep.index)
+    t = 0
+    _record(frames, frame, goal)
+    while not done and t < max_steps:
+        for action in policy.act(frame, t)[: max_steps - t]:
+            frame, done = world.step(action)
+            t += 1
+            _record(frames, frame, goal)
+            if done:
+                break
+    return EpisodeResult(done, t, list(policy.latencies))
+
+
+def _record(frames: list[np.ndarray] | None, frame: np.ndarray, goal: np.ndarray) -> None:
+    if frames is not None:
+        frames.append(np.concatenate([frame, goal], axis=1))
+
+
+def play(world: World[Any], policy: Policy, data: EpisodesFileLike, max_steps: int,
+         gif: tuple[int, list[np.ndarray]] | None = None) -> list[EpisodeResult]:
+    results = []
+    for i, ep in enumerate(data.episodes):
+        frames = gif[1] if gif is not None and gif[0] == i else None
+        results.append(run_episode(world, ep, policy, max_steps, frames))
+        print_episode(i, ep, results[-1])
+    return results
+
+
+# --- output ---------------------------------------------------------------------------------------------
+
+
+def print_episode(i: int, ep: EpisodeRecord, r: EpisodeResult) -> None:
+    client = np.mean([x.client for x in r.latencies]) if r.latencies else 0.0
+    server = np.mean([x.server for x in r.latencies]) if r.latencies else 0.0
+    print(f"episode {i:3d}: {'success' if r.success else 'fail   '} steps {r.steps:2d} plans {len(r.latencies):2d} "
+          f"block-moving {'yes' if ep.block_moving else 'no '} | ms/plan client {client:7.1f} server {server:7.1f}",
+          flush=True)
+
+
+def print_summary(results: list[EpisodeResult], data: EpisodesFileLike) -> None:
+    moving = [e.block_moving for e in data.episodes]
+    client = np.asarray([x.client for r in results for x in r.latencies])
+    server = np.asarray([x.server for r in results for x in r.latencies])
+    successes = [r.success for r in results]
+    print(f"\nsuccess {success_rate(successes):.1f} % of {len(results)} episodes; block-moving "
+          f"{success_rate(successes, moving):.1f} % (n={sum(moving)})")
+    if client.size:
+        steps = sum(r.steps for r in results)
+        print(f"latency per step (planning wait, client side): {client.sum() / max(steps, 1):.1f} ms")
+        print(f"latency per plan, ms: client p50 {np.median(client):.1f} p95 {np.percentile(client, 95):.1f}; "
+              f"server total p50 {np.median(server):.1f}; HTTP + encoding overhead p50 "
+              f"{np.median(client - server):.1f}")
+
+
+def report(results: list[EpisodeResult], data: EpisodesFileLike, opts: Options, contract: Contract,
+           args: argparse.Namespace, info: InfoResponse) -> dict[str, Any]:
+    moving, successes = [e.block_moving for e in data.episodes], [r.success for r in results]
+    return {
+        "success_rate": success_rate(successes), "episodes": len(results),
+        "block_moving_success_rate": success_rate(successes, moving), "options": asdict(opts),
+        "contract": asdict(contract), "protocol": {**data.protocol.model_dump(), "max_steps": args.max_steps,
+                                                   "episodes_file": str(args.episodes_file), "url": args.url,
+                                                   "model": args.model,
+                                                   "checkpoint_sha256": info.checkpoint_sha256},
+        "per_episode": [{"success": r.success, "steps": r.steps, "plans": len(r.latencies),
+                         "block_moving": e.block_moving, "latency_ms": [asdict(x) for x in r.latencies]}
+                        for r, e in zip(results, data.episodes, strict=True)],
+    }
+
+
+def save_gif(path: Path, frames: list[np.ndarray], scale: int = 2, ms: int = 300) -> Path:
+    """Frames (current | goal) as an animated GIF, upscaled for viewing."""
+    images = [Image.fromarray(f).resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST) for f in frames]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    images[0].save(path, save_all=True, append_images=images[1:], duration=ms, loop=0)
+    return path
+
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2) + "\n")
+    print(f"wrote {path}")
+
+
+# --- command line ---------------------------------------------------------------------------------------
+
+
+def options(args: argparse.Namespace, info: InfoResponse) -> Options:
+    """The command line's knobs; the server's defaults for those it leaves out (its horizon: within the model's)."""
+    d = info.defaults
+    if d is None:
+        raise SystemExit("the server's /v1/info sends no CEM defaults (an older server?): update the server")
+    return Options(horizon=args.horizon or d.horizon, execute=args.execute, shrink=args.shrink,
+                   cost=args.cost or info.default_cost, samples=args.samples or d.samples,
+                   elites=args.elites or d.elites, iterations=args.iterations or d.iterations,
+                   warm_start=not args.no_warm_start, space=args.space or info.default_space)
+
+
+def parse_args(argv: list[str] | None, description: str, episodes_file: Path, model: str | None = None
+               ) -> argparse.Namespace:
+    d = Options()
+    p = argparse.ArgumentParser(description=description, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--url", default="http://127.0.0.1:8000", help="the CAPE server")
+    p.add_argument("--api-key", default=None)
+    p.add_argument("--model", default=model, help="the served model to plan with (GET /v1/models; default: "
+                                                  f"{model or 'the server first'})")
+    p.add_argument("--episodes-file", type=Path, default=episodes_file,
+                   help="held-out episodes from `cape eval episodes` (default: the one beside this runner)")
+    p.add_argument("--episodes", type=int, default=10, help="the first N episodes of the file (0: all)")
+    p.add_argument("--max-steps", type=int, default=None, help="budget in model steps (default: the file's)")
+    p.add_argument("--horizon", type=int, default=None, help="H (default: the server's, within the model's)")
+    p.add_argument("--execute", type=int, default=d.execute, help="m: actions executed per plan (at most H)")
+    p.add_argument("--shrink", action=argparse.BooleanOptionalAction, default=d.shrink)
+    p.add_argument("--cost", choices=COST_MODE_NAMES, default=None, help="cost mode (default: the server's)")
+    p.add_argument("--space", choices=COST_SPACE_NAMES, default=None,
+                   help="cost space, sent with every plan (default: the server's, as cape eval mpc's)")
+    p.add_argument("--samples", type=int, default=None, help="CEM N (default: the server's)")
+    p.add_argument("--elites", type=int, default=None, help="CEM K (default: the server's)")
+    p.add_argument("--iterations", type=int, default=None, help="CEM J (default: the server's)")
+    p.add_argument("--no-warm-start", action="store_true")
+    p.add_argument("--image-format", choices=["png", "jpeg"], default="png",
+                   help="png is lossless: the same pixels as in-process planning")
+    p.add_argument("--timeout", type=float, default=60.0, help="seconds per request")
+    p.add_argument("--gif", type=Path, default=None, help="save one episode (current frame | goal)")
+    p.add_argument("--gif-episode", type=int, default=0)
+    p.add_argument("--json", type=Path, default=None, help="write per-episode results and latencies here")
+    return p.parse_args(argv)
+
+
+def run(args: argparse.Namespace, data: EpisodesFileLike, make_world: Callable[[Contract], World[Any]],
+        fallback: Contract | None = None) -> int:
+    """Connect, read the server's defaults and contract, play every episode, print and write the results."""
+    args.max_steps = args.max_steps or data.protocol.max_steps
+    gif: list[np.ndarray] = []
+    with CapeClient(args.url, args.api_key, timeout=args.timeout, image_format=args.image_format,
+                    model=args.model) as client:
+        client.wait_ready(timeout=120)
+        info = client.info()
+        opts, contract = options(args, info), contract_of(info, fallback)
+        print(f"server {args.url}: model {info.name or '?'} ({info.model or '?'}, sha256 "
+              f"{info.checkpoint_sha256[:12]}); {opts.label()}, N={opts.samples} K={opts.elites} "
+              f"J={opts.iterations}; each action held {contract.hold_steps} steps, within "
+              f"{contract.low}..{contract.high} {contract.units}", flush=True)
+        policy = RemoteMPC(client, opts, contract, data.protocol, warm_pad(info))
+        keep = (args.gif_episode, gif) if args.gif else None
+        results = play(make_world(contract), policy, data, args.max_steps, keep)
+    print_summary(results, data)
+    if args.json is not None:
+        write_json(args.json, report(results, data, opts, contract, args, info))
+    if args.gif and gif:
+        print(f"wrote {save_gif(args.gif, gif)}")
+    return 0
