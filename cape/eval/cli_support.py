@@ -21,10 +21,9 @@ from cape.atomic import write_text_atomic
 from cape.checkpoint import load_checkpoint
 from cape.data.format import Dataset, Episode, open_dataset
 from cape.data.generate import episode_seeds
-from cape.envs import Trajectory, get_env
+from cape.envs import Trajectory, env_names, get_env
 from cape.errors import CheckpointError
 from cape.model import CapeModel
-from cape.sim.pusht import ACTION_UNITS
 from cape.threads import ThreadSetting, install, threads_arg
 
 DEFAULT_SEED = 1  # not the training data's seed 0
@@ -34,9 +33,11 @@ def add_common_args(p: argparse.ArgumentParser, episodes: int, data: bool = True
     """`data=False` for the simulator-based evaluations: they set the simulator to each start and goal state,
     which a dataset file (frames and actions) does not hold, so they offer no --data."""
     p.add_argument("--checkpoint", type=Path, default=DEMO_CHECKPOINT, help="model (default: the bundled demo)")
+    p.add_argument("--env", default="pusht", choices=env_names(), help="the environment (cape/envs) whose "
+                                                                       "episodes are generated")
     if data:
         p.add_argument("--data", type=Path, default=None,
-                       help="native dataset of held-out episodes (default: generate PushT episodes from --seed)")
+                       help="native dataset of held-out episodes (default: generate --env episodes from --seed)")
     p.add_argument("--episodes", type=int, default=episodes, help="held-out episodes to evaluate")
     p.add_argument("--seed", type=int, default=DEFAULT_SEED, help="seed of the generated episodes and the planner")
     p.add_argument("--json", type=Path, default=None, help="also write the results here")
@@ -66,19 +67,12 @@ def data_image_size(model: CapeModel, requested: int | None) -> int:
     return int(data_info.get("image_size", 96))
 
 
-def generate_trajectories(seed: int, episodes: int, steps: int, image_size: int,
-                          env: str = "pusht") -> list[Trajectory]:
-    """`episodes` scripted episodes of environment `env`, `steps` model steps each, reproducible from `seed`."""
-    sim = get_env(env)(image_size)
-    return [sim.scripted_episode(s, steps) for s in episode_seeds(seed, episodes)]
-
-
 @dataclass
 class EpisodeList:
     """Generated episodes behind the same `episode(i)` / `num_episodes` interface as a native Dataset."""
 
     trajectories: list[Trajectory]
-    action_units: str = ACTION_UNITS  # the generator's (PushT's)
+    action_units: str  # the generator's (`EnvSpec.action_units`)
 
     @property
     def num_episodes(self) -> int:
@@ -89,6 +83,12 @@ class EpisodeList:
         return Episode(t.frames, t.actions, t.states)
 
 
+def generate_episodes(seed: int, episodes: int, steps: int, image_size: int, env: str = "pusht") -> EpisodeList:
+    """`episodes` scripted episodes of environment `env`, `steps` model steps each, reproducible from `seed`."""
+    sim = get_env(env)(image_size)
+    return EpisodeList([sim.scripted_episode(s, steps) for s in episode_seeds(seed, episodes)], sim.spec.action_units)
+
+
 def held_out(args: argparse.Namespace, model: CapeModel, steps: int) -> tuple[Dataset | EpisodeList, list[int]]:
     """The episodes to evaluate: the first `--episodes` of `--data` (a file of held-out episodes: not the
     training file, whose validation split is random), or freshly generated ones."""
@@ -96,7 +96,7 @@ def held_out(args: argparse.Namespace, model: CapeModel, steps: int) -> tuple[Da
         ds = open_dataset(args.data)
         return ds, list(range(min(args.episodes, ds.num_episodes)))
     size = data_image_size(model, args.image_size)
-    return EpisodeList(generate_trajectories(args.seed, args.episodes, steps, size)), list(range(args.episodes))
+    return generate_episodes(args.seed, args.episodes, steps, size, args.env), list(range(args.episodes))
 
 
 def action_units(source: Dataset | EpisodeList) -> str:

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from cape_client.mpc import success_rate
 
-from cape.envs import Env, env_names, get_env
+from cape.envs import Env, get_env
 from cape.eval.cli_support import add_common_args, data_image_size, load_model, write_json
 from cape.eval.episodes import GOAL_STEPS, GoalEpisode, make_episodes, step_budget
 from cape.eval.policies import CapeMPC, MPCOptions, OracleMPC, Policy, Replay, spec_bounds
@@ -56,7 +56,6 @@ class EpisodeResult:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("mpc", help="closed-loop MPC in a simulator (--env; DINO-WM protocol) with baselines")
-    p.add_argument("--env", default="pusht", choices=env_names(), help="the environment (cape/envs)")
     add_common_args(p, episodes=50, data=False)
     d = MPCOptions()
     p.add_argument("--horizon", type=int, default=d.horizon, help="H: planned actions")

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from cape.envs import env_names, get_env
+from cape.envs import get_env
 from cape.eval.cli_support import add_common_args, data_image_size, load_model, write_json
 from cape.eval.episodes import GOAL_STEPS, make_episodes
 from cape.eval.ranking import CostRanking, rank_costs
@@ -22,7 +22,6 @@ from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("ranking", help="does the model's cost prefer the recorded actions to a straight line?")
-    p.add_argument("--env", default="pusht", choices=env_names(), help="the environment (cape/envs)")
     add_common_args(p, episodes=200, data=False)
     p.add_argument("--space", choices=list(COST_SPACES), default=DEFAULTS.space,
                    help=f"cost space (default: {DEFAULTS.space})")

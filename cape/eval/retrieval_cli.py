@@ -61,7 +61,7 @@ def describe_source(args: argparse.Namespace, model: CapeModel, source: Any, epi
     read from its first episode on, whatever split it was trained with: say when it is the training file)."""
     n = len(episodes)
     if args.data is None:
-        return f"{n} held-out episodes generated from seed {args.seed}"
+        return f"{n} held-out {args.env} episodes generated from seed {args.seed}"
     used = f"episodes 0-{n - 1} of {args.data.name} ({n} of its {source.num_episodes})"
     info = getattr(model, "checkpoint_info", None)
     trained_on = info.metadata.get("data") if info is not None else None
@@ -87,7 +87,7 @@ def to_json(result: RetrievalHits, args: argparse.Namespace, episodes: int) -> d
                            for m, per_h in result.hits.items()}
     out.update(queries={str(h): n for h, n in result.queries.items()}, pool_sizes=result.pool_sizes,
                episodes=episodes, pool_episodes=args.pool_episodes, seed=args.seed,
-               checkpoint=str(args.checkpoint), data=str(args.data) if args.data else "generated pusht")
+               checkpoint=str(args.checkpoint), data=str(args.data) if args.data else f"generated {args.env}")
     return out
 
 

@@ -12,7 +12,7 @@ pytest.importorskip("gym_pusht")
 
 from cape.cli import main
 from cape.eval.actions import draw_pairs, score
-from cape.eval.cli_support import EpisodeList, generate_trajectories
+from cape.eval.cli_support import generate_episodes
 
 
 def test_score_hand_computed() -> None:
@@ -31,8 +31,9 @@ def test_score_hand_computed() -> None:
 
 @pytest.mark.integration
 def test_pairs_are_consistent_with_their_episode() -> None:
-    trajs = generate_trajectories(seed=3, episodes=2, steps=6, image_size=32)
-    pairs = draw_pairs(EpisodeList(trajs), [0, 1], horizon=3, n=5, seed=0)
+    episodes = generate_episodes(seed=3, episodes=2, steps=6, image_size=32)
+    trajs = episodes.trajectories
+    pairs = draw_pairs(episodes, [0, 1], horizon=3, n=5, seed=0)
     assert len(pairs) == 5
     for p in pairs:
         matches = [(e, t) for e, tr in enumerate(trajs) for t in range(4) if np.array_equal(tr.frames[t], p.start)]
