@@ -151,3 +151,13 @@ def test_runner_cli_without_cape_or_torch_matches_cape_eval_mpc(
     assert [(h["success"], h["steps"], h["plans"]) for h in http] == [
         (c["success"], c["steps"], c["plans"]) for c in local]
     assert gif.stat().st_size > 0
+
+
+@pytest.mark.parametrize(("name", "env", "goal_steps"),
+                         [("reach", "metaworld-reach", 10), ("push", "metaworld-push", 20)])
+def test_shipped_episodes_files_are_cape_eval_mpc_seed_1(name: str, env: str, goal_steps: int) -> None:
+    path = ROOT / f"clients/metaworld/episodes_{name}_seed1.json"
+    shipped, fresh = json.loads(path.read_text()), export(1, 2, goal_steps, 96, env)
+    assert shipped["episodes"][:2] == fresh["episodes"]
+    assert shipped["protocol"] == {**fresh["protocol"], "episodes": len(shipped["episodes"])}
+    assert loop.load_episodes(runner.EpisodesFile, path, 3).protocol.goal_steps == goal_steps
