@@ -19,9 +19,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from cape_client.metaworld import ACTION_SCALE, MetaWorldSim
 
 from cape.envs.base import Trajectory
-from cape_client.metaworld import ACTION_SCALE, MetaWorldSim
 
 __all__ = ["APPROACH_GAP", "EXPERT_NOISE", "MIXES", "MODES", "SEGMENT_STEPS", "WANDER_HIGH", "WANDER_LOW", "Mix",
            "ScriptedArmPolicy", "generate_episode"]

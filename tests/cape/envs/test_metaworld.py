@@ -6,18 +6,18 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cape_client.metaworld  # noqa: F401  first: it picks headless EGL before mujoco is imported
 import numpy as np
 import pytest
 
-import cape_client.metaworld  # noqa: F401  first: it picks headless EGL before mujoco is imported
-
 pytest.importorskip("metaworld")
+
+from cape_client.metaworld import STATE_NAMES
 
 from cape.cli import main
 from cape.data import open_dataset
 from cape.envs import Env, get_env
 from cape.envs.metaworld import SUCCESS_HAND, MetaWorldPush, MetaWorldReach
-from cape_client.metaworld import STATE_NAMES
 
 pytestmark = pytest.mark.integration
 SIZE = 32  # small frames: these check the simulator, not the picture
