@@ -17,7 +17,8 @@ COMMAND_EXTRAS: dict[tuple[str, ...], tuple[str, ...]] = {
     ("serve",): ("serve",), ("bench", "serve"): ("serve",), ("bench", "engines"): ("engines",),
     ("data", "lerobot"): ("data",),
 }  # and a command on an environment (`cape data ENV`, `--env ENV`) needs the extras it registered (cape/envs)
-GENERATES_UNLESS_DATA = {("eval", "retrieval"), ("eval", "actions"), ("eval", "probe")}  # PushT episodes: sim
+# these read --data when given, else generate --env's episodes (and need its simulator's extras)
+GENERATES_UNLESS_DATA = {("eval", "retrieval"), ("eval", "actions"), ("eval", "probe")}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -36,9 +37,10 @@ def command_path(args: argparse.Namespace) -> tuple[str, ...]:
 
 def needed_extras(args: argparse.Namespace) -> tuple[str, ...]:
     path = command_path(args)
-    extras = COMMAND_EXTRAS.get(path, ()) + (registered(args.env).extras if getattr(args, "env", None) else ())
-    simulates = path in GENERATES_UNLESS_DATA and getattr(args, "data", None) is None
-    if simulates or getattr(args, "hard_negatives", False):  # cape train --hard-negatives renders PushT frames
+    reads_file = path in GENERATES_UNLESS_DATA and getattr(args, "data", None) is not None
+    env = getattr(args, "env", None) if not reads_file else None
+    extras = COMMAND_EXTRAS.get(path, ()) + (registered(env).extras if env else ())
+    if getattr(args, "hard_negatives", False):  # cape train --hard-negatives renders PushT frames
         return (*extras, "sim")
     return extras
 

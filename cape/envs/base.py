@@ -143,7 +143,8 @@ class Env(Protocol):
 @runtime_checkable
 class RunnerExport(Protocol):
     """An environment whose held-out episodes a runner outside cape replays (`cape eval episodes --env`):
-    what the file holds beyond the generic protocol (seeds, goal steps, budget, hold steps, planner seeds)."""
+    what the file holds beyond what `cape eval episodes` writes for every environment (the seeds, goal steps,
+    budget, hold steps, planner seed rule)."""
 
     episodes_format: str  # the file's `format`, versioned: "cape.<env>-episodes/<n>"
 

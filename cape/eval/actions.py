@@ -22,8 +22,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from cape.data.format import Dataset
 from cape.data.pusht import MAX_MOVE
-from cape.eval.cli_support import action_units, add_common_args, held_out, load_model, write_json
+from cape.eval.cli_support import EpisodeList, action_units, add_common_args, held_out, load_model, write_json
+from cape.eval.policies import spec_bounds
 from cape.model import CapeModel
 from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS, Bounds, CEMConfig, plan_images
 from cape.sim.pusht import ACTION_UNITS, WORKSPACE
@@ -74,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     units = action_units(source)
     scale = args.scale or (WORKSPACE if units == ACTION_UNITS else 1.0)
     dims = min(args.position_dims, model.config.action_dim)
-    planned = plan_pairs(model, pairs, _config(args), _bounds(model, units), args.seed)
+    planned = plan_pairs(model, pairs, _config(args), _bounds(model, source, units), args.seed)
     truth = np.stack([p.actions for p in pairs])
     scores = {"cape": score(planned, truth, dims, scale),
               "zero_action": score(np.zeros_like(truth), truth, dims, scale)}
@@ -132,8 +134,11 @@ def _config(args: argparse.Namespace) -> CEMConfig:
                      iterations=args.iterations, cost=args.cost, space=args.space)
 
 
-def _bounds(model: CapeModel, units: str) -> Bounds | None:
-    """PushT moves are limited to the generator's action scale; other data gets no bounds."""
+def _bounds(model: CapeModel, source: Dataset | EpisodeList, units: str) -> Bounds | None:
+    """Generated episodes: their environment's action range (as `cape eval mpc`); a file of PushT moves: the
+    generator's action scale; other data gets no bounds."""
+    if isinstance(source, EpisodeList):
+        return spec_bounds(source.spec)
     return Bounds.symmetric(MAX_MOVE, model.config.action_dim) if units == ACTION_UNITS else None
 
 

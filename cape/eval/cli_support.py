@@ -21,7 +21,7 @@ from cape.atomic import write_text_atomic
 from cape.checkpoint import load_checkpoint
 from cape.data.format import Dataset, Episode, open_dataset
 from cape.data.generate import episode_seeds
-from cape.envs import Trajectory, env_names, get_env
+from cape.envs import EnvSpec, Trajectory, env_names, get_env
 from cape.errors import CheckpointError
 from cape.model import CapeModel
 from cape.threads import ThreadSetting, install, threads_arg
@@ -33,8 +33,9 @@ def add_common_args(p: argparse.ArgumentParser, episodes: int, data: bool = True
     """`data=False` for the simulator-based evaluations: they set the simulator to each start and goal state,
     which a dataset file (frames and actions) does not hold, so they offer no --data."""
     p.add_argument("--checkpoint", type=Path, default=DEMO_CHECKPOINT, help="model (default: the bundled demo)")
-    p.add_argument("--env", default="pusht", choices=env_names(), help="the environment (cape/envs) whose "
-                                                                       "episodes are generated")
+    p.add_argument("--env", default="pusht", choices=env_names(),
+                   help="the environment (cape/envs) whose held-out episodes are generated" + (" (not read with "
+                        "--data)" if data else ""))
     if data:
         p.add_argument("--data", type=Path, default=None,
                        help="native dataset of held-out episodes (default: generate --env episodes from --seed)")
@@ -72,7 +73,7 @@ class EpisodeList:
     """Generated episodes behind the same `episode(i)` / `num_episodes` interface as a native Dataset."""
 
     trajectories: list[Trajectory]
-    action_units: str  # the generator's (`EnvSpec.action_units`)
+    spec: EnvSpec  # the generator's environment: its state names, generator name, action units and range
 
     @property
     def num_episodes(self) -> int:
@@ -86,7 +87,7 @@ class EpisodeList:
 def generate_episodes(seed: int, episodes: int, steps: int, image_size: int, env: str = "pusht") -> EpisodeList:
     """`episodes` scripted episodes of environment `env`, `steps` model steps each, reproducible from `seed`."""
     sim = get_env(env)(image_size)
-    return EpisodeList([sim.scripted_episode(s, steps) for s in episode_seeds(seed, episodes)], sim.spec.action_units)
+    return EpisodeList([sim.scripted_episode(s, steps) for s in episode_seeds(seed, episodes)], sim.spec)
 
 
 def held_out(args: argparse.Namespace, model: CapeModel, steps: int) -> tuple[Dataset | EpisodeList, list[int]]:
@@ -100,7 +101,7 @@ def held_out(args: argparse.Namespace, model: CapeModel, steps: int) -> tuple[Da
 
 
 def action_units(source: Dataset | EpisodeList) -> str:
-    return source.meta.action_units if isinstance(source, Dataset) else source.action_units
+    return source.meta.action_units if isinstance(source, Dataset) else source.spec.action_units
 
 
 def write_json(path: Path | None, data: dict[str, Any]) -> None:

@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
 def export(seed: int, episodes: int, goal_steps: int = GOAL_STEPS, image_size: int = 96,
            env_name: str = "pusht") -> dict[str, Any]:
     """The episodes `cape eval mpc --env env_name --seed seed --episodes episodes --goal-steps goal_steps` plays."""
-    env = get_env(env_name)(image_size=image_size)
+    env = get_env(env_name)(image_size)
     if not isinstance(env, RunnerExport):
         raise CapeInputError(f"environment {env_name!r} has no runner's episodes format: implement "
                              "cape.envs.RunnerExport on it", "env")

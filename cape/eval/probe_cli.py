@@ -1,6 +1,6 @@
 """`cape eval probe`: ridge R² of the true state from the model's tokens, per feature (cape/eval/probe.py).
 
-    cape eval probe --episodes 100 --seed 1            # generated PushT episodes (state from the simulator)
+    cape eval probe --episodes 100 --seed 1            # generated episodes of --env (state from the simulator)
     cape eval probe --data held_out.safetensors        # any native dataset with a `state` column
 """
 
@@ -8,9 +8,8 @@ from __future__ import annotations
 
 import argparse
 
-from cape.eval.cli_support import add_common_args, held_out, load_model, write_json
+from cape.eval.cli_support import EpisodeList, add_common_args, held_out, load_model, write_json
 from cape.eval.probe import SITES, run_probe
-from cape.sim.pusht import GENERATOR, STATE_NAMES
 from cape.state import dataset_state_names
 
 PROBE_STEPS = 40  # model steps per generated episode, as the training data
@@ -31,8 +30,10 @@ def run(args: argparse.Namespace) -> int:
     if args.horizon is not None and not 1 <= args.horizon <= model.config.horizon:
         raise ValueError(f"--horizon {args.horizon}: must be in [1, {model.config.horizon}] (the model's H)")
     source, episodes = held_out(args, model, PROBE_STEPS)
-    names = STATE_NAMES if args.data is None else _names(source)
-    generator = GENERATOR if args.data is None else source.meta.info.get("generator")  # type: ignore[union-attr]
+    if isinstance(source, EpisodeList):
+        names, generator = source.spec.state_names, source.spec.generator
+    else:
+        names, generator = _names(source), source.meta.info.get("generator")
     res = run_probe(model, source.episode, episodes, names, args.horizon, args.sites, generator)
     print(f"linear probe, R² on {res.test_episodes} test episodes (ridge fitted on {res.train_episodes}); "
           f"predicted = ẑ after the recorded {res.horizon} actions vs the true state then")

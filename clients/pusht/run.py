@@ -89,6 +89,9 @@ class PushTWorld:
     """`cape_client.runner.World` on gym-pusht: resets to the file's states, holds each move."""
 
     def __init__(self, contract: Contract, success: Success) -> None:
+        if len(contract.low) != 2:
+            raise SystemExit(f"the server's model plans {len(contract.low)}-D actions; gym-pusht takes 2-D pusher "
+                             "moves: pick the PushT model (--model)")
         self.env, self.contract, self.success = make_env(contract.frame), contract, success
 
     def goal_frame(self, ep: Episode) -> np.ndarray:

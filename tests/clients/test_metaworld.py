@@ -22,6 +22,8 @@ from cape_client import CapeClient
 from cape_client import runner as loop
 from cape_client.metaworld import MetaWorldState, StateRecord
 
+pytest.importorskip("metaworld")
+
 from cape.envs.metaworld import SPECS, MetaWorldPush, MetaWorldReach
 from cape.eval.cli_support import load_model
 from cape.eval.episodes import GoalEpisode, make_episodes
@@ -32,6 +34,7 @@ from clients.metaworld import run as runner
 from tests.clients.test_pusht import ENV, NO_CAPE, SMALL, Recorder, as_runner
 from tests.support.live import IsolatedSettings, LiveServer, tiny_arm_checkpoint_at
 
+pytestmark = pytest.mark.integration  # the real simulator (MuJoCo, EGL) everywhere
 ROOT = Path(__file__).resolve().parents[2]
 GOAL_STEPS = 4
 
@@ -108,7 +111,6 @@ def arm_server(tiny_checkpoint: Path, tmp_path_factory: pytest.TempPathFactory) 
     live.stop()
 
 
-@pytest.mark.integration
 def test_http_runner_plans_and_plays_what_cape_eval_mpc_does(
         arm_server: tuple[LiveServer, Path], exported: tuple[dict[str, Any], list[GoalEpisode]]) -> None:
     (live, arm), data = arm_server, runner.EpisodesFile.model_validate(exported[0])
@@ -127,7 +129,6 @@ def test_http_runner_plans_and_plays_what_cape_eval_mpc_does(
         np.testing.assert_allclose(y, x, atol=1e-4)
 
 
-@pytest.mark.integration
 def test_runner_cli_without_cape_or_torch_matches_cape_eval_mpc(
         arm_server: tuple[LiveServer, Path], exported: tuple[dict[str, Any], list[GoalEpisode]],
         tmp_path: Path) -> None:
@@ -161,3 +162,18 @@ def test_shipped_episodes_files_are_cape_eval_mpc_seed_1(name: str, env: str, go
     assert shipped["episodes"][:2] == fresh["episodes"]
     assert shipped["protocol"] == {**fresh["protocol"], "episodes": len(shipped["episodes"])}
     assert loop.load_episodes(runner.EpisodesFile, path, 3).protocol.goal_steps == goal_steps
+
+
+def test_a_missing_or_malformed_episodes_file_ends_the_runner_saying_where(tmp_path: Path) -> None:
+    with pytest.raises(SystemExit, match=r"nope.json: No such file"):
+        loop.load_episodes(runner.EpisodesFile, tmp_path / "nope.json", None)
+    data = json.loads((ROOT / "clients/metaworld/episodes_reach_seed1.json").read_text())
+    del data["episodes"][1]["goal"]["physics"]
+    (bad := tmp_path / "bad.json").write_text(json.dumps(data))
+    with pytest.raises(SystemExit, match=r"not a EpisodesFile: 1 problems, first at episodes\.1\.goal\.physics"):
+        loop.load_episodes(runner.EpisodesFile, bad, None)
+
+
+def test_a_rate_over_no_episodes_is_written_as_null(tmp_path: Path) -> None:
+    loop.write_json(tmp_path / "r.json", {"block_moving_success_rate": float("nan"), "rows": [1.0, float("inf")]})
+    assert json.loads((tmp_path / "r.json").read_text()) == {"block_moving_success_rate": None, "rows": [1.0, None]}

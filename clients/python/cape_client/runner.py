@@ -6,9 +6,9 @@ protocol: the receding-horizon schedule, the per-step planner seeds and the warm
 What differs per simulator is a `World`: the goal frame of an episode, its start, and one model step (the
 plan's action -> the simulator's command, held for the contract's hold steps) with the success test.
 
-    world = MyWorld(...)                                   # goal_frame / start / step
-    data = load_episodes(MyEpisodesFile, path, count)
-    return run(parse_args(argv, default_file), data, lambda contract: world, fallback=None)
+    args = parse_args(argv, "my runner", Path("episodes.json"))
+    data = load_episodes(MyEpisodesFile, args.episodes_file, args.episodes)   # a pydantic model of the file
+    run(args, data, lambda contract: MyWorld(contract))                       # goal_frame / start / step
 """
 
 from __future__ import annotations
@@ -22,9 +22,10 @@ from typing import Any, Protocol, TypeVar
 
 import numpy as np
 from PIL import Image
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, ValidationError
 
 from cape_client.client import CapeClient
+from cape_client.errors import CapeClientError
 from cape_client.images import image_bytes
 from cape_client.mpc import Pad, plan_schedule, plan_seed, shift_plan, success_rate
 from cape_client.results import PlanResult
@@ -89,9 +90,21 @@ F = TypeVar("F", bound=BaseModel)
 
 
 def load_episodes(model: type[F], path: Path, count: int | None) -> F:
-    """The file validated as `model`, cut to its first `count` episodes (None or 0: all)."""
-    data = model.model_validate_json(path.read_bytes())
+    """The file validated as `model`, cut to its first `count` episodes (None or 0: all); a missing or
+    malformed file ends the runner with what is wrong and where."""
+    try:
+        data = model.model_validate_json(path.read_bytes())
+    except OSError as exc:
+        raise SystemExit(f"episodes file {path}: {exc.strerror or exc} (write one with `cape eval episodes`)") from exc
+    except ValidationError as exc:
+        raise SystemExit(f"episodes file {path} is not a {model.__name__}: {exc.error_count()} problems, first "
+                         f"{_first_error(exc)} (write one with `cape eval episodes --env ...`)") from exc
     return data.model_copy(update={"episodes": data.episodes[:count]}) if count else data
+
+
+def _first_error(exc: ValidationError) -> str:
+    err = exc.errors()[0]
+    return f"at {'.'.join(str(x) for x in err['loc']) or 'the top'}: {err['msg']}"
 
 
 # --- the planner: CAPE over HTTP, cape eval mpc's receding horizon --------------------------------------
@@ -283,9 +296,20 @@ def save_gif(path: Path, frames: list[np.ndarray], scale: int = 2, ms: int = 300
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:
+    """`data` as JSON; a rate over an empty subset (NaN) is written as null, which JSON has."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=2) + "\n")
+    path.write_text(json.dumps(_finite(data), indent=2, allow_nan=False) + "\n")
     print(f"wrote {path}")
+
+
+def _finite(value: Any) -> Any:
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
 
 
 # --- command line ---------------------------------------------------------------------------------------
@@ -337,6 +361,14 @@ def run(args: argparse.Namespace, data: EpisodesFileLike, make_world: Callable[[
         fallback: Contract | None = None) -> int:
     """Connect, read the server's defaults and contract, play every episode, print and write the results."""
     args.max_steps = args.max_steps or data.protocol.max_steps
+    try:
+        return _run(args, data, make_world, fallback)
+    except CapeClientError as exc:  # an unknown --model, a server that is down or refuses a request
+        raise SystemExit(f"{args.url}: {exc}") from exc
+
+
+def _run(args: argparse.Namespace, data: EpisodesFileLike, make_world: Callable[[Contract], World[Any]],
+         fallback: Contract | None) -> int:
     gif: list[np.ndarray] = []
     with CapeClient(args.url, args.api_key, timeout=args.timeout, image_format=args.image_format,
                     model=args.model) as client:

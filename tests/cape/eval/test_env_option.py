@@ -1,0 +1,52 @@
+"""Every `cape eval` command that generates held-out episodes takes `--env`: the arm's episodes through probe,
+actions and retrieval, with the arm's state names and action range; and the extras a command needs follow."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from cape.cli import build_parser, main, needed_extras
+from cape.eval.actions import _bounds
+from cape.eval.cli_support import generate_episodes, load_model
+from tests.support.live import tiny_arm_checkpoint_at
+
+pytest.importorskip("metaworld")
+pytestmark = pytest.mark.integration  # MuJoCo renders the episodes
+ARM = ["--env", "metaworld-reach", "--episodes", "2", "--seed", "3", "--image-size", "16", "--threads", "1"]
+
+
+@pytest.fixture(scope="module")
+def arm(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tiny_arm_checkpoint_at(tmp_path_factory.mktemp("arm") / "arm.safetensors")
+
+
+def test_probe_reads_the_arms_state(arm: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["eval", "probe", "--checkpoint", str(arm), *ARM, "--json", str(tmp_path / "p.json")]) == 0
+    assert "hand_x" in capsys.readouterr().out and "object_z" in (tmp_path / "p.json").read_text()
+
+
+def test_actions_plan_within_the_arms_range(arm: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["eval", "actions", "--checkpoint", str(arm), *ARM, "--pairs", "3", "--horizon", "2", "--samples",
+                 "8", "--elites", "2", "--iterations", "1", "--steps", "4"]) == 0
+    assert "3 pairs" in capsys.readouterr().out
+    source = generate_episodes(3, 1, 2, 16, "metaworld-reach")
+    bounds = _bounds(load_model(arm), source, source.spec.action_units)
+    assert bounds is not None and bounds.low.tolist() == [-1.0] * 4 and bounds.high.tolist() == [1.0] * 4
+
+
+def test_retrieval_names_the_environment(arm: Path, tmp_path: Path) -> None:
+    out = tmp_path / "r.json"
+    assert main(["eval", "retrieval", "--checkpoint", str(arm), *ARM, "--steps", "6", "--pool-episodes", "2",
+                 "--horizons", "1", "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["data"] == "generated metaworld-reach"
+
+
+def test_extras_follow_the_environment_unless_a_file_is_read() -> None:
+    parse = build_parser().parse_args
+    assert needed_extras(parse(["eval", "retrieval", "--env", "metaworld-push"])) == ("arm",)
+    assert needed_extras(parse(["eval", "retrieval"])) == ("sim",)
+    assert needed_extras(parse(["eval", "probe", "--data", "x.safetensors"])) == ()
+    assert needed_extras(parse(["eval", "mpc", "--env", "metaworld-reach"])) == ("arm",)
