@@ -9,12 +9,14 @@ from cape.model import CapeModel, Context
 
 # The bundled demo checkpoint (trained on generated PushT data; see docs/training.md).
 DEMO_CHECKPOINT = Path(__file__).resolve().parent / "assets" / "demo.safetensors"
+# The bundled arm model (Meta-World reach/push, 4-D end-effector actions; docs/arm.md, docs/training.md).
+ARM_CHECKPOINT = DEMO_CHECKPOINT.with_name("arm_demo.safetensors")
 # The models a server serves when neither CAPE_CHECKPOINT nor CAPE_CHECKPOINTS is set (scripts/serve, the
-# docker image), by name; the first is the default. The Meta-World arm model joins as
-# "arm": assets/arm_demo.safetensors once it is trained and bundled (docs/service.md, "Several models").
-BUNDLED_MODELS: dict[str, Path] = {"pusht": DEMO_CHECKPOINT}
+# docker image), by name; the first is the default (docs/service.md, "Several models").
+BUNDLED_MODELS: dict[str, Path] = {"pusht": DEMO_CHECKPOINT, "arm": ARM_CHECKPOINT}
 
 __all__ = [
+    "ARM_CHECKPOINT",
     "BUNDLED_MODELS",
     "DEMO_CHECKPOINT",
     "CapeConfig",

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from cape import DEMO_CHECKPOINT, CapeConfig, CapeModel, load_checkpoint, save_checkpoint
+from cape import ARM_CHECKPOINT, DEMO_CHECKPOINT, CapeConfig, CapeModel, load_checkpoint, save_checkpoint
 from cape.contract import ActionContract, dataset_contract
 from cape.data import DatasetMeta, open_dataset, write_dataset
 from cape.errors import CheckpointError
@@ -85,6 +85,16 @@ def test_the_demo_checkpoint_carries_pushts_contract() -> None:
     c = load_checkpoint(DEMO_CHECKPOINT).action_contract
     assert c is not None and (c.relative, c.hold_steps, c.low, c.high, c.frame_size) == (
         True, 5, (-80.0, -80.0), (80.0, 80.0), (96, 96))
+
+
+def test_the_arm_checkpoint_carries_meta_worlds_contract_and_state_head() -> None:
+    model = load_checkpoint(ARM_CHECKPOINT)
+    c = model.action_contract
+    assert c is not None and (c.relative, c.hold_steps, c.low, c.high, c.frame_size) == (
+        True, 5, (-1.0,) * 4, (1.0,) * 4, (96, 96))
+    assert model.config.action_names == ("dx", "dy", "dz", "gripper")
+    assert model.config.state_features == ("hand_x", "hand_y", "hand_z", "gripper", "object_x", "object_y", "object_z")
+    assert ARM_CHECKPOINT.stat().st_size < 20e6  # the bound on a bundled model
 
 
 def test_the_planner_stays_within_the_recorded_bounds_by_default() -> None:
