@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from cape_client.mpc import nan_to_none
 
 from cape import DEMO_CHECKPOINT
 from cape.atomic import write_text_atomic
@@ -109,18 +110,8 @@ def write_json(path: Path | None, data: dict[str, Any]) -> None:
     if path is None:
         return
     # NaN (e.g. a success rate over an empty subset) is not JSON: it is written as null.
-    write_text_atomic(path, json.dumps(_finite(data), indent=2, default=_jsonable, allow_nan=False) + "\n")
+    write_text_atomic(path, json.dumps(nan_to_none(data), indent=2, default=_jsonable, allow_nan=False) + "\n")
     print(f"wrote {path}")
-
-
-def _finite(value: Any) -> Any:
-    if isinstance(value, float) and not np.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
-    return value
 
 
 def _jsonable(value: Any) -> Any:

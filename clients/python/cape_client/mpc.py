@@ -50,6 +50,18 @@ def success_rate(successes: Sequence[bool], mask: Sequence[bool] | None = None) 
     return 100.0 * float(np.mean(picked)) if picked else float("nan")
 
 
+def nan_to_none(value: Any) -> Any:
+    """`value` with every non-finite float (a `success_rate` over an empty subset) as None, through dicts,
+    lists and tuples: JSON has null, not NaN."""
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: nan_to_none(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [nan_to_none(v) for v in value]
+    return value
+
+
 def shift_plan(plan: np.ndarray, executed: int, horizon: int | None = None, pad: Pad = "zero") -> np.ndarray:
     """(H, A) raw plan -> (horizon, A) warm start: drop the `executed` first rows, then cut or pad to `horizon`
     (default: H). `pad`: "zero" (raw zeros), "last" (the plan's last row) or an (A,) vector, e.g. the

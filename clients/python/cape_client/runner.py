@@ -27,7 +27,7 @@ from pydantic import BaseModel, Field, ValidationError
 from cape_client.client import CapeClient
 from cape_client.errors import CapeClientError
 from cape_client.images import image_bytes
-from cape_client.mpc import Pad, plan_schedule, plan_seed, shift_plan, success_rate
+from cape_client.mpc import Pad, nan_to_none, plan_schedule, plan_seed, shift_plan, success_rate
 from cape_client.results import PlanResult
 from cape_client.wire import COST_MODE_NAMES, COST_SPACE_NAMES, InfoResponse
 
@@ -298,18 +298,8 @@ def save_gif(path: Path, frames: list[np.ndarray], scale: int = 2, ms: int = 300
 def write_json(path: Path, data: dict[str, Any]) -> None:
     """`data` as JSON; a rate over an empty subset (NaN) is written as null, which JSON has."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(_finite(data), indent=2, allow_nan=False) + "\n")
+    path.write_text(json.dumps(nan_to_none(data), indent=2, allow_nan=False) + "\n")
     print(f"wrote {path}")
-
-
-def _finite(value: Any) -> Any:
-    if isinstance(value, float) and not np.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
-    return value
 
 
 # --- command line ---------------------------------------------------------------------------------------
