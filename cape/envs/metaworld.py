@@ -26,6 +26,7 @@ from cape_client.metaworld import (
     MetaWorldSim,
     MetaWorldState,
     StateRecord,
+    within,
 )
 
 if TYPE_CHECKING:
@@ -63,6 +64,8 @@ class _MetaWorld(MetaWorldSim):
     task_name: str
     name: str
     spec: EnvSpec
+    success_part: str  # what the success test measures: "hand" or "object" (MetaWorldState's property)
+    success_radius: float  # m
 
     def __init__(self, image_size: int = 96, hold_steps: int | None = None) -> None:
         super().__init__(self.task_name, image_size, hold_steps or self.spec.hold_steps)
@@ -72,6 +75,9 @@ class _MetaWorld(MetaWorldSim):
 
     def advance(self, action: np.ndarray) -> MetaWorldState:
         return self.step(action)
+
+    def reached(self, state: MetaWorldState, goal: MetaWorldState) -> bool:
+        return within(state, goal, self.success_part, self.success_radius)
 
     def goal_errors(self, state: MetaWorldState, goal: MetaWorldState) -> dict[str, float]:
         """The hand's and the puck's distances to the goal's, in cm."""
@@ -104,13 +110,11 @@ class _MetaWorld(MetaWorldSim):
     # --- the runner's episodes file (`cape.envs.RunnerExport`; clients/metaworld/run.py reads it) ------
 
     episodes_format = "cape.metaworld-episodes/1"
-    success_part: str  # what the success test measures: "hand" or "object" (MetaWorldState's property)
 
     def runner_protocol(self) -> dict[str, Any]:
         return {"env": f"Meta-World {self.task_name} (cape_client.metaworld.MetaWorldSim)", "task": self.task_name,
-                "success": {"part": self.success_part, "radius_m": SUCCESS_HAND if self.success_part == "hand"
-                            else SUCCESS_OBJECT, "rule": f"|{self.success_part} - goal's| < radius_m at any model "
-                                                         "step within max_steps"}}
+                "success": {"part": self.success_part, "radius_m": self.success_radius,
+                            "rule": f"|{self.success_part} - goal's| < radius_m at any model step within max_steps"}}
 
     def runner_episode(self, ep: GoalEpisode) -> dict[str, Any]:
         """The full MuJoCo states of start and goal: `MetaWorldSim.set_state` lands on them exactly."""
@@ -118,20 +122,16 @@ class _MetaWorld(MetaWorldSim):
 
 
 class MetaWorldReach(_MetaWorld):
-    task_name, name, spec, success_part = "reach-v3", "metaworld-reach", SPECS["reach-v3"], "hand"
-
-    def reached(self, state: MetaWorldState, goal: MetaWorldState) -> bool:
-        return bool(np.linalg.norm(state.hand - goal.hand) < SUCCESS_HAND)
+    task_name, name, spec = "reach-v3", "metaworld-reach", SPECS["reach-v3"]
+    success_part, success_radius = "hand", SUCCESS_HAND
 
     def goal_distance(self, state: MetaWorldState, goal: MetaWorldState) -> float:
         return float(np.linalg.norm(state.hand - goal.hand)) / SUCCESS_HAND
 
 
 class MetaWorldPush(_MetaWorld):
-    task_name, name, spec, success_part = "push-v3", "metaworld-push", SPECS["push-v3"], "object"
-
-    def reached(self, state: MetaWorldState, goal: MetaWorldState) -> bool:
-        return bool(np.linalg.norm(state.object - goal.object) < SUCCESS_OBJECT)
+    task_name, name, spec = "push-v3", "metaworld-push", SPECS["push-v3"]
+    success_part, success_radius = "object", SUCCESS_OBJECT
 
     def goal_distance(self, state: MetaWorldState, goal: MetaWorldState) -> float:
         """The puck's distance / 5 cm, plus, while the puck is outside the success radius, `HAND_SHAPING` x

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from cape_client.metaworld import ACTION_NAMES, MetaWorldSim, MetaWorldState, StateRecord
+from cape_client.metaworld import ACTION_NAMES, MetaWorldSim, MetaWorldState, StateRecord, within
 from cape_client.runner import Contract, EpisodeProtocol, EpisodeRecord, load_episodes, parse_args, run
 from pydantic import BaseModel, Field
 
@@ -63,8 +63,8 @@ class EpisodesFile(BaseModel):
 
 
 def reached(state: MetaWorldState, goal: MetaWorldState, success: Success) -> bool:
-    """cape eval mpc's success test: the hand (reach) or the puck (push) within 5 cm of the goal state's."""
-    return bool(np.linalg.norm(getattr(state, success.part) - getattr(goal, success.part)) < success.radius_m)
+    """cape eval mpc's success test (`within`, the environments' own), on the rule the file names."""
+    return within(state, goal, success.part, success.radius_m)
 
 
 # --- the simulator --------------------------------------------------------------------------------------

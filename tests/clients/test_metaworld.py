@@ -82,13 +82,13 @@ def test_a_bare_vector_cannot_be_recorded_and_a_wrong_sized_state_is_refused() -
 
 def test_success_test_equals_the_environments() -> None:
     rng, verdicts = np.random.default_rng(0), []
-    for env, part in ((MetaWorldReach, "hand"), (MetaWorldPush, "object")):
+    for env, part in ((MetaWorldReach(16), "hand"), (MetaWorldPush(16), "object")):
         success = runner.Success(part=part, radius_m=0.05)
         for _ in range(500):
             goal = MetaWorldState(rng.uniform(-0.3, 0.3, 7))
             state = MetaWorldState(goal.vector + rng.normal(0, 0.03, 7))
             ours = runner.reached(state, goal, success)
-            assert ours == env.reached(None, state, goal)  # type: ignore[arg-type]  # no simulator needed
+            assert ours == env.reached(state, goal)
             verdicts.append(ours)
     assert 0.2 < np.mean(verdicts) < 0.8
 

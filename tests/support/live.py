@@ -18,6 +18,7 @@ import uvicorn
 from prometheus_client.parser import text_string_to_metric_families
 
 from cape import CapeConfig, CapeModel, save_checkpoint
+from cape.contract import ActionContract
 from cape.dtype import DtypeRequest
 from service import Settings, create_app
 from service.connections import uvicorn_config
@@ -86,14 +87,17 @@ def until(check: Callable[[], bool], timeout: float, message: str) -> None:
     raise AssertionError(message)
 
 
-def tiny_checkpoint_at(path: Path, **config: Any) -> Path:
-    """A tiny random model at `path`; `config` overrides preset fields (e.g. another action_dim)."""
+def tiny_checkpoint_at(path: Path, contract: ActionContract | None = None, **config: Any) -> Path:
+    """A tiny random model at `path`; `config` overrides preset fields (e.g. another action_dim); `contract`:
+    the action contract it records."""
     import dataclasses
 
     import torch
 
     torch.manual_seed(0)
-    return save_checkpoint(CapeModel(dataclasses.replace(CapeConfig.preset("tiny"), **config)), path)
+    model = CapeModel(dataclasses.replace(CapeConfig.preset("tiny"), **config))
+    model.set_action_contract(contract)
+    return save_checkpoint(model, path)
 
 
 def tiny_arm_checkpoint_at(path: Path) -> Path:
@@ -101,15 +105,10 @@ def tiny_arm_checkpoint_at(path: Path) -> Path:
     frames): served beside the 2-D one, a request routed to the wrong model fails on the action shapes."""
     import dataclasses
 
-    import torch
-
     from cape.envs.metaworld import SPECS
 
-    torch.manual_seed(0)
-    config = dataclasses.replace(CapeConfig.preset("tiny"), action_dim=4, action_names=("dx", "dy", "dz", "gripper"))
-    model = CapeModel(config)
-    model.set_action_contract(dataclasses.replace(SPECS["push-v3"].contract(), frame_size=(96, 96)))
-    return save_checkpoint(model, path)
+    contract = dataclasses.replace(SPECS["push-v3"].contract(), frame_size=(96, 96))
+    return tiny_checkpoint_at(path, contract, action_dim=4, action_names=("dx", "dy", "dz", "gripper"))
 
 
 def connect(live: LiveServer) -> socket.socket:

@@ -30,7 +30,7 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 __all__ = ["ACTION_NAMES", "ACTION_SCALE", "CAMERA_LOOKAT", "ENV_HZ", "STATE_NAMES", "TASKS", "MetaWorldSim",
-           "MetaWorldState", "StateRecord", "TaskInfo"]
+           "MetaWorldState", "StateRecord", "TaskInfo", "within"]
 
 ACTION_NAMES = ("dx", "dy", "dz", "gripper")
 ACTION_SCALE = 0.01  # m of mocap motion per unit action per env step (Meta-World's `action_scale`)
@@ -76,6 +76,12 @@ class MetaWorldState:
     @property
     def object(self) -> np.ndarray:
         return self.vector[4:7]
+
+
+def within(state: MetaWorldState, goal: MetaWorldState, part: str, radius: float) -> bool:
+    """The arm's success test: `part` ("hand" or "object") of `state` within `radius` m of the goal's (the
+    environments' `reached`, and the runner's on the rule its episodes file names)."""
+    return bool(np.linalg.norm(getattr(state, part) - getattr(goal, part)) < radius)
 
 
 class StateRecord(BaseModel):
