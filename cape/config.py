@@ -48,10 +48,17 @@ class CapeConfig:
     # empty = no head (the paper's model).
     state_features: tuple[str, ...] = ()
     state_hidden: int = 256
+    # State dynamics head (cape.dynamics): the frame it sees the state in, and the state it rolls forward
+    # (the dataset's state names, read from the state head's features); "" = no head (the paper's model).
+    dynamics_frame: str = ""
+    dynamics_state: tuple[str, ...] = ()
+    dynamics_hidden: int = 256
+    dynamics_layers: int = 3
 
     def __post_init__(self) -> None:
         _positive(self, "image_size", "encoder_dim", "d_model", "n_heads", "n_dec_layers",
-                  "mlp_ratio", "horizon", "action_dim", "proj_hidden", "proj_dim", "state_hidden")
+                  "mlp_ratio", "horizon", "action_dim", "proj_hidden", "proj_dim", "state_hidden",
+                  "dynamics_hidden", "dynamics_layers")
         if self.encoder not in ("dinov2", "conv"):
             raise ValueError(f"encoder={self.encoder!r}: expected 'dinov2' or 'conv'")
         if self.n_ctx_layers < 0:
@@ -64,6 +71,8 @@ class CapeConfig:
             raise ValueError(f"dropout={self.dropout}: must be in [0, 1)")
         if len(self.action_names) != self.action_dim:
             raise ValueError(f"action_names has {len(self.action_names)} names, action_dim={self.action_dim}")
+        if self.dynamics_frame:
+            self._check_dynamics()
         if self.encoder == "conv":
             self._check_conv()
         elif self.image_size % 14:
@@ -77,6 +86,12 @@ class CapeConfig:
             raise ValueError(f"image_size={self.image_size} is not divisible by the conv stride {stride}")
         if self.conv_channels[-1] != self.encoder_dim:
             raise ValueError(f"conv_channels[-1]={self.conv_channels[-1]} must equal encoder_dim={self.encoder_dim}")
+
+    def _check_dynamics(self) -> None:
+        if not self.state_features or not self.dynamics_state:
+            raise ValueError(f"dynamics_frame={self.dynamics_frame!r} needs a state head (state_features) and the "
+                             f"state it rolls (dynamics_state), got {len(self.state_features)} features and "
+                             f"{len(self.dynamics_state)} state names")
 
     @property
     def head_dim(self) -> int:
@@ -97,6 +112,7 @@ class CapeConfig:
         out["conv_channels"] = list(self.conv_channels)
         out["action_names"] = list(self.action_names)
         out["state_features"] = list(self.state_features)
+        out["dynamics_state"] = list(self.dynamics_state)
         return out
 
     @classmethod
@@ -106,7 +122,7 @@ class CapeConfig:
         if unknown:
             raise ValueError(f"unknown config fields {unknown}; known: {sorted(known)}")
         data = dict(data)
-        for key in ("conv_channels", "action_names", "state_features"):
+        for key in ("conv_channels", "action_names", "state_features", "dynamics_state"):
             if key in data:
                 data[key] = tuple(data[key])
         return cls(**data)

@@ -29,8 +29,10 @@ from torch import nn
 
 from cape.config import CapeConfig
 from cape.contract import ActionContract
+from cape.dynamics import StateDynamics
 from cape.encoders import build_encoder
 from cape.errors import CapeInputError
+from cape.state import state_from_features
 
 KV = tuple[torch.Tensor, torch.Tensor]
 
@@ -233,6 +235,9 @@ class CapeModel(nn.Module):
             self.state_head = nn.Sequential(nn.Linear(d, cfg.state_hidden), nn.GELU(), nn.Linear(cfg.state_hidden, nf))
             self.register_buffer("state_mean", torch.zeros(nf))
             self.register_buffer("state_std", torch.ones(nf))
+        if cfg.dynamics_frame:  # state dynamics head f(s, a) -> s' (cape.dynamics), fitted by `cape fit-dynamics`
+            self.dynamics = StateDynamics(cfg.dynamics_frame, cfg.dynamics_state, cfg.action_dim,
+                                          cfg.dynamics_hidden, cfg.dynamics_layers)
         self.register_buffer("action_mean", torch.zeros(cfg.action_dim))
         self.register_buffer("action_std", torch.ones(cfg.action_dim))
         self.register_buffer("pixel_mean", torch.tensor(self.encoder.mean).view(1, 3, 1, 1), persistent=False)
@@ -311,6 +316,21 @@ class CapeModel(nn.Module):
                                  "`cape train --state-weight W` on data with a state column", "space")
         return self.state_head(z)
 
+    def read_pose(self, z: torch.Tensor) -> torch.Tensor:
+        """z: (..., d) state tokens -> the raw state (..., S) the dynamics head rolls (`dynamics_state`), fp32."""
+        features = self.read_state(z).float() * self.state_std.float() + self.state_mean.float()
+        return state_from_features(features, self.config.state_features, self.config.dynamics_state)
+
+    def predict_pose(self, ctx: Context, actions: torch.Tensor) -> torch.Tensor:
+        """Normalised actions (B, N, H, A) -> the states after each (B, N, H, S): the current state read from
+        the context's state token, rolled out by the dynamics head."""
+        acts = self._check_actions(ctx, actions)
+        if not self.config.dynamics_frame:
+            raise CapeInputError("this model has no dynamics head (config.dynamics_frame is empty); fit one with "
+                                 "`cape fit-dynamics`", "space")
+        start = self.read_pose(self.encode_state(ctx))
+        return self.dynamics.rollout(start, self.denormalize_actions(acts.float()))
+
     def set_state_stats(self, mean: torch.Tensor, std: torch.Tensor) -> None:
         """mean, std: (F,) of the raw state features; the head predicts (features - mean) / std."""
         self.state_mean.copy_(mean)
@@ -362,6 +382,8 @@ class CapeModel(nn.Module):
         The action statistics stay fp32, so raw <-> normalised conversions and CEM's refit keep full precision.
         """
         self.to(dtype)
+        if self.config.dynamics_frame:
+            self.dynamics.float()  # a few small matrices: rollouts keep full precision
         stats = ("action_mean", "action_std") + (("state_mean", "state_std") if self.config.state_features else ())
         for name in stats:
             setattr(self, name, getattr(self, name).float())  # a registered buffer stays registered

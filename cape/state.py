@@ -17,6 +17,7 @@ import functools
 from collections.abc import Callable, Sequence
 
 import numpy as np
+import torch
 
 from cape.errors import CapeInputError
 from cape.sim import pusht
@@ -82,6 +83,23 @@ def _derived(state_names: Sequence[str], generator: str | None) -> tuple[tuple[s
     if tuple(state_names) != layout:
         return (), lambda s: s[:, :0]
     return names, fn
+
+
+def state_from_features(features: torch.Tensor, feature_names: Sequence[str],
+                        state_names: Sequence[str]) -> torch.Tensor:
+    """features (..., F) raw, in `feature_names` order -> the state (..., S) in `state_names` order: an angle
+    from its sin and cos, every other dimension as it is (the inverse of `state_features` on its own columns)."""
+    index = {n: i for i, n in enumerate(feature_names)}
+    missing = [n for n in state_names if not _readable(n, index)]
+    if missing:
+        raise CapeInputError(f"state {missing} cannot be read from features {list(feature_names)}", "state")
+    cols = [torch.atan2(features[..., index[f"sin({n})"]], features[..., index[f"cos({n})"]]) if is_angle(n)
+            else features[..., index[n]] for n in state_names]
+    return torch.stack(cols, -1)
+
+
+def _readable(name: str, index: dict[str, int]) -> bool:
+    return {f"sin({name})", f"cos({name})"} <= index.keys() if is_angle(name) else name in index
 
 
 def dataset_state_names(info: dict, state_dim: int) -> tuple[str, ...]:

@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from cape.allocator import keep_freed_memory
-from cape.cli import bench, data, evaluate, plan, serve, train
+from cape.cli import bench, data, dynamics, evaluate, plan, serve, train
 from cape.envs import registered
 from cape.errors import CapeError
 from cape.extras import missing_extra, require_extras
@@ -24,7 +24,7 @@ GENERATES_UNLESS_DATA = {("eval", "retrieval"), ("eval", "actions"), ("eval", "p
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cape", description="CAPE world-model planning: train, evaluate, serve.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for module in (serve, plan, train, data, evaluate, bench):
+    for module in (serve, plan, train, dynamics, data, evaluate, bench):
         module.register(sub)
     return parser
 

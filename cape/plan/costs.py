@@ -6,7 +6,9 @@ reduced over them by a cost MODE:
 - modes (`COST_MODES`): "final", the last predicted step (the paper's); "all", the mean over every step.
 - spaces (`COST_SPACES`): "projected", 1 - cos in the projection head's space g(z) (the paper's); "latent",
   1 - cos of the decoder's outputs z before g; "state", the weighted squared distance of the state head's
-  standardised features (models trained with --state-weight).
+  standardised features (models trained with --state-weight); "dynamics", the state read from the current
+  frame rolled out by the dynamics head (cape.dynamics; models fitted with `cape fit-dynamics`), against the
+  goal frame's state, by the head's frame's distance.
 
 Every consumer takes its choices from these registries: `CEMConfig`'s checks, the CLI choices, the
 evaluations and the server (whose wire names, `cape_client.wire.CostMode`/`CostSpace`, are checked against
@@ -53,6 +55,9 @@ class CostMetric:
     distance: Callable[[CapeModel, torch.Tensor, torch.Tensor], torch.Tensor]  # points, goal -> (...)
     width: Callable[[CapeConfig], tuple[int, str]]  # D, and its name for error messages
     available: Callable[[CapeConfig], bool] = lambda cfg: True  # can a model of this config plan in it?
+    # (model, ctx, normalised candidates (B, N, H, A)) -> points after every step (B, N, H, D), for a space
+    # whose predictions do not come from the decoder; None: `points` of the decoder's predicted tokens
+    predict: Callable[[CapeModel, Context, torch.Tensor], torch.Tensor] | None = None
 
 
 COST_MODES: dict[str, CostReduction] = {}  # in registration order, which the CLI choices keep
@@ -105,6 +110,10 @@ register_space("latent", CostMetric(lambda m, z: torch.nn.functional.normalize(z
 register_space("state", CostMetric(lambda m, z: m.read_state(z), _weighted_state,
                                    lambda c: (len(c.state_features), "state features"),
                                    available=lambda c: bool(c.state_features)))
+register_space("dynamics", CostMetric(lambda m, z: m.read_pose(z), lambda m, s, g: m.dynamics.distance(s, g),
+                                      lambda c: (len(c.dynamics_state), "dynamics state"),
+                                      available=lambda c: bool(c.dynamics_frame),
+                                      predict=lambda m, ctx, cand: m.predict_pose(ctx, cand)))
 
 
 def check_name(kind: str, name: str, registry: Mapping[str, object]) -> None:
@@ -155,8 +164,10 @@ def space_width(model: CapeModel, space: str) -> tuple[int, str]:
 def candidate_costs(model: CapeModel, ctx: Context, goal: torch.Tensor, cand: torch.Tensor,
                     cfg: CEMConfig) -> torch.Tensor:
     """cand: (B, N, H, A) normalised -> costs (B, N), one batched forward pass."""
-    mode = COST_MODES[cfg.cost]
-    # (B, N, S, d): S = 1 for a mode that reads the final step alone, else every step
-    z = model.predict_final(ctx, cand)[:, :, None] if mode.final_only else model.predict(ctx, cand)
-    u = state_tokens(model, z, cfg.space).float()
+    mode, metric = COST_MODES[cfg.cost], COST_SPACES[cfg.space]
+    if metric.predict is not None:
+        u = metric.predict(model, ctx, cand).float()  # (B, N, H, D)
+    else:  # (B, N, S, d): S = 1 for a mode that reads the final step alone, else every step
+        z = model.predict_final(ctx, cand)[:, :, None] if mode.final_only else model.predict(ctx, cand)
+        u = state_tokens(model, z, cfg.space).float()
     return mode.reduce(space_distance(model, u, goal.float()[:, None, None], cfg.space))

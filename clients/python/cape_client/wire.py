@@ -39,7 +39,7 @@ ModelName = Annotated[str, Field(pattern=MODEL_NAME_PATTERN, description="which 
 # The cost modes and spaces /v1/plan serves: the names of cape.plan.costs' registries (the service checks at
 # import that the two agree; this package cannot import cape). "state": models with a state head only.
 CostMode = Literal["final", "all"]
-CostSpace = Literal["latent", "projected", "state"]
+CostSpace = Literal["latent", "projected", "state", "dynamics"]
 COST_MODE_NAMES: tuple[str, ...] = get_args(CostMode)
 COST_SPACE_NAMES: tuple[str, ...] = get_args(CostSpace)
 

@@ -1,0 +1,142 @@
+"""Fitting the state dynamics head (cape.dynamics) on a dataset's state and action columns: no images.
+
+The head learns s_{t+1} = f(s_t, a_t) from every transition of the training episodes, trained on
+`horizon`-step rollouts of its own predictions (errors compound when CEM rolls it out, so they are what it
+is taught to keep small), and validated on held-out episodes (the trainer's split). A PushT fit of 6,000
+steps takes ~5 min on one CPU core.
+
+    model = fit_dynamics(load_checkpoint("demo.safetensors"), open_dataset("pusht.safetensors"))
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+from cape.data.format import Dataset
+from cape.data.split import split_episodes
+from cape.dynamics import frame_for
+from cape.errors import CapeInputError
+from cape.loss import dynamics_loss
+from cape.model import CapeModel
+from cape.state import dataset_state_names, state_from_features
+
+__all__ = ["DynamicsFitConfig", "fit_dynamics", "rollout_windows", "with_dynamics_head"]
+
+
+@dataclass(frozen=True)
+class DynamicsFitConfig:
+    steps: int = 6000
+    batch: int = 512  # windows per step
+    horizon: int = 5  # steps of each training rollout
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    hidden: int = 256
+    layers: int = 3
+    frame: str | None = None  # None: the one registered for the data's generator (cape.dynamics.frame_for)
+    val_fraction: float = 0.1  # held-out episodes, split as `cape train` splits them
+    val_every: int = 500
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch", "horizon", "hidden", "layers", "val_every"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)!r}: must be a positive integer")
+        if not self.lr > 0:
+            raise ValueError(f"lr={self.lr}: must be > 0")
+
+
+def rollout_windows(episode_ends: np.ndarray, episodes: tuple[int, ...], horizon: int) -> np.ndarray:
+    """Start rows t of the `horizon`-step windows (t .. t + horizon all inside one of `episodes`)."""
+    starts = []
+    for i in episodes:
+        begin = int(episode_ends[i - 1]) if i else 0
+        starts.append(np.arange(begin, int(episode_ends[i]) - horizon))
+    return np.concatenate(starts) if starts else np.zeros(0, dtype=np.int64)
+
+
+def with_dynamics_head(model: CapeModel, state_names: tuple[str, ...], cfg: DynamicsFitConfig,
+                       generator: str | None) -> CapeModel:
+    """A copy of `model` with a new, unfitted dynamics head over `state_names` (its other weights kept)."""
+    if not model.config.state_features:
+        raise CapeInputError("fit-dynamics plans from the states the state head reads: this checkpoint has no state "
+                             "head (train one with `cape train --state-weight W`)", "checkpoint")
+    state_from_features(torch.zeros(len(model.config.state_features)), model.config.state_features, state_names)
+    config = model.config.replace(dynamics_frame=cfg.frame or frame_for(generator), dynamics_state=state_names,
+                                  dynamics_hidden=cfg.hidden, dynamics_layers=cfg.layers)
+    out = CapeModel(config)
+    kept = {k: v for k, v in model.state_dict().items() if not k.startswith("dynamics.")}
+    missing, unexpected = out.load_state_dict(kept, strict=False)
+    assert not unexpected and all(k.startswith("dynamics.") for k in missing), (missing, unexpected)
+    out.set_action_contract(model.action_contract)
+    out.checkpoint_info = getattr(model, "checkpoint_info", None)
+    return out.eval()
+
+
+def fit_dynamics(model: CapeModel, ds: Dataset, cfg: DynamicsFitConfig | None = None) -> tuple[CapeModel, list[dict]]:
+    """-> (`model` with a fitted dynamics head, the log: one row per validation)."""
+    cfg = cfg or DynamicsFitConfig()
+    if ds.state is None:
+        raise CapeInputError(f"{ds.path} has no state column: the dynamics head is fitted on states", "data")
+    names = dataset_state_names(ds.meta.info, ds.state.shape[1])
+    model = with_dynamics_head(model, names, cfg, ds.meta.info.get("generator"))
+    state, actions = torch.tensor(ds.state, dtype=torch.float32), torch.tensor(ds.actions, dtype=torch.float32)
+    split = split_episodes(ds.num_episodes, cfg.val_fraction, seed=cfg.seed)
+    train = rollout_windows(ds.episode_ends, split.train, cfg.horizon)
+    val = rollout_windows(ds.episode_ends, split.val, cfg.horizon)
+    if not len(train) or not len(val):
+        raise CapeInputError(f"{ds.path}: episodes too short for {cfg.horizon}-step windows (--horizon)", "data")
+    head = model.dynamics
+    one = rollout_windows(ds.episode_ends, split.train, 1)
+    head.set_stats(state[one], actions[one], state[one + 1])
+    return model, _optimise(head, state, actions, train, val, cfg)
+
+
+def _optimise(head: torch.nn.Module, state: torch.Tensor, actions: torch.Tensor, train: np.ndarray,
+              val: np.ndarray, cfg: DynamicsFitConfig) -> list[dict]:
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    opt = torch.optim.AdamW(head.parameters(), cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=cfg.steps, pct_start=0.05)
+    log, t0 = [], time.perf_counter()
+    head.train()
+    for step in range(1, cfg.steps + 1):
+        loss = _window_loss(head, state, actions, train[rng.integers(0, len(train), cfg.batch)], cfg.horizon)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % cfg.val_every == 0 or step == cfg.steps:
+            log.append({"step": step, "loss": loss.item(), **_validate(head, state, actions, val, cfg.horizon),
+                        "seconds": time.perf_counter() - t0})
+            print("  ".join(f"{k} {v:.4g}" for k, v in log[-1].items()), file=sys.stderr)
+    head.eval()
+    return log
+
+
+def _window_loss(head: torch.nn.Module, state: torch.Tensor, actions: torch.Tensor, starts: np.ndarray,
+                 horizon: int) -> torch.Tensor:
+    idx = torch.as_tensor(starts)[:, None] + torch.arange(horizon + 1)  # (B, H + 1) rows
+    return dynamics_loss(head, state[idx[:, 0]], actions[idx[:, :-1]], state[idx[:, 1:]])
+
+
+@torch.no_grad()
+def _validate(head: torch.nn.Module, state: torch.Tensor, actions: torch.Tensor, val: np.ndarray,
+              horizon: int) -> dict[str, float]:
+    """Validation loss, and the median |error| of each error term after the last step (the frame's units)."""
+    head.eval()
+    idx = torch.as_tensor(val)[:, None] + torch.arange(horizon + 1)
+    loss = _window_loss(head, state, actions, val, horizon).item()
+    last = head.rollout(state[idx[:, 0]], actions[idx[:, :-1]][:, None])[:, 0, -1]
+    err = head.errors(last, state[idx[:, -1]]).abs().median(0).values
+    head.train()
+    return {"val_loss": loss, **{f"val_error_{i}": float(e) for i, e in enumerate(err)}}
+
+
+def fit_summary(cfg: DynamicsFitConfig, log: list[dict], data: str) -> dict:
+    """What the checkpoint's metadata records of the fit."""
+    return {"data": data, "config": asdict(cfg), "final": log[-1] if log else {}}
