@@ -10,6 +10,7 @@ steps takes ~5 min on one CPU core.
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -101,7 +102,7 @@ def _optimise(head: torch.nn.Module, state: torch.Tensor, actions: torch.Tensor,
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     opt = torch.optim.AdamW(head.parameters(), cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=cfg.steps, pct_start=0.05)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: _schedule(i, cfg.steps))
     log, t0 = [], time.perf_counter()
     head.train()
     for step in range(1, cfg.steps + 1):
@@ -116,6 +117,12 @@ def _optimise(head: torch.nn.Module, state: torch.Tensor, actions: torch.Tensor,
             print("  ".join(f"{k} {v:.4g}" for k, v in log[-1].items()), file=sys.stderr)
     head.eval()
     return log
+
+
+def _schedule(step: int, steps: int) -> float:
+    """Linear warm-up over the first 5 % of the steps, then a cosine decay to 0."""
+    warmup = max(1, steps // 20)
+    return min(1.0, (step + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(step, steps) / steps))
 
 
 def _window_loss(head: torch.nn.Module, state: torch.Tensor, actions: torch.Tensor, starts: np.ndarray,
