@@ -90,9 +90,9 @@ class Settings(BaseSettings):
     default_samples: int = Field(DEFAULTS.samples, ge=2)
     default_iterations: int = Field(DEFAULTS.iterations, ge=1)
     default_elites: int = Field(DEFAULTS.elites, ge=2)
-    # Where /plan measures the cosine: "latent" (decoder outputs, best measured in closed loop) or "projected"
-    # (the paper's projection-head space). A request's `space` overrides it.
-    default_space: CostSpace = DEFAULTS.space  # type: ignore[assignment]  # a registered name (checked above)
+    # The cost space of a request that names none (cape.plan.costs); unset: each model's own
+    # (`cape.plan.cem.model_default_space`: "dynamics" for a model with a dynamics head, else "latent").
+    default_space: CostSpace | None = None
 
     access_log: bool = True
     log_level: str = "info"

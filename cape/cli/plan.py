@@ -23,7 +23,17 @@ from cape.dtype import DEFAULT_DTYPE, DTYPE_REQUESTS, DtypeChoice, choose_dtype
 from cape.errors import CapeInputError
 from cape.eval.cli_support import load_model, write_json
 from cape.images import read_frame
-from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS, Bounds, CEMConfig, PlanInfo, default_elites, plan_images
+from cape.plan.cem import (
+    COST_MODES,
+    COST_SPACES,
+    DEFAULTS,
+    Bounds,
+    CEMConfig,
+    PlanInfo,
+    default_elites,
+    model_default_space,
+    plan_images,
+)
 from cape.threads import DEFAULT_THREADS, threads_arg
 
 
@@ -38,8 +48,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--elites", type=int, default=None, help=f"K (default: min({DEFAULTS.elites}, N))")
     p.add_argument("--iterations", type=int, default=DEFAULTS.iterations, help=f"J (default {DEFAULTS.iterations})")
     p.add_argument("--steps", type=int, default=None, help="m: actions to execute (default: all H)")
-    p.add_argument("--space", choices=list(COST_SPACES), default=DEFAULTS.space,
-                   help=f"cost space (default: {DEFAULTS.space}, as the server)")
+    p.add_argument("--space", choices=list(COST_SPACES), default=None,
+                   help="cost space (default: the model's, as the server: dynamics for a model with a dynamics "
+                        "head, else latent)")
     p.add_argument("--cost", choices=list(COST_MODES), default=DEFAULTS.cost,
                    help=f"cost mode: the final step or all (default: {DEFAULTS.cost})")
     p.add_argument("--low", type=float, nargs="+", default=None, help="lower action bound per dimension, raw units "
@@ -67,7 +78,7 @@ def _run(args: argparse.Namespace) -> int:
     horizon = args.horizon if args.horizon is not None else model.config.horizon
     cfg = CEMConfig(horizon=horizon, samples=args.samples, iterations=args.iterations, steps=args.steps,
                     elites=args.elites if args.elites is not None else default_elites(args.samples),
-                    cost=args.cost, space=args.space)
+                    cost=args.cost, space=args.space or model_default_space(model.config))
     seed = args.seed if args.seed is not None else secrets.randbits(63)
     actions, info = plan_images(model, image[None].to(args.device), goal[None].to(args.device), cfg,
                                 bounds=bounds, seeds=[seed])

@@ -27,7 +27,7 @@ from cape.data.pusht import MAX_MOVE
 from cape.eval.cli_support import EpisodeList, action_units, add_common_args, held_out, load_model, write_json
 from cape.eval.policies import spec_bounds
 from cape.model import CapeModel
-from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS, Bounds, CEMConfig, plan_images
+from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS, Bounds, CEMConfig, model_default_space, plan_images
 from cape.sim.pusht import ACTION_UNITS, WORKSPACE
 
 
@@ -63,14 +63,16 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="divisor to normalised units (default: 512 for PushT px, else 1)")
     p.add_argument("--cost", choices=list(COST_MODES), default=DEFAULTS.cost,
                    help="CEM cost on the last predicted step (paper) or the mean over all steps")
-    p.add_argument("--space", choices=list(COST_SPACES), default=DEFAULTS.space,
-                   help="cost space: latent (decoder output) or projected (the paper's g space); cape.plan.cem")
+    p.add_argument("--space", choices=list(COST_SPACES), default=None,
+                   help="cost space (cape.plan.costs; default: the model's: dynamics for a model with a dynamics "
+                        "head, else latent)")
     p.add_argument("--bf16", action="store_true", help="plan with the weights cast to bf16")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     model = load_model(args.checkpoint, args.threads, args.bf16)
+    args.space = args.space or model_default_space(model.config)
     source, episodes = held_out(args, model, args.steps)
     pairs = draw_pairs(source, episodes, args.horizon, args.pairs, args.seed)
     units = action_units(source)

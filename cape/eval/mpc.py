@@ -34,7 +34,7 @@ from cape.eval.episodes import GOAL_STEPS, GoalEpisode, make_episodes, step_budg
 from cape.eval.policies import CapeMPC, MPCOptions, OracleMPC, Policy, Replay, spec_bounds
 from cape.eval.ranking import rank_costs
 from cape.eval.stats import mcnemar_p
-from cape.plan.cem import COST_MODES, COST_SPACES, model_spaces
+from cape.plan.cem import COST_MODES, COST_SPACES, model_default_space, model_spaces
 
 UNPAIRED = ("do_nothing", "replay")  # baselines CAPE is not tested against: neither tries to reach the goal
 
@@ -63,9 +63,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--shrink", action=argparse.BooleanOptionalAction, default=d.shrink,
                    help="plan horizon = steps left to the goal (--goal-steps; at least 1)")
     p.add_argument("--cost", choices=list(COST_MODES), default=d.cost)
-    p.add_argument("--space", choices=list(COST_SPACES), default=d.space,
-                   help="cost space: latent (decoder output, default), projected (the paper's g space) or state "
-                        "(the state head's features; models trained with --state-weight)")
+    p.add_argument("--space", choices=list(COST_SPACES), default=None,
+                   help="cost space: latent (decoder output), projected (the paper's g space), state (the state "
+                        "head's features; models trained with --state-weight) or dynamics (the state rolled out by "
+                        "the dynamics head; `cape fit-dynamics`); default: the model's (dynamics for a model with "
+                        "a dynamics head, else latent)")
     p.add_argument("--samples", type=int, default=d.samples)
     p.add_argument("--elites", type=int, default=d.elites)
     p.add_argument("--iterations", type=int, default=d.iterations)
@@ -195,8 +197,9 @@ def variant_grid(base: MPCOptions, spaces: Sequence[str] = ("projected", "latent
 
 def run(args: argparse.Namespace) -> int:
     args.max_steps = args.max_steps or step_budget(args.goal_steps)
+    model = load_model(args.checkpoint, args.threads, args.bf16)
+    args.space = args.space or model_default_space(model.config)
     opts = options_from(args)
-    model = load_model(args.checkpoint, args.threads, opts.bf16)
     env = get_env(args.env)(data_image_size(model, args.image_size))
     episodes = make_episodes(env, args.seed, args.episodes, args.goal_steps)
     gif_frames: list[np.ndarray] = []

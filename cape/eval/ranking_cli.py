@@ -17,14 +17,14 @@ from cape.envs import get_env
 from cape.eval.cli_support import add_common_args, data_image_size, load_model, write_json
 from cape.eval.episodes import GOAL_STEPS, make_episodes
 from cape.eval.ranking import CostRanking, rank_costs
-from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS
+from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS, model_default_space
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("ranking", help="does the model's cost prefer the recorded actions to a straight line?")
     add_common_args(p, episodes=200, data=False)
-    p.add_argument("--space", choices=list(COST_SPACES), default=DEFAULTS.space,
-                   help=f"cost space (default: {DEFAULTS.space})")
+    p.add_argument("--space", choices=list(COST_SPACES), default=None,
+                   help="cost space (default: the model's: dynamics for a model with a dynamics head, else latent)")
     p.add_argument("--cost", choices=list(COST_MODES), default=DEFAULTS.cost,
                    help=f"cost mode: final step or all (default: {DEFAULTS.cost})")
     p.add_argument("--bf16", action="store_true", help="the weights cast to bf16")
@@ -37,6 +37,7 @@ def run(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise ValueError(f"--episodes {args.episodes}: must be >= 1")
     model = load_model(args.checkpoint, args.threads, args.bf16)
+    args.space = args.space or model_default_space(model.config)
     env = get_env(args.env)(data_image_size(model, args.image_size))
     episodes = make_episodes(env, args.seed, args.episodes, args.goal_steps)
     moving = [e.block_moving for e in episodes]

@@ -24,6 +24,7 @@ from typing import Final
 import torch
 
 from cape.bounds import Bounds
+from cape.config import CapeConfig
 from cape.errors import CapeInputError
 from cape.model import CapeModel, Context
 from cape.plan.costs import (
@@ -40,7 +41,8 @@ from cape.plan.costs import (
 from cape.threads import timed
 
 __all__ = ["COST_MODES", "COST_SPACES", "DEFAULTS", "Bounds", "CEMConfig", "CostFn", "PlanInfo", "candidate_costs",
-           "cem_loop", "default_bounds", "default_elites", "goal_tokens", "model_spaces", "plan", "plan_images",
+           "cem_loop", "default_bounds", "default_elites", "goal_tokens", "model_default_space", "model_spaces", "plan",
+           "plan_images",
            "refit", "select_elites", "space_distance", "space_width", "state_tokens"]
 
 # A cost over normalised candidates (B, N, H, A) -> (B, N); `plan` uses the model's unless one is given.
@@ -81,6 +83,12 @@ class CEMConfig:
 
 
 DEFAULTS: Final = CEMConfig()  # the one set of CEM defaults: read `DEFAULTS.samples`, never write 300
+
+
+def model_default_space(config: CapeConfig) -> str:
+    """The cost space a plan of this model uses when none is named: "dynamics" for a model with a dynamics head
+    (fitted to plan there; it plans best there, docs/evaluation.md), else `DEFAULTS.space`."""
+    return "dynamics" if config.dynamics_frame else DEFAULTS.space
 
 
 def default_elites(samples: int, elites: int = DEFAULTS.elites) -> int:

@@ -6,6 +6,9 @@ import numpy as np
 import pytest
 from cape_client.wire import EncodeResponse, InfoResponse, PlanResponse, PredictResponse, RetrieveResponse
 
+from tests.service.conftest import server_settings
+from tests.support.live import LiveServer, tiny_checkpoint_at
+
 pytestmark = pytest.mark.integration
 
 PLAN = {"samples": 32, "iterations": 3, "elites": 8}
@@ -58,6 +61,27 @@ def test_plan_cost_spaces(server, b64):
     assert projected["cost"] != latent["cost"]
     r = server.client.post("/v1/plan", json={**req, "space": "state"})  # the tiny model has no state head
     assert r.status_code == 422 and "no state head" in r.text, r.text
+    r = server.client.post("/v1/plan", json={**req, "space": "dynamics"})
+    assert r.status_code == 422 and "no state head" in r.text, r.text
+
+
+def test_plan_in_the_dynamics_space(b64, tmp_path):
+    """A model with a dynamics head plans with `space: dynamics`: the states its heads read, rolled out."""
+    ckpt = tiny_checkpoint_at(tmp_path / "dyn.safetensors", state_features=("x", "y"), dynamics_frame="residual",
+                              dynamics_state=("x", "y"))
+    live = LiveServer(server_settings(ckpt)).start()
+    try:
+        req = {"image": b64[0], "goal": b64[3], "seed": 5, **PLAN}
+        r = live.client.post("/v1/plan", json={**req, "space": "dynamics"})
+        assert r.status_code == 200, r.text
+        body = PlanResponse.model_validate(r.json())
+        latent = live.client.post("/v1/plan", json={**req, "space": "latent"}).json()
+        assert np.isfinite(body.cost) and body.cost != latent["cost"]
+        # a request naming no space plans in the model's own, which /v1/info reports
+        assert live.client.get("/v1/info").json()["default_space"] == "dynamics"
+        assert live.client.post("/v1/plan", json=req).json()["plan"] == body.plan
+    finally:
+        live.stop()
 
 
 def test_plan_same_seed_same_answer_and_drawn_seed_reproduces(server, b64):

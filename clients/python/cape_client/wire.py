@@ -86,7 +86,8 @@ class PlanRequest(_Request):
     space: CostSpace | None = Field(
         None, description="cosine of the decoder's outputs ('latent'), in the projection head's space "
                           "('projected', the paper's), or distance of the state head's features ('state', models "
-                          "trained with a state head); default: the server's CAPE_DEFAULT_SPACE")
+                          "trained with a state head); default: the server's CAPE_DEFAULT_SPACE, else the model's "
+                          "(/v1/info `default_space`)")
     model: ModelName | None = None
 
 
@@ -228,7 +229,8 @@ class InfoResponse(_Response):
     version: str | None = None
     defaults: PlanDefaults | None = None  # None only from a server that does not send them
     default_space: str | None = Field(None, description="the CEM cost space /v1/plan uses when a request "
-                                                        "names none: 'latent' or 'projected'")
+                                                        "names none (e.g. 'latent', or 'dynamics' for a "
+                                                        "model with a dynamics head)")
     default_cost: str | None = Field(None, description="the CEM cost mode /v1/plan uses when a request names "
                                                        "none: 'final' or 'all'")
     limits: ServerLimits | None = None

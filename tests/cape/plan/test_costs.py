@@ -13,7 +13,7 @@ from cape import CapeConfig, CapeModel
 from cape.cli import build_parser
 from cape.errors import CapeInputError
 from cape.plan import costs
-from cape.plan.cem import DEFAULTS, CEMConfig, candidate_costs, default_elites, goal_tokens
+from cape.plan.cem import DEFAULTS, CEMConfig, candidate_costs, default_elites, goal_tokens, model_default_space
 
 TINY = CapeConfig.preset("tiny")
 
@@ -39,6 +39,11 @@ def test_a_boundary_naming_other_costs_is_refused() -> None:
         costs.check_declared("wire", ("final", "all", "mean"), costs.COST_MODES)
 
 
+def test_a_model_with_a_dynamics_head_plans_there_unless_told_otherwise() -> None:
+    with_head = TINY.replace(state_features=("x", "y"), dynamics_frame="residual", dynamics_state=("x", "y"))
+    assert model_default_space(with_head) == "dynamics" and model_default_space(TINY) == DEFAULTS.space
+
+
 def test_the_defaults_are_the_config_fields_and_k_fits_a_small_n() -> None:
     assert (DEFAULTS.samples, DEFAULTS.elites, DEFAULTS.iterations, DEFAULTS.space) == (300, 10, 15, "latent")
     assert default_elites(4) == 4 and default_elites(300) == DEFAULTS.elites and default_elites(50, 20) == 20
@@ -48,9 +53,10 @@ def test_the_defaults_are_the_config_fields_and_k_fits_a_small_n() -> None:
                                   ["eval", "ranking"], ["bench", "serve"]])
 def test_cli_defaults_and_choices_come_from_the_config_and_the_registry(argv: list[str]) -> None:
     args = build_parser().parse_args(argv)
-    for name in ("samples", "iterations", "cost", "space"):
+    for name in ("samples", "iterations", "cost"):
         if hasattr(args, name):
             assert getattr(args, name) == getattr(DEFAULTS, name), name
+    assert getattr(args, "space", None) is None  # unset: the model's own (model_default_space)
     for option, registry in (("--cost", costs.COST_MODES), ("--space", costs.COST_SPACES)):
         for action in (a for a in _subparser(argv)._actions if option in a.option_strings):
             assert list(action.choices) == list(registry), option
