@@ -15,7 +15,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fit-dynamics", help="fit a state dynamics head (plan with --space dynamics) on a dataset's "
                                             "state and action columns; minutes on a CPU, no images")
     p.add_argument("--checkpoint", required=True, help="a model with a state head (cape train --state-weight W)")
-    p.add_argument("--data", required=True, help="native dataset with a state column")
+    p.add_argument("--data", required=True, nargs="+", help="native datasets with a state column (their frames are "
+                                                           "not read: any image size will do)")
     p.add_argument("--out", required=True, type=Path, help="the new checkpoint (.safetensors)")
     p.add_argument("--steps", type=int, default=d.steps)
     p.add_argument("--batch", type=int, default=d.batch, help="rollout windows per step")
@@ -45,7 +46,7 @@ def _fit(args: argparse.Namespace) -> int:
     cfg = DynamicsFitConfig(steps=args.steps, batch=args.batch, horizon=args.horizon, lr=args.lr, hidden=args.hidden,
                             layers=args.layers, frame=args.frame, val_every=args.val_every, seed=args.seed)
     source = load_checkpoint(args.checkpoint)
-    model, log = fit_dynamics(source, open_dataset(args.data), cfg)
+    model, log = fit_dynamics(source, [open_dataset(d) for d in args.data], cfg)
     meta = dict(source.checkpoint_info.metadata) if source.checkpoint_info else {}
     meta["dynamics_fit"] = {**fit_summary(cfg, log, args.data), "checkpoint": str(args.checkpoint),
                             "command": "cape fit-dynamics " + " ".join(sys.argv[2:])}

@@ -60,7 +60,8 @@ class DynamicsFrame(Protocol):
         """out (..., O) -> the next state (..., S)."""
 
     def errors(self, state: torch.Tensor, goal: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-        """-> (..., E) errors in the units the task is judged in (`scale`: (S,) the data's state std)."""
+        """-> (..., S) per-dimension errors in the units the task is judged in (`scale`: (S,) the data's state
+        std)."""
 
     def distance(self, state: torch.Tensor, goal: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
         """-> (...) the planning cost of ending at `state`."""

@@ -5,7 +5,7 @@ The head learns s_{t+1} = f(s_t, a_t) from every transition of the training epis
 is taught to keep small), and validated on held-out episodes (the trainer's split). A PushT fit of 6,000
 steps takes ~5 min on one CPU core.
 
-    model = fit_dynamics(load_checkpoint("demo.safetensors"), open_dataset("pusht.safetensors"))
+    model, log = fit_dynamics(load_checkpoint("demo.safetensors"), [open_dataset("pusht.safetensors")])
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -26,7 +27,7 @@ from cape.loss import dynamics_loss
 from cape.model import CapeModel
 from cape.state import dataset_state_names, state_from_features
 
-__all__ = ["DynamicsFitConfig", "fit_dynamics", "rollout_windows", "with_dynamics_head"]
+__all__ = ["DynamicsFitConfig", "Transitions", "fit_dynamics", "rollout_windows", "transitions", "with_dynamics_head"]
 
 
 @dataclass(frozen=True)
@@ -78,23 +79,51 @@ def with_dynamics_head(model: CapeModel, state_names: tuple[str, ...], cfg: Dyna
     return out.eval()
 
 
-def fit_dynamics(model: CapeModel, ds: Dataset, cfg: DynamicsFitConfig | None = None) -> tuple[CapeModel, list[dict]]:
-    """-> (`model` with a fitted dynamics head, the log: one row per validation)."""
+@dataclass(frozen=True)
+class Transitions:
+    """The state and action columns of one or more datasets, end to end."""
+
+    state: torch.Tensor  # (M, S)
+    actions: torch.Tensor  # (M, A): row t leads from state t to t + 1 (an episode's last row is padding)
+    episode_ends: np.ndarray  # (E,)
+    names: tuple[str, ...]  # the state's dimension names
+    generator: str | None
+
+
+def transitions(datasets: Sequence[Dataset]) -> Transitions:
+    """Concatenate datasets whose states share their names (CapeInputError naming the one that differs)."""
+    parts, names = [], None
+    for ds in datasets:
+        if ds.state is None:
+            raise CapeInputError(f"{ds.path} has no state column: the dynamics head is fitted on states", "data")
+        these = dataset_state_names(ds.meta.info, ds.state.shape[1])
+        if names is not None and these != names:
+            raise CapeInputError(f"{ds.path} has state {list(these)}, the first dataset {list(names)}", "data")
+        names = these
+        parts.append(ds)
+    if not parts:
+        raise CapeInputError("no dataset given", "data")
+    offsets = np.cumsum([0] + [d.num_frames for d in parts[:-1]])
+    return Transitions(torch.tensor(np.concatenate([d.state for d in parts]), dtype=torch.float32),
+                       torch.tensor(np.concatenate([d.actions for d in parts]), dtype=torch.float32),
+                       np.concatenate([d.episode_ends + o for d, o in zip(parts, offsets, strict=True)]),
+                       names, parts[0].meta.info.get("generator"))
+
+
+def fit_dynamics(model: CapeModel, datasets: Sequence[Dataset],
+                 cfg: DynamicsFitConfig | None = None) -> tuple[CapeModel, list[dict]]:
+    """-> (`model` with a dynamics head fitted on the datasets' states, the log: one row per validation)."""
     cfg = cfg or DynamicsFitConfig()
-    if ds.state is None:
-        raise CapeInputError(f"{ds.path} has no state column: the dynamics head is fitted on states", "data")
-    names = dataset_state_names(ds.meta.info, ds.state.shape[1])
-    model = with_dynamics_head(model, names, cfg, ds.meta.info.get("generator"))
-    state, actions = torch.tensor(ds.state, dtype=torch.float32), torch.tensor(ds.actions, dtype=torch.float32)
-    split = split_episodes(ds.num_episodes, cfg.val_fraction, seed=cfg.seed)
-    train = rollout_windows(ds.episode_ends, split.train, cfg.horizon)
-    val = rollout_windows(ds.episode_ends, split.val, cfg.horizon)
+    data = transitions(datasets)
+    model = with_dynamics_head(model, data.names, cfg, data.generator)
+    split = split_episodes(len(data.episode_ends), cfg.val_fraction, seed=cfg.seed)
+    train = rollout_windows(data.episode_ends, split.train, cfg.horizon)
+    val = rollout_windows(data.episode_ends, split.val, cfg.horizon)
     if not len(train) or not len(val):
-        raise CapeInputError(f"{ds.path}: episodes too short for {cfg.horizon}-step windows (--horizon)", "data")
-    head = model.dynamics
-    one = rollout_windows(ds.episode_ends, split.train, 1)
-    head.set_stats(state[one], actions[one], state[one + 1])
-    return model, _optimise(head, state, actions, train, val, cfg)
+        raise CapeInputError(f"episodes too short for {cfg.horizon}-step windows (--horizon)", "data")
+    head, one = model.dynamics, rollout_windows(data.episode_ends, split.train, 1)
+    head.set_stats(data.state[one], data.actions[one], data.state[one + 1])
+    return model, _optimise(head, data.state, data.actions, train, val, cfg)
 
 
 def _optimise(head: torch.nn.Module, state: torch.Tensor, actions: torch.Tensor, train: np.ndarray,
@@ -134,16 +163,17 @@ def _window_loss(head: torch.nn.Module, state: torch.Tensor, actions: torch.Tens
 @torch.no_grad()
 def _validate(head: torch.nn.Module, state: torch.Tensor, actions: torch.Tensor, val: np.ndarray,
               horizon: int) -> dict[str, float]:
-    """Validation loss, and the median |error| of each error term after the last step (the frame's units)."""
+    """Validation loss, and the median |error| of each state dimension after the last step, in the frame's
+    units (PushT: of the success test's tolerances, 20 px and pi/9)."""
     head.eval()
     idx = torch.as_tensor(val)[:, None] + torch.arange(horizon + 1)
     loss = _window_loss(head, state, actions, val, horizon).item()
     last = head.rollout(state[idx[:, 0]], actions[idx[:, :-1]][:, None])[:, 0, -1]
     err = head.errors(last, state[idx[:, -1]]).abs().median(0).values
     head.train()
-    return {"val_loss": loss, **{f"val_error_{i}": float(e) for i, e in enumerate(err)}}
+    return {"val_loss": loss, **{f"val_error_{n}": float(e) for n, e in zip(head.state_names, err, strict=True)}}
 
 
-def fit_summary(cfg: DynamicsFitConfig, log: list[dict], data: str) -> dict:
+def fit_summary(cfg: DynamicsFitConfig, log: list[dict], data: Sequence[str]) -> dict:
     """What the checkpoint's metadata records of the fit."""
-    return {"data": data, "config": asdict(cfg), "final": log[-1] if log else {}}
+    return {"data": list(data), "config": asdict(cfg), "final": log[-1] if log else {}}

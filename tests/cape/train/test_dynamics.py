@@ -17,7 +17,7 @@ from cape.data import open_dataset
 from cape.errors import CapeInputError
 from cape.model import CapeModel
 from cape.plan.cem import CEMConfig, goal_tokens, model_spaces, plan
-from cape.train.dynamics import DynamicsFitConfig, fit_dynamics, rollout_windows
+from cape.train.dynamics import DynamicsFitConfig, fit_dynamics, rollout_windows, transitions
 
 FEATURES = ("dot_x", "dot_y", "sin(polar_angle)", "cos(polar_angle)")
 FIT = DynamicsFitConfig(steps=300, batch=64, horizon=3, hidden=64, layers=2, lr=3e-3, val_every=100)
@@ -32,7 +32,7 @@ def _with_state_head() -> CapeModel:
 def fitted(dot_state_data: Path) -> tuple[CapeModel, CapeModel, list[dict]]:
     torch.set_num_threads(1)
     source = _with_state_head()
-    model, log = fit_dynamics(source, open_dataset(dot_state_data), FIT)
+    model, log = fit_dynamics(source, [open_dataset(dot_state_data)], FIT)
     return source, model, log
 
 
@@ -91,9 +91,21 @@ def test_planning_in_dynamics_space_without_a_head_says_how_to_fit_one() -> None
 
 def test_fitting_needs_a_state_head_and_a_state_column(dot_data: Path, dot_state_data: Path) -> None:
     with pytest.raises(CapeInputError, match="no state head"):
-        fit_dynamics(CapeModel(CapeConfig.preset("tiny")), open_dataset(dot_state_data), FIT)
+        fit_dynamics(CapeModel(CapeConfig.preset("tiny")), [open_dataset(dot_state_data)], FIT)
     with pytest.raises(CapeInputError, match="no state column"):
-        fit_dynamics(_with_state_head(), open_dataset(dot_data), FIT)
+        fit_dynamics(_with_state_head(), [open_dataset(dot_data)], FIT)
+
+
+def test_datasets_are_joined_end_to_end_and_must_share_their_state(dot_state_data: Path, tmp_path: Path) -> None:
+    from tests.cape.train.conftest import dot_dataset
+
+    ds = open_dataset(dot_state_data)
+    both = transitions([ds, ds])
+    assert both.state.shape[0] == 2 * ds.num_frames and both.episode_ends[-1] == 2 * ds.num_frames
+    assert both.episode_ends[ds.num_episodes] == ds.num_frames + ds.episode_ends[0]
+    other = open_dataset(dot_dataset(tmp_path / "plain.safetensors", episodes=3, with_state=False))
+    with pytest.raises(CapeInputError, match="no state column"):
+        transitions([ds, other])
 
 
 def test_the_command_writes_a_checkpoint_that_plans(dot_state_data: Path, tmp_path: Path, capsys) -> None:
