@@ -24,6 +24,7 @@ from __future__ import annotations
 import importlib
 import itertools
 import math
+from collections.abc import Callable
 from typing import Protocol
 
 import torch
@@ -102,7 +103,7 @@ class Residual:
         return torch.where(self.angles.to(d.device), wrap_angle(d), d)
 
 
-FrameFactory = type  # a class taking the state names: Frame(state_names) -> DynamicsFrame
+FrameFactory = Callable[[tuple[str, ...]], DynamicsFrame]  # the state names -> the frame (a frame's class)
 _FRAMES: dict[str, FrameFactory] = {"residual": Residual}
 _GENERATOR_FRAMES: dict[str, str] = {}  # dataset generator -> the frame its data is fitted in by default
 _PLUGINS = ("cape.dynamics.pusht",)  # modules that register frames at import

@@ -115,6 +115,7 @@ def fit_dynamics(model: CapeModel, datasets: Sequence[Dataset],
     """-> (`model` with a dynamics head fitted on the datasets' states, the log: one row per validation)."""
     cfg = cfg or DynamicsFitConfig()
     data = transitions(datasets)
+    torch.manual_seed(cfg.seed)  # the new head's initial weights: the same fit gives the same head
     model = with_dynamics_head(model, data.names, cfg, data.generator)
     split = split_episodes(len(data.episode_ends), cfg.val_fraction, seed=cfg.seed)
     train = rollout_windows(data.episode_ends, split.train, cfg.horizon)
