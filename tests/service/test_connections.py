@@ -6,6 +6,7 @@ from __future__ import annotations
 import socket
 import time
 
+import httpx
 import pytest
 
 from tests.support.live import connect, raw_request, read_until_closed
@@ -78,12 +79,21 @@ def test_idle_sockets_beyond_the_cap_make_room_and_readyz_stays_reachable(make_s
     live = make_server(max_connections=8, keep_alive_s=60, header_timeout_s=60)
     idle = [connect(live) for _ in range(40)]
     for _ in range(5):  # each new client closes the longest-idle connection instead of waiting behind it
-        assert live.client.get("/readyz").status_code == 200
+        assert _get_reconnecting(live, "/readyz").status_code == 200
     time.sleep(0.2)
     still_open = sum(read_until_closed(s, 0.05)[1] is None for s in idle)
     assert still_open <= 8, still_open
     for s in idle:
         s.close()
+
+
+def _get_reconnecting(live, path: str) -> httpx.Response:
+    """GET with one reconnect: the client's pooled keep-alive connection is itself an idle one beyond the cap,
+    which the server may close between two requests (a reset on reuse, not a lockout: a new one gets in)."""
+    try:
+        return live.client.get(path)
+    except httpx.TransportError:
+        return live.client.get(path)
 
 
 def test_when_every_connection_has_a_request_in_progress_a_new_one_gets_503(make_server):
