@@ -78,10 +78,7 @@ def state_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | No
     return ((err * w[:, None]).sum(dim=0) / w.sum()).mean()
 
 
-def dynamics_loss(head: torch.nn.Module, start: torch.Tensor, actions: torch.Tensor,
-                  target: torch.Tensor) -> torch.Tensor:
-    """The state dynamics head's rollout loss: start (B, S), actions (B, H, A) raw, target (B, H, S) the
-    states after each action -> scalar mean squared error, in the head's frame's units (`head.errors`), over
-    every step of the head's own rollout."""
-    pred = head.rollout(start, actions[:, None])[:, 0]  # (B, H, S)
+def dynamics_loss(head: torch.nn.Module, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The state dynamics head's rollout loss: pred (B, H, S) the head's own rollout, target (B, H, S) the
+    states after each action -> scalar mean squared error, in the head's frame's units (`head.errors`)."""
     return (head.errors(pred, target) ** 2).mean()

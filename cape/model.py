@@ -316,10 +316,11 @@ class CapeModel(nn.Module):
                                  "`cape train --state-weight W` on data with a state column", "space")
         return self.state_head(z)
 
-    def read_pose(self, z: torch.Tensor) -> torch.Tensor:
-        """z: (..., d) state tokens -> the raw state (..., S) the dynamics head rolls (`dynamics_state`), fp32."""
+    def read_pose(self, z: torch.Tensor, names: tuple[str, ...] | None = None) -> torch.Tensor:
+        """z: (..., d) state tokens -> the raw state (..., S) of `names` (default: the state the dynamics head
+        rolls, `dynamics_state`), fp32."""
         features = self.read_state(z).float() * self.state_std.float() + self.state_mean.float()
-        return state_from_features(features, self.config.state_features, self.config.dynamics_state)
+        return state_from_features(features, self.config.state_features, names or self.config.dynamics_state)
 
     def predict_pose(self, ctx: Context, actions: torch.Tensor) -> torch.Tensor:
         """Normalised actions (B, N, H, A) -> the states after each (B, N, H, S): the current state read from

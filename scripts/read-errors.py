@@ -17,7 +17,6 @@ from cape.envs import get_env
 from cape.eval.cli_support import data_image_size
 from cape.eval.episodes import make_episodes
 from cape.sim.pusht import STATE_NAMES, angle_diff
-from cape.state import state_from_features
 
 
 def errors(path: str, seed: int, episodes: int) -> dict[str, tuple[float, float]]:
@@ -27,9 +26,7 @@ def errors(path: str, seed: int, episodes: int) -> dict[str, tuple[float, float]
     frames = torch.from_numpy(np.stack([e.goal_frame for e in eps]))
     truth = np.stack([e.goal.vector for e in eps])
     with torch.no_grad():
-        features = model.read_state(model.encode_state(model.context(frames))).float()
-        features = (features * model.state_std + model.state_mean).double()
-    pose = state_from_features(features, model.config.state_features, STATE_NAMES).numpy()
+        pose = model.read_pose(model.encode_state(model.context(frames)), STATE_NAMES).double().numpy()
     out = {"pusher_px": np.linalg.norm(pose[:, :2] - truth[:, :2], axis=1),
            "block_px": np.linalg.norm(pose[:, 2:4] - truth[:, 2:4], axis=1),
            "angle_deg": np.degrees([angle_diff(a, b) for a, b in zip(pose[:, 4], truth[:, 4], strict=True)])}

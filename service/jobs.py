@@ -20,7 +20,7 @@ from cape_client import wire
 from pydantic import BaseModel
 
 from cape.config import CapeConfig
-from cape.plan.cem import DEFAULTS, CEMConfig, default_elites, model_default_space
+from cape.plan.cem import DEFAULTS, CEMConfig, default_elites
 from service.errors import ApiError
 from service.images import Frame
 from service.settings import Settings
@@ -89,9 +89,8 @@ class PlanJob(Job[wire.PlanRequest, wire.PlanResponse]):
         check_limit("iterations", iterations, "max_iterations", settings.max_iterations)
         elites = req.elites or default_elites(samples, settings.default_elites)
         # CEMConfig checks elites <= samples and steps <= horizon itself (CapeInputError with the field -> 422).
-        space = req.space or settings.default_space or model_default_space(cfg)
         cem = CEMConfig(horizon=H, samples=samples, elites=elites, iterations=iterations, steps=req.steps,
-                        cost=req.cost or DEFAULTS.cost, space=space)
+                        cost=req.cost or DEFAULTS.cost, space=req.space or settings.space_for(cfg))
         warm = None if req.warm_start is None else array(req.warm_start, "warm_start", (H, cfg.action_dim))
         decode = Decoder(settings, cfg)
         return cls(image=decode(req.image, "image"), goal=decode(req.goal, "goal"),

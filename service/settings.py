@@ -19,9 +19,10 @@ from pydantic import Field, PrivateAttr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from cape import BUNDLED_MODELS, DEMO_CHECKPOINT
+from cape.config import CapeConfig
 from cape.device import DeviceError, check_device
 from cape.dtype import DEFAULT_DTYPE, DTYPE_REQUESTS, DtypeChoice, DtypeRequest, choose_dtype
-from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS
+from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS, model_default_space
 from cape.plan.costs import check_declared
 from cape.threads import DEFAULT_THREADS, ThreadSetting, parse_threads
 
@@ -93,6 +94,10 @@ class Settings(BaseSettings):
     # The cost space of a request that names none (cape.plan.costs); unset: each model's own
     # (`cape.plan.cem.model_default_space`: "dynamics" for a model with a dynamics head, else "latent").
     default_space: CostSpace | None = None
+
+    def space_for(self, config: CapeConfig) -> str:
+        """The cost space of a request naming none, for a model of `config`: this setting, else the model's."""
+        return self.default_space or model_default_space(config)
 
     access_log: bool = True
     log_level: str = "info"

@@ -36,7 +36,6 @@ from pydantic import BaseModel
 from cape import threads
 from cape.allocator import keep_freed_memory
 from cape.model import CapeModel
-from cape.plan.cem import model_default_space
 from service.engine import Engine, warmup_jobs
 from service.jobs import Job, PlanJob
 from service.metrics import Metrics, RecentTimes
@@ -260,7 +259,7 @@ class Worker:
             model.cast(torch.bfloat16)  # bf16 weights: faster than autocast, which re-casts on every call
         engine = Engine(model, name=name, goal_cache_size=self.settings.goal_cache_size, metrics=Metrics())
         with torch.inference_mode():
-            for job in warmup_jobs(model, self.settings.default_space or model_default_space(model.config)):
+            for job in warmup_jobs(model, self.settings.space_for(model.config)):
                 engine.run([job])
         engine.clear_cache()
         engine.metrics = self.metrics  # warm-up does not count in the served metrics

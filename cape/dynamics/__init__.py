@@ -21,7 +21,6 @@ pose is known at every other, and measures the distance with the success test's 
 
 from __future__ import annotations
 
-import importlib
 import itertools
 import math
 from collections.abc import Callable
@@ -31,6 +30,7 @@ import torch
 from torch import nn
 
 from cape.errors import CapeInputError
+from cape.plugins import import_modules
 from cape.state import is_angle
 
 __all__ = ["DynamicsFrame", "Residual", "StateDynamics", "frame_for", "frame_names", "get_frame", "register_frame",
@@ -43,13 +43,11 @@ def wrap_angle(x: torch.Tensor) -> torch.Tensor:
 
 
 class DynamicsFrame(Protocol):
-    """How the dynamics MLP sees a state. Shapes: state (..., S), action (..., A) raw units."""
+    """How the dynamics MLP sees a state. A frame is built for a state layout and an action width
+    (`FrameFactory`), refusing one it cannot describe with a CapeInputError. Shapes: state (..., S), action
+    (..., A) raw units."""
 
-    def check(self, state_names: tuple[str, ...], action_dim: int) -> None:
-        """CapeInputError unless the frame can describe this state and action layout."""
-
-    def widths(self, state_names: tuple[str, ...], action_dim: int) -> tuple[int, int]:
-        """(I, O): the MLP's input and output widths."""
+    widths: tuple[int, int]  # (I, O): the MLP's input and output widths
 
     def inputs(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """-> (..., I), before the head's standardisation."""
@@ -72,16 +70,12 @@ class Residual:
     """Any data: standardised state (angles as sin/cos) and action in, each dimension's change out; the
     distance is the mean squared error in the data's standard deviations."""
 
-    def __init__(self, state_names: tuple[str, ...] = ()) -> None:
-        self.angles = torch.tensor([is_angle(n) for n in state_names], dtype=torch.bool)
-
-    def check(self, state_names: tuple[str, ...], action_dim: int) -> None:
+    def __init__(self, state_names: tuple[str, ...], action_dim: int) -> None:
         if not state_names or action_dim < 1:
             raise CapeInputError(f"dynamics needs a state and an action, got {len(state_names)} state dimensions and "
                                  f"action_dim={action_dim}", "dynamics")
-
-    def widths(self, state_names: tuple[str, ...], action_dim: int) -> tuple[int, int]:
-        return len(state_names) + sum(map(is_angle, state_names)) + action_dim, len(state_names)
+        self.angles = torch.tensor([is_angle(n) for n in state_names], dtype=torch.bool)
+        self.widths = (len(state_names) + sum(map(is_angle, state_names)) + action_dim, len(state_names))
 
     def inputs(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         a = self.angles.to(state.device)
@@ -103,10 +97,9 @@ class Residual:
         return torch.where(self.angles.to(d.device), wrap_angle(d), d)
 
 
-FrameFactory = Callable[[tuple[str, ...]], DynamicsFrame]  # the state names -> the frame (a frame's class)
+FrameFactory = Callable[[tuple[str, ...], int], DynamicsFrame]  # (state names, action dim) -> the frame (its class)
 _FRAMES: dict[str, FrameFactory] = {"residual": Residual}
 _GENERATOR_FRAMES: dict[str, str] = {}  # dataset generator -> the frame its data is fitted in by default
-_PLUGINS = ("cape.dynamics.pusht",)  # modules that register frames at import
 
 
 def register_frame(name: str, factory: FrameFactory, generator: str | None = None) -> None:
@@ -119,8 +112,8 @@ def register_frame(name: str, factory: FrameFactory, generator: str | None = Non
 
 
 def _discover() -> None:
-    for module in _PLUGINS:
-        importlib.import_module(module)
+    """Import this package's modules (cape/dynamics/pusht.py, ...): each registers its frames."""
+    import_modules(__name__, __path__)
 
 
 def frame_names() -> list[str]:
@@ -138,9 +131,7 @@ def get_frame(name: str, state_names: tuple[str, ...], action_dim: int) -> Dynam
     _discover()
     if name not in _FRAMES:
         raise CapeInputError(f"unknown dynamics frame {name!r}: known are {frame_names()}", "dynamics")
-    frame = _FRAMES[name](state_names)
-    frame.check(state_names, action_dim)
-    return frame
+    return _FRAMES[name](state_names, action_dim)
 
 
 class StateDynamics(nn.Module):
@@ -149,9 +140,9 @@ class StateDynamics(nn.Module):
 
     def __init__(self, frame: str, state_names: tuple[str, ...], action_dim: int, hidden: int, layers: int) -> None:
         super().__init__()
-        self.frame_name, self.state_names = frame, tuple(state_names)
+        self.state_names = tuple(state_names)
         self.frame = get_frame(frame, self.state_names, action_dim)
-        n_in, n_out = self.frame.widths(self.state_names, action_dim)
+        n_in, n_out = self.frame.widths
         dims = [n_in] + [hidden] * layers
         mods: list[nn.Module] = []
         for a, b in itertools.pairwise(dims):

@@ -33,16 +33,12 @@ def _com(state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 
 
 class BlockFrame:
-    def __init__(self, state_names: tuple[str, ...] = STATE_NAMES) -> None:
-        self.state_names = tuple(state_names)
+    widths = (12, 5)
 
-    def check(self, state_names: tuple[str, ...], action_dim: int) -> None:
+    def __init__(self, state_names: tuple[str, ...], action_dim: int) -> None:
         if tuple(state_names) != STATE_NAMES or action_dim != 2:
             raise CapeInputError(f"the pusht dynamics frame needs state {list(STATE_NAMES)} and 2-D actions, got "
                                  f"{list(state_names)} and {action_dim}-D (fit with --frame residual)", "dynamics")
-
-    def widths(self, state_names: tuple[str, ...], action_dim: int) -> tuple[int, int]:
-        return 12, 5
 
     def inputs(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         com, c, s = _com(state)

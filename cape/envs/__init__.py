@@ -11,13 +11,12 @@ package) registers the same way before the command runs. `cape data ENV`, `cape 
 
 from __future__ import annotations
 
-import importlib
-import pkgutil
 from collections.abc import Callable
 from dataclasses import dataclass
 
 from cape.envs.base import Baseline, DoNothing, Env, EnvSpec, EnvState, Policy, RunnerExport, Trajectory
 from cape.errors import CapeInputError
+from cape.plugins import import_modules
 
 __all__ = ["Baseline", "DoNothing", "Env", "EnvFactory", "EnvSpec", "EnvState", "Policy", "Registered", "RunnerExport",
            "Trajectory", "env_names", "get_env", "register_env", "registered"]
@@ -72,6 +71,4 @@ def _discover() -> None:
     if _discovered:
         return
     _discovered = True
-    for module in pkgutil.iter_modules(__path__):
-        if module.name not in _NOT_ENVS and not module.name.startswith("_"):
-            importlib.import_module(f"{__name__}.{module.name}")
+    import_modules(__name__, __path__, _NOT_ENVS)

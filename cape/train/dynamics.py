@@ -155,10 +155,16 @@ def _schedule(step: int, steps: int) -> float:
     return min(1.0, (step + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(step, steps) / steps))
 
 
+def _rollout(head: torch.nn.Module, state: torch.Tensor, actions: torch.Tensor, starts: np.ndarray,
+             horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The head rolled out over the windows from `starts` -> (predicted, true) states after each action (B, H, S)."""
+    idx = torch.as_tensor(starts)[:, None] + torch.arange(horizon + 1)  # (B, H + 1) rows
+    return head.rollout(state[idx[:, 0]], actions[idx[:, :-1]][:, None])[:, 0], state[idx[:, 1:]]
+
+
 def _window_loss(head: torch.nn.Module, state: torch.Tensor, actions: torch.Tensor, starts: np.ndarray,
                  horizon: int) -> torch.Tensor:
-    idx = torch.as_tensor(starts)[:, None] + torch.arange(horizon + 1)  # (B, H + 1) rows
-    return dynamics_loss(head, state[idx[:, 0]], actions[idx[:, :-1]], state[idx[:, 1:]])
+    return dynamics_loss(head, *_rollout(head, state, actions, starts, horizon))
 
 
 @torch.no_grad()
@@ -167,10 +173,9 @@ def _validate(head: torch.nn.Module, state: torch.Tensor, actions: torch.Tensor,
     """Validation loss, and the median |error| of each state dimension after the last step, in the frame's
     units (PushT: of the success test's tolerances, 20 px and pi/9)."""
     head.eval()
-    idx = torch.as_tensor(val)[:, None] + torch.arange(horizon + 1)
-    loss = _window_loss(head, state, actions, val, horizon).item()
-    last = head.rollout(state[idx[:, 0]], actions[idx[:, :-1]][:, None])[:, 0, -1]
-    err = head.errors(last, state[idx[:, -1]]).abs().median(0).values
+    pred, true = _rollout(head, state, actions, val, horizon)
+    loss = dynamics_loss(head, pred, true).item()
+    err = head.errors(pred[:, -1], true[:, -1]).abs().median(0).values
     head.train()
     return {"val_loss": loss, **{f"val_error_{n}": float(e) for n, e in zip(head.state_names, err, strict=True)}}
 

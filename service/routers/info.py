@@ -21,7 +21,7 @@ from pydantic import BaseModel
 import cape
 from cape import threads
 from cape.model import CapeModel
-from cape.plan.cem import DEFAULTS, model_default_space
+from cape.plan.cem import DEFAULTS
 from service.bridge import V1Route, engine_of, settings_of, worker_of
 from service.engine import Engine
 from service.errors import ERRORS, MODEL_ERRORS
@@ -64,7 +64,7 @@ def model_card(request: Request, engine: Engine) -> InfoResponse:
         dtype_reason=s.dtype_choice.reason, threads=threads.describe(s.threads), version=cape.__version__,
         defaults=PlanDefaults(horizon=min(s.default_horizon, cfg.horizon), samples=s.default_samples,
                               iterations=s.default_iterations, elites=s.default_elites),
-        default_space=s.default_space or model_default_space(cfg), default_cost=DEFAULTS.cost,
+        default_space=s.space_for(cfg), default_cost=DEFAULTS.cost,
         limits=from_settings(ServerLimits, s), batching=from_settings(Batching, s),
         action_mean=engine.model.action_mean.tolist(), action_std=engine.model.action_std.tolist(),
         action_contract=_contract(engine.model), name=engine.name,
