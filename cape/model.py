@@ -29,7 +29,7 @@ from torch import nn
 
 from cape.config import CapeConfig
 from cape.contract import ActionContract
-from cape.dynamics import StateDynamics
+from cape.dynamics import MAX_ROLLOUT, StateDynamics
 from cape.encoders import build_encoder
 from cape.errors import CapeInputError
 from cape.state import state_from_features
@@ -325,7 +325,7 @@ class CapeModel(nn.Module):
     def predict_pose(self, ctx: Context, actions: torch.Tensor) -> torch.Tensor:
         """Normalised actions (B, N, H, A) -> the states after each (B, N, H, S): the current state read from
         the context's state token, rolled out by the dynamics head."""
-        acts = self._check_actions(ctx, actions)
+        acts = self._check_actions(ctx, actions, MAX_ROLLOUT)
         if not self.config.dynamics_frame:
             raise CapeInputError("this model has no dynamics head (config.dynamics_frame is empty); fit one with "
                                  "`cape fit-dynamics`", "space")
@@ -395,8 +395,10 @@ class CapeModel(nn.Module):
         skip = {id(p) for p in self.encoder.parameters()} if self.encoder.frozen else set()
         return sum(p.numel() for p in self.parameters() if id(p) not in skip)
 
-    def _check_actions(self, ctx: Context, actions: torch.Tensor) -> torch.Tensor:
+    def _check_actions(self, ctx: Context, actions: torch.Tensor, max_horizon: int | None = None) -> torch.Tensor:
+        """(B, H, A) or (B, N, H, A) -> (B, N, H, A), H at most `max_horizon` (default: the decoder's)."""
         cfg = self.config
+        limit = max_horizon or cfg.horizon
         if not isinstance(actions, torch.Tensor) or not actions.is_floating_point():
             raise CapeInputError("actions must be a floating-point tensor (B, H, A) or (B, N, H, A)", "actions")
         if actions.dim() not in (3, 4):
@@ -408,8 +410,8 @@ class CapeModel(nn.Module):
             raise CapeInputError(f"actions batch {B} != context batch {ctx.batch}", "actions")
         if cfg.action_dim != A:
             raise CapeInputError(f"action dimension {A} != model's action_dim {cfg.action_dim}", "actions")
-        if not 1 <= H <= cfg.horizon:
-            raise CapeInputError(f"horizon {H} outside [1, {cfg.horizon}] (the model's max horizon)", "actions")
+        if not 1 <= H <= limit:
+            raise CapeInputError(f"horizon {H} outside [1, {limit}] (the model's max horizon)", "actions")
         if not torch.isfinite(acts).all():
             raise CapeInputError("actions contain NaN or Inf", "actions")
         return acts

@@ -21,6 +21,7 @@ from pydantic import BaseModel
 
 from cape.config import CapeConfig
 from cape.plan.cem import DEFAULTS, CEMConfig, default_elites
+from cape.plan.costs import space_horizon
 from service.errors import ApiError
 from service.images import Frame
 from service.settings import Settings
@@ -79,10 +80,11 @@ class PlanJob(Job[wire.PlanRequest, wire.PlanResponse]):
 
     @classmethod
     def build(cls, req: wire.PlanRequest, cfg: CapeConfig, settings: Settings) -> PlanJob:
+        space = req.space or settings.space_for(cfg)
         H = req.horizon or min(settings.default_horizon, cfg.horizon)
-        if cfg.horizon < H:
-            raise ApiError(422, "limit_exceeded", f"horizon={H} exceeds the model's max horizon {cfg.horizon}",
-                           "horizon")
+        if space_horizon(cfg, space) < H:
+            raise ApiError(422, "limit_exceeded", f"horizon={H} exceeds the model's max horizon "
+                           f"{space_horizon(cfg, space)} in space={space!r}", "horizon")
         samples = req.samples or settings.default_samples
         iterations = req.iterations or settings.default_iterations
         check_limit("samples", samples, "max_samples", settings.max_samples)
@@ -90,7 +92,7 @@ class PlanJob(Job[wire.PlanRequest, wire.PlanResponse]):
         elites = req.elites or default_elites(samples, settings.default_elites)
         # CEMConfig checks elites <= samples and steps <= horizon itself (CapeInputError with the field -> 422).
         cem = CEMConfig(horizon=H, samples=samples, elites=elites, iterations=iterations, steps=req.steps,
-                        cost=req.cost or DEFAULTS.cost, space=req.space or settings.space_for(cfg))
+                        cost=req.cost or DEFAULTS.cost, space=space)
         warm = None if req.warm_start is None else array(req.warm_start, "warm_start", (H, cfg.action_dim))
         decode = Decoder(settings, cfg)
         return cls(image=decode(req.image, "image"), goal=decode(req.goal, "goal"),

@@ -33,8 +33,12 @@ from cape.errors import CapeInputError
 from cape.plugins import import_modules
 from cape.state import is_angle
 
-__all__ = ["DynamicsFrame", "Residual", "StateDynamics", "frame_for", "frame_names", "get_frame", "register_frame",
-           "wrap_angle"]
+__all__ = ["MAX_ROLLOUT", "DynamicsFrame", "Residual", "StateDynamics", "frame_for", "frame_names", "get_frame",
+           "register_frame", "wrap_angle"]
+
+# Steps a dynamics rollout may plan: the MLP is not bound to the decoder's horizon, and B x N x H x S floats
+# stay small (one plan of N 300 x H 20 x 7: 168 KB)
+MAX_ROLLOUT = 20
 
 
 def wrap_angle(x: torch.Tensor) -> torch.Tensor:

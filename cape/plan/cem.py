@@ -35,6 +35,7 @@ from cape.plan.costs import (
     goal_tokens,
     model_spaces,
     space_distance,
+    space_horizon,
     space_width,
     state_tokens,
 )
@@ -214,9 +215,9 @@ def _clip_raw(raw: torch.Tensor, bounds: Bounds | None) -> torch.Tensor:
 
 def _check(model: CapeModel, ctx: Context, goal: torch.Tensor, cfg: CEMConfig, *,
            warm_start: torch.Tensor | None, seeds: Sequence[int] | None) -> None:
-    batch, horizon = ctx.batch, cfg.horizon
-    if horizon > model.config.horizon:
-        raise CapeInputError(f"horizon={horizon} exceeds the model's max horizon {model.config.horizon}",
+    batch, horizon, limit = ctx.batch, cfg.horizon, space_horizon(model.config, cfg.space)
+    if horizon > limit:
+        raise CapeInputError(f"horizon={horizon} exceeds the model's max horizon {limit} in space={cfg.space!r}",
                              "horizon")
     if not COST_SPACES[cfg.space].available(model.config):
         COST_SPACES[cfg.space].points(model, goal)  # raises, with the space's own fix (e.g. train a state head)

@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from cape.config import CapeConfig
+from cape.dynamics import MAX_ROLLOUT
 from cape.errors import CapeInputError
 from cape.model import CapeModel, Context
 from cape.state import cost_weights
@@ -33,8 +34,8 @@ if TYPE_CHECKING:
     from cape.plan.cem import CEMConfig
 
 __all__ = ["COST_MODES", "COST_SPACES", "CostMetric", "CostReduction", "candidate_costs", "check_declared",
-           "cost_mode", "goal_tokens", "model_spaces", "register_space", "space_distance", "space_width",
-           "state_tokens"]
+           "cost_mode", "goal_tokens", "model_spaces", "register_space", "space_distance", "space_horizon",
+           "space_width", "state_tokens"]
 
 
 @dataclass(frozen=True)
@@ -58,6 +59,8 @@ class CostMetric:
     # (model, ctx, normalised candidates (B, N, H, A)) -> points after every step (B, N, H, D), for a space
     # whose predictions do not come from the decoder; None: `points` of the decoder's predicted tokens
     predict: Callable[[CapeModel, Context, torch.Tensor], torch.Tensor] | None = None
+    # the longest plan it can score: the decoder's horizon, unless `predict` rolls out further
+    max_horizon: Callable[[CapeConfig], int] = lambda cfg: cfg.horizon
 
 
 COST_MODES: dict[str, CostReduction] = {}  # in registration order, which the CLI choices keep
@@ -113,7 +116,8 @@ register_space("state", CostMetric(lambda m, z: m.read_state(z), _weighted_state
 register_space("dynamics", CostMetric(lambda m, z: m.read_pose(z), lambda m, s, g: m.dynamics.distance(s, g),
                                       lambda c: (len(c.dynamics_state), "dynamics state"),
                                       available=lambda c: bool(c.dynamics_frame),
-                                      predict=lambda m, ctx, cand: m.predict_pose(ctx, cand)))
+                                      predict=lambda m, ctx, cand: m.predict_pose(ctx, cand),
+                                      max_horizon=lambda c: MAX_ROLLOUT))
 
 
 def check_name(kind: str, name: str, registry: Mapping[str, object]) -> None:
@@ -154,6 +158,12 @@ def space_distance(model: CapeModel, u: torch.Tensor, goal: torch.Tensor, space:
 def model_spaces(model: CapeModel) -> tuple[str, ...]:
     """The cost spaces `model` can plan in: "state" needs a state head."""
     return tuple(name for name, metric in COST_SPACES.items() if metric.available(model.config))
+
+
+def space_horizon(config: CapeConfig, space: str) -> int:
+    """The longest plan (H) a model of `config` can score in `space`."""
+    check_name("space", space, COST_SPACES)
+    return COST_SPACES[space].max_horizon(config)
 
 
 def space_width(model: CapeModel, space: str) -> tuple[int, str]:

@@ -22,6 +22,7 @@ import cape
 from cape import threads
 from cape.model import CapeModel
 from cape.plan.cem import DEFAULTS
+from cape.plan.costs import model_spaces, space_horizon
 from service.bridge import V1Route, engine_of, settings_of, worker_of
 from service.engine import Engine
 from service.errors import ERRORS, MODEL_ERRORS
@@ -59,6 +60,7 @@ def model_card(request: Request, engine: Engine) -> InfoResponse:
     return InfoResponse(
         encoder=cfg.encoder, image_size=cfg.image_size, action_dim=cfg.action_dim,
         action_names=list(cfg.action_names), horizon=cfg.horizon,
+        space_horizons={space: space_horizon(cfg, space) for space in model_spaces(engine.model)},
         checkpoint_sha256=checkpoint.sha256 if checkpoint else "", model=cfg.name, embedding_dim=cfg.proj_dim,
         parameters=engine.parameters, device=s.device, dtype=s.dtype_choice.dtype,
         dtype_reason=s.dtype_choice.reason, threads=threads.describe(s.threads), version=cape.__version__,

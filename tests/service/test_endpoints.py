@@ -78,8 +78,16 @@ def test_plan_in_the_dynamics_space(b64, tmp_path):
         latent = live.client.post("/v1/plan", json={**req, "space": "latent"}).json()
         assert np.isfinite(body.cost) and body.cost != latent["cost"]
         # a request naming no space plans in the model's own, which /v1/info reports
-        assert live.client.get("/v1/info").json()["default_space"] == "dynamics"
+        info = live.client.get("/v1/info").json()
+        assert info["default_space"] == "dynamics"
+        assert info["space_horizons"]["dynamics"] > info["space_horizons"]["latent"] == info["horizon"] == 4
         assert live.client.post("/v1/plan", json=req).json()["plan"] == body.plan
+        # the dynamics head rolls out past the decoder's horizon (tiny: 4); the latent space does not
+        long = {**req, "horizon": 8, "steps": 2}
+        r = live.client.post("/v1/plan", json=long)
+        assert r.status_code == 200 and len(r.json()["plan"]) == 8 and len(r.json()["actions"]) == 2, r.text
+        r = live.client.post("/v1/plan", json={**long, "space": "latent"})
+        assert r.status_code == 422 and "max horizon 4 in space='latent'" in r.text, r.text
     finally:
         live.stop()
 

@@ -71,7 +71,8 @@ class PlanRequest(_Request):
 
     image: Image = Field(description="the current camera frame")
     goal: Image = Field(description="the goal image")
-    horizon: Positive | None = Field(None, description="H, planned steps; at most the model's horizon")
+    horizon: Positive | None = Field(None, description="H, planned steps; at most the model's horizon in the cost "
+                                     "space (/v1/info `space_horizons`)")
     samples: Positive | None = Field(None, description="N candidate sequences per CEM iteration")
     iterations: Positive | None = Field(None, description="J CEM iterations")
     elites: Annotated[int, Field(ge=2)] | None = Field(None, description="K elites refitted per iteration")
@@ -214,7 +215,9 @@ class InfoResponse(_Response):
     image_size: int
     action_dim: int
     action_names: list[str]
-    horizon: int = Field(description="the model's max horizon")
+    horizon: int = Field(description="the model's max horizon (its decoder's)")
+    space_horizons: dict[str, int] | None = Field(None, description="the max horizon of each cost space the "
+                                                  "model plans in: the dynamics space rolls out past `horizon`")
     checkpoint_sha256: str
     model: str | None = None
     embedding_dim: int | None = None

@@ -3,6 +3,7 @@ alone, leaves every other weight as it was, survives the checkpoint, and CEM pla
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -14,9 +15,11 @@ from cape.checkpoint import save_checkpoint
 from cape.cli import main
 from cape.config import CapeConfig
 from cape.data import open_dataset
+from cape.dynamics import MAX_ROLLOUT
 from cape.errors import CapeInputError
 from cape.model import CapeModel
 from cape.plan.cem import CEMConfig, goal_tokens, model_spaces, plan
+from cape.plan.costs import space_horizon
 from cape.train.dynamics import DynamicsFitConfig, fit_dynamics, rollout_windows, transitions
 
 FEATURES = ("dot_x", "dot_y", "sin(polar_angle)", "cos(polar_angle)")
@@ -121,3 +124,21 @@ def test_the_command_writes_a_checkpoint_that_plans(dot_state_data: Path, tmp_pa
     assert main(["fit-dynamics", "--checkpoint", str(source), "--data", str(dot_state_data),
                  "--out", str(tmp_path)]) != 0
     assert "ending in .safetensors" in capsys.readouterr().err
+
+
+def test_the_dynamics_space_plans_past_the_decoders_horizon_up_to_its_own(fitted) -> None:
+    """The MLP rolls out as far as MAX_ROLLOUT; the decoder's spaces keep the model's horizon (tiny: 4)."""
+    _, model, _ = fitted
+    frames = torch.randint(0, 255, (2, 16, 16, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        ctx, goal_ctx = model.context(frames[:1]), model.context(frames[1:])
+    H = model.config.horizon + 6
+    assert space_horizon(model.config, "dynamics") == MAX_ROLLOUT > H
+    assert space_horizon(model.config, "latent") == model.config.horizon
+    cfg = CEMConfig(horizon=H, samples=32, elites=4, iterations=2, space="dynamics")
+    actions, _ = plan(model, ctx, goal_tokens(model, goal_ctx, "dynamics"), cfg, seeds=[0])
+    assert actions.shape == (1, H, 2)
+    with pytest.raises(CapeInputError, match=f"max horizon {model.config.horizon} in space='latent'"):
+        plan(model, ctx, goal_tokens(model, goal_ctx, "latent"), replace(cfg, space="latent"), seeds=[0])
+    with pytest.raises(CapeInputError, match=f"outside \\[1, {MAX_ROLLOUT}\\]"):
+        model.predict_pose(ctx, torch.zeros(1, 2, MAX_ROLLOUT + 1, 2))
