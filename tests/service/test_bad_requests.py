@@ -155,13 +155,14 @@ def test_table_is_large_enough():
 
 
 def test_server_still_serves_after_the_bad_requests(server, b64):
+    errors_before = server.metric("cape_requests_total", status="500")  # the server is shared with other files
     for name, build, _, _ in CASES:  # replay them all, then a good request must still work
         kwargs = build(b64)
         assert server.client.post(kwargs.pop("path"), **kwargs).status_code < 500, name
     r = server.client.post("/v1/plan", json={"image": b64[0], "goal": b64[1], "samples": 16, "iterations": 2,
                                              "elites": 4, "seed": 0})
     assert r.status_code == 200, r.text
-    assert server.metric("cape_requests_total", status="500") == 0
+    assert server.metric("cape_requests_total", status="500") == errors_before
     assert server.worker._arriving == 0  # every refused request stopped counting as on its way to the queue
 
 
