@@ -44,6 +44,8 @@ class Context:
     tokens: torch.Tensor  # c_t: (B, T, d)
     # Per decoder layer, cross-attention keys and values (B, heads, T, head_dim); None = recompute per call.
     kv: list[KV] | None = None
+    # (B, S) the state the dynamics head starts from, read from the state token on the first `predict_pose`
+    pose: torch.Tensor | None = None
 
     @property
     def batch(self) -> int:
@@ -329,8 +331,9 @@ class CapeModel(nn.Module):
         if not self.config.dynamics_frame:
             raise CapeInputError("this model has no dynamics head (config.dynamics_frame is empty); fit one with "
                                  "`cape fit-dynamics`", "space")
-        start = self.read_pose(self.encode_state(ctx))
-        return self.dynamics.rollout(start, self.denormalize_actions(acts.float()))
+        if ctx.pose is None:  # once per context, not once per CEM iteration
+            ctx.pose = self.read_pose(self.encode_state(ctx))
+        return self.dynamics.rollout(ctx.pose, self.denormalize_actions(acts.float()))
 
     def set_state_stats(self, mean: torch.Tensor, std: torch.Tensor) -> None:
         """mean, std: (F,) of the raw state features; the head predicts (features - mean) / std."""

@@ -10,8 +10,8 @@ splits a closed-loop shortfall into the dynamics head and cost (this) and the st
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
-import numpy as np
 import torch
 
 from cape.checkpoint import load_checkpoint
@@ -19,30 +19,24 @@ from cape.dynamics import StateDynamics
 from cape.envs import Env, get_env
 from cape.eval.episodes import make_episodes, step_budget
 from cape.eval.mpc import evaluate
-from cape.eval.policies import MPCOptions, RecedingCEM
-from cape.plan.cem import CEMConfig, cem_loop
+from cape.eval.policies import MPCOptions, OracleMPC
+from cape.plan.cem import COST_MODES, CEMConfig
 
 
-class TrueStateMPC(RecedingCEM):
-    """CEM over raw actions, scored by the head's distance after rolling out from the true state."""
+class TrueStateMPC(OracleMPC):
+    """The oracle's CEM over raw actions (scale 1), scored by the head's rollout from the true state instead of
+    the simulator's."""
 
     def __init__(self, env: Env, head: StateDynamics, opts: MPCOptions, seed: int) -> None:
-        super().__init__(opts, seed)
-        self.env, self.head = env, head
-        self.low, self.high = torch.tensor(env.spec.action_low), torch.tensor(env.spec.action_high)
+        super().__init__(env, env, opts, seed, scale=1.0)
+        self.head = head
 
-    def plan(self, frame: np.ndarray, cfg: CEMConfig, seed: int,
-             warm: torch.Tensor | None) -> tuple[np.ndarray, torch.Tensor]:
-        start = torch.tensor(self.env.state().vector, dtype=torch.float32)[None]
+    def _costs(self, start: Any, cand: torch.Tensor, cfg: CEMConfig) -> torch.Tensor:
+        """cand (1, N, H, A) raw -> (1, N) the head's distance to the goal, reduced by the cost mode."""
+        state = torch.tensor(start.vector, dtype=torch.float32)[None]
         goal = torch.tensor(self.ep.goal.vector, dtype=torch.float32)
-        mu = warm if warm is not None else torch.zeros(1, cfg.horizon, len(self.low))
-
-        def costs(cand: torch.Tensor) -> torch.Tensor:  # (1, N, H, A) -> (1, N)
-            with torch.no_grad():
-                return self.head.distance(self.head.rollout(start, cand)[:, :, -1], goal)
-
-        mean, _, _ = cem_loop(costs, mu, cfg, [seed], (self.low, self.high))
-        return mean[0].clamp(self.low, self.high).numpy()[: cfg.steps or cfg.horizon], mean[0]
+        with torch.no_grad():
+            return COST_MODES[cfg.cost].reduce(self.head.distance(self.head.rollout(state, cand), goal))
 
 
 def main() -> None:

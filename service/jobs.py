@@ -81,10 +81,10 @@ class PlanJob(Job[wire.PlanRequest, wire.PlanResponse]):
     @classmethod
     def build(cls, req: wire.PlanRequest, cfg: CapeConfig, settings: Settings) -> PlanJob:
         space = req.space or settings.space_for(cfg)
-        H = req.horizon or min(settings.default_horizon, cfg.horizon)
-        if space_horizon(cfg, space) < H:
-            raise ApiError(422, "limit_exceeded", f"horizon={H} exceeds the model's max horizon "
-                           f"{space_horizon(cfg, space)} in space={space!r}", "horizon")
+        H, limit = req.horizon or min(settings.default_horizon, cfg.horizon), space_horizon(cfg, space)
+        if limit < H:
+            raise ApiError(422, "limit_exceeded", f"horizon={H} exceeds the model's max horizon {limit} in "
+                           f"space={space!r}", "horizon")
         samples = req.samples or settings.default_samples
         iterations = req.iterations or settings.default_iterations
         check_limit("samples", samples, "max_samples", settings.max_samples)

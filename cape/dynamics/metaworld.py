@@ -62,5 +62,5 @@ class HandFrame:
         return torch.where(puck < 1, home, puck + HAND_SHAPING * reach + HAND_WEIGHT * HAND_CAP)
 
 
-for _task in SPECS:
-    register_frame("metaworld", HandFrame, generator=SPECS[_task].generator)
+for _spec in SPECS.values():
+    register_frame("metaworld", HandFrame, generator=_spec.generator)

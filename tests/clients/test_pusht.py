@@ -127,11 +127,10 @@ def test_defaults_and_pusht_facts_equal_cape_eval_mpcs() -> None:
 
     from cape.config import CapeConfig
     from cape.data.pusht import MAX_MOVE
-    from cape.plan.cem import model_default_space
     from service.settings import Settings
 
     s = Settings()  # a server's defaults, as its /v1/info reports them (service/routers/info.py) for a model
-    space = s.default_space or model_default_space(CapeConfig.preset("demo"))  # without a dynamics head
+    space = s.space_for(CapeConfig.preset("demo"))  # without a dynamics head
     info = InfoResponse(encoder="x", image_size=96, action_dim=2, action_names=["x", "y"], horizon=5,
                         checkpoint_sha256="0" * 64, default_space=space, default_cost=CEMConfig.cost,
                         defaults={"horizon": s.default_horizon, "samples": s.default_samples,
