@@ -54,6 +54,10 @@ class CapeConfig:
     dynamics_state: tuple[str, ...] = ()
     dynamics_hidden: int = 256
     dynamics_layers: int = 3
+    # Frame decoder (cape.heads.FrameDecoder): the side of the frame it redraws from a state or predicted token,
+    # trained by `cape train --recon-weight W` so that tokens keep every object in view; 0 = no decoder.
+    recon_size: int = 0
+    recon_width: int = 64  # channels of its first (4 x 4) stage, halved at each doubling
 
     def __post_init__(self) -> None:
         _positive(self, "image_size", "encoder_dim", "d_model", "n_heads", "n_dec_layers",
@@ -73,6 +77,8 @@ class CapeConfig:
             raise ValueError(f"action_names has {len(self.action_names)} names, action_dim={self.action_dim}")
         if self.dynamics_frame:
             self._check_dynamics()
+        if self.recon_size:
+            self._check_recon()
         if self.encoder == "conv":
             self._check_conv()
         elif self.image_size % 14:
@@ -92,6 +98,19 @@ class CapeConfig:
             raise ValueError(f"dynamics_frame={self.dynamics_frame!r} needs a state head (state_features) and the "
                              f"state it rolls (dynamics_state), got {len(self.state_features)} features and "
                              f"{len(self.dynamics_state)} state names")
+
+    def _check_recon(self) -> None:
+        size, stages = self.recon_size, self.recon_stages
+        if size < 8 or 4 * 2 ** stages != size:
+            raise ValueError(f"recon_size={size}: must be 4 x a power of two, at least 8 (8, 16, 32, 64, ...)")
+        if size > 128 or self.recon_width < 2 ** stages:
+            raise ValueError(f"recon_size={size} must be <= 128 and recon_width={self.recon_width} >= {2 ** stages} "
+                             "(halved at each of its doublings)")
+
+    @property
+    def recon_stages(self) -> int:
+        """Doublings from the frame decoder's 4 x 4 grid to `recon_size`."""
+        return max(self.recon_size // 4, 1).bit_length() - 1
 
     @property
     def head_dim(self) -> int:

@@ -82,3 +82,11 @@ def dynamics_loss(head: torch.nn.Module, pred: torch.Tensor, target: torch.Tenso
     """The state dynamics head's rollout loss: pred (B, H, S) the head's own rollout, target (B, H, S) the
     states after each action -> scalar mean squared error, in the head's frame's units (`head.errors`)."""
     return (head.errors(pred, target) ** 2).mean()
+
+
+def recon_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Frame reconstruction: pred, target (M, 3, S, S) normalised pixels; mask (M,) bool rows kept -> scalar MSE."""
+    err = ((pred.float() - target.float()) ** 2).flatten(1).mean(1)  # (M,)
+    if mask is not None:
+        err = err[mask]
+    return err.mean() if err.numel() else pred.sum() * 0.0

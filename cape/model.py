@@ -32,6 +32,7 @@ from cape.contract import ActionContract
 from cape.dynamics import MAX_ROLLOUT, StateDynamics
 from cape.encoders import build_encoder
 from cape.errors import CapeInputError
+from cape.heads import FrameDecoder
 from cape.state import state_from_features
 
 KV = tuple[torch.Tensor, torch.Tensor]
@@ -240,6 +241,8 @@ class CapeModel(nn.Module):
         if cfg.dynamics_frame:  # state dynamics head f(s, a) -> s' (cape.dynamics), fitted by `cape fit-dynamics`
             self.dynamics = StateDynamics(cfg.dynamics_frame, cfg.dynamics_state, cfg.action_dim,
                                           cfg.dynamics_hidden, cfg.dynamics_layers)
+        if cfg.recon_size:  # frame decoder: redraws the frame a token describes (`cape train --recon-weight`)
+            self.recon = FrameDecoder(cfg)
         self.register_buffer("action_mean", torch.zeros(cfg.action_dim))
         self.register_buffer("action_std", torch.ones(cfg.action_dim))
         self.register_buffer("pixel_mean", torch.tensor(self.encoder.mean).view(1, 3, 1, 1), persistent=False)
@@ -317,6 +320,13 @@ class CapeModel(nn.Module):
             raise CapeInputError("this model has no state head (config.state_features is empty); train one with "
                                  "`cape train --state-weight W` on data with a state column", "space")
         return self.state_head(z)
+
+    def reconstruct(self, z: torch.Tensor) -> torch.Tensor:
+        """z: (..., d) state or predicted tokens -> (..., 3, S, S) the frame in the encoder's normalised pixels."""
+        if not self.config.recon_size:
+            raise CapeInputError("this model has no frame decoder (config.recon_size is 0); train one with "
+                                 "`cape train --recon-weight W`", "recon")
+        return self.recon(z)
 
     def read_pose(self, z: torch.Tensor, names: tuple[str, ...] | None = None) -> torch.Tensor:
         """z: (..., d) state tokens -> the raw state (..., S) of `names` (default: the state the dynamics head

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from dataclasses import fields
 
 from cape.data.generate import GeneratorConfig
+from cape.data.lerobot import ACTION_KINDS, DEFAULT_STATE_KEY
 from cape.envs import env_names, registered
+from cape.envs.base import STATE_VIEWS
 from cape.envs.metaworld import TASK_ENVS
 
 
@@ -21,7 +24,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     le.add_argument("--out", required=True)
     le.add_argument("--camera", default=None, help="video key, e.g. observation.images.top (default: the first)")
     le.add_argument("--action-key", default="action")
-    le.add_argument("--state-key", default=None)
+    le.add_argument("--state-key", default=DEFAULT_STATE_KEY,
+                    help=f"the state column (default {DEFAULT_STATE_KEY}, where the dataset has one)")
+    le.add_argument("--no-state", dest="state_key", action="store_const", const=None, help="import no state")
+    le.add_argument("--actions", choices=ACTION_KINDS, default=None,
+                    help="what the action column holds: moves from the current pose (relative) or targets "
+                         "(absolute); LeRobot does not record it, and the model's action contract reports it")
     le.add_argument("--image-size", type=int, default=96)
     le.add_argument("--stride", type=int, default=1,
                     help="keep every k-th frame and the action of the first frame of each window")
@@ -40,6 +48,9 @@ def _register_env(dsub: argparse._SubParsersAction, name: str, help_: str | None
                    help="simulator steps per model step (default: the environment's; PushT: 5)")
     g.add_argument("--image-size", type=int, default=d.image_size)
     g.add_argument("--workers", type=int, default=d.workers)
+    g.add_argument("--state", choices=STATE_VIEWS, default=d.state,
+                   help="the state column: every state name (full), or the robot's own alone, as a real robot "
+                        "dataset records it (agent; PushT: the pusher's xy, no block pose)")
     g.set_defaults(func=_generate, env=name)
     return g
 
@@ -74,7 +85,12 @@ def _lerobot(args: argparse.Namespace) -> int:
 
     spec = LeRobotImport(root=args.root, camera=args.camera, action_key=args.action_key,
                          state_key=args.state_key, image_size=args.image_size, stride=args.stride,
-                         max_episodes=args.max_episodes)
+                         max_episodes=args.max_episodes, actions=args.actions)
     stats = import_lerobot(spec, args.out)
     print(f"wrote {args.out}: {stats['episodes']} episodes, {stats['frames']} frames from camera {stats['camera']}")
+    print(f"state: {stats['state_key']} {stats['state_names']}" if stats["state_key"] else
+          "state: none (the dataset has no observation.state; --state-key names another column)")
+    if stats["actions"] is None:
+        print("warning: the actions' meaning is not recorded (relative moves or absolute targets?): pass --actions "
+              "relative|absolute, or the model's action contract reports relative: null", file=sys.stderr)
     return 0

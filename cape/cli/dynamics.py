@@ -29,6 +29,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--val-every", type=int, default=d.val_every)
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--allow-robot-state", action="store_true",
+                   help="fit even when the state is the robot's own (no object in it): such a head plans the "
+                        "straight line, and the model's default space becomes it")
     p.set_defaults(func=_fit)
 
 
@@ -44,7 +47,8 @@ def _fit(args: argparse.Namespace) -> int:
     if args.out.suffix != ".safetensors" or args.out.is_dir():
         raise ValueError(f"--out {args.out}: pass a checkpoint file name ending in .safetensors")
     cfg = DynamicsFitConfig(steps=args.steps, batch=args.batch, horizon=args.horizon, lr=args.lr, hidden=args.hidden,
-                            layers=args.layers, frame=args.frame, val_every=args.val_every, seed=args.seed)
+                            layers=args.layers, frame=args.frame, val_every=args.val_every, seed=args.seed,
+                            allow_robot_state=args.allow_robot_state)
     source = load_checkpoint(args.checkpoint)
     model, log = fit_dynamics(source, [open_dataset(d) for d in args.data], cfg)
     meta = dict(source.checkpoint_info.metadata) if source.checkpoint_info else {}

@@ -28,6 +28,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-derived-state", action="store_true",
                    help="state head: only the state column (angles as sin/cos), not the generator's derived "
                         "features (PushT: the T's keypoints)")
+    p.add_argument("--recon-weight", type=float, default=0.0, metavar="W",
+                   help="weight of a frame decoder that redraws each context frame from its state token and each "
+                        "future frame from its prediction (pixels only; 0 = none)")
+    p.add_argument("--recon-size", type=int, default=None, metavar="PX",
+                   help="side of the frames the decoder redraws (4 x a power of two; default 32)")
     p.add_argument("--state-motion-weight", type=float, default=0.0, metavar="W",
                    help="with --state-weight: predicted-state rows weigh 1 + W x how far the non-pusher features "
                         "move (over its mean), so pushes that move the block count more (0 = all alike)")
@@ -73,7 +78,9 @@ def _train(args: argparse.Namespace) -> int:
                       pairing="direct" if args.direct_alignment else "goal_convergent",
                       val_every=args.val_every, ckpt_every=args.ckpt_every, seed=args.seed,
                       state_weight=args.state_weight, state_derived=not args.no_derived_state,
-                      hard_negatives=args.hard_negatives, state_motion_weight=args.state_motion_weight)
+                      hard_negatives=args.hard_negatives, state_motion_weight=args.state_motion_weight,
+                      recon_weight=args.recon_weight,
+                      **({} if args.recon_size is None else {"recon_size": args.recon_size}))
     trainer = Trainer(model_cfg, args.data, args.out, cfg, resume=args.resume, pretrained=not args.no_pretrained,
                       metadata={"init": args.init,
                                 "command": "cape train " + " ".join(_argv())}, init=args.init,

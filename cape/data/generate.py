@@ -16,6 +16,7 @@ import numpy as np
 
 from cape.data.format import DatasetMeta, write_dataset
 from cape.envs import Env, Trajectory, get_env
+from cape.envs.base import STATE_VIEWS
 from cape.progress import progress_bar
 
 __all__ = ["GeneratorConfig", "episode_seeds", "generate_dataset", "moving_share"]
@@ -29,6 +30,7 @@ class GeneratorConfig:
     image_size: int = 96
     seed: int = 0
     workers: int = 2
+    state: str = "full"  # the state column: "full" (every state name) or "agent" (the robot's own; STATE_VIEWS)
 
     def __post_init__(self) -> None:
         for name in ("episodes", "steps", "workers"):
@@ -36,6 +38,8 @@ class GeneratorConfig:
                 raise ValueError(f"{name}={getattr(self, name)}: must be >= 1")
         if self.stride is not None and self.stride < 1:
             raise ValueError(f"stride={self.stride}: must be >= 1")
+        if self.state not in STATE_VIEWS:
+            raise ValueError(f"state={self.state!r}: expected one of {list(STATE_VIEWS)}")
         if not 16 <= self.image_size <= 512:
             raise ValueError(f"image_size={self.image_size}: must be in [16, 512]")
 
@@ -85,11 +89,12 @@ def generate_dataset(name: str, cfg: GeneratorConfig, out: str | Path, progress:
     ends = np.cumsum([len(t.frames) for t in trajs])
     share = moving_share(env, states, ends)
     spec, contract = env.spec, env.spec.contract(env.hold_steps)
+    columns = spec.state_columns(cfg.state)  # the moving share above is the simulator's, whatever is recorded
     meta = DatasetMeta(action_names=spec.action_names, action_units=contract.units, fps=contract.fps,
                        frame_stride=contract.hold_steps, action_relative=contract.relative,
                        action_low=contract.low, action_high=contract.high,
                        info={"generator": spec.generator, "seed": cfg.seed, "steps": cfg.steps,
                              "image_size": cfg.image_size, "block_moving_share": share,
-                             "state_names": list(spec.state_names)})
-    write_dataset(out, frames, actions, ends, meta, state=states)
+                             "state_view": cfg.state, "state_names": [spec.state_names[i] for i in columns]})
+    write_dataset(out, frames, actions, ends, meta, state=np.ascontiguousarray(states[:, columns]))
     return {"episodes": cfg.episodes, "frames": len(frames), "block_moving_share": share}

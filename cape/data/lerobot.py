@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import re
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +35,9 @@ from cape.errors import DatasetError
 from cape.progress import progress_bar
 
 _CHUNK_FILE = re.compile(r"chunk-(\d+)[/\\]file-(\d+)\.parquet$")
+DEFAULT_STATE_KEY = "observation.state"  # LeRobot's name for the robot's own state (lerobot/pusht: the pusher xy)
+ACTION_KINDS = ("relative", "absolute")  # `--actions`: what an action is, which LeRobot does not record
+CONVERTER = "python -m lerobot.datasets.v30.convert_dataset_v21_to_v30 --repo-id=REPO --root=DIR"
 
 
 @dataclass(frozen=True)
@@ -42,16 +45,20 @@ class LeRobotImport:
     root: str | Path  # folder holding meta/info.json
     camera: str | None = None  # video feature key, e.g. "observation.images.top"; None = the first
     action_key: str = "action"
-    state_key: str | None = None  # e.g. "observation.state"; None = no state stored
+    # the state column; the default is taken where the dataset has it (else no state); None = no state stored
+    state_key: str | None = DEFAULT_STATE_KEY
     image_size: int = 96  # frames are resized to image_size x image_size
     stride: int = 1  # keep every stride-th frame (and the first action of each window)
     max_episodes: int | None = None  # import only the first N episodes (by episode_index)
+    actions: str | None = None  # "relative" (a move from the current pose) or "absolute" (a target); None = unknown
 
     def __post_init__(self) -> None:
         if self.image_size < 8 or self.stride < 1:
             raise ValueError(f"image_size={self.image_size} must be >= 8 and stride={self.stride} >= 1")
         if self.max_episodes is not None and self.max_episodes < 1:
             raise ValueError(f"max_episodes={self.max_episodes}: must be >= 1 or None")
+        if self.actions not in (None, *ACTION_KINDS):
+            raise ValueError(f"actions={self.actions!r}: expected one of {ACTION_KINDS}")
 
 
 @dataclass
@@ -72,6 +79,7 @@ def import_lerobot(spec: LeRobotImport, out: str | Path) -> dict[str, Any]:
     root = Path(spec.root)
     info = _read_info(root)
     camera = _pick_camera(info, spec.camera, root)
+    spec = replace(spec, state_key=_pick_state(info, spec.state_key))
     episodes = _read_episodes(root, spec, float(info.get("fps", 10.0)))
     reader = _FrameReader(root, info, camera, spec.image_size)
     frames, actions, states, ends, skipped = [], [], [], [], 0
@@ -88,17 +96,21 @@ def import_lerobot(spec: LeRobotImport, out: str | Path) -> dict[str, Any]:
         ends.append(len(f) + (ends[-1] if ends else 0))
     if not frames:
         raise DatasetError(f"{root}: no episode has >= 2 frames at stride {spec.stride}; nothing to import")
-    meta = DatasetMeta(action_names=_action_names(info, spec.action_key, actions[0].shape[1]),
+    state = np.concatenate(states) if states else None
+    meta = DatasetMeta(action_names=_feature_names(info, spec.action_key, actions[0].shape[1], "a"),
                        action_units=f"as recorded in LeRobot column {spec.action_key!r}",
                        fps=float(info.get("fps", 10.0)) / spec.stride, frame_stride=spec.stride,
+                       action_relative=None if spec.actions is None else spec.actions == "relative",
                        **_action_bounds(root, spec.action_key, actions[0].shape[1]),
                        info={"source": "lerobot", "root": str(root), "camera": camera,
                              "action_key": spec.action_key, "state_key": spec.state_key,
                              "codebase_version": info.get("codebase_version"),
-                             "stride_actions": "first action of each stride window"})
-    write_dataset(out, np.concatenate(frames), np.concatenate(actions), np.asarray(ends), meta,
-                  state=np.concatenate(states) if states else None)
-    return {"episodes": len(ends), "frames": int(ends[-1]), "camera": camera, "skipped": skipped}
+                             "stride_actions": "first action of each stride window",
+                             **_state_info(info, spec.state_key, state)})
+    write_dataset(out, np.concatenate(frames), np.concatenate(actions), np.asarray(ends), meta, state=state)
+    return {"episodes": len(ends), "frames": int(ends[-1]), "camera": camera, "skipped": skipped,
+            "state_key": spec.state_key, "state_names": meta.info.get("state_names", []),
+            "actions": spec.actions}
 
 
 # --- metadata -----------------------------------------------------------------------------------------------
@@ -147,14 +159,34 @@ def _pick_camera(info: dict[str, Any], camera: str | None, root: Path) -> str:
     return camera
 
 
-def _action_names(info: dict[str, Any], key: str, dim: int) -> tuple[str, ...]:
-    """Names from features[key]['names'] where they list one name per dimension, else a0..a{dim-1}."""
+def _feature_names(info: dict[str, Any], key: str, dim: int, prefix: str) -> tuple[str, ...]:
+    """Names from features[key]['names'] where they list one name per dimension (a list, or LeRobot's
+    {"motors": [...]}), else prefix0..prefix{dim-1}."""
     names = info["features"].get(key, {}).get("names")
     if isinstance(names, dict) and len(names) == 1:
         names = next(iter(names.values()))
     if isinstance(names, list) and len(names) == dim and all(isinstance(n, str) for n in names):
         return tuple(names)
-    return tuple(f"a{i}" for i in range(dim))
+    return tuple(f"{prefix}{i}" for i in range(dim))
+
+
+def _pick_state(info: dict[str, Any], key: str | None) -> str | None:
+    """The state column to import: `key` where the dataset declares it; the default key where it is absent
+    means no state (a dataset without one); any other absent key is an error naming the features."""
+    if key is None or key in info["features"]:
+        return key
+    if key == DEFAULT_STATE_KEY:
+        return None
+    raise DatasetError(f"state column {key!r} is not among the dataset's features {sorted(info['features'])}: "
+                       "pass one of them as --state-key, or --no-state")
+
+
+def _state_info(info: dict[str, Any], key: str | None, state: np.ndarray | None) -> dict[str, Any]:
+    """The dataset's state names (`cape.state` reads them: an "angle" becomes sin/cos), and whose state it is."""
+    if key is None or state is None:
+        return {}
+    # LeRobot records the robot's own state (joints, gripper, end effector), no object poses
+    return {"state_names": list(_feature_names(info, key, state.shape[1], "state_")), "state_view": "agent"}
 
 
 def _read_episode_meta(root: Path) -> dict[int, dict[str, Any]] | None:
@@ -178,6 +210,10 @@ def _read_episodes(root: Path, spec: LeRobotImport, fps: float) -> list[_Episode
     import pyarrow.parquet as pq
 
     files = sorted((root / "data").glob("chunk-*/file-*.parquet"))
+    if not files and list((root / "data").glob("chunk-*/episode_*.parquet")):
+        raise DatasetError(f"{root} is a LeRobot v2.x dataset (one data/chunk-*/episode_*.parquet per episode; "
+                           "`pip install lerobot` beside torch 2.13 gives 0.3.2, which writes it): CAPE reads v3.0. "
+                           f"Convert it with lerobot >= 0.4: {CONVERTER}")
     if not files:
         raise DatasetError(f"{root}: no data files data/chunk-*/file-*.parquet")
     episodes: dict[int, _Episode] = {}

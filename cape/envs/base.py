@@ -23,7 +23,9 @@ from cape.contract import ActionContract
 if TYPE_CHECKING:
     from cape.eval.episodes import GoalEpisode
 
-__all__ = ["Baseline", "DoNothing", "Env", "EnvSpec", "EnvState", "Policy", "RunnerExport", "Trajectory"]
+STATE_VIEWS = ("full", "agent")  # `cape data ENV --state`: every state name, or the robot's own alone
+
+__all__ = ["STATE_VIEWS", "Baseline", "DoNothing", "Env", "EnvSpec", "EnvState", "Policy", "RunnerExport", "Trajectory"]
 
 
 class EnvState(Protocol):
@@ -67,6 +69,9 @@ class EnvSpec:
     hold_steps: int  # default simulator steps per model step (`cape data ENV --stride`)
     error_names: tuple[str, ...]  # the keys of `Env.goal_errors`, in report order
     headline_error: str  # the goal error the mpc table prints for the moving subset (one of error_names)
+    # the robot's own state (what a real robot dataset records: no object poses), a subset of state_names;
+    # `cape data ENV --state agent` writes only these columns
+    agent_state: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         dims = {len(self.action_names), len(self.action_low), len(self.action_high)}
@@ -75,8 +80,20 @@ class EnvSpec:
                              f"length, got {len(self.action_names)}, {len(self.action_low)}, {len(self.action_high)}")
         if self.headline_error not in self.error_names:
             raise ValueError(f"{self.title}: headline_error {self.headline_error!r} is not one of {self.error_names}")
+        if not set(self.agent_state) <= set(self.state_names):
+            raise ValueError(f"{self.title}: agent_state {self.agent_state} must be among state_names "
+                             f"{self.state_names}")
         if self.hold_steps < 1 or self.sim_hz <= 0:
             raise ValueError(f"{self.title}: hold_steps={self.hold_steps} must be >= 1 and sim_hz={self.sim_hz} > 0")
+
+    def state_columns(self, view: str) -> tuple[int, ...]:
+        """The state columns a dataset of `view` records: "full" every state name, "agent" the robot's own."""
+        if view == "full":
+            return tuple(range(len(self.state_names)))
+        if view == "agent" and self.agent_state:
+            return tuple(self.state_names.index(n) for n in self.agent_state)
+        raise ValueError(f"{self.title}: state view {view!r} is not one of {list(STATE_VIEWS)}"
+                         + ("" if self.agent_state else " (this environment names no agent state)"))
 
     def contract(self, hold_steps: int | None = None) -> ActionContract:
         """The action contract of the data generated with `hold_steps` (default: the spec's)."""

@@ -52,7 +52,8 @@ def _spec(task: str, headline: str) -> EnvSpec:
     return EnvSpec(title=f"Meta-World {task}", generator=f"cape.data.metaworld.{task}", state_names=STATE_NAMES,
                    action_names=ACTION_NAMES, action_units=UNITS, action_relative=True,
                    action_low=(-1.0,) * len(ACTION_NAMES), action_high=(1.0,) * len(ACTION_NAMES), sim_hz=ENV_HZ,
-                   hold_steps=HOLD_STEPS, error_names=("hand_cm", "object_cm"), headline_error=headline)
+                   hold_steps=HOLD_STEPS, error_names=("hand_cm", "object_cm"), headline_error=headline,
+                   agent_state=STATE_NAMES[:4])  # the hand and the gripper: what an arm dataset records
 
 
 SPECS = {"reach-v3": _spec("reach-v3", "hand_cm"), "push-v3": _spec("push-v3", "object_cm")}

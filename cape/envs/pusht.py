@@ -48,7 +48,8 @@ RESET_TOLERANCE = 1e-9  # px / rad: how close gym-pusht's reset must land to an 
 SPEC = EnvSpec(title="PushT", generator=GENERATOR, state_names=STATE_NAMES, action_names=ACTION_NAMES,
                action_units=ACTION_UNITS, action_relative=True, action_low=(-MAX_MOVE,) * len(ACTION_NAMES),
                action_high=(MAX_MOVE,) * len(ACTION_NAMES), sim_hz=10.0, hold_steps=HOLD_STEPS,
-               error_names=("agent_px", "block_px", "angle_rad"), headline_error="block_px")
+               error_names=("agent_px", "block_px", "angle_rad"), headline_error="block_px",
+               agent_state=STATE_NAMES[:2])  # the pusher's xy: lerobot/pusht's observation.state
 
 
 class PushT(PushTSim):

@@ -18,9 +18,10 @@ import numpy as np
 from cape.data.generate import episode_seeds
 from cape.envs import Env
 
-__all__ = ["GOAL_STEPS", "GoalEpisode", "make_episodes"]
+__all__ = ["GOAL_STEPS", "GoalEpisode", "goal_episode", "make_episodes", "moving_episodes"]
 
 GOAL_STEPS = 5  # model steps from start to goal (DINO-WM: 25 env steps at frame stride 5)
+MOVING_DRAWS = 20  # `moving_episodes` draws at most this many episodes per one it keeps
 
 
 def step_budget(goal_steps: int) -> int:
@@ -42,12 +43,31 @@ def make_episodes(env: Env, seed: int, episodes: int, goal_steps: int = GOAL_STE
     """Held-out goal episodes: `goal_steps` model steps of a scripted trajectory from `seed`."""
     if goal_steps < 1:
         raise ValueError(f"goal_steps={goal_steps}: must be >= 1")
+    return [goal_episode(env, s, goal_steps) for s in episode_seeds(seed, episodes)]
+
+
+def moving_episodes(env: Env, seed: int, episodes: int, goal_steps: int = GOAL_STEPS) -> list[GoalEpisode]:
+    """The first `episodes` block-moving episodes of `seed`'s stream (`cape eval mpc --moving-only`): the
+    goals an expert demonstration gives, which the straight line rarely reaches. The stream is
+    `make_episodes`'s, so these are exactly the moving subset of a long enough plain run of the same seed."""
+    if goal_steps < 1:
+        raise ValueError(f"goal_steps={goal_steps}: must be >= 1")
+    limit = MOVING_DRAWS * episodes
     out = []
-    for s in episode_seeds(seed, episodes):
-        traj = env.scripted_episode(s, goal_steps)
-        start, goal = traj.state_at(env, 0), traj.state_at(env, -1)
-        env.set_state(goal)
-        goal_frame = env.render()
-        error = float(np.abs(goal_frame.astype(np.int16) - traj.frames[-1].astype(np.int16)).max())
-        out.append(GoalEpisode(start, goal, goal_frame, traj.actions, env.objects_moved(start, goal), error))
-    return out
+    for s in episode_seeds(seed, limit):
+        ep = goal_episode(env, s, goal_steps)
+        out += [ep] if ep.block_moving else []
+        if len(out) == episodes:
+            return out
+    raise ValueError(f"only {len(out)} of {limit} episodes of seed {seed} move the task's objects "
+                     f"(--goal-steps {goal_steps}): ask for fewer or use longer goals")
+
+
+def goal_episode(env: Env, seed: np.random.SeedSequence, goal_steps: int) -> GoalEpisode:
+    """One episode: start = the first state of the scripted trajectory from `seed`, goal = its last."""
+    traj = env.scripted_episode(seed, goal_steps)
+    start, goal = traj.state_at(env, 0), traj.state_at(env, -1)
+    env.set_state(goal)
+    goal_frame = env.render()
+    error = float(np.abs(goal_frame.astype(np.int16) - traj.frames[-1].astype(np.int16)).max())
+    return GoalEpisode(start, goal, goal_frame, traj.actions, env.objects_moved(start, goal), error)

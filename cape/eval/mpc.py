@@ -30,7 +30,7 @@ from cape_client.mpc import success_rate
 
 from cape.envs import Env, get_env
 from cape.eval.cli_support import add_common_args, data_image_size, load_model, write_json
-from cape.eval.episodes import GOAL_STEPS, GoalEpisode, make_episodes, step_budget
+from cape.eval.episodes import GOAL_STEPS, GoalEpisode, make_episodes, moving_episodes, step_budget
 from cape.eval.policies import CapeMPC, MPCOptions, OracleMPC, Policy, Replay, spec_bounds
 from cape.eval.ranking import rank_costs
 from cape.eval.stats import mcnemar_p
@@ -76,6 +76,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-warm-start", action="store_true")
     p.add_argument("--goal-steps", type=int, default=GOAL_STEPS,
                    help="goal this many model steps ahead (default 5: DINO-WM's 25 env steps; 10 is harder)")
+    p.add_argument("--moving-only", action="store_true",
+                   help="evaluate only goals where the task's objects move (PushT: the block > 20 px or > pi/9), "
+                        "the first --episodes of them in the seed's stream, as expert-demo goals are")
     p.add_argument("--max-steps", type=int, default=None, help="budget in model steps (default: 3x --goal-steps)")
     p.add_argument("--oracle", action="store_true",
                    help="also run the ceiling: the same CEM with the real simulator as world model")
@@ -201,7 +204,8 @@ def run(args: argparse.Namespace) -> int:
     args.space = args.space or model_default_space(model.config)
     opts = options_from(args)
     env = get_env(args.env)(data_image_size(model, args.image_size))
-    episodes = make_episodes(env, args.seed, args.episodes, args.goal_steps)
+    episodes = (moving_episodes if args.moving_only else make_episodes)(env, args.seed, args.episodes,
+                                                                         args.goal_steps)
     gif_frames: list[np.ndarray] = []
     bounds = spec_bounds(env.spec)
     cape = evaluate(env, episodes, CapeMPC(model, opts, args.seed, bounds), "cape", args.max_steps,
@@ -228,7 +232,9 @@ def print_report(env: Env, episodes: list[GoalEpisode], opts: MPCOptions, cape: 
                  base: dict[str, MethodResult], variants: list[tuple[MPCOptions, MethodResult]],
                  args: argparse.Namespace) -> None:
     moving, headline = [e.block_moving for e in episodes], env.spec.headline_error
-    print(f"{env.spec.title} closed-loop MPC: {len(episodes)} episodes (seed {args.seed}), goal {args.goal_steps} "
+    only = " block-moving" if args.moving_only else ""
+    print(f"{env.spec.title} closed-loop MPC: {len(episodes)}{only} episodes (seed {args.seed}), goal "
+          f"{args.goal_steps} "
           f"model steps ({args.goal_steps * env.hold_steps} env steps) along a held-out trajectory, budget "
           f"{args.max_steps} model steps; success = reached at any step")
     rows = [(f"CAPE ({opts.label()})", cape)] + [(n.replace("_", " "), r) for n, r in base.items()]
@@ -274,6 +280,7 @@ def report(env: Env, episodes: list[GoalEpisode], opts: MPCOptions, cape: Method
         "plan_ms_per_plan": cape.ms_per_plan(), "options": asdict(opts),
         "oracle_options": asdict(oracle_options(opts, args)) if "oracle" in base else None,
         "protocol": {"seed": args.seed, "goal_steps": args.goal_steps, "stride": env.hold_steps,
+                     "moving_only": args.moving_only,
                      "max_steps": args.max_steps, "success": "reached at any model step",
                      "checkpoint": str(args.checkpoint),
                      "max_goal_frame_error": max((e.frame_error for e in episodes), default=0.0)},

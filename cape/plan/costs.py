@@ -8,7 +8,8 @@ reduced over them by a cost MODE:
   1 - cos of the decoder's outputs z before g; "state", the weighted squared distance of the state head's
   standardised features (models trained with --state-weight); "dynamics", the state read from the current
   frame rolled out by the dynamics head (cape.dynamics; models fitted with `cape fit-dynamics`), against the
-  goal frame's state, by the head's frame's distance.
+  goal frame's state, by the head's frame's distance; "pixels", the mean squared error of the frames the frame
+  decoder redraws from the predictions and from the goal's token (models trained with --recon-weight).
 
 Every consumer takes its choices from these registries: `CEMConfig`'s checks, the CLI choices, the
 evaluations and the server (whose wire names, `cape_client.wire.CostMode`/`CostSpace`, are checked against
@@ -118,6 +119,11 @@ register_space("dynamics", CostMetric(lambda m, z: m.read_pose(z), lambda m, s, 
                                       available=lambda c: bool(c.dynamics_frame),
                                       predict=lambda m, ctx, cand: m.predict_pose(ctx, cand),
                                       max_horizon=lambda c: MAX_ROLLOUT))
+
+register_space("pixels", CostMetric(lambda m, z: m.reconstruct(z).flatten(-3),
+                                    lambda m, x, g: ((x - g) ** 2).mean(-1),
+                                    lambda c: (3 * c.recon_size ** 2, "3 x recon_size^2 pixels"),
+                                    available=lambda c: bool(c.recon_size)))
 
 
 def check_name(kind: str, name: str, registry: Mapping[str, object]) -> None:

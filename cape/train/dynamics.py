@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from cape.data.format import Dataset
+from cape.data.robot_state import action_explained
 from cape.data.split import split_episodes
 from cape.dynamics import frame_for
 from cape.errors import CapeInputError
@@ -27,7 +28,8 @@ from cape.loss import dynamics_loss
 from cape.model import CapeModel
 from cape.state import dataset_state_names, state_from_features
 
-__all__ = ["DynamicsFitConfig", "Transitions", "fit_dynamics", "rollout_windows", "transitions", "with_dynamics_head"]
+__all__ = ["DynamicsFitConfig", "Transitions", "check_sees_objects", "fit_dynamics", "rollout_windows", "transitions",
+           "with_dynamics_head"]
 
 
 @dataclass(frozen=True)
@@ -43,6 +45,8 @@ class DynamicsFitConfig:
     val_fraction: float = 0.1  # held-out episodes, split as `cape train` splits them
     val_every: int = 500
     seed: int = 0
+    # fit over a state that is the robot's own (cape.data.robot_state) all the same: it plans the straight line
+    allow_robot_state: bool = False
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch", "horizon", "hidden", "layers", "val_every"):
@@ -110,11 +114,25 @@ def transitions(datasets: Sequence[Dataset]) -> Transitions:
                        names, parts[0].meta.info.get("generator"))
 
 
+def check_sees_objects(data: Transitions) -> None:
+    """CapeInputError when the state is the robot's own (every dimension's step linear in the action)."""
+    explained = action_explained(data.state.numpy(), data.actions.numpy(), data.episode_ends, data.names)
+    if explained.robot_only:
+        raise CapeInputError(
+            f"the state {list(data.names)} is the robot's own: a linear map of the action explains each step "
+            f"(R² {explained.describe()}), so no object is in it. A dynamics head over it plans the robot "
+            "straight to where the goal frame has it, whatever the objects do. Plan from pixels instead (the "
+            "model's latent space; `cape train --recon-weight W` teaches its tokens the objects), or pass "
+            "--allow-robot-state to fit it anyway", "data")
+
+
 def fit_dynamics(model: CapeModel, datasets: Sequence[Dataset],
                  cfg: DynamicsFitConfig | None = None) -> tuple[CapeModel, list[dict]]:
     """-> (`model` with a dynamics head fitted on the datasets' states, the log: one row per validation)."""
     cfg = cfg or DynamicsFitConfig()
     data = transitions(datasets)
+    if not cfg.allow_robot_state:
+        check_sees_objects(data)
     torch.manual_seed(cfg.seed)  # the new head's initial weights: the same fit gives the same head
     model = with_dynamics_head(model, data.names, cfg, data.generator)
     split = split_episodes(len(data.episode_ends), cfg.val_fraction, seed=cfg.seed)

@@ -1,4 +1,4 @@
-"""`--init`: whether the checkpoint's action statistics fit the new data.
+"""`--init`: whether the checkpoint's action statistics fit the new data, and the heads it gains.
 
 A fine-tuned model keeps the statistics its action embedding was learned in. On data whose actions are on
 another scale (a std of 34 against the checkpoint's 154) every action looks ~4x smaller to the model than
@@ -8,6 +8,9 @@ in its training; the trainer then says so, and `--renormalize-actions` takes the
 from __future__ import annotations
 
 import numpy as np
+
+from cape.config import CapeConfig
+from cape.model import CapeModel
 
 STATS_FACTOR = 2.0  # a std ratio (either way), or 1 + a mean shift in checkpoint stds, beyond this warns
 
@@ -32,3 +35,15 @@ def stats_warning(init: str, old: tuple[np.ndarray, np.ndarray], new: tuple[np.n
 
 def _fmt(x: np.ndarray) -> str:
     return "[" + ", ".join(f"{v:.3g}" for v in np.asarray(x, dtype=np.float64)) + "]"
+
+
+def with_heads(model: CapeModel, config: CapeConfig) -> CapeModel:
+    """A copy of `model` under `config`, which adds heads (a state head, a frame decoder): every weight the two
+    configs share is kept bit for bit, the new heads start untrained; statistics, contract and info come along."""
+    out = CapeModel(config)
+    own = out.state_dict()
+    kept = {k: v for k, v in model.state_dict().items() if k in own and own[k].shape == v.shape}
+    out.load_state_dict(kept, strict=False)
+    out.set_action_contract(model.action_contract)
+    out.checkpoint_info = getattr(model, "checkpoint_info", None)
+    return out.train()

@@ -26,6 +26,7 @@ from cape.checkpoint import load_checkpoint
 from cape.config import CapeConfig
 from cape.contract import dataset_contract
 from cape.data.format import Dataset, open_dataset
+from cape.data.robot_state import action_explained
 from cape.data.sampler import GroupSampler, SamplerConfig
 from cape.data.split import Split, action_stats, split_episodes
 from cape.errors import CapeInputError
@@ -33,8 +34,9 @@ from cape.eval.retrieval import retrieval_eval
 from cape.loss import LossConfig, goal_convergent_loss
 from cape.model import CapeModel
 from cape.progress import progress_bar
-from cape.train.fine_tune import stats_warning
+from cape.train.fine_tune import stats_warning, with_heads
 from cape.train.forward import BranchForward, BranchInputs, branch_inputs
+from cape.train.frame_targets import FrameTargets
 from cape.train.hard_negatives import PushTHardNegatives
 from cape.train.run_folder import CURVE_FILE, LOG_FILE, MODEL_FILE, trim_log
 from cape.train.state import TRAIN_STATE, check_resume, load_train_state, save_pair
@@ -67,6 +69,10 @@ class TrainConfig:
     state_weight: float = 0.0
     state_derived: bool = True  # also regress the generator's derived state features (PushT: T keypoints)
     hard_negatives: bool = False  # PushT: target frames re-rendered with the block perturbed, as negatives
+    # Weight of the frame reconstruction (cape/train/frame_targets.py): pixels only; needs a model with a frame
+    # decoder (`recon_size`, added to an --init checkpoint that has none); 0 = none.
+    recon_weight: float = 0.0
+    recon_size: int = 32  # side of the redrawn frames when a decoder is added
     # predicted-state rows weigh 1 + w * (how far the non-pusher features move, over its mean): the rare pushes
     # that move the block count more than the many steps where it stays put (0 = every row alike)
     state_motion_weight: float = 0.0
@@ -80,6 +86,8 @@ class TrainConfig:
                              f"weight_decay={self.weight_decay} >= 0")
         if not 0.0 <= self.state_weight <= 100.0:
             raise ValueError(f"state_weight={self.state_weight}: must be in [0, 100]")
+        if not 0.0 <= self.recon_weight <= 100.0:
+            raise ValueError(f"recon_weight={self.recon_weight}: must be in [0, 100]")
         if not 0.0 <= self.state_motion_weight <= 100.0:
             raise ValueError(f"state_motion_weight={self.state_motion_weight}: must be in [0, 100]")
 
@@ -150,10 +158,21 @@ def resolve_start(out: Path, resume: bool, init: str | Path | None) -> StartingP
     return StartingPoint("scratch", None, f"a new model from the preset{nothing}")
 
 
-def fit_config_to_data(model_cfg: CapeConfig, ds: Dataset, state_names: tuple[str, ...] | None
-                       ) -> tuple[CapeConfig, list[str]]:
-    """A new model's config with the data's action space (and the state head's features): the preset's
-    are placeholders. Returns the config and one note per field changed, for the log."""
+def robot_state_note(ds: Dataset, names: tuple[str, ...]) -> str | None:
+    """A note for a state head over the robot's own state: a fine auxiliary, but it sees no object."""
+    explained = action_explained(np.asarray(ds.state), np.asarray(ds.actions), ds.episode_ends, names)
+    if not explained.robot_only:
+        return None
+    return (f"note: the state {list(names)} is the robot's own (each step linear in the action: R² "
+            f"{explained.describe()}); the state head learns the robot, not the objects, and `cape fit-dynamics` "
+            "refuses it: plan in the latent space (--recon-weight teaches the tokens the objects)")
+
+
+def fit_config_to_data(model_cfg: CapeConfig, ds: Dataset, state_names: tuple[str, ...] | None,
+                       recon_size: int = 0) -> tuple[CapeConfig, list[str]]:
+    """A model's config with the data's action space (and the heads the objective trains: the state head's
+    features, the frame decoder's size): the preset's are placeholders. Returns the config and one note per
+    field changed, for the log."""
     notes, fields = [], {}
     if (model_cfg.action_dim, model_cfg.action_names) != (ds.action_dim, ds.meta.action_names):
         notes.append(f"preset {model_cfg.name}: actions {list(model_cfg.action_names)} -> the data's "
@@ -162,6 +181,9 @@ def fit_config_to_data(model_cfg: CapeConfig, ds: Dataset, state_names: tuple[st
     if state_names is not None and tuple(model_cfg.state_features) != tuple(state_names):
         notes.append(f"state head on the data's {len(state_names)} features (--state-weight)")
         fields.update(state_features=state_names)
+    if recon_size and model_cfg.recon_size != recon_size:
+        notes.append(f"frame decoder redrawing {recon_size} px frames (--recon-weight)")
+        fields.update(recon_size=recon_size)
     return (model_cfg.replace(**fields) if fields else model_cfg), notes
 
 
@@ -197,12 +219,15 @@ class Trainer:
         self.split: Split = split_episodes(self.ds.num_episodes, cfg.val_fraction, seed=cfg.seed)
         self.targets = (StateTargets(self.ds, self.split.train, cfg.state_derived, cfg.state_motion_weight)
                         if cfg.state_weight > 0 else None)
+        if self.targets is not None and (seen := robot_state_note(self.ds, self.targets.state_names)):
+            self.notes.append(seen)
 
     def _build_training(self) -> None:
         """Frames, sampler, loss and optimizer for the built model; a resumed run's optimizer state and step."""
         cfg, model_cfg = self.cfg, self.model.config  # a resumed or fine-tuned model brings its own config
         self.frames = FrameSource(self.model, self.ds)
         self.hard = PushTHardNegatives(self.ds, cfg.seed) if cfg.hard_negatives else None
+        self.frame_targets = self._frame_targets()
         if self.hard is not None and self.frames.features:
             raise CapeInputError("--hard-negatives renders new frames every step: use a trainable encoder (demo "
                                  "preset), not a frozen feature cache", "hard_negatives")
@@ -215,6 +240,15 @@ class Trainer:
         if self.start.source == "resume" and (self.out / TRAIN_STATE).exists():
             self.step, self.history = load_train_state(self.out / TRAIN_STATE, self.opt)
         self.forward = self._wrap(BranchForward(self.model))
+
+    def _frame_targets(self) -> FrameTargets | None:
+        """Every frame at the decoder's side, with the encoder's pixel normalisation (with --recon-weight)."""
+        size = self.model.config.recon_size
+        if not self.recon_size:
+            return None
+        frames = torch.from_numpy(self.ds.all_frames())
+        small = torch.cat([resize_frames(frames[i:i + 1024], size) for i in range(0, len(frames), 1024)])
+        return FrameTargets(small, self.model.encoder.mean, self.model.encoder.std)
 
     def _prepare_resume(self) -> None:
         """Rank 0 finishes or drops an interrupted save (and trims the log to it) before any rank reads the pair."""
@@ -242,7 +276,8 @@ class Trainer:
             return load_checkpoint(self.start.path, pretrained_encoder=pretrained).train()
         if self.start.source == "init":
             return self._fine_tune_from(self.start.path, pretrained)
-        model_cfg, notes = fit_config_to_data(model_cfg, self.ds, self.targets.names if self.targets else None)
+        model_cfg, notes = fit_config_to_data(model_cfg, self.ds, self.targets.names if self.targets else None,
+                                              self.recon_size)
         self.notes += [f"config: {line}" for line in notes]
         model = CapeModel(model_cfg, pretrained=pretrained)
         mean, std = action_stats(self.ds, self.split.train)
@@ -256,14 +291,34 @@ class Trainer:
         if not path.is_file():
             raise CapeInputError(f"--init {path}: no such checkpoint file", "init")
         model = load_checkpoint(path, pretrained_encoder=pretrained).train()
-        if self.targets is not None and model.config.state_features != self.targets.names:
+        names = self.targets.names if self.targets is not None else None
+        if names is not None and model.config.state_features not in ((), names):
             raise CapeInputError(f"--init {path} has state head {list(model.config.state_features)}, the data's "
-                                 f"state features are {list(self.targets.names)}: train from scratch", "init")
+                                 f"state features are {list(names)}: train from scratch", "init")
         if model.config.action_dim != self.ds.action_dim:
             raise CapeInputError(f"--init {path} takes {model.config.action_dim}-dim actions, the dataset has "
                                  f"{self.ds.action_dim}: fine-tune on data with the same action space", "init")
+        model = self._add_heads(model, names)
         self._fit_action_stats(model, path)
         return model
+
+    def _add_heads(self, model: CapeModel, names: tuple[str, ...] | None) -> CapeModel:
+        """The --init model with the heads this run's objective trains and it lacks (a state head, a decoder)."""
+        changes = {"state_features": names} if names is not None and not model.config.state_features else {}
+        if self.recon_size and model.config.recon_size != self.recon_size:
+            changes["recon_size"] = self.recon_size
+        if not changes:
+            return model
+        self.notes.append(f"config: --init gains {', '.join(changes)} (new heads, every other weight kept)")
+        model = with_heads(model, model.config.replace(**changes))
+        if "state_features" in changes:
+            model.set_state_stats(torch.from_numpy(self.targets.mean), torch.from_numpy(self.targets.std))
+        return model
+
+    @property
+    def recon_size(self) -> int:
+        """The frame decoder's side this run trains (0: no reconstruction loss)."""
+        return self.cfg.recon_size if self.cfg.recon_weight > 0 else 0
 
     def _fit_action_stats(self, model: CapeModel, path: Path) -> None:
         """Keep the checkpoint's action statistics (warning when the data's are far off), or adopt the data's."""
@@ -303,6 +358,10 @@ class Trainer:
             aux, logs = self.targets.loss(self.model.state_head, batch.frame_index.reshape(-1),
                                           inputs.lengths.reshape(-1), state, z)
             loss = loss + cfg.state_weight * aux
+        if self.frame_targets is not None:
+            aux, drawn = self.frame_targets.loss(self.model.reconstruct, batch.frame_index.reshape(-1),
+                                                 inputs.lengths.reshape(-1), state, z)
+            loss, logs = loss + cfg.recon_weight * aux, {**logs, **drawn}
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)

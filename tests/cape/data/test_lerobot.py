@@ -46,14 +46,15 @@ def action_of(ep: int, t: int) -> list[float]:
     return [float(ep), float(t), 0.5 * t]
 
 
-def write_lerobot(root: Path, episodes_meta: bool = True, files: tuple[tuple[int, ...], ...] = ((0, 1, 2),)) -> None:
+def write_lerobot(root: Path, episodes_meta: bool = True, files: tuple[tuple[int, ...], ...] = ((0, 1, 2),),
+                  state_names: object = None) -> None:
     """`files` groups episodes into data files (and their videos): file i holds episodes files[i]."""
     info = {"codebase_version": "v3.0", "fps": FPS, "total_episodes": len(LENGTHS),
             "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
             "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
             "features": {**{k: {"dtype": "video", "shape": [3, H, W], "names": ["c", "h", "w"]} for k in CAMERAS},
                          "action": {"dtype": "float32", "shape": [3], "names": ["x", "y", "z"]},
-                         "observation.state": {"dtype": "float32", "shape": [2], "names": None}}}
+                         "observation.state": {"dtype": "float32", "shape": [2], "names": state_names}}}
     (root / "meta").mkdir(parents=True)
     (root / "meta" / "info.json").write_text(json.dumps(info))
     # Wider than the actions (max [2, 10, 5]): the contract's bounds must come from here, not the data.
@@ -114,7 +115,8 @@ def lerobot_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_import_with_episode_index(lerobot_root: Path, tmp_path: Path) -> None:
     spec = LeRobotImport(lerobot_root, image_size=32, state_key="observation.state")
     stats = import_lerobot(spec, tmp_path / "out.safetensors")
-    assert stats == {"episodes": 3, "frames": sum(LENGTHS), "camera": CAMERAS[0], "skipped": 0}
+    assert stats == {"episodes": 3, "frames": sum(LENGTHS), "camera": CAMERAS[0], "skipped": 0,
+                     "state_key": "observation.state", "state_names": ["state_0", "state_1"], "actions": None}
     ds = open_dataset(tmp_path / "out.safetensors")
     assert ds.num_episodes == 3 and ds.frame_shape == (32, 32, 3)
     assert ds.meta.action_names == ("x", "y", "z") and ds.meta.fps == FPS
@@ -129,7 +131,7 @@ def test_import_with_episode_index(lerobot_root: Path, tmp_path: Path) -> None:
 
 
 def test_import_other_camera_stride_and_max_episodes(lerobot_root: Path, tmp_path: Path) -> None:
-    spec = LeRobotImport(lerobot_root, camera=CAMERAS[1], image_size=16, stride=2, max_episodes=2)
+    spec = LeRobotImport(lerobot_root, camera=CAMERAS[1], image_size=16, stride=2, max_episodes=2, state_key=None)
     stats = import_lerobot(spec, tmp_path / "out.safetensors")
     ds = open_dataset(tmp_path / "out.safetensors")
     assert stats["episodes"] == 2 and stats["camera"] == CAMERAS[1]
@@ -223,3 +225,47 @@ def test_corrupt_stats_json_is_named(lerobot_root: Path, tmp_path: Path) -> None
     (root / "meta" / "stats.json").write_text("{not json")
     with pytest.raises(DatasetError, match=r"stats\.json is not valid JSON"):
         import_lerobot(LeRobotImport(root=root, image_size=16), tmp_path / "out.safetensors")
+
+
+def test_the_state_is_imported_by_default_with_its_names(tmp_path: Path) -> None:
+    """lerobot/pusht names its state {"motors": [...]}: the names are kept, and the state is the robot's."""
+    root = tmp_path / "ds"
+    write_lerobot(root, state_names={"motors": ["pusher_x", "pusher_angle"]})
+    stats = import_lerobot(LeRobotImport(root, image_size=16), tmp_path / "out.safetensors")
+    ds = open_dataset(tmp_path / "out.safetensors")
+    assert stats["state_key"] == "observation.state" and ds.state is not None
+    assert ds.meta.info["state_names"] == ["pusher_x", "pusher_angle"] and ds.meta.info["state_view"] == "agent"
+    from cape.state import state_feature_names
+
+    assert state_feature_names(tuple(ds.meta.info["state_names"])) == (  # an angle is sin/cos-encoded by name
+        "pusher_x", "sin(pusher_angle)", "cos(pusher_angle)")
+
+
+def test_a_named_state_column_that_is_absent_is_an_error(lerobot_root: Path, tmp_path: Path) -> None:
+    with pytest.raises(DatasetError, match=r"state column 'observation.joints' is not among.*--no-state"):
+        import_lerobot(LeRobotImport(lerobot_root, state_key="observation.joints"), tmp_path / "x.safetensors")
+
+
+def test_cli_actions_kind_and_no_state(lerobot_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "rel.safetensors"
+    assert main(["data", "lerobot", str(lerobot_root), "--out", str(out), "--image-size", "16",
+                 "--actions", "relative"]) == 0
+    printed = capsys.readouterr()
+    assert "state: observation.state ['state_0', 'state_1']" in printed.out and "--actions" not in printed.err
+    assert open_dataset(out).meta.action_relative is True
+    assert main(["data", "lerobot", str(lerobot_root), "--out", str(out), "--image-size", "16", "--no-state"]) == 0
+    printed = capsys.readouterr()
+    assert open_dataset(out).state is None and open_dataset(out).meta.action_relative is None
+    assert "state: none" in printed.out and "pass --actions relative|absolute" in printed.err
+
+
+def test_a_v21_dataset_names_its_layout_and_the_converter(tmp_path: Path) -> None:
+    root = tmp_path / "v21"
+    (root / "meta").mkdir(parents=True)
+    (root / "meta" / "info.json").write_text(json.dumps({"codebase_version": "v2.1", "fps": FPS, "features": {
+        CAMERAS[0]: {"dtype": "video", "shape": [3, H, W]}, "action": {"dtype": "float32", "shape": [3]}}}))
+    path = root / "data" / "chunk-000" / "episode_000000.parquet"
+    path.parent.mkdir(parents=True)
+    pq.write_table(pa.table({"episode_index": [0, 0], "action": [[0.0] * 3, [1.0] * 3]}), path)
+    with pytest.raises(DatasetError, match=r"LeRobot v2\.x dataset.*convert_dataset_v21_to_v30"):
+        import_lerobot(LeRobotImport(root, image_size=16), tmp_path / "x.safetensors")

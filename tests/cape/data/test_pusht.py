@@ -72,3 +72,23 @@ def test_cli_pusht(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert ds.num_episodes == 4 and ds.frame_shape == (96, 96, 3) and ds.meta.action_names == ACTION_NAMES
     assert ds.episode(0).actions.shape == (40, 2) and ds.state is not None and ds.meta.frame_stride == 5
     assert 0.0 <= ds.meta.info["block_moving_share"] <= 1.0
+
+
+def test_agent_state_data_holds_no_block_column(tmp_path: Path) -> None:
+    """`--state agent`: the pusher's xy alone, as lerobot/pusht records it; frames and actions as `full`'s."""
+    full, agent = tmp_path / "full.safetensors", tmp_path / "agent.safetensors"
+    for path, view in ((full, "full"), (agent, "agent")):
+        assert main(["data", "pusht", "--episodes", "3", "--seed", "1", "--steps", "6", "--image-size", "32",
+                     "--out", str(path), "--workers", "1", "--state", view]) == 0
+    a, f = open_dataset(agent), open_dataset(full)
+    assert a.meta.info["state_names"] == ["agent_x", "agent_y"] and a.meta.info["state_view"] == "agent"
+    assert a.state is not None and a.state.shape == (a.num_frames, 2)
+    assert not any("block" in n for n in a.meta.info["state_names"])
+    np.testing.assert_array_equal(a.state, f.state[:, :2])
+    np.testing.assert_array_equal(a.all_frames(), f.all_frames())
+    np.testing.assert_array_equal(a.actions, f.actions)
+
+
+def test_an_unknown_state_view_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(SystemExit):
+        main(["data", "pusht", "--episodes", "1", "--out", str(tmp_path / "x.safetensors"), "--state", "block"])

@@ -101,3 +101,25 @@ def test_variant_grid_and_cost_space(tiny_checkpoint: Path) -> None:
         mpc = CapeMPC(model, MPCOptions(space=space), seed=0)
         mpc.reset(make_episodes(PushT(image_size=32), 3, 1)[0])
         assert mpc.goal.shape == (1, dim) and mpc.config(0).space == space
+
+
+def test_moving_only_episodes_are_the_moving_subset_of_the_stream(sim: PushT) -> None:
+    from cape.eval.episodes import make_episodes, moving_episodes
+
+    moving = moving_episodes(sim, seed=3, episodes=4)
+    plain = [e for e in make_episodes(sim, seed=3, episodes=40) if e.block_moving][:4]
+    assert len(moving) == 4 and all(e.block_moving for e in moving)
+    for a, b in zip(moving, plain, strict=True):
+        np.testing.assert_array_equal(a.start.vector, b.start.vector)
+        np.testing.assert_array_equal(a.recorded, b.recorded)
+
+
+def test_moving_only_cli_reports_only_moving_goals(tiny_checkpoint: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "m.json"
+    assert main(["eval", "mpc", "--env", "pusht", "--checkpoint", str(tiny_checkpoint), "--episodes", "2",
+                 "--samples", "8", "--iterations", "1", "--elites", "2", "--max-steps", "2", "--moving-only",
+                 "--json", str(out), "--threads", "1"]) == 0
+    assert "2 block-moving episodes" in capsys.readouterr().out
+    data = json.loads(out.read_text())
+    assert data["block_moving"]["episodes"] == 2 and data["protocol"]["moving_only"] is True
+    assert all(e["block_moving"] for e in data["per_episode"])

@@ -1,0 +1,41 @@
+"""The frame decoder: a head that redraws the frame a token describes.
+
+The frame decoder redraws the frame from a state token, or from a predicted token the frame the actions lead
+to (PlaNet's and Dreamer's reconstruction auxiliary). A contrastive objective keeps only what tells futures
+apart; redrawing the frame makes an encoder trained from scratch keep every object in view, and redrawing the
+predicted frames makes the decoder learn how the actions move them. It learns from pixels alone.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from cape.config import CapeConfig
+
+__all__ = ["FrameDecoder"]
+
+
+class FrameDecoder(nn.Module):
+    """z (..., d) -> (..., 3, S, S), S = `recon_size`: the frame in the encoder's normalised pixels.
+
+    A linear map to a 4 x 4 grid of `recon_width` channels, then one transposed conv per doubling, the
+    channels halved each time; the last doubling draws the 3 colour channels.
+    """
+
+    def __init__(self, cfg: CapeConfig) -> None:
+        super().__init__()
+        width, stages = cfg.recon_width, cfg.recon_stages
+        self.width = width
+        self.grid = nn.Linear(cfg.d_model, width * 16)
+        layers: list[nn.Module] = []
+        for i in range(stages):
+            c_in, c_out = width >> i, (3 if i == stages - 1 else width >> (i + 1))
+            layers += [nn.GELU(), nn.ConvTranspose2d(c_in, c_out, kernel_size=4, stride=2, padding=1)]
+        self.up = nn.Sequential(*layers)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        lead = z.shape[:-1]
+        x = self.grid(z.reshape(-1, z.shape[-1])).view(-1, self.width, 4, 4)
+        x = self.up(x)
+        return x.view(*lead, *x.shape[1:])

@@ -1,0 +1,75 @@
+"""The frame decoder: `--recon-weight` trains it from pixels alone, `--init` gains it, CEM plans with it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cape import CapeConfig, CapeModel, load_checkpoint, save_checkpoint
+from cape.errors import CapeInputError
+from cape.plan.cem import CEMConfig, goal_tokens, model_spaces, plan
+from cape.train.trainer import TrainConfig, Trainer
+
+TINY = CapeConfig.preset("tiny")
+
+
+def _cfg(steps: int, recon: float, state: float = 0.0) -> TrainConfig:
+    return TrainConfig(steps=steps, n_group=4, group_size=8, lr=3e-3, warmup=10, log_every=1, val_every=10_000,
+                       ckpt_every=10_000, recon_weight=recon, recon_size=16, state_weight=state)
+
+
+def test_config_checks_the_decoder_size() -> None:
+    assert TINY.replace(recon_size=32).recon_stages == 3
+    for bad in (12, 4, 256):
+        with pytest.raises(ValueError, match="recon_size"):
+            TINY.replace(recon_size=bad)
+
+
+def test_decoder_shapes_and_a_model_without_one() -> None:
+    model = CapeModel(TINY.replace(recon_size=16))
+    assert model.reconstruct(torch.zeros(2, 5, TINY.d_model)).shape == (2, 5, 3, 16, 16)
+    with pytest.raises(CapeInputError, match="--recon-weight"):
+        CapeModel(TINY).reconstruct(torch.zeros(1, TINY.d_model))
+    assert "pixels" in model_spaces(model) and "pixels" not in model_spaces(CapeModel(TINY))
+
+
+def test_recon_loss_falls_and_the_decoder_is_saved(dot_data: Path, tmp_path: Path) -> None:
+    trainer = Trainer(TINY, dot_data, tmp_path, _cfg(80, 1.0), pretrained=False)
+    history = trainer.run(progress=False)
+    own, ahead = (np.array([r[k] for r in history]) for k in ("recon_loss", "recon_pred_loss"))
+    assert own[-10:].mean() < 0.5 * own[:10].mean() and ahead[-10:].mean() < 0.5 * ahead[:10].mean()
+    model = load_checkpoint(tmp_path / "model.safetensors")
+    assert model.config.recon_size == 16 and model.config.state_features == ()
+
+
+def test_init_gains_the_heads_and_keeps_every_other_weight(dot_state_data: Path, tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    source = CapeModel(TINY)
+    source.set_action_stats(torch.zeros(2), torch.full((2,), 2.0))
+    path = save_checkpoint(source, tmp_path / "src.safetensors")
+    trainer = Trainer(TINY, dot_state_data, tmp_path / "run", _cfg(1, 1.0, state=1.0), pretrained=False,
+                      init=path)
+    model = trainer.model
+    assert model.config.recon_size == 16 and model.config.state_features[:2] == ("dot_x", "dot_y")
+    assert any("gains state_features, recon_size" in n for n in trainer.notes)
+    new = model.state_dict()
+    for name, value in source.state_dict().items():  # before any step: the shared weights, bit for bit
+        assert torch.equal(new[name], value), name
+    assert torch.allclose(model.state_mean, torch.from_numpy(trainer.targets.mean))
+
+
+def test_plan_in_pixel_space() -> None:
+    torch.manual_seed(0)
+    model = CapeModel(TINY.replace(recon_size=16)).eval()
+    frames = torch.zeros(2, 16, 16, 3, dtype=torch.uint8)
+    with torch.no_grad():
+        ctx = model.context(frames)
+        goal = goal_tokens(model, model.context(frames + 100), "pixels")
+        assert goal.shape == (2, 3 * 16 * 16)
+        cfg = CEMConfig(horizon=3, samples=16, elites=4, iterations=2, space="pixels")
+        actions, info = plan(model, ctx, goal, cfg, seeds=[0, 1])
+    assert actions.shape == (2, 3, 2) and torch.isfinite(info.costs).all()
+    assert (info.costs[:, -1] <= info.costs[:, 0] + 1e-6).all()  # CEM keeps its best
