@@ -269,3 +269,33 @@ def test_a_v21_dataset_names_its_layout_and_the_converter(tmp_path: Path) -> Non
     pq.write_table(pa.table({"episode_index": [0, 0], "action": [[0.0] * 3, [1.0] * 3]}), path)
     with pytest.raises(DatasetError, match=r"LeRobot v2\.x dataset.*convert_dataset_v21_to_v30"):
         import_lerobot(LeRobotImport(root, image_size=16), tmp_path / "x.safetensors")
+
+
+def test_the_pixel_only_recipe_runs_on_an_imported_dataset(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A LeRobot user's path: import (state = the robot's own), train with the frame decoder and the robot-state
+    head, then fit-dynamics refuses that state and the model plans from pixels."""
+    import torch
+
+    from cape import load_checkpoint
+    from cape.plan.cem import CEMConfig, goal_tokens, model_default_space, plan
+
+    root, data, run = tmp_path / "ds", tmp_path / "imported.safetensors", tmp_path / "run"
+    write_lerobot(root, state_names={"motors": ["pusher_x", "pusher_y"]})
+    assert main(["data", "lerobot", str(root), "--out", str(data), "--image-size", "16", "--actions", "absolute"]) == 0
+    assert main(["train", "--preset", "tiny", "--data", str(data), "--out", str(run), "--steps", "2", "--n-group", "2",
+                 "--group-size", "4", "--recon-weight", "1", "--recon-size", "16", "--state-weight", "1",
+                 "--no-pretrained", "--val-every", "2", "--ckpt-every", "2"]) == 0
+    assert "is the robot's own" in capsys.readouterr().err
+    model = load_checkpoint(run / "model.safetensors")
+    assert model.config.state_features == ("pusher_x", "pusher_y") and model.config.recon_size == 16
+    assert model.action_contract is not None and model.action_contract.relative is False
+    assert main(["fit-dynamics", "--checkpoint", str(run / "model.safetensors"), "--data", str(data),
+                 "--out", str(tmp_path / "dyn.safetensors"), "--steps", "1"]) != 0
+    assert "robot's own" in capsys.readouterr().err and not (tmp_path / "dyn.safetensors").exists()
+    assert model_default_space(model.config) == "latent"
+    frames = torch.zeros(1, 16, 16, 3, dtype=torch.uint8)
+    with torch.no_grad():
+        goal = goal_tokens(model, model.context(frames + 50), "pixels")
+        actions, _ = plan(model, model.context(frames), goal, CEMConfig(horizon=2, samples=8, elites=2, iterations=1,
+                                                                       space="pixels"), seeds=[0])
+    assert actions.shape == (1, 2, 3) and torch.isfinite(actions).all()
