@@ -84,9 +84,13 @@ def dynamics_loss(head: torch.nn.Module, pred: torch.Tensor, target: torch.Tenso
     return (head.errors(pred, target) ** 2).mean()
 
 
-def recon_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-    """Frame reconstruction: pred, target (M, 3, S, S) normalised pixels; mask (M,) bool rows kept -> scalar MSE."""
-    err = ((pred.float() - target.float()) ** 2).flatten(1).mean(1)  # (M,)
+def recon_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None,
+               weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Frame reconstruction: pred, target (M, 3, S, S) normalised pixels; mask (M,) bool rows kept; weight
+    (M, 1, S, S) per-pixel weights -> scalar: each frame's (weighted) mean squared error, averaged."""
+    err = ((pred.float() - target.float()) ** 2).mean(1, keepdim=True)  # (M, 1, S, S)
+    w = torch.ones_like(err) if weight is None else weight.float()
+    per = (err * w).flatten(1).sum(1) / w.flatten(1).sum(1)  # (M,)
     if mask is not None:
-        err = err[mask]
-    return err.mean() if err.numel() else pred.sum() * 0.0
+        per = per[mask]
+    return per.mean() if per.numel() else pred.sum() * 0.0

@@ -3,6 +3,11 @@
 As for the state head (cape/train/state_targets.py), the state token of a branch's context frame f redraws f,
 and the prediction after the branch's j-th action (j = 1..length) redraws frame f + j: the decoder then
 learns how the actions move what is in view. Pixels only: no state column is read.
+
+In most robot frames the background fills nearly every pixel and never changes, so a plain mean squared error
+is met by drawing the average frame (the objects a blur). With `foreground` w > 0 a pixel weighs
+1 + w x its distance from the average frame of the data (in [0, 1] colour units): whatever moves — the robot,
+the objects — counts more, whatever it is. No knowledge of any object goes into it.
 """
 
 from __future__ import annotations
@@ -15,11 +20,24 @@ from cape.loss import recon_loss
 class FrameTargets:
     """The dataset's frames (N, S, S, 3) uint8 at the decoder's side S, normalised as the encoder's input."""
 
-    def __init__(self, frames: torch.Tensor, mean: tuple[float, ...], std: tuple[float, ...]) -> None:
-        """frames: (N, S, S, 3) uint8, the whole dataset at the decoder's side (uint8: a quarter of float's memory)."""
-        self.frames = frames
+    def __init__(self, frames: torch.Tensor, mean: tuple[float, ...], std: tuple[float, ...],
+                 foreground: float = 0.0) -> None:
+        """frames: (N, S, S, 3) uint8, the whole dataset at the decoder's side (uint8: a quarter of float's memory);
+        foreground: the weight of a pixel's distance from the average frame (0: every pixel alike)."""
+        self.frames, self.foreground = frames, foreground
         self.mean = torch.tensor(mean).view(1, 3, 1, 1)
         self.std = torch.tensor(std).view(1, 3, 1, 1)
+        total = torch.zeros(frames.shape[1:], dtype=torch.float64)
+        for i in range(0, len(frames), 4096):  # the average frame (S, S, 3) in [0, 1], without a float copy
+            total += frames[i:i + 4096].double().sum(0)
+        self.average = (total / max(len(frames), 1) / 255.0).float().permute(2, 0, 1)[None]  # (1, 3, S, S)
+
+    def weights(self, index: torch.Tensor) -> torch.Tensor | None:
+        """index: (M,) frame ids -> (M, 1, S, S) pixel weights, or None with `foreground` 0."""
+        if self.foreground <= 0:
+            return None
+        x = self.frames[index.cpu()].permute(0, 3, 1, 2).float() / 255.0
+        return 1.0 + self.foreground * (x - self.average).abs().mean(1, keepdim=True)
 
     def targets(self, index: torch.Tensor) -> torch.Tensor:
         """index: (M,) frame ids -> (M, 3, S, S) normalised pixels."""
@@ -33,7 +51,12 @@ class FrameTargets:
         frame_index = frame_index.cpu()
         ahead = (frame_index[:, None] + torch.arange(1, H + 1)).clamp(max=len(self.frames) - 1)  # (2B, H)
         valid = (torch.arange(H)[None] < lengths.cpu()[:, None]).flatten().to(dev)
-        own = recon_loss(draw(state), self.targets(frame_index).to(dev))
-        pred = recon_loss(draw(z.flatten(0, 1)), self.targets(ahead.flatten()).to(dev), valid)
+        own = recon_loss(draw(state), self.targets(frame_index).to(dev), None, _to(self.weights(frame_index), dev))
+        pred = recon_loss(draw(z.flatten(0, 1)), self.targets(ahead.flatten()).to(dev), valid,
+                          _to(self.weights(ahead.flatten()), dev))
         return (own + pred) / 2, {"recon_loss": own.item(), "recon_pred_loss": pred.item()}
 
+
+
+def _to(x: torch.Tensor | None, device: torch.device) -> torch.Tensor | None:
+    return None if x is None else x.to(device)

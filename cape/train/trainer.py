@@ -71,6 +71,8 @@ class TrainConfig:
     # decoder (`recon_size`, added to an --init checkpoint that has none); 0 = none.
     recon_weight: float = 0.0
     recon_size: int = 32  # side of the redrawn frames when a decoder is added
+    # a pixel weighs 1 + w x its distance from the data's average frame: what moves counts more (frame_targets)
+    recon_foreground: float = 0.0
     # predicted-state rows weigh 1 + w * (how far the non-pusher features move, over its mean): the rare pushes
     # that move the block count more than the many steps where it stays put (0 = every row alike)
     state_motion_weight: float = 0.0
@@ -84,8 +86,9 @@ class TrainConfig:
                              f"weight_decay={self.weight_decay} >= 0")
         if not 0.0 <= self.state_weight <= 100.0:
             raise ValueError(f"state_weight={self.state_weight}: must be in [0, 100]")
-        if not 0.0 <= self.recon_weight <= 100.0:
-            raise ValueError(f"recon_weight={self.recon_weight}: must be in [0, 100]")
+        if not 0.0 <= self.recon_weight <= 100.0 or not 0.0 <= self.recon_foreground <= 1000.0:
+            raise ValueError(f"recon_weight={self.recon_weight} must be in [0, 100], recon_foreground="
+                             f"{self.recon_foreground} in [0, 1000]")
         if not 0.0 <= self.state_motion_weight <= 100.0:
             raise ValueError(f"state_motion_weight={self.state_motion_weight}: must be in [0, 100]")
 
@@ -188,7 +191,7 @@ class Trainer:
             return None
         frames = torch.from_numpy(self.ds.all_frames())
         small = torch.cat([resize_frames(frames[i:i + 1024], size) for i in range(0, len(frames), 1024)])
-        return FrameTargets(small, self.model.encoder.mean, self.model.encoder.std)
+        return FrameTargets(small, self.model.encoder.mean, self.model.encoder.std, self.cfg.recon_foreground)
 
     def _prepare_resume(self) -> None:
         """Rank 0 finishes or drops an interrupted save (and trims the log to it) before any rank reads the pair."""

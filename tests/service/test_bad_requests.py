@@ -93,7 +93,7 @@ CASES: list[tuple[str, Callable[[list[str]], dict[str, Any]], int, str]] = [
     ("plan-elites-above-samples", plan(elites=20), 422, "elites"),
     ("plan-steps-above-horizon", plan(horizon=2, steps=3), 422, "steps"),
     ("plan-negative-seed", plan(seed=-1), 422, "seed"),
-    ("plan-unknown-space", plan(space="pixels"), 422, "space"),
+    ("plan-unknown-space", plan(space="voxels"), 422, "space"),
     ("plan-warm-start-shape", plan(horizon=2, warm_start=[[0.0, 0.0, 0.0]] * 2), 422, "warm_start"),
     ("plan-warm-start-nan-literal", raw("/v1/plan", '{"image": "{IMG}", "goal": "{IMG}", '
                                         '"warm_start": [[NaN, 0], [0, 0]]}'), 422, "warm_start.0.0"),

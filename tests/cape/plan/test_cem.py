@@ -193,7 +193,7 @@ def _field(exc: pytest.ExceptionInfo) -> str | None:
     ({"steps": 6, "horizon": 5}, "steps"),
     ({"cost": "mean"}, "cost"),
     ({"init_std": 0.0}, "init_std"),
-    ({"space": "pixels"}, "space"),
+    ({"space": "voxels"}, "space"),
 ])
 def test_bad_config_rejected(kwargs, field):
     with pytest.raises(CapeInputError) as exc:
