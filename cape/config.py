@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -58,6 +59,9 @@ class CapeConfig:
     # trained by `cape train --recon-weight W` so that tokens keep every object in view; 0 = no decoder.
     recon_size: int = 0
     recon_width: int = 64  # channels of its first (4 x 4) stage, halved at each doubling
+    # Patch decoder (cape.heads.PatchDecoder): each context token redraws its own patch of the recon_size
+    # frame, so the encoder keeps local shape (a T's bars) where the single state token cannot yet.
+    recon_patches: bool = False
 
     def __post_init__(self) -> None:
         _positive(self, "image_size", "encoder_dim", "d_model", "n_heads", "n_dec_layers",
@@ -79,6 +83,8 @@ class CapeConfig:
             self._check_dynamics()
         if self.recon_size:
             self._check_recon()
+        elif self.recon_patches:
+            raise ValueError("recon_patches needs a frame decoder: set recon_size (e.g. 32)")
         if self.encoder == "conv":
             self._check_conv()
         elif self.image_size % 14:
@@ -103,6 +109,9 @@ class CapeConfig:
         size, stages = self.recon_size, self.recon_stages
         if size < 8 or 4 * 2 ** stages != size:
             raise ValueError(f"recon_size={size}: must be 4 x a power of two, at least 8 (8, 16, 32, 64, ...)")
+        if self.recon_patches and (self.encoder != "conv" or size % math.isqrt(self.num_tokens)):
+            raise ValueError(f"recon_patches needs a conv encoder whose {self.num_tokens} tokens tile the "
+                             f"recon_size={size} frame")
         if size > 128 or self.recon_width < 2 ** stages:
             raise ValueError(f"recon_size={size} must be <= 128 and recon_width={self.recon_width} >= {2 ** stages} "
                              "(halved at each of its doublings)")

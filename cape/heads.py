@@ -1,4 +1,4 @@
-"""The frame decoder: a head that redraws the frame a token describes.
+"""The frame decoders: heads that redraw the frame a state token, or the context tokens, describe.
 
 The frame decoder redraws the frame from a state token, or from a predicted token the frame the actions lead
 to (PlaNet's and Dreamer's reconstruction auxiliary). A contrastive objective keeps only what tells futures
@@ -8,12 +8,14 @@ predicted frames makes the decoder learn how the actions move them. It learns fr
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 
 from cape.config import CapeConfig
 
-__all__ = ["FrameDecoder"]
+__all__ = ["FrameDecoder", "PatchDecoder"]
 
 
 class FrameDecoder(nn.Module):
@@ -39,3 +41,18 @@ class FrameDecoder(nn.Module):
         x = self.grid(z.reshape(-1, z.shape[-1])).view(-1, self.width, 4, 4)
         x = self.up(x)
         return x.view(*lead, *x.shape[1:])
+
+
+class PatchDecoder(nn.Module):
+    """Context tokens (B, T, d), T = g x g -> (B, 3, S, S): each token's linear map to its own S/g x S/g patch."""
+
+    def __init__(self, cfg: CapeConfig) -> None:
+        super().__init__()
+        self.grid = math.isqrt(cfg.num_tokens)
+        self.patch = cfg.recon_size // self.grid
+        self.draw = nn.Linear(cfg.d_model, 3 * self.patch ** 2)
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        B, g, p = tokens.shape[0], self.grid, self.patch
+        x = self.draw(tokens).view(B, g, g, 3, p, p)  # token (row, col) -> its patch
+        return x.permute(0, 3, 1, 4, 2, 5).reshape(B, 3, g * p, g * p)

@@ -32,7 +32,7 @@ from cape.contract import ActionContract
 from cape.dynamics import MAX_ROLLOUT, StateDynamics
 from cape.encoders import build_encoder
 from cape.errors import CapeInputError
-from cape.heads import FrameDecoder
+from cape.heads import FrameDecoder, PatchDecoder
 from cape.state import state_from_features
 
 KV = tuple[torch.Tensor, torch.Tensor]
@@ -243,6 +243,8 @@ class CapeModel(nn.Module):
                                           cfg.dynamics_hidden, cfg.dynamics_layers)
         if cfg.recon_size:  # frame decoder: redraws the frame a token describes (`cape train --recon-weight`)
             self.recon = FrameDecoder(cfg)
+        if cfg.recon_patches:  # and each context token its own patch of it
+            self.recon_patches = PatchDecoder(cfg)
         self.register_buffer("action_mean", torch.zeros(cfg.action_dim))
         self.register_buffer("action_std", torch.ones(cfg.action_dim))
         self.register_buffer("pixel_mean", torch.tensor(self.encoder.mean).view(1, 3, 1, 1), persistent=False)

@@ -33,6 +33,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "future frame from its prediction (pixels only; 0 = none)")
     p.add_argument("--recon-size", type=int, default=None, metavar="PX",
                    help="side of the frames the decoder redraws (4 x a power of two; default 32)")
+    p.add_argument("--recon-patches", action="store_true",
+                   help="with --recon-weight: also each context token redraws its own patch of the frame, so the "
+                        "encoder keeps local shape (the state token then gathers it)")
     p.add_argument("--recon-foreground", type=float, default=0.0, metavar="W",
                    help="with --recon-weight: a pixel weighs 1 + W x its distance from the data's average frame, "
                         "so the robot and the objects count more than the still background (0 = all alike)")
@@ -83,6 +86,7 @@ def _train(args: argparse.Namespace) -> int:
                       state_weight=args.state_weight, state_derived=not args.no_derived_state,
                       hard_negatives=args.hard_negatives, state_motion_weight=args.state_motion_weight,
                       recon_weight=args.recon_weight, recon_foreground=args.recon_foreground,
+                      recon_patches=args.recon_patches,
                       **({} if args.recon_size is None else {"recon_size": args.recon_size}))
     trainer = Trainer(model_cfg, args.data, args.out, cfg, resume=args.resume, pretrained=not args.no_pretrained,
                       metadata={"init": args.init,

@@ -57,12 +57,13 @@ def branch_inputs(context: torch.Tensor, window: torch.Tensor, offsets: torch.Te
 
 
 class BranchForward(nn.Module):
-    """(inputs) -> (u, swap, state, z, hard), a tuple so DDP sees the tensors:
+    """(inputs) -> (u, swap, state, z, hard, tokens), a tuple so DDP sees the tensors:
 
     u (2, B, p): the projected final prediction (or state) of each branch; swap (2, B, p): the same for
     the swapped-action twins; state (2B, d): empty-action state tokens of the branch contexts, branch-major;
     z (2B, H, d): the predicted tokens after each of the branch's actions (for the state loss);
-    hard (B, p): the projected state tokens of the hard-negative frames, or (0, p) without them.
+    hard (B, p): the projected state tokens of the hard-negative frames, or (0, p) without them;
+    tokens (2B, T, d): the branch contexts' tokens c_t (for the patch decoder).
     """
 
     def __init__(self, model: CapeModel) -> None:
@@ -79,7 +80,7 @@ class BranchForward(nn.Module):
         u = self._final(z, lengths, state)
         s = self._final(m.predict(ctx, x.swapped.reshape(two * B, H, A)), lengths, state)
         hard = m.project(m.encode_state(m.context(x.hard))) if x.hard is not None else u.new_zeros(0, m.config.proj_dim)
-        return m.project(u).view(two, B, -1), m.project(s).view(two, B, -1), state, z, hard
+        return m.project(u).view(two, B, -1), m.project(s).view(two, B, -1), state, z, hard, ctx.tokens
 
     @staticmethod
     def _final(z: torch.Tensor, lengths: torch.Tensor, state: torch.Tensor) -> torch.Tensor:

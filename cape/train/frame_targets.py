@@ -56,6 +56,13 @@ class FrameTargets:
                           _to(self.weights(ahead.flatten()), dev))
         return (own + pred) / 2, {"recon_loss": own.item(), "recon_pred_loss": pred.item()}
 
+    def patch_loss(self, draw: torch.nn.Module, frame_index: torch.Tensor, tokens: torch.Tensor
+                   ) -> tuple[torch.Tensor, dict[str, float]]:
+        """frame_index: (2B,) branch context frames; tokens: (2B, T, d) their context tokens."""
+        dev = tokens.device
+        loss = recon_loss(draw(tokens), self.targets(frame_index).to(dev), None, _to(self.weights(frame_index), dev))
+        return loss, {"recon_patch_loss": loss.item()}
+
 
 
 def _to(x: torch.Tensor | None, device: torch.device) -> torch.Tensor | None:

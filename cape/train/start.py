@@ -56,7 +56,7 @@ def robot_state_note(ds: Dataset, names: tuple[str, ...]) -> str | None:
 
 
 def fit_config_to_data(model_cfg: CapeConfig, ds: Dataset, state_names: tuple[str, ...] | None,
-                       recon_size: int = 0) -> tuple[CapeConfig, list[str]]:
+                       recon_size: int = 0, recon_patches: bool = False) -> tuple[CapeConfig, list[str]]:
     """A model's config with the data's action space (and the heads the objective trains: the state head's
     features, the frame decoder's size): the preset's are placeholders. Returns the config and one note per
     field changed, for the log."""
@@ -71,4 +71,7 @@ def fit_config_to_data(model_cfg: CapeConfig, ds: Dataset, state_names: tuple[st
     if recon_size and model_cfg.recon_size != recon_size:
         notes.append(f"frame decoder redrawing {recon_size} px frames (--recon-weight)")
         fields.update(recon_size=recon_size)
+    if recon_size and recon_patches and not model_cfg.recon_patches:
+        notes.append("patch decoder: each context token redraws its patch (--recon-patches)")
+        fields.update(recon_patches=True)
     return (model_cfg.replace(**fields) if fields else model_cfg), notes

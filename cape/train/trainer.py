@@ -71,6 +71,7 @@ class TrainConfig:
     # decoder (`recon_size`, added to an --init checkpoint that has none); 0 = none.
     recon_weight: float = 0.0
     recon_size: int = 32  # side of the redrawn frames when a decoder is added
+    recon_patches: bool = False  # also a patch decoder: each context token redraws its patch (cape.heads)
     # a pixel weighs 1 + w x its distance from the data's average frame: what moves counts more (frame_targets)
     recon_foreground: float = 0.0
     # predicted-state rows weigh 1 + w * (how far the non-pusher features move, over its mean): the rare pushes
@@ -220,7 +221,7 @@ class Trainer:
         if self.start.source == "init":
             return self._fine_tune_from(self.start.path, pretrained)
         model_cfg, notes = fit_config_to_data(model_cfg, self.ds, self.targets.names if self.targets else None,
-                                              self.recon_size)
+                                              self.recon_size, self.cfg.recon_patches)
         self.notes += [f"config: {line}" for line in notes]
         model = CapeModel(model_cfg, pretrained=pretrained)
         mean, std = action_stats(self.ds, self.split.train)
@@ -250,6 +251,8 @@ class Trainer:
         changes = {"state_features": names} if names is not None and not model.config.state_features else {}
         if self.recon_size and model.config.recon_size != self.recon_size:
             changes["recon_size"] = self.recon_size
+        if self.recon_size and self.cfg.recon_patches and not model.config.recon_patches:
+            changes["recon_patches"] = True
         if not changes:
             return model
         self.notes.append(f"config: --init gains {', '.join(changes)} (new heads, every other weight kept)")
@@ -293,7 +296,7 @@ class Trainer:
             g["lr"] = lr
         self.model.train()
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
-            u, s, state, z, hard = self.forward(inputs)
+            u, s, state, z, hard, tokens = self.forward(inputs)
         out = goal_convergent_loss(u[0].float(), u[1].float(), batch.target_index.to(self.device), self.loss_cfg,
                                    s[0].float(), s[1].float(), inputs.swap_valid, hard.float())
         loss, logs = out.loss, {}
@@ -304,6 +307,9 @@ class Trainer:
         if self.frame_targets is not None:
             aux, drawn = self.frame_targets.loss(self.model.reconstruct, batch.frame_index.reshape(-1),
                                                  inputs.lengths.reshape(-1), state, z)
+            loss, logs = loss + cfg.recon_weight * aux, {**logs, **drawn}
+        if self.frame_targets is not None and self.model.config.recon_patches:
+            aux, drawn = self.frame_targets.patch_loss(self.model.recon_patches, batch.frame_index.reshape(-1), tokens)
             loss, logs = loss + cfg.recon_weight * aux, {**logs, **drawn}
         self.opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -46,11 +46,12 @@ def test_branch_forward_uses_state_for_empty_branches() -> None:
     offsets = torch.tensor([[0, H], [1, 0]])
     x = branch_inputs(frames, window, offsets, torch.tensor([0, 0]))
     with torch.no_grad():
-        u, s, z_state, z, hard = BranchForward(model)(x)
+        u, s, z_state, z, hard, tokens = BranchForward(model)(x)
         ctx = model.context(frames)
     assert u.shape == s.shape == (2, 2, model.config.proj_dim)
     assert z_state.shape == (4, model.config.d_model) and z.shape == (4, H, model.config.d_model)
     torch.testing.assert_close(z_state, model.encode_state(ctx))
+    torch.testing.assert_close(tokens, ctx.tokens)  # the branch contexts' tokens, for the patch decoder
     assert hard.shape == (0, model.config.proj_dim)  # no hard-negative frames given
     state = model.project(model.encode_state(ctx))  # context rows: branch 1 of samples 0, 1, then branch 2
     torch.testing.assert_close(u[0, 1], state[1])  # offset H: the target frame's own state token

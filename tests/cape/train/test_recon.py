@@ -73,3 +73,22 @@ def test_plan_in_pixel_space() -> None:
         actions, info = plan(model, ctx, goal, cfg, seeds=[0, 1])
     assert actions.shape == (2, 3, 2) and torch.isfinite(info.costs).all()
     assert (info.costs[:, -1] <= info.costs[:, 0] + 1e-6).all()  # CEM keeps its best
+
+
+def test_patch_decoder_tiles_the_frame_and_trains(dot_data: Path, tmp_path: Path) -> None:
+    cfg = TINY.replace(recon_size=16, recon_patches=True)  # tiny: 4 x 4 tokens, each a 4 x 4 patch
+    model = CapeModel(cfg)
+    tokens = torch.zeros(2, cfg.num_tokens, cfg.d_model)
+    tokens[1, 5] = 1.0  # token (row 1, col 1) alone differs: only its patch may change
+    out = model.recon_patches(tokens)
+    assert out.shape == (2, 3, 16, 16)
+    diff = (out[1] - out[0]).abs().sum(0) > 0
+    assert diff[4:8, 4:8].all() and diff.sum() == 16
+    with pytest.raises(ValueError, match="recon_patches needs a frame decoder"):
+        TINY.replace(recon_patches=True)
+    trainer = Trainer(TINY, dot_data, tmp_path, TrainConfig(
+        steps=60, n_group=4, group_size=8, lr=3e-3, warmup=10, log_every=1, val_every=10_000, ckpt_every=10_000,
+        recon_weight=1.0, recon_size=16, recon_patches=True), pretrained=False)
+    loss = np.array([r["recon_patch_loss"] for r in trainer.run(progress=False)])
+    assert loss[-10:].mean() < 0.5 * loss[:10].mean()
+    assert load_checkpoint(tmp_path / "model.safetensors").config.recon_patches
