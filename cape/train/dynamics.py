@@ -27,6 +27,7 @@ from cape.errors import CapeInputError
 from cape.loss import dynamics_loss
 from cape.model import CapeModel
 from cape.state import dataset_state_names, state_from_features
+from cape.train.fine_tune import with_heads
 
 __all__ = ["DynamicsFitConfig", "Transitions", "check_sees_objects", "fit_dynamics", "rollout_windows", "transitions",
            "with_dynamics_head"]
@@ -74,13 +75,7 @@ def with_dynamics_head(model: CapeModel, state_names: tuple[str, ...], cfg: Dyna
     state_from_features(torch.zeros(len(model.config.state_features)), model.config.state_features, state_names)
     config = model.config.replace(dynamics_frame=cfg.frame or frame_for(generator), dynamics_state=state_names,
                                   dynamics_hidden=cfg.hidden, dynamics_layers=cfg.layers)
-    out = CapeModel(config)
-    kept = {k: v for k, v in model.state_dict().items() if not k.startswith("dynamics.")}
-    missing, unexpected = out.load_state_dict(kept, strict=False)
-    assert not unexpected and all(k.startswith("dynamics.") for k in missing), (missing, unexpected)
-    out.set_action_contract(model.action_contract)
-    out.checkpoint_info = getattr(model, "checkpoint_info", None)
-    return out.eval()
+    return with_heads(model, config, fresh=("dynamics.",)).eval()  # a refit starts from a new head
 
 
 @dataclass(frozen=True)

@@ -37,12 +37,14 @@ def _fmt(x: np.ndarray) -> str:
     return "[" + ", ".join(f"{v:.3g}" for v in np.asarray(x, dtype=np.float64)) + "]"
 
 
-def with_heads(model: CapeModel, config: CapeConfig) -> CapeModel:
+def with_heads(model: CapeModel, config: CapeConfig, fresh: tuple[str, ...] = ()) -> CapeModel:
     """A copy of `model` under `config`, which adds heads (a state head, a frame decoder): every weight the two
-    configs share is kept bit for bit, the new heads start untrained; statistics, contract and info come along."""
+    configs share is kept bit for bit, the new heads start untrained; statistics, contract and info come along.
+    `fresh`: name prefixes of heads that start untrained even where the old model has them (a refit)."""
     out = CapeModel(config)
     own = out.state_dict()
-    kept = {k: v for k, v in model.state_dict().items() if k in own and own[k].shape == v.shape}
+    kept = {k: v for k, v in model.state_dict().items()
+            if k in own and own[k].shape == v.shape and not k.startswith(fresh)}
     out.load_state_dict(kept, strict=False)
     out.set_action_contract(model.action_contract)
     out.checkpoint_info = getattr(model, "checkpoint_info", None)

@@ -12,6 +12,8 @@ the objects — counts more, whatever it is. No knowledge of any object goes int
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
 from cape.loss import recon_loss
@@ -32,38 +34,36 @@ class FrameTargets:
             total += frames[i:i + 4096].double().sum(0)
         self.average = (total / max(len(frames), 1) / 255.0).float().permute(2, 0, 1)[None]  # (1, 3, S, S)
 
-    def weights(self, index: torch.Tensor) -> torch.Tensor | None:
-        """index: (M,) frame ids -> (M, 1, S, S) pixel weights, or None with `foreground` 0."""
-        if self.foreground <= 0:
-            return None
+    def pixels(self, index: torch.Tensor, device: torch.device) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """index: (M,) frame ids -> the targets (M, 3, S, S) in normalised pixels and the pixel weights
+        (M, 1, S, S), or None with `foreground` 0, on `device`."""
         x = self.frames[index.cpu()].permute(0, 3, 1, 2).float() / 255.0
-        return 1.0 + self.foreground * (x - self.average).abs().mean(1, keepdim=True)
+        weights = None if self.foreground <= 0 else 1.0 + self.foreground * (x - self.average).abs().mean(1, True)
+        return ((x - self.mean) / self.std).to(device), None if weights is None else weights.to(device)
 
-    def targets(self, index: torch.Tensor) -> torch.Tensor:
-        """index: (M,) frame ids -> (M, 3, S, S) normalised pixels."""
-        x = self.frames[index.cpu()].permute(0, 3, 1, 2).float() / 255.0
-        return (x - self.mean) / self.std
-
-    def loss(self, draw: torch.nn.Module, frame_index: torch.Tensor, lengths: torch.Tensor, state: torch.Tensor,
-             z: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
-        """frame_index: (2B,) branch context frames; lengths: (2B,); state: (2B, d); z: (2B, H, d)."""
-        dev, H = state.device, z.shape[1]
+    def batch(self, frame_index: torch.Tensor, lengths: torch.Tensor, horizon: int, device: torch.device) -> FrameBatch:
+        """frame_index: (2B,) branch context frames; lengths: (2B,) -> their frames and the H frames after each."""
         frame_index = frame_index.cpu()
-        ahead = (frame_index[:, None] + torch.arange(1, H + 1)).clamp(max=len(self.frames) - 1)  # (2B, H)
-        valid = (torch.arange(H)[None] < lengths.cpu()[:, None]).flatten().to(dev)
-        own = recon_loss(draw(state), self.targets(frame_index).to(dev), None, _to(self.weights(frame_index), dev))
-        pred = recon_loss(draw(z.flatten(0, 1)), self.targets(ahead.flatten()).to(dev), valid,
-                          _to(self.weights(ahead.flatten()), dev))
+        ahead = (frame_index[:, None] + torch.arange(1, horizon + 1)).clamp(max=len(self.frames) - 1)  # (2B, H)
+        valid = (torch.arange(horizon)[None] < lengths.cpu()[:, None]).flatten().to(device)
+        return FrameBatch(self.pixels(frame_index, device), self.pixels(ahead.flatten(), device), valid)
+
+
+@dataclass(frozen=True)
+class FrameBatch:
+    """One batch's reconstruction targets, looked up once and shared by the losses below."""
+
+    seen: tuple[torch.Tensor, torch.Tensor | None]  # the context frames: targets (2B, 3, S, S), weights
+    ahead: tuple[torch.Tensor, torch.Tensor | None]  # frame f + j after j actions, flattened (2B H, ...)
+    valid: torch.Tensor  # (2B H,) bool: within the branch's actions
+
+    def loss(self, draw: torch.nn.Module, state: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        """state: (2B, d) the contexts' state tokens; z: (2B, H, d) the predictions -> loss and its log."""
+        own = recon_loss(draw(state), self.seen[0], None, self.seen[1])
+        pred = recon_loss(draw(z.flatten(0, 1)), self.ahead[0], self.valid, self.ahead[1])
         return (own + pred) / 2, {"recon_loss": own.item(), "recon_pred_loss": pred.item()}
 
-    def patch_loss(self, draw: torch.nn.Module, frame_index: torch.Tensor, tokens: torch.Tensor
-                   ) -> tuple[torch.Tensor, dict[str, float]]:
-        """frame_index: (2B,) branch context frames; tokens: (2B, T, d) their context tokens."""
-        dev = tokens.device
-        loss = recon_loss(draw(tokens), self.targets(frame_index).to(dev), None, _to(self.weights(frame_index), dev))
+    def patch_loss(self, draw: torch.nn.Module, tokens: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        """tokens: (2B, T, d) the contexts' tokens -> the patch decoder's loss and its log."""
+        loss = recon_loss(draw(tokens), self.seen[0], None, self.seen[1])
         return loss, {"recon_patch_loss": loss.item()}
-
-
-
-def _to(x: torch.Tensor | None, device: torch.device) -> torch.Tensor | None:
-    return None if x is None else x.to(device)

@@ -13,7 +13,7 @@ from cape.data.format import Dataset
 from cape.data.robot_state import action_explained
 from cape.train.run_folder import MODEL_FILE
 
-__all__ = ["StartingPoint", "fit_config_to_data", "resolve_start", "robot_state_note"]
+__all__ = ["StartingPoint", "fit_config_to_data", "head_changes", "resolve_start", "robot_state_note"]
 
 
 @dataclass(frozen=True)
@@ -65,13 +65,23 @@ def fit_config_to_data(model_cfg: CapeConfig, ds: Dataset, state_names: tuple[st
         notes.append(f"preset {model_cfg.name}: actions {list(model_cfg.action_names)} -> the data's "
                      f"{list(ds.meta.action_names)}")
         fields.update(action_dim=ds.action_dim, action_names=ds.meta.action_names)
+    heads, head_notes = head_changes(model_cfg, state_names, recon_size, recon_patches)
+    fields.update(heads)
+    notes += head_notes
+    return (model_cfg.replace(**fields) if fields else model_cfg), notes
+
+
+def head_changes(model_cfg: CapeConfig, state_names: tuple[str, ...] | None, recon_size: int = 0,
+                 recon_patches: bool = False) -> tuple[dict[str, object], list[str]]:
+    """The config fields a run's objective needs of its heads that `model_cfg` lacks, and a note for each."""
+    notes, fields = [], {}
     if state_names is not None and tuple(model_cfg.state_features) != tuple(state_names):
         notes.append(f"state head on the data's {len(state_names)} features (--state-weight)")
-        fields.update(state_features=state_names)
+        fields["state_features"] = state_names
     if recon_size and model_cfg.recon_size != recon_size:
         notes.append(f"frame decoder redrawing {recon_size} px frames (--recon-weight)")
-        fields.update(recon_size=recon_size)
+        fields["recon_size"] = recon_size
     if recon_size and recon_patches and not model_cfg.recon_patches:
         notes.append("patch decoder: each context token redraws its patch (--recon-patches)")
-        fields.update(recon_patches=True)
-    return (model_cfg.replace(**fields) if fields else model_cfg), notes
+        fields["recon_patches"] = True
+    return fields, notes

@@ -37,7 +37,7 @@ from cape.train.forward import BranchForward, BranchInputs, branch_inputs
 from cape.train.frame_targets import FrameTargets
 from cape.train.hard_negatives import PushTHardNegatives
 from cape.train.run_folder import CURVE_FILE, LOG_FILE, MODEL_FILE, trim_log
-from cape.train.start import fit_config_to_data, resolve_start, robot_state_note
+from cape.train.start import fit_config_to_data, head_changes, resolve_start, robot_state_note
 from cape.train.state import TRAIN_STATE, check_resume, load_train_state, save_pair
 from cape.train.state_targets import StateTargets
 
@@ -187,9 +187,9 @@ class Trainer:
 
     def _frame_targets(self) -> FrameTargets | None:
         """Every frame at the decoder's side, with the encoder's pixel normalisation (with --recon-weight)."""
-        size = self.model.config.recon_size
         if not self.recon_size:
             return None
+        size = self.model.config.recon_size
         frames = torch.from_numpy(self.ds.all_frames())
         small = torch.cat([resize_frames(frames[i:i + 1024], size) for i in range(0, len(frames), 1024)])
         return FrameTargets(small, self.model.encoder.mean, self.model.encoder.std, self.cfg.recon_foreground)
@@ -248,11 +248,7 @@ class Trainer:
 
     def _add_heads(self, model: CapeModel, names: tuple[str, ...] | None) -> CapeModel:
         """The --init model with the heads this run's objective trains and it lacks (a state head, a decoder)."""
-        changes = {"state_features": names} if names is not None and not model.config.state_features else {}
-        if self.recon_size and model.config.recon_size != self.recon_size:
-            changes["recon_size"] = self.recon_size
-        if self.recon_size and self.cfg.recon_patches and not model.config.recon_patches:
-            changes["recon_patches"] = True
+        changes, _ = head_changes(model.config, names, self.recon_size, self.cfg.recon_patches)
         if not changes:
             return model
         self.notes.append(f"config: --init gains {', '.join(changes)} (new heads, every other weight kept)")
@@ -305,12 +301,13 @@ class Trainer:
                                           inputs.lengths.reshape(-1), state, z)
             loss = loss + cfg.state_weight * aux
         if self.frame_targets is not None:
-            aux, drawn = self.frame_targets.loss(self.model.reconstruct, batch.frame_index.reshape(-1),
-                                                 inputs.lengths.reshape(-1), state, z)
+            frames = self.frame_targets.batch(batch.frame_index.reshape(-1), inputs.lengths.reshape(-1), z.shape[1],
+                                              self.device)
+            aux, drawn = frames.loss(self.model.reconstruct, state, z)
             loss, logs = loss + cfg.recon_weight * aux, {**logs, **drawn}
-        if self.frame_targets is not None and self.model.config.recon_patches:
-            aux, drawn = self.frame_targets.patch_loss(self.model.recon_patches, batch.frame_index.reshape(-1), tokens)
-            loss, logs = loss + cfg.recon_weight * aux, {**logs, **drawn}
+            if self.model.config.recon_patches:
+                aux, drawn = frames.patch_loss(self.model.recon_patches, tokens)
+                loss, logs = loss + cfg.recon_weight * aux, {**logs, **drawn}
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
