@@ -132,6 +132,17 @@ async def admit(request: Request, kind: str) -> None:
     request.scope["state"]["arriving"] = kind  # run_job hands it to the worker's queue
 
 
+def check_model_query(request: Request, read: bool) -> None:
+    """`?model=` where the route does not read it (the body names the model) or given twice: 400, never a
+    silent answer by another model."""
+    given = request.query_params.getlist("model")
+    if len(given) > 1:
+        raise ApiError(400, "bad_request", f"?model= given {len(given)} times: name one model", "model")
+    if given and not read:
+        raise ApiError(400, "bad_request", f"?model={given[0]} is not read by {request.method} "
+                       f"{request.url.path}: send it as the body's `model` field", "model")
+
+
 class V1Route(APIRoute):
     """A /v1 route: the key, readiness and admission are checked before FastAPI reads the body."""
 
@@ -142,10 +153,14 @@ class V1Route(APIRoute):
 
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         handler, kind = super().get_route_handler(), self.kind
+        # A route that reads ?model= declares it in its OpenAPI parameters (GET /v1/info): one place for both.
+        reads_model_query = any(p.get("name") == "model" and p.get("in") == "query"
+                                for p in (self.openapi_extra or {}).get("parameters", []))
 
         async def checked(request: Request) -> Response:
             request = BodyRequest(request.scope, request.receive)
             require_api_key(request)
+            check_model_query(request, reads_model_query)
             require_ready(request)
             if kind is None:
                 return await handler(request)

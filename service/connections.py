@@ -11,6 +11,9 @@ uvicorn's h11 protocol with:
 - the head due within `header_timeout_s` of the connection opening (or of the previous answer), the body
   within `body_timeout_s` of the head; late ones are closed (a late body reaches the app as a disconnect);
 - a connection that sends nothing closed after `keep_alive_s`, before its first request too;
+- a head with both `Content-Length` and `Transfer-Encoding` refused with 400 and the connection closed (RFC
+  9112 §6.3: a proxy that frames by Content-Length would pass a request smuggled in the chunked body; h11
+  itself already refuses differing Content-Lengths and any Transfer-Encoding but `chunked`);
 - at most `max_connections` open: a new one beyond it closes the oldest idle connection (one with no request
   in progress: idle keep-alive, or still sending its head), so a flood of idle sockets cannot lock out
   /readyz; when every connection has a request in progress, the new one gets 503 and is closed.
@@ -72,6 +75,22 @@ def _within_file_limit(wanted: int) -> int:
     return capped
 
 
+class StrictConnection(h11.Connection):
+    """h11's server connection, refusing the framing h11 lets through: Content-Length with Transfer-Encoding."""
+
+    refusal: str | None = None  # why the last head was refused, for the 400's message
+
+    def next_event(self) -> Any:
+        event = super().next_event()
+        if isinstance(event, h11.Request):
+            names = {name for name, _ in event.headers}
+            if b"content-length" in names and b"transfer-encoding" in names:
+                self.refusal = ("Content-Length together with Transfer-Encoding (RFC 9112 section 6.3); "
+                                "fix: send one of them")
+                raise h11.RemoteProtocolError(self.refusal, 400)
+        return event
+
+
 class LimitedH11Protocol(H11Protocol):
     """uvicorn's h11 protocol, plus the limits above. `protocol_class` binds `limits` per server."""
 
@@ -79,6 +98,7 @@ class LimitedH11Protocol(H11Protocol):
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
+        self.conn = StrictConnection(h11.SERVER, self.limits.header_bytes)
         self._timer: asyncio.TimerHandle | None = None
         self._watching: tuple[Phase, int] = ("closed", 0)
         self._since = time.monotonic()  # when the current phase began: the longest idle is closed first
@@ -115,7 +135,7 @@ class LimitedH11Protocol(H11Protocol):
         if len(self.conn.trailing_data[0]) > self.limits.header_bytes:
             self._too_long()
         else:
-            self._reply_and_close(400, "bad_request", f"invalid HTTP request ({msg})")
+            self._reply_and_close(400, "bad_request", f"invalid HTTP request ({self.conn.refusal or msg})")
 
     # --- the limits ---------------------------------------------------------------------------------------
 

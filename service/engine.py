@@ -18,8 +18,9 @@ from typing import Any
 import numpy as np
 import torch
 from cape_client.wire import EncodeResponse, PlanResponse, PredictResponse, RetrieveResponse, RetrieveResult
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 
+from cape.errors import CapeInputError
 from cape.model import CapeModel, Context
 from cape.plan.cem import Bounds, CEMConfig, candidate_costs, goal_tokens, plan
 from service.images import Frame
@@ -40,8 +41,18 @@ class Engine:
         self._goals: OrderedDict[tuple[str, str], torch.Tensor] = OrderedDict()  # (digest, space) -> (1, p); LRU
 
     def run(self, jobs: Sequence[Job[Any, Any]]) -> list[BaseModel]:
-        """One batch of jobs of one kind -> one answer each, by the kind's method (`plan` -> `plan_batch`)."""
-        return getattr(self, f"{jobs[0].kind}_batch")(jobs)
+        """One batch of jobs of one kind -> one answer each, by the kind's method (`plan` -> `plan_batch`).
+
+        An answer with NaN or Inf (the wire models refuse them) is the request's numbers overflowing the
+        model's arithmetic: a CapeInputError (422) naming them; in a batch, the worker reruns each job alone.
+        """
+        try:
+            return getattr(self, f"{jobs[0].kind}_batch")(jobs)
+        except ValidationError as exc:
+            bad = [e for e in exc.errors() if e["type"] == "finite_number"]
+            if not bad:
+                raise
+            raise _non_finite(jobs[0], ".".join(map(str, bad[0]["loc"]))) from exc
 
     @property
     def device(self) -> torch.device:
@@ -169,6 +180,13 @@ class Engine:
 
     def _normalised(self, raw: np.ndarray) -> torch.Tensor:
         return self.model.normalize_actions(torch.as_tensor(raw, dtype=torch.float32, device=self.device))
+
+
+def _non_finite(job: Job[Any, Any], where: str) -> CapeInputError:
+    fields = job.numbers or ("the request",)
+    return CapeInputError(f"the answer's {where} would not be finite: the values in {', '.join(fields)} are too "
+                          "large for the model's arithmetic (fix: send values within the action contract's "
+                          "low/high, GET /v1/info)", fields[0])
 
 
 def cat_contexts(parts: list[Context]) -> Context:

@@ -36,6 +36,8 @@ class Job(Generic[R, A]):
 
     kind: ClassVar[str]
     response: ClassVar[type[BaseModel]]  # the answer type A of Job[R, A]
+    # The request fields whose numbers enter the arithmetic: what a non-finite answer is blamed on.
+    numbers: ClassVar[tuple[str, ...]] = ()
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
@@ -64,6 +66,7 @@ def job_kind(response: Any) -> str | None:
 @dataclass(frozen=True, eq=False)
 class PlanJob(Job[wire.PlanRequest, wire.PlanResponse]):
     kind: ClassVar[str] = "plan"
+    numbers: ClassVar[tuple[str, ...]] = ("bounds", "warm_start")
 
     image: Frame
     goal: Frame
@@ -116,6 +119,7 @@ class EncodeJob(Job[wire.EncodeRequest, wire.EncodeResponse]):
 @dataclass(frozen=True, eq=False)
 class PredictJob(Job[wire.PredictRequest, wire.PredictResponse]):
     kind: ClassVar[str] = "predict"
+    numbers: ClassVar[tuple[str, ...]] = ("actions",)
 
     image: Frame
     actions: np.ndarray  # (N, H, A) raw units
@@ -138,6 +142,7 @@ class PredictJob(Job[wire.PredictRequest, wire.PredictResponse]):
 @dataclass(frozen=True, eq=False)
 class RetrieveJob(Job[wire.RetrieveRequest, wire.RetrieveResponse]):
     kind: ClassVar[str] = "retrieve"
+    numbers: ClassVar[tuple[str, ...]] = ("actions",)
 
     image: Frame
     actions: np.ndarray  # (H, A) raw units

@@ -154,4 +154,7 @@ def test_backoff_grows_and_is_capped() -> None:
     assert policy.delay(10, refused) is None  # bounded
     assert policy.delay(0, httpx.ReadTimeout("slow")) is None
     assert policy.delay(0, httpx.Response(500)) is None
-    assert policy.delay(0, httpx.Response(503, headers={"Retry-After": "999"})) == policy.max_retry_after
+    patient = RetryPolicy(retry_for=120)
+    assert patient.delay(0, httpx.Response(503, headers={"Retry-After": "999"})) == patient.max_retry_after
+    # A wait that would end past the call's retry_for (30 s by default) is not taken: the error is raised now.
+    assert policy.delay(0, httpx.Response(503, headers={"Retry-After": "999"})) is None

@@ -26,7 +26,7 @@ from cape_client.calls import BoundsLike, Call, Images
 from cape_client.errors import CapeClientError
 from cape_client.images import ImageFormat, ImageLike
 from cape_client.results import PlanResult, PredictResult, RetrievalResult
-from cape_client.transport import RetryPolicy, result_bytes
+from cape_client.transport import DEFAULT_RETRY_FOR_S, RetryPolicy, result_bytes
 from cape_client.wire import HealthResponse, InfoResponse, ModelEntry
 
 T = TypeVar("T")
@@ -38,14 +38,15 @@ class _Base:
     """Settings and request building shared by both clients."""
 
     def __init__(self, base_url: str, api_key: str | None = None, *, timeout: float | httpx.Timeout = DEFAULT_TIMEOUT,
-                 retries: int = 3, backoff: float = 0.25, max_backoff: float = 8.0,
+                 retries: int | None = None, backoff: float = 0.25, max_backoff: float = 8.0,
+                 retry_for: float = DEFAULT_RETRY_FOR_S,
                  image_format: ImageFormat = "png", jpeg_quality: int = 90,
                  headers: Mapping[str, str] | None = None, model: str | None = None) -> None:
         """`model`: the served model every call goes to (its name from `models()`); None: the server's default."""
         if image_format not in ("png", "jpeg"):
             raise ValueError(f"image_format must be 'png' or 'jpeg', got {image_format!r}")
         self.base_url = base_url.rstrip("/")
-        self.retry = RetryPolicy(retries=retries, backoff=backoff, max_backoff=max_backoff)
+        self.retry = RetryPolicy(retries=retries, backoff=backoff, max_backoff=max_backoff, retry_for=retry_for)
         self.encoder = calls.Encoder(image_format, jpeg_quality)
         self.model = calls.model_name(model)
         self._http_args: dict[str, Any] = {"base_url": self.base_url, "timeout": timeout,
@@ -125,7 +126,7 @@ class CapeClient(_Base):
         t0, attempt = time.perf_counter(), 0
         while True:
             outcome = self._send(call)
-            delay = self.retry.delay(attempt, outcome)
+            delay = self.retry.delay(attempt, outcome, time.perf_counter() - t0)
             if delay is None:
                 raw = result_bytes(outcome, f"{call.method} {self.base_url}{call.path}", attempt + 1)
                 return call.parse(raw, 1000 * (time.perf_counter() - t0))
@@ -200,7 +201,7 @@ class AsyncCapeClient(_Base):
         t0, attempt = time.perf_counter(), 0
         while True:
             outcome = await self._send(call)
-            delay = self.retry.delay(attempt, outcome)
+            delay = self.retry.delay(attempt, outcome, time.perf_counter() - t0)
             if delay is None:
                 raw = result_bytes(outcome, f"{call.method} {self.base_url}{call.path}", attempt + 1)
                 return call.parse(raw, 1000 * (time.perf_counter() - t0))

@@ -25,23 +25,36 @@ _RETRYABLE = (httpx.ConnectError, httpx.ConnectTimeout, httpx.RemoteProtocolErro
 Outcome = httpx.Response | httpx.TransportError
 
 
+# How long a call keeps retrying by default: a restarted server (kill -9, SIGTERM, a redeploy) is listening
+# and loading again within seconds, and ready within ~5-10 s; 30 s rides that out with room to spare.
+DEFAULT_RETRY_FOR_S = 30.0
+
+
 @dataclass(frozen=True)
 class RetryPolicy:
-    """`retries` extra attempts; exponential backoff from `backoff` seconds, capped at `max_backoff`."""
+    """Retry for up to `retry_for` seconds in all (from the first attempt), and at most `retries` extra attempts
+    (None: as many as fit); exponential backoff from `backoff` seconds, capped at `max_backoff`."""
 
-    retries: int = 3
+    retries: int | None = None
     backoff: float = 0.25
     max_backoff: float = 8.0
     max_retry_after: float = 60.0  # a server asking for longer than this is treated as asking for this
+    retry_for: float = DEFAULT_RETRY_FOR_S
 
     def __post_init__(self) -> None:
-        if self.retries < 0 or self.backoff < 0 or self.max_backoff < 0:
-            raise ValueError(f"retries, backoff and max_backoff must be >= 0, got {self}")
+        if (self.retries is not None and self.retries < 0) or min(self.backoff, self.max_backoff, self.retry_for) < 0:
+            raise ValueError(f"retries, backoff, max_backoff and retry_for must be >= 0, got {self}")
 
-    def delay(self, attempt: int, outcome: Outcome) -> float | None:
-        """Seconds to wait before the next attempt, or None to stop (return or raise `outcome`)."""
-        if attempt >= self.retries or not _retryable(outcome):
+    def delay(self, attempt: int, outcome: Outcome, elapsed_s: float = 0.0) -> float | None:
+        """Seconds to wait before the next attempt, or None to stop (return or raise `outcome`).
+
+        `elapsed_s`: since the first attempt; a wait that would end past `retry_for` is not taken."""
+        if (self.retries is not None and attempt >= self.retries) or not _retryable(outcome):
             return None
+        wait = self._wait(attempt, outcome)
+        return None if elapsed_s + wait > self.retry_for else wait
+
+    def _wait(self, attempt: int, outcome: Outcome) -> float:
         if isinstance(outcome, httpx.Response) and (after := retry_after(outcome)) is not None:
             return min(after, self.max_retry_after)
         # Jitter: many robots retrying a restarted server must not arrive in lockstep.

@@ -52,7 +52,9 @@ class _Request(BaseModel):
 
 
 class _Response(BaseModel):
-    model_config = ConfigDict(extra="ignore")
+    # allow_inf_nan=False: JSON has no NaN or Infinity, so an answer can never carry one (the server refuses
+    # to build it, service.engine, and a client refuses to read it).
+    model_config = ConfigDict(extra="ignore", allow_inf_nan=False)
 
 
 class ActionBounds(_Request):

@@ -1,0 +1,151 @@
+"""A shared server under attack (issue 28), seen from raw sockets and real clients on loopback: request
+smuggling, slow uploads, big bodies, heavy plans, non-finite answers, the query's `model`, restarts."""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.support.live import connect, read_until_closed
+
+pytestmark = pytest.mark.integration
+
+SMUGGLED = b"GET /readyz HTTP/1.1\r\nHost: test\r\n\r\n"
+
+
+def _cl_te(body: bytes) -> bytes:
+    return (b"POST /v1/encode HTTP/1.1\r\nHost: test\r\nContent-Type: application/json\r\n"
+            b"Content-Length: %d\r\nTransfer-Encoding: chunked\r\n\r\n" % len(body)) + body
+
+
+def test_content_length_with_transfer_encoding_is_refused_and_closed(server):
+    sock = connect(server)
+    sock.sendall(_cl_te(b"0\r\n\r\n" + SMUGGLED))  # CL frames the smuggled GET as body; TE ends at 0\r\n\r\n
+    data, closed = read_until_closed(sock, 5)
+    assert data.startswith(b"HTTP/1.1 400"), data[:200]
+    assert data.count(b"HTTP/1.1") == 1, data  # one answer: the smuggled request is never served
+    assert b"Transfer-Encoding" in data and closed is not None
+    assert server.client.get("/readyz").status_code == 200
+
+
+@pytest.mark.parametrize("head", [b"Content-Length: 4\r\nContent-Length: 5\r\n",
+                                  b"Transfer-Encoding: gzip, chunked\r\n", b"Transfer-Encoding: identity\r\n"])
+def test_ambiguous_framing_is_refused_and_closed(server, head):
+    sock = connect(server)
+    sock.sendall(b"POST /v1/encode HTTP/1.1\r\nHost: test\r\n" + head + b"\r\n{}\r\n" + SMUGGLED)
+    data, closed = read_until_closed(sock, 5)
+    assert data.startswith(b"HTTP/1.1 400") and data.count(b"HTTP/1.1") == 1, data[:300]
+    assert closed is not None
+
+
+# --- E: no NaN or Inf on the wire ----------------------------------------------------------------------------
+
+def _finite_or_422(response, field):
+    """Either an answer whose numbers are all finite (json has no NaN; null would break the schema) or a 422
+    naming `field`."""
+    if response.status_code == 200:
+        assert "null" not in response.text and "NaN" not in response.text and "Infinity" not in response.text
+        return False
+    assert response.status_code == 422, response.text
+    assert response.json()["error"]["field"] == field, response.text
+    return True
+
+
+def test_huge_actions_in_predict_get_a_422_not_nulls(server, b64):
+    r = server.client.post("/v1/predict", json={"image": b64[0], "goal": b64[1], "actions": [[[1e25, -1e25]] * 3]})
+    assert _finite_or_422(r, "actions")
+    assert "finite" in r.json()["error"]["message"]
+
+
+def test_huge_bounds_in_a_warm_started_plan_get_a_422_not_a_null_cost(server, b64):
+    r = server.client.post("/v1/plan", json={"image": b64[0], "goal": b64[1], "seed": 0, "horizon": 3,
+                                             "warm_start": [[1e30, -1e30]] * 3,
+                                             "bounds": {"low": [-1e30, -1e30], "high": [1e30, 1e30]}})
+    assert _finite_or_422(r, "bounds")
+
+
+def test_huge_actions_in_retrieve_get_a_422_not_a_null_score(server, b64):
+    r = server.client.post("/v1/retrieve", json={"image": b64[0], "actions": [[3e38, 3e38]] * 2,
+                                                 "candidates": b64[1:4], "k": 2})
+    assert _finite_or_422(r, "actions")
+
+
+def test_answers_refuse_non_finite_numbers():
+    from cape_client.wire import PlanResponse
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="finite"):
+        PlanResponse(actions=[[0.0]], plan=[[0.0]], cost=float("nan"), costs=[0.0], timing_ms={}, seed=0,
+                     horizon=1, batch_size=1)
+
+
+# --- F: ?model= is honoured or refused --------------------------------------------------------------------
+
+def test_model_in_the_query_of_a_post_route_is_refused(server, b64):
+    r = server.client.post("/v1/plan?model=arm", json={"image": b64[0], "goal": b64[1]})
+    assert r.status_code == 400, r.text
+    assert r.json()["error"]["field"] == "model" and "body's `model`" in r.json()["error"]["message"]
+
+
+def test_model_twice_in_the_query_is_refused(server):
+    r = server.client.get("/v1/info?model=default&model=other")
+    assert r.status_code == 400 and "2 times" in r.json()["error"]["message"], r.text
+    assert server.client.get("/v1/info?model=nope").status_code == 404  # read where the route reads it
+    assert server.client.get("/v1/models?model=x").status_code == 400
+
+
+# --- G: the SDK's defaults ride out a restart ------------------------------------------------------------
+
+def test_the_default_retry_policy_waits_about_30_s_in_all():
+    import httpx
+    from cape_client.transport import DEFAULT_RETRY_FOR_S, RetryPolicy
+
+    refused, policy = httpx.ConnectError("refused"), RetryPolicy()
+    assert DEFAULT_RETRY_FOR_S == 30.0
+    assert policy.delay(50, refused, elapsed_s=10.0) is not None  # no attempt count: the time budget decides
+    assert policy.delay(50, refused, elapsed_s=29.99) is None
+    assert RetryPolicy(retries=2).delay(2, refused) is None
+
+
+def _serve(port: int, checkpoint, log):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {**{k: v for k, v in os.environ.items() if not k.startswith("CAPE_")}, "CAPE_THREADS": "1",
+           "HF_HUB_OFFLINE": "1", "CAPE_CHECKPOINT": str(checkpoint)}
+    cmd = [sys.executable, "-c", "import sys; from cape.cli import main; sys.exit(main())", "serve", "--port",
+           str(port)]
+    return subprocess.Popen(cmd, cwd=Path(__file__).resolve().parents[2], env=env, stdout=log, stderr=log)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", ["SIGKILL", "SIGTERM"])
+def test_a_default_client_rides_out_a_restart(tiny_checkpoint, pusht_frames, tmp_path, how):
+    """`cape serve` is killed and started again (what a restart policy does); a client with the SDK's defaults
+    planning meanwhile gets its answers, never CapeConnectionError or 503 not_ready."""
+    import signal
+    import socket
+    import time
+
+    from cape_client import CapeClient
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    log = (tmp_path / "serve.log").open("wb")
+    proc = _serve(port, tiny_checkpoint, log)
+    try:
+        with CapeClient(f"http://127.0.0.1:{port}") as client:
+            client.wait_ready(60)
+            client.plan(pusht_frames[0], pusht_frames[1], horizon=1, seed=0)
+            proc.send_signal(getattr(signal, how))
+            proc.wait(30)
+            t0 = time.monotonic()
+            proc = _serve(port, tiny_checkpoint, log)
+            result = client.plan(pusht_frames[0], pusht_frames[1], horizon=1, seed=0)  # retried until ready
+            print(f"\n{how}: answered {time.monotonic() - t0:.1f} s after the restart began")
+        assert result.actions.shape == (1, 2)
+    finally:
+        proc.kill()
+        proc.wait()
