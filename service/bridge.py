@@ -108,7 +108,8 @@ def parse_json(raw: bytes) -> Any:
 
 
 class BodyRequest(Request):
-    """The request the /v1 handlers (and FastAPI's body parsing) read the body from."""
+    """The request the /v1 handlers (and FastAPI's body parsing) read the body from. Once the whole body is in,
+    an admitted request counts as arriving at the worker's queue (`Worker.arrive`), not before."""
 
     async def stream(self) -> AsyncGenerator[bytes, None]:
         try:
@@ -116,6 +117,10 @@ class BodyRequest(Request):
                 yield chunk
         except ClientDisconnect as exc:  # a hang-up mid-body: the client's doing, answered to nobody
             raise client_gone() from exc
+        state = self.scope["state"]
+        if (kind := state.pop("admitted", None)) is not None:
+            worker_of(self).arrive(kind)
+            state["arriving"] = kind  # run_job hands it to the worker's queue; V1Route departs it otherwise
 
     async def json(self) -> Any:
         if not hasattr(self, "_json"):
@@ -129,7 +134,7 @@ async def admit(request: Request, kind: str) -> None:
         worker_of(request).admit(kind, remaining_s(request))
     except BusyError as exc:
         raise await busy(request, exc) from exc
-    request.scope["state"]["arriving"] = kind  # run_job hands it to the worker's queue
+    request.scope["state"]["admitted"] = kind  # BodyRequest counts it arriving once its body is in
 
 
 def check_model_query(request: Request, read: bool) -> None:
@@ -168,6 +173,7 @@ class V1Route(APIRoute):
             try:
                 return await handler(request)
             finally:
+                request.scope["state"].pop("admitted", None)
                 if request.scope["state"].pop("arriving", None):  # answered (an error) before queueing
                     worker_of(request).depart(kind)
 

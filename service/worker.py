@@ -9,13 +9,14 @@ share (measured, with its caveats: docs/service.md, "Several models").
 The queue is bounded (full -> `QueueFullError`, answered 503 with Retry-After). The batcher takes the oldest
 job, then gathers queued jobs with the same key (same kind and, for /plan, the same CEM config), at most
 `max_batch` in all, and runs them as one batch; jobs of other keys keep their place. It waits for more only
-while requests are still *arriving* (admitted, not yet queued: `admit`/`submit(arrived=True)`), and
+while requests are still *arriving* (bodies in, not yet queued: `arrive`/`submit(arrived=True)`), and
 never longer than `max_wait_ms`: a lone request runs at once, and a burst runs as soon as all of it is queued.
 Every job carries a deadline: one that expired while queued is dropped without running, and one whose client
 hung up is withdrawn (`withdraw`) from the queue.
 
-Admission (`admit`) happens before a request's body is read: it is refused when the queue and the requests on
-their way to it already hold `queue_size`, or when the estimated wait — the per-job run time of the recent
+Admission (`admit`) happens before a request's body is read, and reserves nothing (an upload in progress,
+however slow, takes no place): it is refused when the queue and the requests on their way to it (bodies in)
+already hold `queue_size`, or when the estimated wait — the per-job run time of the recent
 batches of each kind, summed over the work ahead and the request's own — exceeds what is left of its deadline.
 """
 
@@ -91,7 +92,8 @@ class Worker:
         self.ready = threading.Event()
         self.load_error: str | None = None
         self._queue: deque[_Work] = deque()
-        # Admitted requests not yet queued, by kind: the batcher may wait for them, and admission counts their cost.
+        # Requests whose bodies arrived, not yet queued, by kind: the batcher may wait for them, and admission
+        # counts their cost.
         self._arriving_kinds: Counter[str] = Counter()
         self._cond = threading.Condition()
         self._stopping = False
@@ -137,10 +139,11 @@ class Worker:
                     work.future.set_exception(NotReadyError("the server is shutting down"))
 
     def admit(self, kind: str, budget_s: float) -> None:
-        """Take a request of `kind` before its body is read, or refuse it (QueueFullError, OverloadedError).
+        """Check a request of `kind` before its body is read, or refuse it (QueueFullError, OverloadedError).
 
-        An admitted request counts as arriving (the batcher may wait for it) until `submit(arrived=True)` or
-        `depart`. `budget_s`: what is left of its deadline.
+        Admission reserves nothing: a request counts only once its body has arrived (`arrive`), so clients that
+        upload slowly hold their own connections and time limits, never places in the queue. `budget_s`: what
+        is left of its deadline.
         """
         with self._cond:
             ahead_ms = self._backlog_ms()
@@ -152,10 +155,15 @@ class Worker:
                 self.metrics.overloaded.inc()
                 raise OverloadedError(f"the estimated wait ({wait_ms / 1000:.1f} s) exceeds the request's "
                                       f"deadline ({budget_s:.1f} s left)", ahead_ms / 1000)
+
+    def arrive(self, kind: str) -> None:
+        """An admitted request's body has arrived: it counts as on its way to the queue (the batcher may wait
+        for it) until `submit(arrived=True)` or `depart`."""
+        with self._cond:
             self._count_arrival(kind, +1)
 
     def depart(self, kind: str) -> None:
-        """An admitted request finished without submitting (an error answer): stop waiting for it."""
+        """An arrived request finished without submitting (an error answer): stop waiting for it."""
         with self._cond:
             self._count_arrival(kind, -1)
 
@@ -164,7 +172,7 @@ class Worker:
         """Enqueue `job` for `model` (None: the default); the future resolves to its answer (its kind's
         `response` model) or raises its exception.
 
-        `arrived`: the request was counted by `admit`; it stops counting here, atomically with queueing.
+        `arrived`: the request was counted by `arrive`; it stops counting here, atomically with queueing.
         """
         work = _Work(job.kind, model or self.names[0], job, time.monotonic() + timeout_s)
         with self._cond:

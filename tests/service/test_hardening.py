@@ -3,6 +3,8 @@ smuggling, slow uploads, big bodies, heavy plans, non-finite answers, the query'
 
 from __future__ import annotations
 
+import time
+
 import pytest
 
 from tests.support.live import connect, read_until_closed
@@ -149,3 +151,22 @@ def test_a_default_client_rides_out_a_restart(tiny_checkpoint, pusht_frames, tmp
     finally:
         proc.kill()
         proc.wait()
+
+
+# --- A: slow uploads cannot lock out planning -----------------------------------------------------------
+
+def test_slow_uploads_take_no_place_in_the_queue(make_server, b64):
+    from tests.support.live import raw_request
+
+    live = make_server(queue_size=4, body_timeout_s=20)
+    uploads = [connect(live) for _ in range(3 * 4)]  # three times the queue, each with one body byte sent
+    for sock in uploads:
+        sock.sendall(raw_request("/v1/plan", b"{", content_length=10_000))
+    time.sleep(1.0)  # every head has reached the app (admission runs on the head)
+    try:
+        r = live.client.post("/v1/plan", json={"image": b64[0], "goal": b64[1], "seed": 0}, timeout=10)
+        assert r.status_code == 200, r.text
+        assert live.metric("cape_queue_rejected_total") == 0
+    finally:
+        for sock in uploads:
+            sock.close()
