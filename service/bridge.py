@@ -32,6 +32,7 @@ from service.engine import Engine
 from service.errors import ApiError
 from service.jobs import Job, job_kind
 from service.settings import Settings
+from service.validation import check_json_values
 from service.worker import BusyError, NotReadyError, QueueFullError, UnknownModelError, Worker
 
 # nginx's "client closed request": the client hung up before its answer (not an error of the server's).
@@ -99,8 +100,11 @@ async def busy(request: Request, exc: BusyError) -> ApiError:
     return ApiError(503, code, f"{exc}; retry in {retry} s", None, {"Retry-After": str(retry)})
 
 
-def parse_json(raw: bytes) -> Any:
-    """The one JSON rule of every route: what does not parse is 400 malformed_json, nesting too deep too."""
+def parse_json(raw: bytes, max_values: int | None = None) -> Any:
+    """The one JSON rule of every route: what does not parse is 400 malformed_json, nesting too deep too, and
+    more values than `max_values` is 413 before any parsing."""
+    if max_values is not None:
+        check_json_values(raw, max_values, "body")
     try:
         return json.loads(raw)
     except (ValueError, RecursionError) as exc:  # RecursionError: absurdly deep nesting
@@ -123,8 +127,10 @@ class BodyRequest(Request):
             state["arriving"] = kind  # run_job hands it to the worker's queue; V1Route departs it otherwise
 
     async def json(self) -> Any:
+        """The parsed body; parsed in the thread pool, so a big body never stalls the event loop."""
         if not hasattr(self, "_json"):
-            self._json = parse_json(await self.body())
+            raw = await self.body()
+            self._json = await run_in_threadpool(parse_json, raw, worker_of(self).max_json_values)
         return self._json
 
 

@@ -37,6 +37,24 @@ class Decoder:
         return decode_b64(text, field, self.limits, self.budget)
 
 
+def json_values_limit(settings: Settings, cfgs: list[CapeConfig]) -> int:
+    """The most JSON values any legal request body holds: /v1/predict's N x H x A actions at their limits, for
+    the widest served model, plus room for the keys, the image lists, bounds and a warm start."""
+    actions = max(settings.max_samples * cfg.horizon * cfg.action_dim for cfg in cfgs)
+    return actions + max(settings.max_images, settings.max_candidates) + 4096
+
+
+def check_json_values(raw: bytes | str, limit: int, field: str) -> None:
+    """Refuse JSON text with more than `limit` values before parsing it: a value after the first in a list or
+    object follows a comma, so the count of commas bounds them (a C-speed scan; parsing and validating
+    millions of tiny numbers would take seconds and gigabytes)."""
+    commas = raw.count(b"," if isinstance(raw, bytes) else ",")
+    if commas > limit:
+        raise ApiError(413, "too_many_values", f"{field} holds about {commas + 1} JSON values, more than any legal "
+                       f"request needs ({limit}: max_samples x horizon x action_dim of /v1/predict, and room for "
+                       "the rest); fix: send fewer actions", field)
+
+
 def check_limit(field: str, value: int, setting: str, limit: int) -> None:
     if value > limit:
         raise ApiError(422, "limit_exceeded", f"{field}={value} exceeds the server limit {setting}={limit}", field)

@@ -41,6 +41,7 @@ from service.engine import Engine, warmup_jobs
 from service.jobs import Job, PlanJob
 from service.metrics import Metrics, RecentTimes
 from service.settings import Settings
+from service.validation import json_values_limit
 
 log = logging.getLogger("cape.service")
 Loader = Callable[[Settings], CapeModel]
@@ -90,6 +91,7 @@ class Worker:
         self.names = list(settings.model_paths)  # the default first
         self.engines: dict[str, Engine] = {}  # filled by the worker thread; complete once `ready` is set
         self.ready = threading.Event()
+        self.max_json_values: int | None = None  # the most values a legal body holds, once the models are known
         self.load_error: str | None = None
         self._queue: deque[_Work] = deque()
         # Requests whose bodies arrived, not yet queued, by kind: the batcher may wait for them, and admission
@@ -251,6 +253,7 @@ class Worker:
                      extra={"dtype": choice.dtype, "dtype_reason": choice.reason})
             for name in self.names:
                 self.engines[name] = self._load_one(name, choice.dtype == "bf16")
+            self.max_json_values = json_values_limit(self.settings, [e.model.config for e in self.engines.values()])
         except Exception as exc:
             log.exception("loading the model failed", extra={"model": name})
             which = f" {name!r}" if len(self.names) > 1 else ""

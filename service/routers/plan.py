@@ -18,9 +18,10 @@ from pydantic import BaseModel, ValidationError
 from pydantic.fields import FieldInfo
 from starlette.datastructures import UploadFile
 
-from service.bridge import V1Route, elapsed_ms, engine_of, run_job, settings_of
+from service.bridge import V1Route, elapsed_ms, engine_of, run_job, settings_of, worker_of
 from service.errors import BODY_ERRORS, ERRORS, ApiError, body_validation_error, error_responses
 from service.jobs import PlanJob
+from service.validation import check_json_values
 
 Body = Literal["json", "multipart"]
 # V1Route checks the key, readiness and admission before the body is read.
@@ -120,7 +121,7 @@ async def _parse(request: Request, accepted: tuple[Body, ...]) -> PlanRequest:
         raise ApiError(415, "unsupported_media_type", f"Content-Type {ctype!r}: {hint}", "Content-Type")
     data = await (_form(request) if kind == "multipart" else _json(request))
     try:
-        return PlanRequest.model_validate(data)
+        return await run_in_threadpool(PlanRequest.model_validate, data)  # off the loop, like the parse
     except ValidationError as exc:
         raise body_validation_error(exc) from exc
 
@@ -138,16 +139,18 @@ async def _form(request: Request) -> dict[str, Any]:
         for key, value in form.multi_items():
             if key in data:
                 raise ApiError(422, "invalid_request", f"form field {key!r} given more than once", key)
-            data[key] = await _form_value(key, value)
+            data[key] = await _form_value(key, value, worker_of(request).max_json_values)
         return data
     finally:
         await form.close()
 
 
-async def _form_value(key: str, value: UploadFile | str) -> Any:
+async def _form_value(key: str, value: UploadFile | str, max_values: int | None) -> Any:
     if isinstance(value, UploadFile):  # a file: its bytes become the base64 string the JSON path carries
         return base64.b64encode(await value.read()).decode("ascii")
     if key in _JSON_FIELDS:
+        if max_values is not None:
+            check_json_values(value, max_values, key)
         try:
             return json.loads(value)
         except (ValueError, RecursionError) as exc:  # RecursionError: absurdly deep nesting

@@ -170,3 +170,32 @@ def test_slow_uploads_take_no_place_in_the_queue(make_server, b64):
     finally:
         for sock in uploads:
             sock.close()
+
+
+# --- C: a body of millions of tiny numbers is refused before it is parsed --------------------------------
+
+@pytest.mark.parametrize("path", ["/v1/predict", "/v1/plan"])
+def test_a_body_of_many_tiny_numbers_is_refused_before_parsing(server, b64, path):
+    import json
+
+    rows = ",".join(["[0,0]"] * 80_000)  # 160,000 numbers in 0.5 MiB: within max_body_bytes, far beyond any need
+    body = json.dumps({"image": b64[0], "goal": b64[1]})[:-1] + f', "warm_start": [{rows}]}}'
+    t0 = time.monotonic()
+    r = server.client.post(path, content=body, headers={"Content-Type": "application/json"})
+    assert r.status_code == 413, r.text[:300]
+    assert r.json()["error"]["code"] == "too_many_values" and "max_samples" in r.json()["error"]["message"]
+    assert time.monotonic() - t0 < 2
+
+
+def test_a_form_part_of_many_tiny_numbers_is_refused(server, pngs):
+    rows = ",".join(["[0,0]"] * 80_000)
+    r = server.client.post("/v1/plan/form", files={"image": pngs[0], "goal": pngs[1]},
+                           data={"warm_start": f"[{rows}]"})
+    assert r.status_code == 413 and r.json()["error"]["field"] == "warm_start", r.text[:300]
+
+
+def test_a_legal_body_still_passes_the_values_bound(server, b64):
+    info = server.client.get("/v1/info").json()
+    n, h, a = 256, info["horizon"], info["action_dim"]  # max_samples of the test limits
+    r = server.client.post("/v1/predict", json={"image": b64[0], "actions": [[[0.5] * a] * h] * n})
+    assert r.status_code == 200, r.text[:300]
