@@ -13,6 +13,7 @@ a route declares it once, in its decorator.
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import json
 import math
 import time
@@ -33,7 +34,7 @@ from service.errors import ApiError
 from service.jobs import Job, job_kind
 from service.settings import Settings
 from service.validation import check_json_values
-from service.worker import BusyError, NotReadyError, QueueFullError, UnknownModelError, Worker
+from service.worker import BusyError, NotReadyError, QueueFullError, ShareExceededError, UnknownModelError, Worker
 
 # nginx's "client closed request": the client hung up before its answer (not an error of the server's).
 CLIENT_GONE = 499
@@ -87,8 +88,17 @@ def client_gone() -> ApiError:
     return ApiError(CLIENT_GONE, "client_disconnect", "the client closed the connection before its answer")
 
 
+def client_of(request: Request) -> str:
+    """Whose share a request counts against: its API key (a digest, never the key), else its address."""
+    scheme, _, token = request.headers.get("authorization", "").partition(" ")
+    if settings_of(request).api_keys and scheme.lower() == "bearer" and token.strip():
+        return "key:" + hashlib.sha256(token.strip().encode()).hexdigest()[:16]
+    return "address:" + (request.client.host if request.client else "unknown")
+
+
 async def busy(request: Request, exc: BusyError) -> ApiError:
-    """503, answered after `refusal_delay_s`, with Retry-After: the rest of the estimated wait (at least 1 s).
+    """503 (429 for a client over its share), answered after `refusal_delay_s`, with Retry-After: the rest of
+    the estimated wait (at least 1 s).
 
     The delay paces clients that ignore Retry-After: retried at once, refusals alone would take the CPU the
     worker needs (measured: docs/service.md, "Connections and overload"); a polite client waits as long.
@@ -97,7 +107,8 @@ async def busy(request: Request, exc: BusyError) -> ApiError:
     await asyncio.sleep(delay)
     code = "queue_full" if isinstance(exc, QueueFullError) else "overloaded"
     retry = max(math.ceil(exc.retry_after_s - delay), 1)
-    return ApiError(503, code, f"{exc}; retry in {retry} s", None, {"Retry-After": str(retry)})
+    status, code = (429, "over_share") if isinstance(exc, ShareExceededError) else (503, code)
+    return ApiError(status, code, f"{exc}; retry in {retry} s", None, {"Retry-After": str(retry)})
 
 
 def parse_json(raw: bytes, max_values: int | None = None) -> Any:
@@ -211,7 +222,7 @@ async def run_job(request: Request, job: Job[Any, A], model: str | None = None) 
     remaining = max(remaining_s(request), 0.001)
     arrived = bool(request.scope["state"].pop("arriving", None))  # set by admission (V1Route)
     try:
-        future = worker.submit(job, remaining, arrived=arrived, model=model)
+        future = worker.submit(job, remaining, arrived=arrived, model=model, client=client_of(request))
     except BusyError as exc:
         raise await busy(request, exc) from exc
     except NotReadyError as exc:

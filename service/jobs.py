@@ -53,6 +53,16 @@ class Job(Generic[R, A]):
     def key(self) -> Hashable:
         return (self.kind,)
 
+    @property
+    def units(self) -> float:
+        """The job's size in its cost class's units (service.admission): its cost is about proportional."""
+        return 1.0
+
+    @property
+    def cost_class(self) -> Hashable:
+        """Jobs whose cost per unit is alike (service.admission)."""
+        return self.kind
+
 
 def job_types() -> list[type[Job[Any, Any]]]:
     return Job.__subclasses__()
@@ -80,6 +90,14 @@ class PlanJob(Job[wire.PlanRequest, wire.PlanResponse]):
     def key(self) -> Hashable:
         # plan() runs B problems in lockstep only with one config and one set of bounds.
         return (self.kind, self.cfg, self.bounds)
+
+    @property
+    def units(self) -> float:
+        return self.cfg.samples * (self.cfg.iterations + 1) * self.cfg.horizon  # candidate steps predicted
+
+    @property
+    def cost_class(self) -> Hashable:
+        return (self.kind, self.cfg.space)  # a step costs far more in some spaces (pixels) than in others
 
     @classmethod
     def build(cls, req: wire.PlanRequest, cfg: CapeConfig, settings: Settings) -> PlanJob:
@@ -109,6 +127,10 @@ class EncodeJob(Job[wire.EncodeRequest, wire.EncodeResponse]):
 
     frames: list[Frame]
 
+    @property
+    def units(self) -> float:
+        return float(len(self.frames))
+
     @classmethod
     def build(cls, req: wire.EncodeRequest, cfg: CapeConfig, settings: Settings) -> EncodeJob:
         check_limit("images", len(req.images), "max_images", settings.max_images)
@@ -128,6 +150,10 @@ class PredictJob(Job[wire.PredictRequest, wire.PredictResponse]):
     @property
     def key(self) -> Hashable:
         return (self.kind, self.actions.shape[1])  # candidate counts may differ: they are padded
+
+    @property
+    def units(self) -> float:
+        return float(self.actions.shape[0] * self.actions.shape[1])
 
     @classmethod
     def build(cls, req: wire.PredictRequest, cfg: CapeConfig, settings: Settings) -> PredictJob:
@@ -152,6 +178,10 @@ class RetrieveJob(Job[wire.RetrieveRequest, wire.RetrieveResponse]):
     @property
     def key(self) -> Hashable:
         return (self.kind, self.actions.shape[0])
+
+    @property
+    def units(self) -> float:
+        return float(self.actions.shape[0] + len(self.candidates))
 
     @classmethod
     def build(cls, req: wire.RetrieveRequest, cfg: CapeConfig, settings: Settings) -> RetrieveJob:

@@ -63,6 +63,9 @@ class Settings(BaseSettings):
     # A 503 for a full queue or a wait beyond the deadline is answered after this (its Retry-After is the rest
     # of the estimated wait): clients that retry at once are paced to one try per this, per connection.
     refusal_delay_s: float = Field(1.0, ge=0, le=30)
+    # The estimated work (seconds) one client — its API key, else its address — may have queued or running at
+    # once; more is refused 429 with Retry-After, so one client's heavy plans cannot hold everyone's deadline.
+    client_share_s: float = Field(10.0, gt=0)
 
     # Limits: every one is checked before any work is done, and answered 4xx naming the limit.
     max_body_bytes: int = Field(32 * MiB, ge=1)

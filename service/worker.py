@@ -37,6 +37,7 @@ from pydantic import BaseModel
 from cape import threads
 from cape.allocator import keep_freed_memory
 from cape.model import CapeModel
+from service.admission import Costs, Shares
 from service.engine import Engine, warmup_jobs
 from service.jobs import Job, PlanJob
 from service.metrics import Metrics, RecentTimes
@@ -44,6 +45,7 @@ from service.settings import Settings
 from service.validation import json_values_limit
 
 log = logging.getLogger("cape.service")
+ANONYMOUS = "anonymous"  # the client of a job submitted without one (warm-up, tests)
 Loader = Callable[[Settings], CapeModel]
 
 
@@ -61,6 +63,10 @@ class QueueFullError(BusyError):
 
 class OverloadedError(BusyError):
     """The estimated wait for the work ahead, plus the request's own, is longer than its deadline."""
+
+
+class ShareExceededError(BusyError):
+    """The client's own queued and running work, with this request's, is over its share (`client_share_s`)."""
 
 
 class NotReadyError(Exception):
@@ -81,6 +87,8 @@ class _Work:
     model: str
     job: Job[Any, Any]
     deadline: float  # time.monotonic()
+    client: str = ANONYMOUS
+    est_ms: float = 0.0  # the job's estimated cost when it was queued (service.admission)
     enqueued: float = field(default_factory=time.monotonic)
     future: cf.Future = field(default_factory=cf.Future)
 
@@ -101,11 +109,10 @@ class Worker:
         self._stopping = False
         self._thread = threading.Thread(target=self._main, name="cape-worker", daemon=True)
         self.recent_plan_ms = {name: RecentTimes() for name in self.names}
-        # Per-job run time of each (model, kind)'s recent batches (ms; the worker thread writes, admission
-        # reads) and the batch running now (monotonic start, expected ms): what admission's wait estimate is
-        # made of.
-        self._recent_job_ms: dict[tuple[str, str], RecentTimes] = {}
-        self._job_ms: dict[tuple[str, str], float] = {}
+        # The recent batches' cost rates, each client's queued work (lock held: the worker thread writes,
+        # admission reads), and the batch running now (monotonic start, expected ms): what admission's wait
+        # estimate and the batcher's fair order are made of.
+        self.costs, self.shares = Costs(), Shares()
         self._running: tuple[float, float] | None = None
 
     @property
@@ -153,7 +160,7 @@ class Worker:
                 self.metrics.rejected.inc()
                 raise QueueFullError(f"the queue is full ({self.settings.queue_size} requests waiting or on "
                                      "their way)", ahead_ms / 1000)
-            if (wait_ms := ahead_ms + self._kind_ms(kind)) > 1000 * budget_s:
+            if (wait_ms := ahead_ms + self.costs.typical_ms(kind)) > 1000 * budget_s:
                 self.metrics.overloaded.inc()
                 raise OverloadedError(f"the estimated wait ({wait_ms / 1000:.1f} s) exceeds the request's "
                                       f"deadline ({budget_s:.1f} s left)", ahead_ms / 1000)
@@ -170,13 +177,15 @@ class Worker:
             self._count_arrival(kind, -1)
 
     def submit(self, job: Job[Any, Any], timeout_s: float, *, arrived: bool = False,
-               model: str | None = None) -> cf.Future:
-        """Enqueue `job` for `model` (None: the default); the future resolves to its answer (its kind's
-        `response` model) or raises its exception.
+               model: str | None = None, client: str = ANONYMOUS) -> cf.Future:
+        """Enqueue `job` for `model` (None: the default) from `client`; the future resolves to its answer (its
+        kind's `response` model) or raises its exception.
 
+        Refused (BusyError) when the queue is full, when the work ahead and the job's own estimated cost would
+        pass its deadline, or when the client's queued work and the job's would pass its share.
         `arrived`: the request was counted by `arrive`; it stops counting here, atomically with queueing.
         """
-        work = _Work(job.kind, model or self.names[0], job, time.monotonic() + timeout_s)
+        work = _Work(job.kind, model or self.names[0], job, time.monotonic() + timeout_s, client)
         with self._cond:
             if arrived:
                 self._count_arrival(job.kind, -1)
@@ -186,10 +195,29 @@ class Worker:
                 self.metrics.rejected.inc()
                 raise QueueFullError(f"the queue is full ({self.settings.queue_size} requests waiting)",
                                      self._backlog_ms() / 1000)
+            work.est_ms = self.costs.job_ms(work.model, job.cost_class, job.units)
+            self._check_cost(work, timeout_s)
+            self.shares.add(client, work.est_ms)
             self._queue.append(work)
             self.metrics.queue_depth.set(len(self._queue))
             self._cond.notify()
         return work.future
+
+    def _check_cost(self, work: _Work, timeout_s: float) -> None:
+        """(lock held) Refuse a job that cannot finish in time, or that would take its client over its share."""
+        ahead_ms, share_ms = self._backlog_ms(), 1000 * self.settings.client_share_s
+        if work.est_ms > 0 and ahead_ms + work.est_ms > 1000 * timeout_s:
+            self.metrics.overloaded.inc()
+            raise OverloadedError(f"the estimated wait ({ahead_ms / 1000:.1f} s) and this request's own work "
+                                  f"({work.est_ms / 1000:.1f} s) exceed its deadline ({timeout_s:.1f} s left); "
+                                  "fix: fewer samples or iterations, or retry later", ahead_ms / 1000)
+        held = self.shares.pending.get(work.client, 0.0)
+        if held > 0 and held + work.est_ms > share_ms:
+            self.metrics.overloaded.inc()
+            raise ShareExceededError(f"this client's queued and running work ({held / 1000:.1f} s estimated) and "
+                                     f"this request's ({work.est_ms / 1000:.1f} s) exceed its share "
+                                     f"client_share_s={self.settings.client_share_s}; fix: wait for its answers "
+                                     "before sending more", held / 1000)
 
     def withdraw(self, future: cf.Future) -> bool:
         """Its client hung up: cancel the job unless it has started, and free its place in the queue."""
@@ -199,6 +227,7 @@ class Worker:
             for work in self._queue:
                 if work.future is future:
                     self._queue.remove(work)
+                    self.shares.done(work.client, work.est_ms)
                     break
             self.metrics.queue_depth.set(len(self._queue))
         return True
@@ -214,14 +243,10 @@ class Worker:
         if delta < 0:
             self._cond.notify_all()  # the batcher may be waiting for it
 
-    def _kind_ms(self, kind: str) -> float:
-        """A job of `kind` whose model is not known yet (admission comes before the body): the slowest model's."""
-        return max((ms for (_, k), ms in self._job_ms.items() if k == kind), default=0.0)
-
     def _backlog_ms(self) -> float:
         """Estimated ms until the worker is through with what is queued, arriving and running (lock held)."""
-        queued = sum(self._job_ms.get((w.model, w.kind), 0.0) for w in self._queue)
-        arriving = sum(self._kind_ms(k) * n for k, n in self._arriving_kinds.items())
+        queued = sum(w.est_ms for w in self._queue)
+        arriving = sum(self.costs.typical_ms(k) * n for k, n in self._arriving_kinds.items())
         running = 0.0
         if (now := self._running) is not None:
             running = max(now[1] - 1000 * (time.monotonic() - now[0]), 0.0)
@@ -284,7 +309,7 @@ class Worker:
                 self._cond.wait()
             if self._stopping:
                 return None
-            batch = [self._queue.popleft()]
+            batch = [self._fair_head()]
             until = time.monotonic() + self.settings.max_wait_ms / 1000
             while len(batch) < self.settings.max_batch:
                 self._take_matching(batch)
@@ -295,6 +320,12 @@ class Worker:
                 self._cond.wait(remaining)
             self.metrics.queue_depth.set(len(self._queue))
             return batch
+
+    def _fair_head(self) -> _Work:
+        """(lock held) The oldest job of the least-served client (service.admission.Shares), out of the queue."""
+        head = min(self._queue, key=lambda w: (self.shares.order(w.client), w.enqueued))
+        self._queue.remove(head)
+        return head
 
     def _take_matching(self, batch: list[_Work]) -> None:
         """Move queued jobs with the batch's key into it, oldest first (caller holds the lock)."""
@@ -307,14 +338,19 @@ class Worker:
                 batch.append(work)
 
     def _run(self, batch: list[_Work]) -> None:
-        live = [w for w in batch if self._claim(w)]
+        started = time.monotonic()
+        try:
+            self._run_live([w for w in batch if self._claim(w)], started)
+        finally:
+            self._settle(batch, 1000 * (time.monotonic() - started))
+
+    def _run_live(self, live: list[_Work], started: float) -> None:
         if not live:
             return
         labels = {"kind": live[0].kind, "model": live[0].model}
         self.metrics.batch_size.labels(**labels).observe(len(live))
         self.metrics.batches.labels(**labels).inc()
-        started, cost_key = time.monotonic(), (live[0].model, live[0].kind)
-        self._running = (started, self._job_ms.get(cost_key, 0.0) * len(live))
+        self._running = (started, sum(w.est_ms for w in live))
         try:
             results = self._execute(live[0].model, [w.job for w in live])
         except Exception as exc:
@@ -327,15 +363,22 @@ class Worker:
             return
         finally:
             self._running = None
-        self._record_cost(cost_key, 1000 * (time.monotonic() - started) / len(live))
+        self._record_cost(live, 1000 * (time.monotonic() - started))
         for w, r in zip(live, results, strict=True):
             self._deliver(w, r, started)
 
-    def _record_cost(self, key: tuple[str, str], ms_per_job: float) -> None:
-        """The median of the recent batches: one slow batch (a cold cache, a GC) does not shut the door."""
-        recent = self._recent_job_ms.setdefault(key, RecentTimes(size=20))
-        recent.add(ms_per_job)
-        self._job_ms[key] = recent.summary()["p50"]
+    def _record_cost(self, live: list[_Work], ms: float) -> None:
+        with self._cond:
+            self.costs.record(live[0].model, live[0].job.cost_class, sum(w.job.units for w in live), ms, len(live))
+
+    def _settle(self, batch: list[_Work], ms: float) -> None:
+        """The batch left the worker: its clients' queued work shrinks, and each is charged its part of `ms`."""
+        units = sum(w.job.units for w in batch) or 1.0
+        with self._cond:
+            for w in batch:
+                self.shares.done(w.client, w.est_ms)
+                self.shares.serve(w.client, ms * w.job.units / units)
+            self.shares.forget_idle(w.client for w in self._queue)
 
     def _run_one(self, work: _Work) -> None:
         started = time.monotonic()

@@ -199,3 +199,72 @@ def test_a_legal_body_still_passes_the_values_bound(server, b64):
     n, h, a = 256, info["horizon"], info["action_dim"]  # max_samples of the test limits
     r = server.client.post("/v1/predict", json={"image": b64[0], "actions": [[[0.5] * a] * h] * n})
     assert r.status_code == 200, r.text[:300]
+
+
+# --- D: one client's heavy plans queue behind its own share ------------------------------------------------
+
+class CostlyPlans:
+    """Each plan batch also sleeps `s_per_unit` x its candidate steps: a plan's cost grows with its knobs, as a
+    real model's does, without burning the CPU."""
+
+    def __init__(self, live, s_per_unit: float) -> None:
+        engine = live.worker.engine
+        self._run, self.s_per_unit = engine.plan_batch, s_per_unit
+        engine.plan_batch = self._runner
+
+    def _runner(self, jobs):
+        time.sleep(self.s_per_unit * sum(j.cfg.samples * (j.cfg.iterations + 1) * j.cfg.horizon for j in jobs))
+        return self._run(jobs)
+
+
+def _plan_async(url, key, body, out):
+    import threading
+
+    import httpx
+
+    def go():
+        t0 = time.monotonic()
+        r = httpx.post(f"{url}/v1/plan", json=body, headers={"Authorization": f"Bearer {key}"}, timeout=60)
+        out.append((key, r.status_code, time.monotonic() - t0, r.headers.get("retry-after")))
+
+    thread = threading.Thread(target=go)
+    thread.start()
+    return thread
+
+
+def test_a_heavy_client_is_held_to_its_share_and_a_light_one_is_answered_promptly(make_server, b64):
+    live = make_server(api_keys=["heavy", "light"], client_share_s=5, request_timeout_s=20, refusal_delay_s=0.2)
+    heavy = {"image": b64[0], "goal": b64[1], "samples": 256, "iterations": 10, "horizon": 2, "seed": 0}
+    light = {"image": b64[0], "goal": b64[1], "samples": 8, "iterations": 1, "horizon": 2, "seed": 0}
+    CostlyPlans(live, s_per_unit=2.0 / (256 * 11 * 2))  # a heavy plan: 2 s; a light one: 1 ms
+    out: list = []
+    _plan_async(live.url, "heavy", heavy, out).join()  # the server measures what a heavy plan costs
+    before = live.metric("cape_overloaded_total")
+    threads = [_plan_async(live.url, "heavy", heavy, out) for _ in range(8)]
+    time.sleep(0.5)
+    threads.append(_plan_async(live.url, "light", light, out))
+    for t in threads:
+        t.join()
+    heavies = [o for o in out[1:] if o[0] == "heavy"]
+    (_, light_status, light_s, _), = [o for o in out if o[0] == "light"]
+    assert light_status == 200 and light_s < 4.0, out  # behind at most the heavy batch now running
+    assert sum(o[1] == 200 for o in heavies) <= 3, out  # 2 s each against a 5 s share
+    refused = [o for o in heavies if o[1] == 429]
+    assert len(refused) >= 5 and all(o[3] and int(o[3]) >= 1 and o[2] < 2.0 for o in refused), out
+    assert live.metric("cape_overloaded_total") - before == len(refused)
+
+
+def test_a_plan_that_cannot_finish_in_time_is_refused_at_once(make_server, b64):
+    live = make_server(api_keys=["a", "b"], request_timeout_s=3, refusal_delay_s=0.2, client_share_s=30)
+    heavy = {"image": b64[0], "goal": b64[1], "samples": 256, "iterations": 10, "horizon": 2, "seed": 0}
+    light = {**heavy, "samples": 8, "iterations": 1}
+    CostlyPlans(live, s_per_unit=2.0 / (256 * 11 * 2))
+    out: list = []
+    for body in (heavy, light, light):  # the typical plan is light: only the knobs tell the heavy one apart
+        _plan_async(live.url, "a", body, out).join()
+    first = _plan_async(live.url, "a", heavy, out)
+    time.sleep(0.3)
+    _plan_async(live.url, "b", heavy, out).join()  # 2 s running ahead + its own 2 s > its 3 s deadline
+    first.join()
+    assert [o[1] for o in out] == [200, 200, 200, 503, 200], out
+    assert out[3][2] < 1.5 and out[3][3] is not None, out  # at once, with Retry-After; not a 504 at 3 s
