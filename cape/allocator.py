@@ -16,6 +16,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import os
+from pathlib import Path
 
 # glibc's mallopt parameter numbers (malloc.h).
 _M_TRIM_THRESHOLD = -1
@@ -49,12 +50,54 @@ def keep_freed_memory(trim_threshold: int = DEFAULT_TRIM_THRESHOLD) -> bool:
     return bool(mallopt(_M_MMAP_THRESHOLD, MAX_MMAP_THRESHOLD) and mallopt(_M_TRIM_THRESHOLD, trim_threshold))
 
 
-def _mallopt() -> ctypes._CFuncPtr | None:  # type: ignore[name-defined]
-    # find_library needs ldconfig or a compiler, which slim images lack; glibc's soname is stable
-    name = ctypes.util.find_library("c") or "libc.so.6"
+# The shape-keyed kernel caches of torch's CPU matmuls: oneDNN's primitive cache and ideep's LRU of them
+# (1,024 entries each by default). Every new (rows, dtype) shape adds one, so a server that sees many request
+# sizes grows by hundreds of MB (docs/service.md, "Memory"); a few dozen cover one plan's shapes.
+KERNEL_CACHE_VARIABLES = ("ONEDNN_PRIMITIVE_CACHE_CAPACITY", "LRU_CACHE_CAPACITY")
+DEFAULT_KERNEL_CACHE = 32
+
+
+def bound_kernel_caches(entries: int = DEFAULT_KERNEL_CACHE) -> dict[str, str]:
+    """Cap torch's CPU kernel caches at `entries` each, unless the variables are set already; returns what
+    they are. Takes effect only before the process's first matmul (the caches read them once)."""
+    if entries < 1:
+        raise ValueError(f"kernel cache entries={entries}: must be >= 1 (a plan needs a few dozen)")
+    return {name: os.environ.setdefault(name, str(entries)) for name in KERNEL_CACHE_VARIABLES}
+
+
+def resident_bytes() -> int | None:
+    """This process's resident set size (Linux /proc), or None where it cannot be read."""
     try:
-        func = ctypes.CDLL(name).mallopt
-    except (OSError, AttributeError):  # not glibc
+        return int(Path("/proc/self/statm").read_bytes().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def release_free_memory() -> bool:
+    """Hand the heap's free pages back to the OS (glibc malloc_trim); False where there is no glibc.
+
+    The counterpart of `keep_freed_memory`, for after a rare big request: its freed activations would
+    otherwise stay resident for good."""
+    libc = _libc()
+    if libc is None or not hasattr(libc, "malloc_trim"):
+        return False
+    libc.malloc_trim.argtypes, libc.malloc_trim.restype = [ctypes.c_size_t], ctypes.c_int
+    libc.malloc_trim(0)
+    return True
+
+
+def _libc() -> ctypes.CDLL | None:
+    # find_library needs ldconfig or a compiler, which slim images lack; glibc's soname is stable
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    except OSError:
+        return None
+
+
+def _mallopt() -> ctypes._CFuncPtr | None:  # type: ignore[name-defined]
+    libc = _libc()
+    func = getattr(libc, "mallopt", None)
+    if func is None:  # not glibc
         return None
     func.argtypes, func.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     return func

@@ -31,7 +31,9 @@ class Metrics:
                                      registry=r)
         self.rejected = Counter("cape_queue_rejected", "requests refused because the queue was full", registry=r)
         self.overloaded = Counter("cape_overloaded", "requests refused because the estimated wait exceeded "
-                                  "their deadline", registry=r)
+                                  "their deadline, or their client's share", registry=r)
+        self.memory_trims = Counter("cape_memory_trims", "free heap handed back to the OS after a batch left the "
+                                    "process above trim_above x its ready size", registry=r)
         self.abandoned = Counter("cape_abandoned", "jobs not run because their client hung up (before they were "
                                  "queued, or while they waited)", registry=r)
         self.timeouts = Counter("cape_request_timeouts", "requests past their deadline", registry=r)

@@ -19,6 +19,7 @@ from pydantic import Field, PrivateAttr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from cape import BUNDLED_MODELS, DEMO_CHECKPOINT
+from cape.allocator import DEFAULT_KERNEL_CACHE
 from cape.config import CapeConfig
 from cape.device import DeviceError, check_device
 from cape.dtype import DEFAULT_DTYPE, DTYPE_REQUESTS, DtypeChoice, DtypeRequest, choose_dtype
@@ -78,6 +79,12 @@ class Settings(BaseSettings):
     max_candidates: int = Field(1024, ge=1)
     max_images: int = Field(64, ge=1)
     goal_cache_size: int = Field(256, ge=0)
+    # Entries in each of torch's shape-keyed CPU kernel caches (cape.allocator.bound_kernel_caches): what keeps
+    # the server's memory flat across request sizes. Read once, before the first matmul.
+    kernel_cache: int = Field(DEFAULT_KERNEL_CACHE, ge=1)
+    # After a batch leaves the process above this x its resident size when ready (a rare big request), the worker
+    # hands the free heap back to the OS (cape.allocator.release_free_memory); below it freed memory is reused.
+    trim_above: float = Field(1.25, ge=1.0)
 
     # Connections (enforced by service.connections, below the app): what a client can hold without sending a
     # complete request. Header bytes: request line + headers (h11's incomplete-event limit; 431 above it).

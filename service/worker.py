@@ -35,7 +35,7 @@ import torch
 from pydantic import BaseModel
 
 from cape import threads
-from cape.allocator import keep_freed_memory
+from cape.allocator import bound_kernel_caches, keep_freed_memory, release_free_memory, resident_bytes
 from cape.model import CapeModel
 from service.admission import Costs, Shares
 from service.engine import Engine, warmup_jobs
@@ -114,6 +114,7 @@ class Worker:
         # estimate and the batcher's fair order are made of.
         self.costs, self.shares = Costs(), Shares()
         self._running: tuple[float, float] | None = None
+        self._ready_rss: int | None = None  # resident bytes once loaded and warmed up (cape.allocator)
 
     @property
     def engine(self) -> Engine | None:
@@ -272,6 +273,7 @@ class Worker:
         name = self.names[0]
         try:
             keep_freed_memory()  # also when the app is served without the `cape` command
+            bound_kernel_caches(self.settings.kernel_cache)  # before the first matmul: RSS bounded across shapes
             threads.install(self.settings.threads)  # from this thread: it runs every forward
             choice = self.settings.dtype_choice  # CAPE_DTYPE, auto resolved (cape/dtype.py)
             log.info(f"dtype {choice.dtype}: {choice.reason}",
@@ -284,6 +286,7 @@ class Worker:
             which = f" {name!r}" if len(self.names) > 1 else ""
             self.load_error = f"loading the model{which} failed: {exc}"
             return False
+        self._ready_rss = resident_bytes()
         self.ready.set()
         self.metrics.ready.set(1)
         return True
@@ -343,6 +346,7 @@ class Worker:
             self._run_live([w for w in batch if self._claim(w)], started)
         finally:
             self._settle(batch, 1000 * (time.monotonic() - started))
+            self._trim_if_grown()
 
     def _run_live(self, live: list[_Work], started: float) -> None:
         if not live:
@@ -366,6 +370,14 @@ class Worker:
         self._record_cost(live, 1000 * (time.monotonic() - started))
         for w, r in zip(live, results, strict=True):
             self._deliver(w, r, started)
+
+    def _trim_if_grown(self) -> None:
+        """After a batch that left the process above `trim_above` x its ready size (a rare big request: the
+        usual ones stay below, and keep their freed memory for reuse), hand the free heap back to the OS."""
+        rss = resident_bytes()
+        if self._ready_rss and rss and rss > self.settings.trim_above * self._ready_rss:
+            release_free_memory()
+            self.metrics.memory_trims.inc()
 
     def _record_cost(self, live: list[_Work], ms: float) -> None:
         with self._cond:

@@ -68,3 +68,32 @@ def test_user_malloc_settings_are_respected(monkeypatch: pytest.MonkeyPatch, nam
 def test_trim_threshold_out_of_range_is_rejected(trim: int) -> None:
     with pytest.raises(ValueError, match="trim_threshold"):
         keep_freed_memory(trim)
+
+
+def test_kernel_caches_are_bounded_unless_the_user_set_them(monkeypatch):
+    from cape.allocator import KERNEL_CACHE_VARIABLES, bound_kernel_caches
+
+    first, second = KERNEL_CACHE_VARIABLES
+    monkeypatch.delenv(first, raising=False)
+    monkeypatch.setenv(second, "500")
+    assert bound_kernel_caches(16) == {first: "16", second: "500"}
+    assert os.environ[first] == "16"
+    with pytest.raises(ValueError, match="entries=0"):
+        bound_kernel_caches(0)
+
+
+@pytest.mark.skipif(_mallopt() is None, reason="glibc only")
+def test_freed_memory_goes_back_to_the_os_when_released():
+    from cape.allocator import release_free_memory, resident_bytes
+
+    if not keep_freed_memory():
+        pytest.skip("CAPE_MALLOC=system or MALLOC_*_ set: malloc keeps its own defaults")
+    base = resident_bytes()
+    blocks = [bytearray(2 * 2**20) for _ in range(100)]  # 200 MiB of touched heap blocks (below mmap's size)
+    del blocks
+    kept = resident_bytes()
+    assert release_free_memory()
+    released = resident_bytes()
+    assert base is not None and kept is not None and released is not None
+    assert kept > base + 150 * 2**20, "keep_freed_memory keeps freed heap blocks resident"
+    assert released < kept - 150 * 2**20, "release_free_memory hands them back"

@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[2]
 _CHILD = """
 import sys
 from tests.support.live import IsolatedSettings, LiveServer
-live = LiveServer(IsolatedSettings(threads=1, access_log=False)).start(timeout=300)
+live = LiveServer(IsolatedSettings(threads=1, access_log=False, dtype=sys.argv[1])).start(timeout=300)
 print(live.url, flush=True)
 sys.stdin.read()
 live.stop()
@@ -81,8 +81,8 @@ def settle(pid: int, timeout: float = 300) -> None:
 
 
 @contextmanager
-def server_process() -> Iterator[tuple[subprocess.Popen, str]]:
-    child = subprocess.Popen([sys.executable, "-c", _CHILD], cwd=Path.cwd(), stdin=subprocess.PIPE,
+def server_process(dtype: str = "fp32") -> Iterator[tuple[subprocess.Popen, str]]:
+    child = subprocess.Popen([sys.executable, "-c", _CHILD, dtype], cwd=Path.cwd(), stdin=subprocess.PIPE,
                              stdout=subprocess.PIPE, text=True)
     try:
         assert child.stdout is not None
@@ -128,11 +128,62 @@ def test_the_worst_legal_requests_stay_under_the_memory_bound(monkeypatch):
         assert peak < PEAK_BOUND, f"{name}: peak RSS {peak / GiB:.2f} GiB"
 
 
+# --- memory across request shapes (issue 28 H) ------------------------------------------------------------
+
+MAX_GROWTH = 1.5  # RSS after the sweep over its RSS when ready; documented in docs/service.md, "Memory"
+SIZES = [1, 2, 3, 5, 8, 13, 21, 34, 55, 89, 144, 233, 300, 377, 610, 987, 1597, 2000]  # up to max_samples
+
+
+def vm_rss(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024
+    raise AssertionError("no VmRSS in /proc/<pid>/status")
+
+
+def shape_sweep(client: httpx.Client, model: str) -> None:
+    """Every endpoint over the legal range of N (to max_samples) and H (to the model's horizon)."""
+    info = client.get("/v1/info", params={"model": model}).json()
+    a, horizon, img = info["action_dim"], info["horizon"], _png(96)
+    assert info["limits"]["max_samples"] == SIZES[-1]
+    bodies = [("/v1/predict", {"image": img, "goal": img, "actions": [[[0.1] * a] * h] * n})
+              for n in SIZES for h in range(1, horizon + 1)]
+    bodies += [("/v1/plan", {"image": img, "goal": img, "samples": n, "iterations": 1, "horizon": h, "seed": 0})
+               for n in SIZES[1:] for h in range(1, horizon + 1)]
+    bodies += [("/v1/encode", {"images": [img] * n}) for n in range(1, 9)]
+    bodies += [("/v1/retrieve", {"image": img, "actions": [[0.1] * a] * horizon, "candidates": [img] * n, "k": 1})
+               for n in (1, 2, 5, 16, 64, 200)]
+    for path, body in bodies:
+        r = client.post(path, json={"model": model, **body})
+        assert r.status_code == 200, f"{path}: {r.text[:300]}"
+
+
+def measure_sweep(dtype: str) -> tuple[int, int]:
+    """(RSS when ready, RSS after the sweep over every served model) of a fresh server."""
+    with server_process(dtype) as (child, url), httpx.Client(base_url=url, timeout=600) as client:
+        ready = vm_rss(child.pid)
+        for entry in client.get("/v1/models").json()["models"]:
+            shape_sweep(client, entry["name"])
+        settle(child.pid)
+        return ready, vm_rss(child.pid)
+
+
+@pytest.mark.parametrize("dtype", ["fp32", "auto"])
+def test_memory_stays_flat_across_request_shapes(monkeypatch, dtype):
+    monkeypatch.chdir(ROOT)
+    ready, after = measure_sweep(dtype)
+    assert after < MAX_GROWTH * ready, f"RSS {ready / 2**20:.0f} MiB ready, {after / 2**20:.0f} MiB after the sweep"
+
+
 def main() -> None:
     start, peaks, _ = measure(worst_requests())
     print(f"peak RSS after start-up: {start / 2**20:.0f} MiB")
     for name, (status, peak, seconds) in peaks.items():
         print(f"{name}: HTTP {status}, peak RSS {peak / 2**20:.0f} MiB, {seconds:.1f} s")
+    for dtype in ("fp32", "auto"):
+        ready, after = measure_sweep(dtype)
+        print(f"shape sweep, dtype {dtype}: RSS {ready / 2**20:.0f} MiB ready, {after / 2**20:.0f} MiB after "
+              f"({after / ready:.2f} x)")
 
 
 if __name__ == "__main__":
