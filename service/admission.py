@@ -1,9 +1,9 @@
 """What the worker's admission and batcher know of the work: each job's estimated cost, and each client's share.
 
 - `Costs`: a job's cost in ms, estimated from its size (`Job.units`: candidates x steps for a plan, images for
-  an encode) at the rate the recent batches of its class ran at (`Job.cost_class`: kind, and a plan's cost
-  space). The rate is total ms over total units of the last batches, so the big ones, whose cost is nearly all
-  arithmetic, weigh most; before the first batch of a class nothing is known and nothing is refused on cost.
+  an encode) at the rate recent jobs of its class and of about its size ran at (`Job.cost_class`: kind, and a
+  plan's cost space). The worker times one plan at its default knobs before it is ready, so plans are known
+  from the start; for other kinds nothing is refused on cost before their first batch.
 - `Shares`: which client (its API key, else its address) has how much estimated work queued or running, and
   how much the worker has served each client with work queued. The batcher starts the next batch with the job
   of the least-served client, so one client's heavy plans queue behind its own and not in front of others'.
@@ -20,19 +20,34 @@ _RECENT_BATCHES = 20
 
 @dataclass
 class _Rate:
-    """The last batches of one cost class: (units, ms) per batch, and the ms of one job in each."""
+    """The last jobs of one cost class, by size (a power-of-two bucket of units): their ms per unit, and the ms
+    of each. A job is estimated at its own size's rate, or at the nearest size's when its own is unknown:
+    fixed costs weigh differently at each size, so one rate for all would misjudge the small or the big."""
 
-    batches: deque[tuple[float, float]] = field(default_factory=lambda: deque(maxlen=_RECENT_BATCHES))
+    by_size: dict[int, deque[float]] = field(default_factory=dict)
     job_ms: deque[float] = field(default_factory=lambda: deque(maxlen=_RECENT_BATCHES))
 
-    def ms_per_unit(self) -> float:
-        units = sum(u for u, _ in self.batches)
-        return sum(ms for _, ms in self.batches) / units if units > 0 else 0.0
+    def add(self, units: float, ms: float) -> None:
+        self.by_size.setdefault(_bucket(units), deque(maxlen=_RECENT_BATCHES)).append(ms / max(units, 1e-9))
+        self.job_ms.append(ms)
+
+    def estimate(self, units: float) -> float:
+        size = _bucket(units)
+        nearest = min(self.by_size, key=lambda b: (abs(b - size), -b))
+        return _median(self.by_size[nearest]) * units
 
     def typical_ms(self) -> float:
         """The median job: what a request whose size is not known yet (its body is still coming) is counted as."""
-        ordered = sorted(self.job_ms)
-        return ordered[len(ordered) // 2] if ordered else 0.0
+        return _median(self.job_ms)
+
+
+def _bucket(units: float) -> int:
+    return max(units, 1.0).__trunc__().bit_length()
+
+
+def _median(values: deque[float]) -> float:
+    ordered = sorted(values)
+    return ordered[len(ordered) // 2] if ordered else 0.0
 
 
 class Costs:
@@ -43,13 +58,11 @@ class Costs:
 
     def record(self, model: str, cost_class: Hashable, units: float, ms: float, jobs: int) -> None:
         """A batch of `jobs` jobs and `units` units in all took `ms`."""
-        rate = self._rates[(model, cost_class)]
-        rate.batches.append((units, ms))
-        rate.job_ms.append(ms / jobs)
+        self._rates[(model, cost_class)].add(units / jobs, ms / jobs)
 
     def job_ms(self, model: str, cost_class: Hashable, units: float) -> float:
         rate = self._rates.get((model, cost_class))
-        return rate.ms_per_unit() * units if rate else 0.0
+        return rate.estimate(units) if rate else 0.0
 
     def typical_ms(self, kind: str) -> float:
         """A job of `kind` whose model and size are not known yet: the slowest class's median job."""

@@ -31,7 +31,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
+from cape_client.images import image_b64
+from cape_client.wire import PlanRequest
 from pydantic import BaseModel
 
 from cape import threads
@@ -300,11 +303,24 @@ class Worker:
         with torch.inference_mode():
             for job in warmup_jobs(model, self.settings.space_for(model.config)):
                 engine.run([job])
+            self._time_default_plan(name, engine)
         engine.clear_cache()
         engine.metrics = self.metrics  # warm-up does not count in the served metrics
         self.metrics.add_model(name)
         log.info("model ready", extra={"model": name, "checkpoint": str(settings.checkpoint)})
         return engine
+
+    def _time_default_plan(self, name: str, engine: Engine) -> None:
+        """One plan at the server's default knobs, timed: admission knows what plans cost from the start."""
+        frame = image_b64(np.zeros((8, 8, 3), dtype=np.uint8))
+        s = self.settings  # the defaults a plain request gets, within the limits (a bench may set them lower)
+        request = PlanRequest(image=frame, goal=frame, seed=0, samples=min(s.default_samples, s.max_samples),
+                              iterations=min(s.default_iterations, s.max_iterations))
+        job = PlanJob.build(request, engine.model.config, s)
+        t0 = time.perf_counter()
+        engine.run([job])
+        with self._cond:
+            self.costs.record(name, job.cost_class, job.units, 1000 * (time.perf_counter() - t0), 1)
 
     def _next_batch(self) -> list[_Work] | None:
         with self._cond:
@@ -331,11 +347,16 @@ class Worker:
         return head
 
     def _take_matching(self, batch: list[_Work]) -> None:
-        """Move queued jobs with the batch's key into it, oldest first (caller holds the lock)."""
+        """Move queued jobs with the batch's key into it, oldest first (caller holds the lock), while the batch's
+        estimated cost stays within one client's share: a batch is not preempted, so that bounds what any
+        other request waits behind."""
         model, key = batch[0].model, batch[0].job.key
+        budget_ms = max(1000 * self.settings.client_share_s, batch[0].est_ms)
         for work in list(self._queue):
             if len(batch) >= self.settings.max_batch:
                 return
+            if sum(w.est_ms for w in batch) + work.est_ms > budget_ms:
+                continue
             if work.model == model and work.job.key == key:  # models never share a forward
                 self._queue.remove(work)
                 batch.append(work)

@@ -14,14 +14,17 @@ from __future__ import annotations
 
 import base64
 import io
+import json
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
 from PIL import Image
 
@@ -175,11 +178,69 @@ def test_memory_stays_flat_across_request_shapes(monkeypatch, dtype):
     assert after < MAX_GROWTH * ready, f"RSS {ready / 2**20:.0f} MiB ready, {after / 2**20:.0f} MiB after the sweep"
 
 
+# --- the biggest legal bodies, four at once (issue 28 C) ------------------------------------------------
+
+MAX_STALL_S = 1.0  # the longest a /healthz may wait while they are read, parsed and refused or answered
+
+
+def _noise_png(side: int) -> str:
+    """A PNG of random pixels: incompressible, so `side` 1180 makes ~4 MiB, max_image_bytes."""
+    buf = io.BytesIO()
+    Image.fromarray(np.random.default_rng(side).integers(0, 256, (side, side, 3), dtype=np.uint8)).save(
+        buf, format="PNG", compress_level=0)
+    return base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def big_bodies(limits: dict) -> list[tuple[str, bytes]]:
+    """Bodies just under max_body_bytes: images at max_image_bytes, and the most numbers a predict may hold."""
+    image = _noise_png(1150)
+    n = max(1, int(limits["max_body_bytes"] * 0.95) // len(image))
+    encode = json.dumps({"images": [image] * n}).encode()
+    numbers = [[[0.123456789012345] * 2] * 5] * limits["max_samples"]
+    predict = json.dumps({"image": image, "actions": numbers}).encode()
+    return [("/v1/encode", encode), ("/v1/predict", predict)] * 2
+
+
+def measure_big_bodies() -> tuple[int, int, float, list[int]]:
+    """(peak RSS when ready, peak after, the longest /healthz wait, the answers' statuses): four big bodies
+    at once, /healthz polled meanwhile."""
+    with server_process() as (child, url), httpx.Client(base_url=url, timeout=600) as client:
+        start, bodies = vm_hwm(child.pid), big_bodies(client.get("/v1/info").json()["limits"])
+        statuses: list[int] = []
+        stall = 0.0
+
+        def post(path: str, body: bytes) -> None:
+            r = httpx.post(url + path, content=body, headers={"Content-Type": "application/json"}, timeout=600)
+            statuses.append(r.status_code)
+
+        threads = [threading.Thread(target=post, args=b) for b in bodies]
+        for t in threads:
+            t.start()
+        while any(t.is_alive() for t in threads):
+            t0 = time.perf_counter()
+            client.get("/healthz")
+            stall = max(stall, time.perf_counter() - t0)
+            time.sleep(0.05)
+        settle(child.pid)
+        return start, vm_hwm(child.pid), stall, sorted(statuses)
+
+
+def test_four_of_the_biggest_legal_bodies_at_once_stall_nothing(monkeypatch):
+    monkeypatch.chdir(ROOT)
+    _, peak, stall, statuses = measure_big_bodies()
+    assert statuses and all(s in (200, 413, 422) for s in statuses), statuses
+    assert stall < MAX_STALL_S, f"/healthz waited {stall:.2f} s"
+    assert peak < PEAK_BOUND, f"peak RSS {peak / GiB:.2f} GiB"
+
+
 def main() -> None:
     start, peaks, _ = measure(worst_requests())
     print(f"peak RSS after start-up: {start / 2**20:.0f} MiB")
     for name, (status, peak, seconds) in peaks.items():
         print(f"{name}: HTTP {status}, peak RSS {peak / 2**20:.0f} MiB, {seconds:.1f} s")
+    start, peak, stall, statuses = measure_big_bodies()
+    print(f"four biggest legal bodies at once: HTTP {statuses}, peak RSS {start / 2**20:.0f} -> {peak / 2**20:.0f} "
+          f"MiB, longest /healthz {1000 * stall:.0f} ms")
     for dtype in ("fp32", "auto"):
         ready, after = measure_sweep(dtype)
         print(f"shape sweep, dtype {dtype}: RSS {ready / 2**20:.0f} MiB ready, {after / 2**20:.0f} MiB after "

@@ -7,6 +7,8 @@ from concurrent.futures import ThreadPoolExecutor
 import httpx
 import pytest
 
+from tests.support.live import WorkerHold
+
 pytestmark = pytest.mark.integration
 
 SLOW = {"samples": 2000, "iterations": 40, "elites": 10}  # ~1 s per plan on the tiny model, one thread
@@ -37,9 +39,17 @@ def test_full_queue_answers_503_with_retry_after(make_server, b64):
     assert ok.status_code == 200
 
 
+def test_a_plan_estimated_past_its_deadline_is_refused_at_once(make_server, b64):
+    live = make_server(request_timeout_s=0.1, max_samples=2000, max_iterations=40, refusal_delay_s=0)
+    r = live.client.post("/v1/plan", json={"image": b64[0], "goal": b64[1], **SLOW})  # the knobs tell its cost
+    assert r.status_code == 503 and r.json()["error"]["code"] == "overloaded", r.text
+    assert "exceed its deadline" in r.json()["error"]["message"] and r.headers["retry-after"]
+
+
 def test_deadline_answers_504(make_server, b64):
-    live = make_server(request_timeout_s=0.1, max_samples=2000, max_iterations=40)
-    r = live.client.post("/v1/plan", json={"image": b64[0], "goal": b64[1], **SLOW})
+    live = make_server(request_timeout_s=0.5)
+    WorkerHold(live, delay_s=1.0)  # slower than any estimate says: the deadline passes while it runs
+    r = live.client.post("/v1/plan", json={"image": b64[0], "goal": b64[1], "samples": 8, "iterations": 1})
     assert r.status_code == 504, r.text
-    assert r.json()["error"]["code"] == "timeout" and "request_timeout_s=0.1" in r.json()["error"]["message"]
+    assert r.json()["error"]["code"] == "timeout" and "request_timeout_s=0.5" in r.json()["error"]["message"]
     assert live.metric("cape_request_timeouts_total") >= 1
