@@ -40,6 +40,7 @@ from pydantic import BaseModel
 from cape import threads
 from cape.allocator import bound_kernel_caches, keep_freed_memory, release_free_memory, resident_bytes
 from cape.model import CapeModel
+from cape.plan.costs import model_spaces, space_horizon
 from service.admission import Costs, Shares
 from service.engine import Engine, warmup_jobs
 from service.jobs import Job, PlanJob
@@ -208,13 +209,8 @@ class Worker:
         return work.future
 
     def _check_cost(self, work: _Work, timeout_s: float) -> None:
-        """(lock held) Refuse a job that cannot finish in time, or that would take its client over its share."""
+        """(lock held) Refuse a job that would take its client over its share, or that cannot finish in time."""
         ahead_ms, share_ms = self._backlog_ms(), 1000 * self.settings.client_share_s
-        if work.est_ms > 0 and ahead_ms + work.est_ms > 1000 * timeout_s:
-            self.metrics.overloaded.inc()
-            raise OverloadedError(f"the estimated wait ({ahead_ms / 1000:.1f} s) and this request's own work "
-                                  f"({work.est_ms / 1000:.1f} s) exceed its deadline ({timeout_s:.1f} s left); "
-                                  "fix: fewer samples or iterations, or retry later", ahead_ms / 1000)
         held = self.shares.pending.get(work.client, 0.0)
         if held > 0 and held + work.est_ms > share_ms:
             self.metrics.overloaded.inc()
@@ -222,6 +218,11 @@ class Worker:
                                      f"this request's ({work.est_ms / 1000:.1f} s) exceed its share "
                                      f"client_share_s={self.settings.client_share_s}; fix: wait for its answers "
                                      "before sending more", held / 1000)
+        if work.est_ms > 0 and ahead_ms + work.est_ms > 1000 * timeout_s:
+            self.metrics.overloaded.inc()
+            raise OverloadedError(f"the estimated wait ({ahead_ms / 1000:.1f} s) and this request's own work "
+                                  f"({work.est_ms / 1000:.1f} s) exceed its deadline ({timeout_s:.1f} s left); "
+                                  "fix: fewer samples or iterations, or retry later", ahead_ms / 1000)
 
     def withdraw(self, future: cf.Future) -> bool:
         """Its client hung up: cancel the job unless it has started, and free its place in the queue."""
@@ -303,24 +304,29 @@ class Worker:
         with torch.inference_mode():
             for job in warmup_jobs(model, self.settings.space_for(model.config)):
                 engine.run([job])
-            self._time_default_plan(name, engine)
+            self._time_default_plans(name, engine)
         engine.clear_cache()
         engine.metrics = self.metrics  # warm-up does not count in the served metrics
         self.metrics.add_model(name)
         log.info("model ready", extra={"model": name, "checkpoint": str(settings.checkpoint)})
         return engine
 
-    def _time_default_plan(self, name: str, engine: Engine) -> None:
-        """One plan at the server's default knobs, timed: admission knows what plans cost from the start."""
+    def _time_default_plans(self, name: str, engine: Engine) -> None:
+        """A short plan (two iterations) at the default samples and horizon in each cost space, timed:
+        admission knows what plans cost from the start (a space's step costs anything from a small MLP's to a
+        frame decoder's), at a fraction of the start-up time full default plans would take."""
+        s, cfg = self.settings, engine.model.config  # the defaults, within the limits (a bench may set them lower)
         frame = image_b64(np.zeros((8, 8, 3), dtype=np.uint8))
-        s = self.settings  # the defaults a plain request gets, within the limits (a bench may set them lower)
-        request = PlanRequest(image=frame, goal=frame, seed=0, samples=min(s.default_samples, s.max_samples),
-                              iterations=min(s.default_iterations, s.max_iterations))
-        job = PlanJob.build(request, engine.model.config, s)
-        t0 = time.perf_counter()
-        engine.run([job])
-        with self._cond:
-            self.costs.record(name, job.cost_class, job.units, 1000 * (time.perf_counter() - t0), 1)
+        for space in model_spaces(engine.model):
+            request = PlanRequest(image=frame, goal=frame, seed=0, space=space,
+                                  horizon=min(s.default_horizon, cfg.horizon, space_horizon(cfg, space)),
+                                  samples=min(s.default_samples, s.max_samples),
+                                  iterations=min(2, s.max_iterations))
+            job = PlanJob.build(request, cfg, s)
+            t0 = time.perf_counter()
+            engine.run([job])
+            with self._cond:
+                self.costs.record(name, job.cost_class, job.units, 1000 * (time.perf_counter() - t0), 1)
 
     def _next_batch(self) -> list[_Work] | None:
         with self._cond:

@@ -7,7 +7,7 @@ one /v1/encode body (0.5 MB that decode to 400 MB of pixels), a /v1/retrieve wit
 /v1/retrieve with 1,024 candidates of 361². Before issue 12 the first peaked at 4.2 GiB
 (docs/service.md, "Memory").
 
-    python tests/service/test_memory.py   # prints the figures (docs/service.md); run from the repository root
+    PYTHONPATH=. python tests/service/test_memory.py   # the figures of docs/service.md, from the repository root
 """
 
 from __future__ import annotations
