@@ -18,6 +18,26 @@ from dataclasses import dataclass, field
 _RECENT_BATCHES = 20
 
 
+class BusyError(Exception):
+    """The server cannot take the request now; `retry_after_s` estimates when it could (the work ahead)."""
+
+    def __init__(self, message: str, retry_after_s: float) -> None:
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
+
+
+class QueueFullError(BusyError):
+    """The bounded queue, with the requests on their way to it, holds `queue_size` jobs already."""
+
+
+class OverloadedError(BusyError):
+    """The estimated wait for the work ahead, plus the request's own, is longer than its deadline."""
+
+
+class ShareExceededError(BusyError):
+    """The client's own queued and running work, with this request's, is over its share (`client_share_s`)."""
+
+
 @dataclass
 class _Rate:
     """The last jobs of one cost class, by size (a power-of-two bucket of units): their ms per unit, and the ms

@@ -7,17 +7,20 @@ and the models share the CPU cores anyway, so the bounded queue and the wait est
 share (measured, with its caveats: docs/service.md, "Several models").
 
 The queue is bounded (full -> `QueueFullError`, answered 503 with Retry-After). The batcher takes the oldest
-job, then gathers queued jobs with the same key (same kind and, for /plan, the same CEM config), at most
-`max_batch` in all, and runs them as one batch; jobs of other keys keep their place. It waits for more only
-while requests are still *arriving* (bodies in, not yet queued: `arrive`/`submit(arrived=True)`), and
-never longer than `max_wait_ms`: a lone request runs at once, and a burst runs as soon as all of it is queued.
+job of the least-served client (service.admission.Shares), then gathers queued jobs with the same key (same
+kind and, for /plan, the same CEM config), at most `max_batch` and one client's share of estimated work in
+all, and runs them as one batch; jobs of other keys keep their place. It waits for more only while requests
+are still *arriving* (bodies in, not yet queued: `arrive`/`submit(arrived=True)`), and never longer than
+`max_wait_ms`: a lone request runs at once, and a burst runs as soon as all of it is queued.
 Every job carries a deadline: one that expired while queued is dropped without running, and one whose client
 hung up is withdrawn (`withdraw`) from the queue.
 
 Admission (`admit`) happens before a request's body is read, and reserves nothing (an upload in progress,
 however slow, takes no place): it is refused when the queue and the requests on their way to it (bodies in)
-already hold `queue_size`, or when the estimated wait — the per-job run time of the recent
-batches of each kind, summed over the work ahead and the request's own — exceeds what is left of its deadline.
+already hold `queue_size`, or when the estimated wait — the work ahead and a typical job of the request's
+kind — exceeds what is left of its deadline. Queueing (`submit`) checks again with the job's own cost, known
+from its knobs (service.admission.Costs): over its client's share (`ShareExceededError`, 429), or past its
+deadline (`OverloadedError`, 503), it is refused at once.
 """
 
 from __future__ import annotations
@@ -27,50 +30,34 @@ import logging
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
 import torch
-from cape_client.images import image_b64
-from cape_client.wire import PlanRequest
 from pydantic import BaseModel
 
 from cape import threads
 from cape.allocator import bound_kernel_caches, keep_freed_memory, release_free_memory, resident_bytes
 from cape.model import CapeModel
-from cape.plan.costs import model_spaces, space_horizon
-from service.admission import Costs, Shares
-from service.engine import Engine, warmup_jobs
+from service.admission import (
+    BusyError,
+    Costs,
+    OverloadedError,
+    QueueFullError,
+    ShareExceededError,
+    Shares,
+)
+from service.engine import Engine
 from service.jobs import Job, PlanJob
+from service.loading import Loader, load_engine, time_default_plans
 from service.metrics import Metrics, RecentTimes
 from service.settings import Settings
 from service.validation import json_values_limit
 
 log = logging.getLogger("cape.service")
 ANONYMOUS = "anonymous"  # the client of a job submitted without one (warm-up, tests)
-Loader = Callable[[Settings], CapeModel]
-
-
-class BusyError(Exception):
-    """The server cannot take the request now; `retry_after_s` estimates when it could (the work ahead)."""
-
-    def __init__(self, message: str, retry_after_s: float) -> None:
-        super().__init__(message)
-        self.retry_after_s = retry_after_s
-
-
-class QueueFullError(BusyError):
-    """The bounded queue, with the requests on their way to it, holds `queue_size` jobs already."""
-
-
-class OverloadedError(BusyError):
-    """The estimated wait for the work ahead, plus the request's own, is longer than its deadline."""
-
-
-class ShareExceededError(BusyError):
-    """The client's own queued and running work, with this request's, is over its share (`client_share_s`)."""
+__all__ = ["BusyError", "Loader", "NotReadyError", "OverloadedError", "QueueFullError", "ShareExceededError",
+           "UnknownModelError", "Worker"]
 
 
 class NotReadyError(Exception):
@@ -283,7 +270,12 @@ class Worker:
             log.info(f"dtype {choice.dtype}: {choice.reason}",
                      extra={"dtype": choice.dtype, "dtype_reason": choice.reason})
             for name in self.names:
-                self.engines[name] = self._load_one(name, choice.dtype == "bf16")
+                self.engines[name] = load_engine(name, self.settings, self.loader, choice.dtype == "bf16")
+                with self._cond:
+                    for cost_class, units, ms in time_default_plans(self.engines[name], self.settings):
+                        self.costs.record(name, cost_class, units, ms, 1)
+                self.metrics.add_model(name)
+                self.engines[name].metrics = self.metrics  # warm-up does not count in the served metrics
             self.max_json_values = json_values_limit(self.settings, [e.model.config for e in self.engines.values()])
         except Exception as exc:
             log.exception("loading the model failed", extra={"model": name})
@@ -294,39 +286,6 @@ class Worker:
         self.ready.set()
         self.metrics.ready.set(1)
         return True
-
-    def _load_one(self, name: str, bf16: bool) -> Engine:
-        settings = self.settings.for_model(name)
-        model = self.loader(settings)
-        if bf16:
-            model.cast(torch.bfloat16)  # bf16 weights: faster than autocast, which re-casts on every call
-        engine = Engine(model, name=name, goal_cache_size=self.settings.goal_cache_size, metrics=Metrics())
-        with torch.inference_mode():
-            for job in warmup_jobs(model, self.settings.space_for(model.config)):
-                engine.run([job])
-            self._time_default_plans(name, engine)
-        engine.clear_cache()
-        engine.metrics = self.metrics  # warm-up does not count in the served metrics
-        self.metrics.add_model(name)
-        log.info("model ready", extra={"model": name, "checkpoint": str(settings.checkpoint)})
-        return engine
-
-    def _time_default_plans(self, name: str, engine: Engine) -> None:
-        """A short plan (two iterations) at the default samples and horizon in each cost space, timed:
-        admission knows what plans cost from the start (a space's step costs anything from a small MLP's to a
-        frame decoder's), at a fraction of the start-up time full default plans would take."""
-        s, cfg = self.settings, engine.model.config  # the defaults, within the limits (a bench may set them lower)
-        frame = image_b64(np.zeros((8, 8, 3), dtype=np.uint8))
-        for space in model_spaces(engine.model):
-            request = PlanRequest(image=frame, goal=frame, seed=0, space=space,
-                                  horizon=min(s.default_horizon, cfg.horizon, space_horizon(cfg, space)),
-                                  samples=min(s.default_samples, s.max_samples),
-                                  iterations=min(2, s.max_iterations))
-            job = PlanJob.build(request, cfg, s)
-            t0 = time.perf_counter()
-            engine.run([job])
-            with self._cond:
-                self.costs.record(name, job.cost_class, job.units, 1000 * (time.perf_counter() - t0), 1)
 
     def _next_batch(self) -> list[_Work] | None:
         with self._cond:
