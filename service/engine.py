@@ -10,6 +10,7 @@ A batch of jobs of kind K (service.jobs) runs in `Engine.K_batch`, which returns
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections import OrderedDict, defaultdict
 from collections.abc import Iterator, Sequence
@@ -65,9 +66,11 @@ class Engine:
         ctxs = [self.model.context(_batch([j.image])) for j in jobs]
         goals = [self.goal_token(j.goal, cfg.space) for j in jobs]
         encode_ms = 1000 * (time.perf_counter() - t0)
+        prefix = self._prefix(jobs)
         _, info = plan(self.model, cat_contexts(ctxs), torch.cat(goals), cfg, bounds=_bounds(jobs[0]),
-                       warm_start=self._warm(jobs), seeds=[j.seed for j in jobs])
-        costs = self._final_costs(ctxs, goals, info.mean, cfg) if len(jobs) > 1 else info.cost.tolist()
+                       warm_start=self._warm(jobs), seeds=[j.seed for j in jobs], prefix=prefix)
+        predicted = info.mean if prefix is None else torch.cat([prefix, info.mean], 1)  # what the cost scored
+        costs = self._final_costs(ctxs, goals, predicted, cfg) if len(jobs) > 1 else info.cost.tolist()
         m = self.metrics
         m.plans.labels(model=self.name).inc(len(jobs))
         m.cem_iterations.labels(model=self.name).inc(len(jobs) * cfg.iterations)
@@ -82,8 +85,15 @@ class Engine:
                      cfg: CEMConfig) -> list[float]:
         """plan()'s cost of mu^J is one (B, 1) forward whose last bits depend on B: recompute it per request on
         its own context, so a batched answer is bit-identical to the unbatched one (one cheap pass each)."""
-        return [float(candidate_costs(self.model, c, g, mean[b : b + 1, None], cfg)[0, 0])
+        full = dataclasses.replace(cfg, horizon=mean.shape[1])  # a prefix's steps too
+        return [float(candidate_costs(self.model, c, g, mean[b : b + 1, None], full)[0, 0])
                 for b, (c, g) in enumerate(zip(ctxs, goals, strict=True))]
+
+    def _prefix(self, jobs: list[PlanJob]) -> torch.Tensor | None:
+        """(B, P, A) normalised prefixes (the batcher groups jobs of one prefix length), or None."""
+        if jobs[0].prefix is None:
+            return None
+        return torch.stack([self._normalised(j.prefix) for j in jobs if j.prefix is not None])
 
     def _warm(self, jobs: list[PlanJob]) -> torch.Tensor | None:
         """(B, H, A) normalised warm starts; zeros (= the default mu^0) for requests without one."""

@@ -25,7 +25,16 @@ from cape.plan.costs import space_horizon
 from service.errors import ApiError
 from service.images import Frame
 from service.settings import Settings
-from service.validation import BoundsTuple, Decoder, array, bounds_of, check_horizon, check_limit, seed_of
+from service.validation import (
+    BoundsTuple,
+    Decoder,
+    array,
+    bounds_of,
+    check_horizon,
+    check_limit,
+    prefix_of,
+    seed_of,
+)
 
 R = TypeVar("R", bound=BaseModel)
 A = TypeVar("A", bound=BaseModel)
@@ -85,15 +94,17 @@ class PlanJob(Job[wire.PlanRequest, wire.PlanResponse]):
     steps: int
     warm_start: np.ndarray | None  # (H, A) raw units
     bounds: BoundsTuple | None
+    prefix: np.ndarray | None = None  # (P, A) raw units, executed before the plan's first action
 
     @property
     def key(self) -> Hashable:
-        # plan() runs B problems in lockstep only with one config and one set of bounds.
-        return (self.kind, self.cfg, self.bounds)
+        # plan() runs B problems in lockstep only with one config, one set of bounds and one prefix length.
+        return (self.kind, self.cfg, self.bounds, 0 if self.prefix is None else len(self.prefix))
 
     @property
     def units(self) -> float:
-        return self.cfg.samples * (self.cfg.iterations + 1) * self.cfg.horizon  # candidate steps predicted
+        predicted = self.cfg.horizon + (0 if self.prefix is None else len(self.prefix))
+        return self.cfg.samples * (self.cfg.iterations + 1) * predicted  # candidate steps predicted
 
     @property
     def cost_class(self) -> Hashable:
@@ -115,10 +126,12 @@ class PlanJob(Job[wire.PlanRequest, wire.PlanResponse]):
         cem = CEMConfig(horizon=H, samples=samples, elites=elites, iterations=iterations, steps=req.steps,
                         cost=req.cost or DEFAULTS.cost, space=space)
         warm = None if req.warm_start is None else array(req.warm_start, "warm_start", (H, cfg.action_dim))
+        bounds = bounds_of(req.bounds, cfg.action_dim)
+        prefix = prefix_of(req.prefix, cfg, limit - H, bounds)
         decode = Decoder(settings, cfg)
         return cls(image=decode(req.image, "image"), goal=decode(req.goal, "goal"),
                    cfg=dataclasses.replace(cem, steps=None), seed=seed_of(req.seed),
-                   steps=req.steps or H, warm_start=warm, bounds=bounds_of(req.bounds, cfg.action_dim))
+                   steps=req.steps or H, warm_start=warm, bounds=bounds, prefix=prefix)
 
 
 @dataclass(frozen=True, eq=False)

@@ -93,6 +93,23 @@ def bounds_of(bounds: ActionBounds | None, action_dim: int) -> BoundsTuple | Non
     return tuple(low.tolist()), tuple(high.tolist())
 
 
+def prefix_of(rows: Any, cfg: CapeConfig, room: int, bounds: BoundsTuple | None) -> np.ndarray | None:
+    """The (P, A) raw prefix: P at most `room` (the space's horizon less H), within the request's bounds (the
+    planner checks it against the model's recorded action range when the request has none)."""
+    if rows is None:
+        return None
+    prefix = array(rows, "prefix", (None, cfg.action_dim))
+    if len(prefix) > room:
+        raise ApiError(422, "limit_exceeded", f"prefix has {len(prefix)} actions, but only {room} fit before the "
+                       "plan: prefix + horizon must stay within the model's horizon in the cost space (fix: a "
+                       "shorter prefix or horizon; /v1/info `space_horizons`)", "prefix")
+    low, high = bounds or ((), ())
+    if bounds is not None and ((prefix < np.asarray(low)) | (prefix > np.asarray(high))).any():
+        raise ApiError(422, "invalid_request", f"prefix has actions outside the bounds low={list(low)} "
+                       f"high={list(high)} (fix: send the actions the robot will execute, within them)", "prefix")
+    return prefix
+
+
 def seed_of(seed: int | None) -> int:
     """A drawn seed is returned in the answer, so any plan can be reproduced."""
     return secrets.randbelow(2**31) if seed is None else seed

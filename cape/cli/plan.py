@@ -12,6 +12,7 @@ answer (actions, plan, cost, costs, timing_ms, seed, horizon).
 from __future__ import annotations
 
 import argparse
+import json
 import secrets
 from pathlib import Path
 
@@ -23,6 +24,7 @@ from cape.dtype import DEFAULT_DTYPE, DTYPE_REQUESTS, DtypeChoice, choose_dtype
 from cape.errors import CapeInputError
 from cape.eval.cli_support import load_model, write_json
 from cape.images import read_frame
+from cape.model import CapeModel
 from cape.plan.cem import (
     COST_MODES,
     COST_SPACES,
@@ -56,6 +58,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--low", type=float, nargs="+", default=None, help="lower action bound per dimension, raw units "
                    "(default: the range of the training actions, the checkpoint's action contract)")
     p.add_argument("--high", type=float, nargs="+", default=None, help="upper action bound per dimension")
+    p.add_argument("--prefix", type=_prefix_arg, default=None, metavar="JSON",
+                   help="raw actions the robot executes from IMAGE before the plan starts, as JSON rows, e.g. "
+                        "'[[5, 0], [5, 0]]' (P x A; P + H within the model's horizon): the plan starts after them")
     p.add_argument("--seed", type=int, default=None, help="makes the plan reproducible (default: drawn, printed)")
     p.add_argument("--dtype", choices=DTYPE_REQUESTS, default=DEFAULT_DTYPE,
                    help="weights' dtype (default auto: bf16 on CUDA and on CPUs with native bf16 matmul, else fp32)")
@@ -80,13 +85,34 @@ def _run(args: argparse.Namespace) -> int:
                     elites=args.elites if args.elites is not None else default_elites(args.samples),
                     cost=args.cost, space=args.space or model_default_space(model.config))
     seed = args.seed if args.seed is not None else secrets.randbits(63)
+    prefix = None if args.prefix is None else _normalised_prefix(model, args.prefix).to(args.device)
     actions, info = plan_images(model, image[None].to(args.device), goal[None].to(args.device), cfg,
-                                bounds=bounds, seeds=[seed])
+                                bounds=bounds, seeds=[seed], prefix=prefix)
     result = _result(actions[0].tolist(), info, seed, cfg.horizon)
     _print(args, cfg, result, model.config.action_names, dtype)
     if args.json is not None:
         _write(args.json, result)
     return 0
+
+
+def _prefix_arg(text: str) -> torch.Tensor:
+    """--prefix JSON rows -> (P, A) float32, refused at parse time when it is not a non-empty list of rows."""
+    try:
+        rows = json.loads(text)
+        prefix = torch.tensor(rows, dtype=torch.float32)
+    except (ValueError, TypeError, RuntimeError) as exc:
+        raise argparse.ArgumentTypeError(f"not JSON rows of numbers such as '[[5, 0], [5, 0]]' ({exc})") from exc
+    if prefix.dim() != 2 or 0 in prefix.shape:
+        raise argparse.ArgumentTypeError(f"must be P x A rows, e.g. '[[5, 0]]'; got shape {list(prefix.shape)}")
+    return prefix
+
+
+def _normalised_prefix(model: CapeModel, raw: torch.Tensor) -> torch.Tensor:
+    """(P, A) raw -> (1, P, A) normalised, its width checked against the model's actions."""
+    if raw.shape[1] != model.config.action_dim:
+        raise CapeInputError(f"--prefix rows have {raw.shape[1]} numbers, the model's actions "
+                             f"{model.config.action_dim} ({', '.join(model.config.action_names)})", "prefix")
+    return model.normalize_actions(raw)[None]
 
 
 def _check_options(args: argparse.Namespace) -> None:

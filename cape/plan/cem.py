@@ -15,6 +15,7 @@ of B plans gives the same actions as B separate plans with the same seeds (up to
 
 from __future__ import annotations
 
+import dataclasses
 import secrets
 import time
 from collections.abc import Callable, Sequence
@@ -84,6 +85,7 @@ class CEMConfig:
 
 
 DEFAULTS: Final = CEMConfig()  # the one set of CEM defaults: read `DEFAULTS.samples`, never write 300
+_SLACK: Final = 1e-5  # normalised units: a prefix action exactly at a bound may round a hair past it
 
 
 def model_default_space(config: CapeConfig) -> str:
@@ -111,26 +113,35 @@ class PlanInfo:
 @torch.no_grad()
 def plan(model: CapeModel, ctx: Context, goal: torch.Tensor, cfg: CEMConfig, *, bounds: Bounds | None = None,
          warm_start: torch.Tensor | None = None, seeds: Sequence[int] | None = None,
-         cost_fn: CostFn | None = None) -> tuple[torch.Tensor, PlanInfo]:
+         prefix: torch.Tensor | None = None, cost_fn: CostFn | None = None) -> tuple[torch.Tensor, PlanInfo]:
     """Plan for B problems in lockstep.
 
     ctx: Context of B current images; goal: (B, p) goal tokens (`goal_tokens`);
     warm_start: (B, H, A) normalised initial mean; seeds: B integers (problem b uses seeds[b]);
-    cost_fn: replaces the model's cost (normalised (B, N, H, A) -> (B, N)), e.g. for tests.
+    prefix: (B, P, A) normalised actions the robot executes from ctx's frame before the plan's first one:
+    predicted, kept fixed, and not part of the answer (P + H within the space's horizon);
+    cost_fn: replaces the model's cost (normalised (B, N, P + H, A) -> (B, N)), e.g. for tests.
     bounds: raw-unit limits; None = the model's recorded action range (`model.action_contract`), if any.
-    Returns actions (B, m, A) in raw units and a PlanInfo.
+    Returns actions (B, m, A) in raw units and a PlanInfo, both of the H planned steps after the prefix.
     """
     t0 = time.perf_counter()
     bounds = bounds if bounds is not None else default_bounds(model)
-    _check(model, ctx, goal, cfg, warm_start=warm_start, seeds=seeds)
+    P = 0 if prefix is None else prefix.shape[1]
+    _check(model, ctx, goal, cfg, warm_start=warm_start, seeds=seeds, prefix=prefix)
     dev = ctx.tokens.device
     seeds = list(seeds) if seeds is not None else [secrets.randbits(63) for _ in range(ctx.batch)]
     lo, hi = _normalised_bounds(model, bounds, dev)
-    costs = cost_fn or (lambda cand: candidate_costs(model, ctx, goal, cand, cfg))
+    if prefix is not None and ((prefix < lo - _SLACK) | (prefix > hi + _SLACK)).any():
+        raise CapeInputError("prefix has actions outside the bounds: the robot would execute what the plan "
+                             "cannot predict (fix: clip the prefix to the bounds it was planned within)", "prefix")
+    full = dataclasses.replace(cfg, horizon=P + cfg.horizon, steps=None)  # what is predicted: prefix, then plan
+    costs = cost_fn or (lambda cand: candidate_costs(model, ctx, goal, cand, full))
+    mu0, sigma0 = _initial(model, ctx, cfg, warm_start, prefix)
     # the active thread controller (CAPE_THREADS=auto, --threads auto) times the N-candidate iterations only:
     # the final one-candidate cost is another work size, where a probe would teach it nothing
-    mu, sigma, best = cem_loop(timed(costs), _initial_mean(model, ctx, cfg, warm_start), cfg, seeds, (lo, hi))
+    mu, sigma, best = cem_loop(timed(costs), mu0, full, seeds, (lo, hi), sigma0)
     final = costs(mu[:, None])[:, 0]
+    mu, sigma = mu[:, P:], sigma[:, P:]
     raw = _clip_raw(model.denormalize_actions(mu), bounds)
     info = PlanInfo(plan=raw, mean=mu, std=sigma, cost=final, costs=best, seeds=seeds,
                     timing_ms={"plan": 1000 * (time.perf_counter() - t0)})
@@ -138,11 +149,15 @@ def plan(model: CapeModel, ctx: Context, goal: torch.Tensor, cfg: CEMConfig, *, 
 
 
 def cem_loop(costs: CostFn, mu: torch.Tensor, cfg: CEMConfig, seeds: Sequence[int],
-             limits: tuple[torch.Tensor, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """J iterations of sample, cost, select, refit from mean mu (B, H, A) -> (mu^J, sigma^J, best (B, J))."""
+             limits: tuple[torch.Tensor, torch.Tensor],
+             sigma: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """J iterations of sample, cost, select, refit from mean mu (B, H, A) -> (mu^J, sigma^J, best (B, J)).
+
+    sigma: (B, H, A) initial spread (default `cfg.init_std` everywhere); 0 keeps a step fixed at its mean (a
+    prefix): its noise is still drawn, so fixing steps leaves the others' noise as it was."""
     B, H, A = mu.shape
     gens = [torch.Generator(device="cpu").manual_seed(int(s)) for s in seeds]
-    sigma = torch.full_like(mu, cfg.init_std)
+    sigma = torch.full_like(mu, cfg.init_std) if sigma is None else sigma
     best = torch.empty(B, cfg.iterations, device=mu.device)
     for j in range(cfg.iterations):
         # Noise is drawn on the CPU per problem, so a problem's plan does not depend on its batch-mates.
@@ -185,12 +200,18 @@ def default_bounds(model: CapeModel) -> Bounds | None:
     return None if contract is None else Bounds(list(contract.low), list(contract.high))
 
 
-def _initial_mean(model: CapeModel, ctx: Context, cfg: CEMConfig,
-                  warm_start: torch.Tensor | None) -> torch.Tensor:
+def _initial(model: CapeModel, ctx: Context, cfg: CEMConfig, warm_start: torch.Tensor | None,
+             prefix: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """mu^0, sigma^0 (B, P + H, A): the prefix with no spread, then the warm start (or 0) with init_std."""
     dev = ctx.tokens.device
+    mu = torch.zeros(ctx.batch, cfg.horizon, model.config.action_dim, device=dev)
     if warm_start is not None:
-        return warm_start.to(dev, torch.float32).clone()
-    return torch.zeros(ctx.batch, cfg.horizon, model.config.action_dim, device=dev)
+        mu = warm_start.to(dev, torch.float32).clone()
+    sigma = torch.full_like(mu, cfg.init_std)
+    if prefix is None:
+        return mu, sigma
+    fixed = prefix.to(dev, torch.float32)
+    return torch.cat([fixed, mu], 1), torch.cat([torch.zeros_like(fixed), sigma], 1)
 
 
 def _normalised_bounds(model: CapeModel, bounds: Bounds | None,
@@ -214,11 +235,13 @@ def _clip_raw(raw: torch.Tensor, bounds: Bounds | None) -> torch.Tensor:
 
 
 def _check(model: CapeModel, ctx: Context, goal: torch.Tensor, cfg: CEMConfig, *,
-           warm_start: torch.Tensor | None, seeds: Sequence[int] | None) -> None:
+           warm_start: torch.Tensor | None, seeds: Sequence[int] | None, prefix: torch.Tensor | None) -> None:
     batch, horizon, limit = ctx.batch, cfg.horizon, space_horizon(model.config, cfg.space)
     if horizon > limit:
         raise CapeInputError(f"horizon={horizon} exceeds the model's max horizon {limit} in space={cfg.space!r}",
                              "horizon")
+    if prefix is not None:
+        check_prefix(prefix, batch, model.config.action_dim, limit - horizon)
     if not COST_SPACES[cfg.space].available(model.config):
         COST_SPACES[cfg.space].points(model, goal)  # raises, with the space's own fix (e.g. train a state head)
         raise CapeInputError(f"space={cfg.space!r}: this model cannot plan in it", "space")
@@ -230,6 +253,19 @@ def _check(model: CapeModel, ctx: Context, goal: torch.Tensor, cfg: CEMConfig, *
         _check_warm_start(warm_start, (batch, horizon, model.config.action_dim))
     if seeds is not None and len(seeds) != batch:
         raise CapeInputError(f"seeds: {len(seeds)} given for {batch} problems", "seed")
+
+
+def check_prefix(prefix: torch.Tensor, batch: int, action_dim: int, room: int) -> None:
+    """prefix (B, P, A): 1 <= P <= room (the space's horizon less the plan's H), finite."""
+    if prefix.dim() != 3 or prefix.shape[0] != batch or prefix.shape[2] != action_dim or prefix.shape[1] < 1:
+        raise CapeInputError(f"prefix must be (B, P, A) with B={batch}, P >= 1, A={action_dim}, got "
+                             f"{tuple(prefix.shape)}", "prefix")
+    if prefix.shape[1] > room:
+        raise CapeInputError(f"prefix has {prefix.shape[1]} actions, but only {room} fit before the plan: the "
+                             "prefix and the horizon together must stay within the model's horizon in the space "
+                             "(fix: a shorter prefix or horizon; /v1/info `space_horizons`)", "prefix")
+    if not torch.isfinite(prefix).all():
+        raise CapeInputError("prefix contains NaN or Inf", "prefix")
 
 
 def _check_warm_start(warm_start: torch.Tensor, shape: tuple[int, int, int]) -> None:

@@ -205,3 +205,37 @@ def test_bf16_server_casts_the_weights_and_serves(make_server, b64):
     assert np.isfinite(r.json()["cost"]) and np.shape(r.json()["plan"]) == (4, 2)
     emb = np.array(live.client.post("/v1/encode", json={"images": [b64[0]]}).json()["embeddings"])
     np.testing.assert_allclose(np.linalg.norm(emb, axis=1), 1.0, atol=1e-2)  # bf16 unit vectors
+
+
+# --- a prefix: the rest of the chunk the robot is executing (issue 26) ------------------------------------
+
+def test_a_plan_after_a_prefix_starts_after_it(server, b64, pngs):
+    from cape_client import CapeClient
+
+    base = {"image": b64[0], "goal": b64[1], "seed": 3, "horizon": 2, "samples": 16, "iterations": 2}
+    plain = server.client.post("/v1/plan", json=base).json()
+    after = server.client.post("/v1/plan", json={**base, "prefix": [[5.0, -5.0]]}).json()
+    assert len(after["plan"]) == 2 and len(after["actions"]) == 2 and after["horizon"] == 2
+    assert after["plan"] != plain["plan"]  # planned from where the prefix leaves the robot
+    again = server.client.post("/v1/plan", json={**base, "prefix": [[5.0, -5.0]]}).json()
+    assert again["plan"] == after["plan"]
+    with CapeClient(server.url, retries=0) as client:  # the SDK sends the same request
+        sdk = client.plan(pngs[0], pngs[1], seed=3, horizon=2, samples=16, iterations=2, prefix=[[5.0, -5.0]])
+    assert sdk.plan.tolist() == after["plan"]
+    form = server.client.post("/v1/plan/form", files={"image": pngs[0], "goal": pngs[1]},
+                              data={"seed": "3", "horizon": "2", "samples": "16", "iterations": "2",
+                                    "prefix": "[[5.0, -5.0]]"})
+    assert form.status_code == 200 and form.json()["plan"] == after["plan"], form.text
+
+
+@pytest.mark.parametrize(("prefix", "extra", "match"), [
+    ([[0.0, 0.0]] * 3, {"horizon": 2}, "only 2 fit"),  # the tiny model predicts 4 steps at most
+    ([[0.0, 0.0, 0.0]], {}, "shape"),
+    ([], {}, "at least 1"),
+    ([[1e9, 0.0]], {"bounds": {"low": [-10, -10], "high": [10, 10]}}, "outside the bounds"),
+])
+def test_bad_prefixes_get_a_422_naming_it(server, b64, prefix, extra, match):
+    r = server.client.post("/v1/plan", json={"image": b64[0], "goal": b64[1], "horizon": 3, "prefix": prefix,
+                                             **extra})
+    assert r.status_code == 422 and r.json()["error"]["field"].startswith("prefix"), r.text
+    assert match in r.json()["error"]["message"], r.text

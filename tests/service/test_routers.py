@@ -29,7 +29,7 @@ def test_routers_are_found_in_the_package_in_documentation_order():
 
 
 def test_the_plan_form_derives_files_and_json_text_from_plan_request():
-    assert {"image", "goal"} == _FILES and {"warm_start", "bounds"} == _JSON_FIELDS
+    assert {"image", "goal"} == _FILES and {"warm_start", "prefix", "bounds"} == _JSON_FIELDS
     parts = form_schema(PlanRequest)["properties"]
     assert parts["image"]["description"] == "the current camera frame, a PNG or JPEG file"
     assert parts["horizon"]["type"] == "integer" and parts["horizon"]["minimum"] == 1
@@ -45,5 +45,5 @@ def test_a_new_plan_request_field_is_a_form_part_of_its_kind():
     for nested in ("waypoints", "limits"):
         assert parts[nested]["type"] == "string" and parts[nested]["description"].startswith("JSON text")
     assert set(file_fields(FuturePlanRequest)) == {"image", "goal", "mask"}
-    assert set(json_fields(FuturePlanRequest)) == {"warm_start", "bounds", "waypoints", "limits"}
+    assert set(json_fields(FuturePlanRequest)) == {"warm_start", "prefix", "bounds", "waypoints", "limits"}
     assert "anyOf" not in str(parts)  # an unset part is absent, never null

@@ -115,12 +115,15 @@ class CapeClient(_Base):
     def plan(self, image: ImageLike, goal: ImageLike, *, horizon: int | None = None, samples: int | None = None,
              iterations: int | None = None, elites: int | None = None, steps: int | None = None,
              seed: int | None = None, warm_start: Any = None, bounds: BoundsLike | None = None,
-             cost: str | None = None, space: str | None = None) -> PlanResult:
-        """CEM from `image` towards `goal`. `.actions` (steps, A) raw units; `.plan` (H, A); `.cost`, `.costs`."""
+             cost: str | None = None, space: str | None = None, prefix: Any = None) -> PlanResult:
+        """CEM from `image` towards `goal`. `.actions` (steps, A) raw units; `.plan` (H, A); `.cost`, `.costs`.
+
+        `prefix` (P, A): raw actions the robot will still execute from `image` before the plan starts (the rest
+        of its current chunk); the plan continues from where they leave it, and starts after them."""
         return self._run(self._plan_call(image, goal, {
             "horizon": horizon, "samples": samples, "iterations": iterations, "elites": elites, "steps": steps,
             "seed": seed, "warm_start": warm_start, "bounds": bounds, "cost": cost,
-            "space": space}))
+            "space": space, "prefix": prefix}))
 
     def _run(self, call: Call[T]) -> T:
         t0, attempt = time.perf_counter(), 0
@@ -191,11 +194,11 @@ class AsyncCapeClient(_Base):
                    samples: int | None = None, iterations: int | None = None, elites: int | None = None,
                    steps: int | None = None, seed: int | None = None, warm_start: Any = None,
                    bounds: BoundsLike | None = None, cost: str | None = None,
-                   space: str | None = None) -> PlanResult:
+                   space: str | None = None, prefix: Any = None) -> PlanResult:
         return await self._run(self._plan_call(image, goal, {
             "horizon": horizon, "samples": samples, "iterations": iterations, "elites": elites, "steps": steps,
             "seed": seed, "warm_start": warm_start, "bounds": bounds, "cost": cost,
-            "space": space}))
+            "space": space, "prefix": prefix}))
 
     async def _run(self, call: Call[T]) -> T:
         t0, attempt = time.perf_counter(), 0

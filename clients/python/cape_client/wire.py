@@ -82,6 +82,11 @@ class PlanRequest(_Request):
     seed: Annotated[int, Field(ge=0, lt=2**63)] | None = Field(None, description="same seed, same plan")
     warm_start: list[list[Finite]] | None = Field(None, description="H x A initial mean in raw units, e.g. "
                                                                     "the previous plan shifted by the executed steps")
+    prefix: list[list[Finite]] | None = Field(
+        None, min_length=1, description="P x A raw-unit actions the robot will execute from `image` before the "
+        "plan's first action (the rest of the chunk it is executing): predicted, kept fixed, and not returned; "
+        "the answer's `actions` and `plan` start after them. P + H at most the model's horizon in the cost "
+        "space (/v1/info `space_horizons`)")
     bounds: ActionBounds | None = Field(None, description='{"low": [...], "high": [...]}, per-dimension action '
                                                           "limits in raw units (default: the action contract's)")
     cost: CostMode | None = Field(None, description="'final': cost of the last predicted step (paper); 'all': "

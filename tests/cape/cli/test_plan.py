@@ -63,6 +63,26 @@ def test_bounds_hold_in_raw_units(files):
     assert (plan >= np.float32([-0.1, -0.3])).all() and (plan <= np.float32([0.1, 0.05])).all()
 
 
+def test_a_prefix_plans_after_it_as_the_server_does(files):
+    """`--prefix`: the plan starts after the prefix and equals the library's (same seed, same knobs)."""
+    import torch
+
+    from cape import load_checkpoint
+    from cape.images import read_frame
+    from cape.plan.cem import CEMConfig, plan_images
+
+    assert run(files, "--seed", "4", "--horizon", "2", "--prefix", "[[0.5, -0.5]]", "--dtype", "fp32",
+               json_name="x.json") == 0
+    result = json.loads((files / "x.json").read_text())
+    model = load_checkpoint(files / "tiny.safetensors")
+    frames = [read_frame(files / f"{n}.png")[None] for n in ("frame", "goal")]
+    prefix = model.normalize_actions(torch.tensor([[0.5, -0.5]]))[None]
+    _, info = plan_images(model, *frames, CEMConfig(horizon=2, samples=20, elites=4, iterations=2), seeds=[4],
+                          prefix=prefix)
+    assert np.array(result["plan"]).shape == (2, 2)
+    assert np.allclose(result["plan"], info.plan[0].tolist())
+
+
 def test_the_bundled_demo_checkpoint_is_the_default(tmp_path, capsys):
     frame = np.full((96, 96, 3), 255, dtype=np.uint8)
     frame[40:56, 40:56] = (120, 120, 200)
@@ -83,10 +103,19 @@ def test_the_bundled_demo_checkpoint_is_the_default(tmp_path, capsys):
     (["--horizon", "0"], "horizon=0"),
     (["--seed", "-1"], "--seed -1: must be in [0, 2**63)"),
     (["--device", "bogus"], "--device 'bogus': not a torch device"),
+    (["--prefix", "[[1, 2, 3]]"], "--prefix rows have 3 numbers, the model's actions 2"),
+    (["--prefix", "[[1, 2]]"], "only 0 fit before the plan"),  # H defaults to the model's whole horizon
 ])
 def test_bad_options_exit_2_with_a_message(files, capsys, extra, needle):
     assert run(files, *extra) == 2
     assert needle in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("value", "needle"), [("[1, 2]", "must be P x A rows"), ("oops", "not JSON rows")])
+def test_a_malformed_prefix_exits_2_at_parse_time(files, capsys, value, needle):
+    with pytest.raises(SystemExit) as exit_info:
+        run(files, "--prefix", value)
+    assert exit_info.value.code == 2 and needle in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("value", ["0", "-2", "many"])

@@ -12,6 +12,7 @@ from cape.plan.cem import (
     Bounds,
     CEMConfig,
     candidate_costs,
+    cem_loop,
     goal_tokens,
     plan,
     plan_images,
@@ -177,6 +178,63 @@ def test_warm_start_is_the_initial_mean(model, problems):
     cfg = CEMConfig(horizon=2, samples=20, elites=4, iterations=1, init_std=1e-4)
     _, info = plan(model, ctx, goal, cfg, warm_start=warm, seeds=list(range(8)))
     assert torch.allclose(info.mean, warm, atol=1e-3)
+
+
+# --- a prefix: actions the robot executes before the plan starts ------------------------------------------
+
+
+def test_a_prefixed_plan_is_the_suffix_of_a_plan_forced_to_start_with_the_prefix(model, problems):
+    """Same seeds: planning H steps after a prefix P equals planning P + H steps with the first P held at the
+    prefix (no spread), and every candidate the cost sees begins with the prefix."""
+    ctx, goal = problems
+    prefix = torch.rand(8, 2, 2, generator=torch.Generator().manual_seed(4)) - 0.5
+    cfg = CEMConfig(horizon=2, samples=24, elites=4, iterations=3)
+    seen: list[torch.Tensor] = []
+
+    def cost(cand: torch.Tensor) -> torch.Tensor:
+        seen.append(cand)
+        return candidate_costs(model, ctx, goal, cand, CEMConfig(horizon=4))
+
+    actions, info = plan(model, ctx, goal, cfg, seeds=list(range(8)), prefix=prefix, cost_fn=cost)
+    assert actions.shape == (8, 2, 2) and info.mean.shape == (8, 2, 2)
+    assert all(c.shape[2] == 4 and torch.equal(c[:, :, :2], prefix[:, None].expand_as(c[:, :, :2])) for c in seen)
+    forced_mu = torch.cat([prefix, torch.zeros(8, 2, 2)], 1)
+    forced_sigma = torch.cat([torch.zeros(8, 2, 2), torch.ones(8, 2, 2)], 1)
+    mu, _, _ = cem_loop(cost, forced_mu, CEMConfig(horizon=4, samples=24, elites=4, iterations=3),
+                        list(range(8)), (torch.full((2,), -torch.inf), torch.full((2,), torch.inf)), forced_sigma)
+    assert torch.equal(info.mean, mu[:, 2:])
+    assert torch.allclose(info.plan, model.denormalize_actions(mu[:, 2:]))
+
+
+def test_a_prefix_changes_the_plan_as_the_predicted_start_moves(model, problems):
+    ctx, goal = problems
+    cfg = CEMConfig(horizon=2, samples=24, elites=4, iterations=2)
+    plain, _ = plan(model, ctx, goal, cfg, seeds=list(range(8)))
+    again, _ = plan(model, ctx, goal, cfg, seeds=list(range(8)))
+    moved, _ = plan(model, ctx, goal, cfg, seeds=list(range(8)), prefix=torch.full((8, 2, 2), 1.5))
+    assert torch.equal(plain, again) and not torch.equal(plain, moved)
+
+
+@pytest.mark.parametrize(("prefix", "match"), [
+    (torch.zeros(8, 3, 2), "only 2 fit"),  # P + H = 5 > the tiny model's 4
+    (torch.zeros(8, 1, 3), "A=2"),
+    (torch.zeros(8, 0, 2), "P >= 1"),
+    (torch.full((8, 1, 2), float("nan")), "NaN"),
+])
+def test_bad_prefixes_rejected(model, problems, prefix, match):
+    ctx, goal = problems
+    with pytest.raises(CapeInputError, match=match) as exc:
+        plan(model, ctx, goal, CEMConfig(horizon=2, samples=10, elites=2, iterations=1), prefix=prefix)
+    assert _field(exc) == "prefix"
+
+
+def test_a_prefix_outside_the_bounds_is_rejected(model, problems):
+    ctx, goal = problems
+    bounds = Bounds(model.action_mean - 1.0, model.action_mean + 1.0)
+    with pytest.raises(CapeInputError, match="outside the bounds") as exc:
+        plan(model, ctx, goal, CEMConfig(horizon=2, samples=10, elites=2, iterations=1), bounds=bounds,
+             prefix=model.normalize_actions(model.action_mean + 2.0).expand(8, 1, 2))
+    assert _field(exc) == "prefix"
 
 
 # --- bad arguments ---------------------------------------------------------------------------------------
