@@ -31,6 +31,7 @@ from cape_client.mpc import success_rate
 from cape.envs import Env, get_env
 from cape.eval.cli_support import add_common_args, data_image_size, load_model, write_json
 from cape.eval.episodes import GOAL_STEPS, GoalEpisode, make_episodes, moving_episodes, step_budget
+from cape.eval.latency import Latency, run_delayed_episode
 from cape.eval.policies import CapeMPC, MPCOptions, OracleMPC, Policy, Replay, spec_bounds
 from cape.eval.ranking import rank_costs
 from cape.eval.stats import mcnemar_p
@@ -87,6 +88,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--oracle-iterations", type=int, default=5, help="the oracle's J")
     p.add_argument("--gif", type=Path, default=None, help="save one CAPE episode: current frame | goal")
     p.add_argument("--gif-episode", type=int, default=0)
+    p.add_argument("--latency-steps", type=int, default=None, metavar="D",
+                   help="also run CAPE with plans that take D model steps while the simulator runs on, blocking "
+                        "(the robot holds still) and overlapping (it plans during its chunk's last D steps, with "
+                        "their actions as the plan's prefix), paired on the same episodes")
     p.add_argument("--variants", action="store_true",
                    help="also run the receding-horizon variants (m, shrink, cost) on the same episodes")
     p.set_defaults(func=run)
@@ -215,14 +220,32 @@ def run(args: argparse.Namespace) -> int:
         base["oracle"] = oracle(env, episodes, opts, args)
     variants = [(v, evaluate(env, episodes, CapeMPC(model, v, args.seed, bounds), v.label(), args.max_steps))
                 for v in (variant_grid(opts, model_spaces(model)) if args.variants else [])]
+    delayed = {} if args.latency_steps is None else latency_runs(env, episodes, CapeMPC(model, opts, args.seed, bounds),
+                                                                 args.latency_steps, args.max_steps)
     ranking, moving = rank_costs(model, env, episodes, opts.space, opts.cost), [e.block_moving for e in episodes]
     print_report(env, episodes, opts, cape, base, variants, args)
+    print_latency(delayed, moving)
     print(ranking.describe(moving))
     write_json(args.json, {**report(env, episodes, opts, cape, base, variants, args),
+                           "latency": latency_report(delayed, moving, args.latency_steps),
                            "cost_ranking": ranking.summary(moving)})
     if args.gif and gif_frames:
         print(f"wrote {save_gif(args.gif, gif_frames)}")
     return 0
+
+
+def latency_runs(env: Env, episodes: list[GoalEpisode], policy: CapeMPC, steps: int,
+                 max_steps: int) -> dict[str, MethodResult]:
+    """CAPE with plans that take `steps` model steps, blocking and overlapping, on the same episodes."""
+    out = {}
+    for latency in (Latency(steps, overlap=False), Latency(steps, overlap=True)):
+        method = MethodResult(latency.name, env.spec.error_names)
+        for ep in episodes:
+            ok, t, plans, ms, errors = run_delayed_episode(env, ep, policy, max_steps, latency)
+            method.results.append(EpisodeResult(ok, t, plans=plans, plan_ms=ms, errors=errors))
+        print(f"  {latency.name}: {method.rate():.1f} % of {len(episodes)} episodes", file=sys.stderr)
+        out[latency.name] = method
+    return out
 
 
 # --- output ------------------------------------------------------------------------------------------
@@ -248,6 +271,25 @@ def print_report(env: Env, episodes: list[GoalEpisode], opts: MPCOptions, cape: 
     for name, p in paired_tests(cape, base, moving).items():
         print(f"CAPE vs {name.replace('_', ' ')}: McNemar p = {p['all']:.3g} (all), {p['block_moving']:.3g} "
               f"(block-moving)")
+
+
+def print_latency(delayed: dict[str, MethodResult], moving: Sequence[bool]) -> None:
+    for name, r in delayed.items():
+        print(f"{name}: {r.rate():.1f} % (block-moving {r.rate(moving):.1f} %), mean steps to the goal "
+              f"{r.mean_steps():.2f}, {r.ms_per_plan():.1f} ms/plan")
+    if delayed:
+        blocking, overlap = ([x.success for x in r.results] for r in delayed.values())
+        print(f"overlap vs blocking: McNemar p = {mcnemar_p(overlap, blocking):.3g}")
+
+
+def latency_report(delayed: dict[str, MethodResult], moving: Sequence[bool], steps: int | None) -> dict[str, Any]:
+    if not delayed:
+        return {}
+    blocking, overlap = ([x.success for x in r.results] for r in delayed.values())
+    return {"steps": steps, "mcnemar_p_overlap_vs_blocking": mcnemar_p(overlap, blocking), **{
+        name: {"success_rate": r.rate(), "block_moving_success_rate": r.rate(moving), "mean_steps": r.mean_steps(),
+               "plan_ms_per_plan": r.ms_per_plan(), "per_episode": [x.to_json() for x in r.results]}
+        for name, r in delayed.items()}}
 
 
 def paired_tests(cape: MethodResult, base: dict[str, MethodResult],

@@ -24,6 +24,7 @@ from cape.envs import Baseline, Env, EnvSpec, Policy
 from cape.eval.episodes import GOAL_STEPS, GoalEpisode
 from cape.model import CapeModel
 from cape.plan.cem import COST_MODES, DEFAULTS, Bounds, CEMConfig, cem_loop, goal_tokens, plan
+from cape.plan.costs import space_horizon
 
 __all__ = ["CapeMPC", "MPCOptions", "OracleMPC", "Policy", "RecedingCEM", "Replay", "spec_bounds"]
 
@@ -81,22 +82,31 @@ class RecedingCEM:
         self.plans, self.ms, self.episode = 0, 0.0, self.episode + 1
         self.ep = ep
 
-    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
+    def act(self, frame: np.ndarray, t: int, prefix: np.ndarray | None = None) -> np.ndarray:
+        """The actions to execute from model step t's frame; with `prefix` (P, A) raw, those after the prefix
+        the robot executes first (the plan then starts at step t + P)."""
         t0 = time.perf_counter()
-        cfg = self.config(t)
-        actions, mean = self.plan(frame, cfg, self._seed(t), self._warm_start(cfg.horizon))
+        cfg = self.config(t + (0 if prefix is None else len(prefix)), self.room(prefix))
+        actions, mean = self.plan(frame, cfg, self._seed(t), self._warm_start(cfg.horizon), prefix)
         self.mean, self.executed = mean, actions.shape[0]
         self.plans, self.ms = self.plans + 1, self.ms + 1000 * (time.perf_counter() - t0)
         return actions
 
-    def plan(self, frame: np.ndarray, cfg: CEMConfig, seed: int,
-             warm: torch.Tensor | None) -> tuple[np.ndarray, torch.Tensor]:
+    def plan(self, frame: np.ndarray, cfg: CEMConfig, seed: int, warm: torch.Tensor | None,
+             prefix: np.ndarray | None = None) -> tuple[np.ndarray, torch.Tensor]:
         """-> actions to execute (m, A) raw, and the final mean (H, A) normalised."""
         raise NotImplementedError
 
-    def config(self, t: int) -> CEMConfig:
+    def room(self, prefix: np.ndarray | None) -> int | None:
+        """The most steps a plan after `prefix` may have (None: no limit but the options')."""
+        return None
+
+    def config(self, t: int, room: int | None = None) -> CEMConfig:
         o = self.opts
         horizon, steps = o.schedule(t)
+        if room is not None:
+            horizon = max(1, min(horizon, room))
+            steps = min(steps, horizon)
         return CEMConfig(horizon=horizon, samples=o.samples, elites=o.elites, iterations=o.iterations,
                          steps=steps, init_std=o.init_std, cost=o.cost, space=o.space)
 
@@ -129,12 +139,18 @@ class CapeMPC(RecedingCEM):
             goal_ctx = self.model.context(torch.from_numpy(ep.goal_frame[None]))
             self.goal = goal_tokens(self.model, goal_ctx, self.opts.space)
 
-    def plan(self, frame: np.ndarray, cfg: CEMConfig, seed: int,
-             warm: torch.Tensor | None) -> tuple[np.ndarray, torch.Tensor]:
+    def plan(self, frame: np.ndarray, cfg: CEMConfig, seed: int, warm: torch.Tensor | None,
+             prefix: np.ndarray | None = None) -> tuple[np.ndarray, torch.Tensor]:
         with torch.no_grad():
             ctx = self.model.context(torch.from_numpy(frame[None]))
-        actions, info = plan(self.model, ctx, self.goal, cfg, bounds=self.bounds, seeds=[seed], warm_start=warm)
+        fixed = None if prefix is None else self.model.normalize_actions(torch.from_numpy(prefix).float())[None]
+        actions, info = plan(self.model, ctx, self.goal, cfg, bounds=self.bounds, seeds=[seed], warm_start=warm,
+                             prefix=fixed)
         return actions[0].numpy(), info.mean[0]
+
+    def room(self, prefix: np.ndarray | None) -> int | None:
+        """What the cost space can predict, less the prefix."""
+        return None if prefix is None else space_horizon(self.model.config, self.opts.space) - len(prefix)
 
 
 class OracleMPC(RecedingCEM):
@@ -153,8 +169,10 @@ class OracleMPC(RecedingCEM):
         self.low, self.high = torch.tensor(spec.action_low), torch.tensor(spec.action_high)
         self.scale = scale or max(map(abs, (*spec.action_low, *spec.action_high))) / 2
 
-    def plan(self, frame: np.ndarray, cfg: CEMConfig, seed: int,
-             warm: torch.Tensor | None) -> tuple[np.ndarray, torch.Tensor]:
+    def plan(self, frame: np.ndarray, cfg: CEMConfig, seed: int, warm: torch.Tensor | None,
+             prefix: np.ndarray | None = None) -> tuple[np.ndarray, torch.Tensor]:
+        if prefix is not None:
+            raise NotImplementedError("the oracle plans from the true state now; it takes no prefix")
         start = self.env.state()
         mu = warm if warm is not None else torch.zeros(1, cfg.horizon, len(self.low))
         box = (self.low / self.scale, self.high / self.scale)
