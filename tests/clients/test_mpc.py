@@ -106,3 +106,75 @@ def test_success_rate_over_a_mask() -> None:
     assert math.isnan(success_rate(successes, [False] * 4)) and math.isnan(success_rate([]))
     with pytest.raises(ValueError):
         success_rate(successes, [True])  # a mask of another length is a bug, not a subset
+
+
+class _Recording:
+    """A CapeClient wrapper that records every plan request's options and can make each plan slow."""
+
+    def __init__(self, client: CapeClient, delay_s: float = 0.0) -> None:
+        self.client, self.delay_s, self.calls = client, delay_s, []
+        self.encoder = client.encoder
+
+    def plan(self, frame, goal, **options):
+        import time
+
+        self.calls.append(options)
+        time.sleep(self.delay_s)
+        return self.client.plan(frame, goal, **options)
+
+    def info(self):
+        return self.client.info()
+
+
+@pytest.mark.integration
+def test_overlap_asks_for_the_next_chunk_with_the_queue_as_its_prefix(server, frames) -> None:
+    with CapeClient(server.url) as client:
+        rec = _Recording(client)
+        ctl = MPCController(rec, frames[3], replan_every=2, horizon=2, samples=16, iterations=2, seed=4,
+                            overlap=True, overlap_steps=1)
+        try:
+            first = [ctl.act(frames[0])]  # blocking: nothing to overlap yet
+            assert rec.calls[0]["prefix"] is None and ctl.replanned
+            chunk = ctl.last
+            first.append(ctl.act(frames[1]))  # 1 action left <= 1 step ahead: the next chunk is asked for now
+            assert not ctl.replanned and len(rec.calls) == 2
+            sent = rec.calls[1]
+            np.testing.assert_array_equal(sent["prefix"], chunk.actions[1:])  # the one still to execute
+            assert sent["horizon"] == 2 and sent["steps"] == 2  # P + H = 3 within the space's horizon
+            np.testing.assert_array_equal(sent["warm_start"], shift_plan(chunk.plan, 2, 2))  # past the prefix
+            np.testing.assert_array_equal(np.stack(first), chunk.actions)
+            after = ctl.act(frames[2])  # the overlapped chunk takes over where the prefix ends
+            assert ctl.replanned and ctl.plans == 2
+            again = client.plan(frames[1], frames[3], **sent)  # stateless: the same request, the same plan
+            np.testing.assert_array_equal(after, again.actions[0])
+        finally:
+            ctl.close()
+
+
+@pytest.mark.integration
+def test_overlap_keeps_the_robot_moving_while_a_slow_plan_runs(server, frames) -> None:
+    import time
+
+    with CapeClient(server.url) as client:
+        rec = _Recording(client, delay_s=0.2)
+        ctl = MPCController(rec, frames[3], replan_every=2, horizon=2, samples=8, iterations=1, seed=0,
+                            overlap=True, overlap_steps=2)
+        try:
+            ctl.act(frames[0])
+            waits = []
+            for i in range(8):  # a 0.25 s control period, plans of 0.2 s and more: asked 2 steps ahead
+                time.sleep(0.25)
+                t0 = time.monotonic()
+                ctl.act(frames[i % 3])
+                waits.append(time.monotonic() - t0)
+            assert max(waits) < 0.15, waits  # the next chunk was ready when the last one ended
+            assert ctl.plans >= 4 and all(c["prefix"] is not None for c in rec.calls[1:])
+        finally:
+            ctl.close()
+        blocking = MPCController(rec, frames[3], replan_every=2, horizon=2, samples=8, iterations=1, seed=0)
+        t0 = time.monotonic()
+        blocking.act(frames[0])
+        blocking.act(frames[1])
+        t1 = time.monotonic()
+        blocking.act(frames[2])  # without overlap the robot waits for every plan
+        assert time.monotonic() - t1 >= 0.2 and t1 - t0 >= 0.2

@@ -5,7 +5,11 @@
         robot.send(controller.act(camera.read()))    # (A,) raw units
 
 Every `replan_every` steps it plans from the current frame (asking the server for exactly that many
-actions), queues them and hands one out per `act()`. The server is stateless, so the warm start travels in
+actions), queues them and hands one out per `act()`. With `overlap=True` the robot never waits after the
+first plan: while the queue still holds the actions of the next `overlap_steps` control steps (default: as many
+as the recent plans took, from the measured plan latency and control period), it asks for the next chunk in
+the background, from the newest frame, with the queued actions as the plan's `prefix`; the new chunk takes over
+when they are spent and starts from where they leave the robot. The server is stateless, so the warm start travels in
 the request: the previous plan (H x A, raw units) shifted by the steps executed since, its tail padded with
 zeros (`pad="zero"`, the default: raw zero, which is the CEM prior's mean when actions are zero-mean, and
 "hold still" for relative actions such as PushT's), with its own last row (`pad="last"`), or with a vector
@@ -18,8 +22,12 @@ horizon), `plan_seed` (one planner seed per episode and step) and `success_rate`
 
 from __future__ import annotations
 
+import asyncio
+import math
+import time
 from collections import deque
 from collections.abc import Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Literal
 
 import numpy as np
@@ -89,10 +97,16 @@ def _fill(plan: np.ndarray, pad: Pad) -> np.ndarray:
 
 
 class _MPCState:
-    """What both controllers share: the goal, the queue of planned actions and the warm start."""
+    """What both controllers share: the goal, the queue of planned actions, the warm start, and the overlap's
+    bookkeeping (when to ask for the next chunk, and with which prefix)."""
 
     def __init__(self, client: CapeClient | AsyncCapeClient, goal: ImageLike, replan_every: int,
-                 horizon: int | None, pad: Pad, warm_start: bool, options: dict[str, Any]) -> None:
+                 horizon: int | None, pad: Pad, warm_start: bool, options: dict[str, Any],
+                 overlap: bool = False, overlap_steps: int | None = None) -> None:
+        if overlap_steps is not None and overlap_steps < 1:
+            raise ValueError(f"overlap_steps={overlap_steps} must be >= 1 control steps (None: measured)")
+        self.overlap, self.overlap_steps = overlap, overlap_steps
+        self.space_limit: int | None = None  # the cost space's horizon (/v1/info), fetched once for a prefix
         if replan_every < 1 or (horizon is not None and replan_every > horizon):
             raise ValueError(f"replan_every={replan_every} must be in 1..horizon ({horizon})")
         if clash := {"steps", "warm_start", "image", "goal"} & options.keys():
@@ -117,16 +131,50 @@ class _MPCState:
         self.executed = 0  # actions of `last` handed out so far
         self.plans = 0
         self.replanned = False  # whether the latest act() asked the server
+        self._tick: float | None = None  # when act() was last called, and the control period measured
+        self.period_s: float | None = None
 
-    def warm_start(self) -> np.ndarray | None:
-        """The next request's warm start: the previous plan shifted by the executed steps."""
+    def warm_start(self, ahead: int = 0) -> np.ndarray | None:
+        """The next request's warm start: the previous plan shifted by the executed steps (and the `ahead`
+        queued ones a prefix will execute first)."""
         if self.last is None or not self.use_warm_start:
             return None
-        return shift_plan(self.last.plan, self.executed, self.horizon, self.pad)
+        return shift_plan(self.last.plan, self.executed + ahead, self.horizon, self.pad)
 
-    def _request(self) -> dict[str, Any]:
-        return {"horizon": self.horizon, "steps": self.replan_every, "warm_start": self.warm_start(),
-                **self.options}
+    def _request(self, prefix: np.ndarray | None = None, limit: int | None = None) -> dict[str, Any]:
+        """The plan knobs; with a prefix, its actions are not planned again, and H + P stays within `limit`."""
+        ahead = 0 if prefix is None else len(prefix)
+        horizon = self.horizon
+        if prefix is not None and limit is not None:
+            horizon = max(1, min(horizon or limit, limit - ahead))
+        steps = self.replan_every if horizon is None else min(self.replan_every, horizon)
+        warm = self.warm_start(ahead)
+        if warm is not None and horizon is not None:
+            warm = warm[:horizon]
+        return {"horizon": horizon, "steps": steps, "warm_start": warm, "prefix": prefix, **self.options}
+
+    def _clock(self) -> None:
+        """Measure the control period: the time between act() calls (a moving average)."""
+        now = time.monotonic()
+        if self._tick is not None:
+            gap = now - self._tick
+            self.period_s = gap if self.period_s is None else 0.8 * self.period_s + 0.2 * gap
+        self._tick = now
+
+    def _launch_now(self, in_flight: bool) -> bool:
+        """Overlap: ask for the next chunk now, while the queue covers the plan's expected latency."""
+        return self.overlap and not in_flight and bool(self.queue) and len(self.queue) <= self._lookahead()
+
+    def _lookahead(self) -> int:
+        if self.overlap_steps is not None:
+            return self.overlap_steps
+        if self.last is None or not self.period_s:
+            return 1
+        return max(1, math.ceil(self.last.latency_ms / 1000 / self.period_s))
+
+    def _space_limit(self, info: Any) -> int | None:
+        space = self.options.get("space") or info.default_space
+        return (info.space_horizons or {}).get(space, info.horizon)
 
     def _accept(self, result: PlanResult) -> None:
         self.last, self.executed, self.plans = result, 0, self.plans + 1
@@ -146,13 +194,24 @@ class MPCController(_MPCState):
     client: CapeClient
 
     def __init__(self, client: CapeClient, goal: ImageLike, replan_every: int = 1, horizon: int | None = None, *,
-                 pad: Pad = "zero", warm_start: bool = True, **plan_options: Any) -> None:
-        super().__init__(client, goal, replan_every, horizon, pad, warm_start, plan_options)
+                 pad: Pad = "zero", warm_start: bool = True, overlap: bool = False, overlap_steps: int | None = None,
+                 **plan_options: Any) -> None:
+        super().__init__(client, goal, replan_every, horizon, pad, warm_start, plan_options, overlap, overlap_steps)
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="cape-mpc") if overlap else None
+        self._next: Future[PlanResult] | None = None
 
     def act(self, frame: ImageLike) -> np.ndarray:
-        self.replanned = not self.queue
-        if self.replanned:
-            self.replan(frame)
+        self._clock()
+        self.replanned = False
+        if self._launch_now(self._next is not None):
+            self._next = self._submit(frame, np.stack(self.queue))
+        if not self.queue:
+            self.replanned = True
+            if self._next is not None:  # the chunk asked for during the last one: ready, or waited for
+                next_, self._next = self._next, None
+                self._accept(next_.result())
+            else:
+                self.replan(frame)
         return self._pop()
 
     def replan(self, frame: ImageLike) -> PlanResult:
@@ -161,6 +220,24 @@ class MPCController(_MPCState):
         self._accept(result)
         return result
 
+    def reset(self, goal: ImageLike | None = None) -> None:
+        super().reset(goal)
+        pending, self._next = getattr(self, "_next", None), None
+        if pending is not None:
+            pending.cancel()
+
+    def close(self) -> None:
+        """Stop the background planner (overlap); the controller still plans, blocking."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool, self.overlap = None, False
+
+    def _submit(self, frame: ImageLike, prefix: np.ndarray) -> Future[PlanResult]:
+        assert self._pool is not None
+        if self.space_limit is None:
+            self.space_limit = self._space_limit(self.client.info())
+        return self._pool.submit(self.client.plan, frame, self.goal, **self._request(prefix, self.space_limit))
+
 
 class AsyncMPCController(_MPCState):
     """`MPCController` over an `AsyncCapeClient`: `await controller.act(frame)`."""
@@ -168,15 +245,33 @@ class AsyncMPCController(_MPCState):
     client: AsyncCapeClient
 
     def __init__(self, client: AsyncCapeClient, goal: ImageLike, replan_every: int = 1,
-                 horizon: int | None = None, *, pad: Pad = "zero", warm_start: bool = True,
-                 **plan_options: Any) -> None:
-        super().__init__(client, goal, replan_every, horizon, pad, warm_start, plan_options)
+                 horizon: int | None = None, *, pad: Pad = "zero", warm_start: bool = True, overlap: bool = False,
+                 overlap_steps: int | None = None, **plan_options: Any) -> None:
+        super().__init__(client, goal, replan_every, horizon, pad, warm_start, plan_options, overlap, overlap_steps)
+        self._next: asyncio.Task[PlanResult] | None = None
 
     async def act(self, frame: ImageLike) -> np.ndarray:
-        self.replanned = not self.queue
-        if self.replanned:
-            await self.replan(frame)
+        self._clock()
+        self.replanned = False
+        if self._launch_now(self._next is not None):
+            if self.space_limit is None:
+                self.space_limit = self._space_limit(await self.client.info())
+            request = self._request(np.stack(self.queue), self.space_limit)
+            self._next = asyncio.ensure_future(self.client.plan(frame, self.goal, **request))
+        if not self.queue:
+            self.replanned = True
+            if self._next is not None:
+                next_, self._next = self._next, None
+                self._accept(await next_)
+            else:
+                await self.replan(frame)
         return self._pop()
+
+    def reset(self, goal: ImageLike | None = None) -> None:
+        super().reset(goal)
+        pending, self._next = getattr(self, "_next", None), None
+        if pending is not None:
+            pending.cancel()
 
     async def replan(self, frame: ImageLike) -> PlanResult:
         result = await self.client.plan(frame, self.goal, **self._request())
