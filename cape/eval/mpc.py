@@ -31,7 +31,7 @@ from cape_client.mpc import success_rate
 from cape.envs import Env, get_env
 from cape.eval.cli_support import add_common_args, data_image_size, load_model, write_json
 from cape.eval.episodes import GOAL_STEPS, GoalEpisode, make_episodes, moving_episodes, step_budget
-from cape.eval.latency import Latency, run_delayed_episode
+from cape.eval.latency import PlanLatency, run_delayed_episode
 from cape.eval.policies import CapeMPC, MPCOptions, OracleMPC, Policy, Replay, spec_bounds
 from cape.eval.ranking import rank_costs
 from cape.eval.stats import mcnemar_p
@@ -238,13 +238,13 @@ def latency_runs(env: Env, episodes: list[GoalEpisode], policy: CapeMPC, steps: 
                  max_steps: int) -> dict[str, MethodResult]:
     """CAPE with plans that take `steps` model steps, blocking and overlapping, on the same episodes."""
     out = {}
-    for latency in (Latency(steps, overlap=False), Latency(steps, overlap=True)):
-        method = MethodResult(latency.name, env.spec.error_names)
+    for latency in (PlanLatency(steps, overlap=False), PlanLatency(steps, overlap=True)):
+        method = MethodResult(f"cape_{latency.name}", env.spec.error_names)
         for ep in episodes:
             ok, t, plans, ms, errors = run_delayed_episode(env, ep, policy, max_steps, latency)
             method.results.append(EpisodeResult(ok, t, plans=plans, plan_ms=ms, errors=errors))
-        print(f"  {latency.name}: {method.rate():.1f} % of {len(episodes)} episodes", file=sys.stderr)
-        out[latency.name] = method
+        print(f"  {method.name}: {method.rate():.1f} % of {len(episodes)} episodes", file=sys.stderr)
+        out[method.name] = method
     return out
 
 

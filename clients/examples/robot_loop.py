@@ -120,6 +120,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--action-scale", type=float, default=96 / 512,
                    help="synthetic robot: pixels per action unit (PushT actions are px of a 512 px workspace)")
     p.add_argument("--no-sleep", action="store_true", help="do not wait out the rest of each period")
+    p.add_argument("--overlap", action="store_true",
+                   help="plan the next chunk in the background while the current one executes, with its rest as "
+                        "the plan's prefix (MPCController(overlap=True)): the robot does not wait for plans")
     return p.parse_args(argv)
 
 
@@ -141,7 +144,8 @@ def main(argv: list[str] | None = None) -> int:
     # The controller holds the goal, queues the planned actions and replans every m steps, warm-starting
     # each plan from the previous one (the server keeps no state: the warm start travels in the request).
     options = {k: v for k, v in (("samples", args.samples), ("iterations", args.iterations)) if v is not None}
-    controller = MPCController(client, goal, replan_every=args.replan_every, horizon=args.horizon, **options)
+    controller = MPCController(client, goal, replan_every=args.replan_every, horizon=args.horizon,
+                               overlap=args.overlap, **options)
     budget = Budget(1000.0 / args.hz)
 
     for step in range(args.steps):
@@ -168,6 +172,7 @@ def main(argv: list[str] | None = None) -> int:
             time.sleep(max(0.0, row["slack"]) / 1000)           # hold the control rate
 
     print(budget.summary())
+    controller.close()
     client.close()
     return 0
 

@@ -186,8 +186,8 @@ class Recorder:
     def reset(self, *args: Any) -> None:
         self.policy.reset(*args)
 
-    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
-        out = np.asarray(self.policy.act(frame, t), dtype=np.float32)
+    def act(self, frame: np.ndarray, t: int, prefix: np.ndarray | None = None) -> np.ndarray:
+        out = np.asarray(self.policy.act(frame, t, prefix), dtype=np.float32)
         self.actions.append(out)
         return out
 
@@ -209,6 +209,31 @@ def test_http_runner_plans_and_plays_what_cape_eval_mpc_does(
             a = run_episode(sim, goal, local, max_steps=8)
             b = loop.run_episode(world, ep, remote, max_steps=8)
             assert (a.success, a.steps, a.plans) == (b.success, b.steps, len(b.latencies))
+    assert len(local.actions) == len(remote.actions) > 2
+    for x, y in zip(local.actions, remote.actions, strict=True):
+        np.testing.assert_allclose(y, x, atol=1e-4)
+
+
+@pytest.mark.parametrize("overlap", [False, True])
+def test_http_runner_plays_a_plan_latency_as_cape_eval_mpc_does(
+        fp32_server: LiveServer, tiny_checkpoint: Path, exported: tuple[dict[str, Any], list[GoalEpisode]],
+        overlap: bool) -> None:
+    """--latency-steps 1 [--overlap]: the runner's holds and prefixes are cape eval mpc's, action for action."""
+    from cape_client.mpc import PlanLatency
+
+    from cape.eval.latency import run_delayed_episode
+
+    data, episodes = runner_episodes(exported[0]), exported[1]
+    opts, sim, latency = MPCOptions(**{**SMALL, "horizon": 3}), PushT(image_size=96), PlanLatency(1, overlap)
+    local = Recorder(CapeMPC(load_model(tiny_checkpoint, threads=1), opts, seed=3, bounds=spec_bounds(SPEC)))
+    world = runner.PushTWorld(runner.PUSHT, data.protocol.success)
+    with CapeClient(fp32_server.url) as client:
+        limit = client.info().space_horizons[opts.space]
+        remote = Recorder(loop.RemoteMPC(client, as_runner(opts), runner.PUSHT, data.protocol, "zero", limit))
+        for ep, goal in zip(data.episodes, episodes, strict=True):
+            ok, steps, plans, _, _ = run_delayed_episode(sim, goal, local, 8, latency)
+            b = loop.run_episode(world, ep, remote, max_steps=8, latency=loop.Delay(latency, 2))
+            assert (ok, steps, plans) == (b.success, b.steps, len(b.latencies))
     assert len(local.actions) == len(remote.actions) > 2
     for x, y in zip(local.actions, remote.actions, strict=True):
         np.testing.assert_allclose(y, x, atol=1e-4)

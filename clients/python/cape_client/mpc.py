@@ -26,8 +26,9 @@ import asyncio
 import math
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -68,6 +69,49 @@ def nan_to_none(value: Any) -> Any:
     if isinstance(value, list | tuple):
         return [nan_to_none(v) for v in value]
     return value
+
+
+@dataclass(frozen=True)
+class PlanLatency:
+    """A plan that takes `steps` model steps while the world runs on: blocking, the robot holds still for them;
+    with `overlap`, it plans during its chunk's last `steps` actions, with them as the plan's prefix (padded
+    with holds when the chunk is shorter), so the next chunk is ready when the current one ends. The first plan
+    of an episode has nothing to overlap and blocks. `steps` 0 is the usual step-synchronous protocol."""
+
+    steps: int = 0
+    overlap: bool = False
+
+    def __post_init__(self) -> None:
+        if self.steps < 0:
+            raise ValueError(f"latency steps={self.steps}: must be >= 0 model steps")
+
+    @property
+    def name(self) -> str:
+        return f"{'overlap' if self.overlap else 'blocking'}_d{self.steps}"
+
+
+# act(t, prefix) -> the (k, A) actions planned at model step t from the current frame, after `prefix`.
+ChunkFn = Callable[[int, np.ndarray | None], np.ndarray]
+
+
+def play_chunks(act: ChunkFn, step: Callable[[np.ndarray], bool], latency: PlanLatency, hold: np.ndarray,
+                max_steps: int) -> int:
+    """Run a robot loop under `latency`: `step(action)` executes one model step and says whether the episode
+    is over (the goal reached); returns the model steps executed (at most `max_steps`)."""
+    queue: deque[np.ndarray] = deque()
+    t, launched, d = 0, -latency.steps, latency.steps
+    while t < max_steps:
+        if not queue:  # nothing to execute: wait for a plan from this frame, holding still meanwhile
+            queue.extend([hold] * d + list(act(t, None)))
+            launched = t
+        elif latency.overlap and len(queue) <= d and t - launched >= d:  # one plan in flight at a time
+            prefix = np.stack([*queue, *[hold] * (d - len(queue))])
+            queue = deque([*prefix, *act(t, prefix)])
+            launched = t
+        t += 1
+        if step(queue.popleft()):
+            break
+    return t
 
 
 def shift_plan(plan: np.ndarray, executed: int, horizon: int | None = None, pad: Pad = "zero") -> np.ndarray:

@@ -27,7 +27,16 @@ from pydantic import BaseModel, Field, ValidationError
 from cape_client.client import CapeClient
 from cape_client.errors import CapeClientError
 from cape_client.images import image_bytes
-from cape_client.mpc import Pad, nan_to_none, plan_schedule, plan_seed, shift_plan, success_rate
+from cape_client.mpc import (
+    Pad,
+    PlanLatency,
+    nan_to_none,
+    plan_schedule,
+    plan_seed,
+    play_chunks,
+    shift_plan,
+    success_rate,
+)
 from cape_client.results import PlanResult
 from cape_client.wire import COST_MODE_NAMES, COST_SPACE_NAMES, InfoResponse
 
@@ -145,23 +154,31 @@ class RemoteMPC:
     """Receding-horizon CEM on the server: plan from the frame, execute m moves, replan warm-started."""
 
     def __init__(self, client: CapeClient, opts: Options, contract: Contract, protocol: EpisodeProtocol,
-                 pad: Pad) -> None:
+                 pad: Pad, space_limit: int | None = None) -> None:
         self.client, self.opts, self.protocol, self.pad = client, opts, protocol, pad
         self.bounds = (list(contract.low), list(contract.high))
+        # the steps the cost space predicts (/v1/info `space_horizons`): a prefix and the plan share them
+        self.space_limit = space_limit
 
     def reset(self, goal: np.ndarray, episode: int) -> None:
         self.goal, self.episode = image_bytes(goal), episode  # encoded once; the server caches its token
         self.last: PlanResult | None = None
         self.latencies: list[Latency] = []
 
-    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
-        """(m, A) actions in the contract's units."""
-        o = self.opts
-        horizon, steps = plan_schedule(o.horizon, o.execute, o.shrink, self.protocol.goal_steps, t)
+    def act(self, frame: np.ndarray, t: int, prefix: np.ndarray | None = None) -> np.ndarray:
+        """(m, A) actions in the contract's units; after `prefix` (P, A), those that follow it (the plan starts
+        at step t + P, within the space's horizon less P), as `cape eval mpc`'s CapeMPC plans."""
+        o, ahead = self.opts, 0 if prefix is None else len(prefix)
+        horizon, steps = plan_schedule(o.horizon, o.execute, o.shrink, self.protocol.goal_steps, t + ahead)
+        if prefix is not None:
+            if self.space_limit is None:
+                raise ValueError("RemoteMPC(space_limit=...) is needed to plan after a prefix")
+            horizon = max(1, min(horizon, self.space_limit - ahead))
+            steps = min(steps, horizon)
         result = self.client.plan(frame, self.goal, horizon=horizon, steps=steps, samples=o.samples,
                                   elites=o.elites, iterations=o.iterations, cost=o.cost, space=o.space,
                                   seed=plan_seed(self.protocol.seed, self.episode, t), bounds=self.bounds,
-                                  warm_start=self._warm_start(horizon))
+                                  warm_start=self._warm_start(horizon), prefix=prefix)
         self.last = result
         self.latencies.append(Latency(result.latency_ms, result.timing_ms.get("total", 0.0),
                                       result.timing_ms.get("plan", 0.0)))
@@ -178,7 +195,7 @@ class Policy(Protocol):
 
     def reset(self, goal: np.ndarray, episode: int) -> None: ...
 
-    def act(self, frame: np.ndarray, t: int) -> np.ndarray: ...
+    def act(self, frame: np.ndarray, t: int, prefix: np.ndarray | None = None) -> np.ndarray: ...
 
 
 def warm_pad(info: InfoResponse) -> Pad:
@@ -213,21 +230,32 @@ class EpisodeResult:
 
 
 def run_episode(world: World[Any], ep: EpisodeRecord, policy: Policy, max_steps: int,
-                frames: list[np.ndarray] | None = None) -> EpisodeResult:
-    """Play from the start until the goal is reached or `max_steps` model steps are spent (cape eval mpc's)."""
+                frames: list[np.ndarray] | None = None, latency: Delay | None = None) -> EpisodeResult:
+    """Play from the start until the goal is reached or `max_steps` model steps are spent (cape eval mpc's), with
+    plans that take `latency.steps` model steps, blocking or overlapping (default: none, step-synchronous);
+    holding still is zero moves of the world's action width."""
     goal = world.goal_frame(ep)
-    frame, done = world.start(ep)
+    now: dict[str, Any] = dict(zip(("frame", "done"), world.start(ep), strict=True))
     policy.reset(goal, ep.index)
-    t = 0
-    _record(frames, frame, goal)
-    while not done and t < max_steps:
-        for action in policy.act(frame, t)[: max_steps - t]:
-            frame, done = world.step(action)
-            t += 1
-            _record(frames, frame, goal)
-            if done:
-                break
-    return EpisodeResult(done, t, list(policy.latencies))
+    _record(frames, now["frame"], goal)
+
+    def step(action: np.ndarray) -> bool:
+        now["frame"], now["done"] = world.step(action)
+        _record(frames, now["frame"], goal)
+        return bool(now["done"])
+
+    delay = latency or Delay(PlanLatency(), 0)
+    t = 0 if now["done"] else play_chunks(lambda t, prefix: policy.act(now["frame"], t, prefix), step,
+                                          delay.latency, np.zeros(delay.action_dim, np.float32), max_steps)
+    return EpisodeResult(bool(now["done"]), t, list(policy.latencies))
+
+
+@dataclass(frozen=True)
+class Delay:
+    """The plan latency a runner plays, and the width of the world's actions (its holds)."""
+
+    latency: PlanLatency
+    action_dim: int
 
 
 def _record(frames: list[np.ndarray] | None, frame: np.ndarray, goal: np.ndarray) -> None:
@@ -236,11 +264,11 @@ def _record(frames: list[np.ndarray] | None, frame: np.ndarray, goal: np.ndarray
 
 
 def play(world: World[Any], policy: Policy, data: EpisodesFileLike, max_steps: int,
-         gif: tuple[int, list[np.ndarray]] | None = None) -> list[EpisodeResult]:
+         gif: tuple[int, list[np.ndarray]] | None = None, latency: Delay | None = None) -> list[EpisodeResult]:
     results = []
     for i, ep in enumerate(data.episodes):
         frames = gif[1] if gif is not None and gif[0] == i else None
-        results.append(run_episode(world, ep, policy, max_steps, frames))
+        results.append(run_episode(world, ep, policy, max_steps, frames, latency))
         print_episode(i, ep, results[-1])
     return results
 
@@ -278,6 +306,7 @@ def report(results: list[EpisodeResult], data: EpisodesFileLike, opts: Options, 
         "success_rate": success_rate(successes), "episodes": len(results),
         "block_moving_success_rate": success_rate(successes, moving), "options": asdict(opts),
         "contract": asdict(contract), "protocol": {**data.protocol.model_dump(), "max_steps": args.max_steps,
+                                                   "latency_steps": args.latency_steps, "overlap": args.overlap,
                                                    "episodes_file": str(args.episodes_file), "url": args.url,
                                                    "model": args.model,
                                                    "checkpoint_sha256": info.checkpoint_sha256},
@@ -341,6 +370,12 @@ def parse_args(argv: list[str] | None, description: str, episodes_file: Path, mo
     p.add_argument("--image-format", choices=["png", "jpeg"], default="png",
                    help="png is lossless: the same pixels as in-process planning")
     p.add_argument("--timeout", type=float, default=60.0, help="seconds per request")
+    p.add_argument("--latency-steps", type=int, default=0, metavar="D",
+                   help="plans take D model steps while the world runs on (cape eval mpc --latency-steps): the "
+                        "robot holds still for them, or with --overlap keeps executing its chunk")
+    p.add_argument("--overlap", action="store_true",
+                   help="plan during the current chunk's last D actions, with them as the plan's prefix "
+                        "(MPCController(overlap=True)); the next chunk starts where they leave the robot")
     p.add_argument("--gif", type=Path, default=None, help="save one episode (current frame | goal)")
     p.add_argument("--gif-episode", type=int, default=0)
     p.add_argument("--json", type=Path, default=None, help="write per-episode results and latencies here")
@@ -369,9 +404,11 @@ def _run(args: argparse.Namespace, data: EpisodesFileLike, make_world: Callable[
               f"{info.checkpoint_sha256[:12]}); {opts.label()}, N={opts.samples} K={opts.elites} "
               f"J={opts.iterations}; each action held {contract.hold_steps} steps, within "
               f"{contract.low}..{contract.high} {contract.units}", flush=True)
-        policy = RemoteMPC(client, opts, contract, data.protocol, warm_pad(info))
+        limit = (info.space_horizons or {}).get(opts.space or info.default_space, info.horizon)
+        policy = RemoteMPC(client, opts, contract, data.protocol, warm_pad(info), limit)
         keep = (args.gif_episode, gif) if args.gif else None
-        results = play(make_world(contract), policy, data, args.max_steps, keep)
+        delay = Delay(PlanLatency(args.latency_steps, args.overlap), len(contract.low))
+        results = play(make_world(contract), policy, data, args.max_steps, keep, delay)
     print_summary(results, data)
     if args.json is not None:
         write_json(args.json, report(results, data, opts, contract, args, info))

@@ -13,7 +13,7 @@ pytest.importorskip("gym_pusht")
 from cape import load_checkpoint
 from cape.cli import main
 from cape.eval.episodes import make_episodes
-from cape.eval.latency import Latency, run_delayed_episode
+from cape.eval.latency import PlanLatency, run_delayed_episode
 from cape.eval.mpc import run_episode
 from cape.eval.policies import CapeMPC, MPCOptions
 
@@ -45,14 +45,14 @@ def test_no_latency_is_the_usual_protocol_blocking_or_not(sim, model) -> None:
     usual = run_episode(sim, ep, CapeMPC(model, OPTS, seed=0), max_steps=9)
     for overlap in (False, True):
         ok, steps, plans, _, errors = run_delayed_episode(sim, ep, CapeMPC(model, OPTS, seed=0), 9,
-                                                          Latency(0, overlap))
+                                                          PlanLatency(0, overlap))
         assert (ok, steps, plans, errors) == (usual.success, usual.steps, usual.plans, usual.errors)
 
 
 def test_blocking_holds_still_for_each_plan(sim, model) -> None:
     ep = make_episodes(sim, 0, 1)[0]
     spy = Spy(model, FIXED, seed=0)
-    _, steps, plans, _, _ = run_delayed_episode(sim, ep, spy, 10, Latency(2, overlap=False))
+    _, steps, plans, _, _ = run_delayed_episode(sim, ep, spy, 10, PlanLatency(2, overlap=False))
     assert [t for t, _, _ in spy.calls] == [0, 5, 10][:plans]  # 2 held + 3 executed per plan
     assert all(p == 0 for _, p, _ in spy.calls) and steps == 10
 
@@ -63,7 +63,7 @@ def test_overlap_plans_during_the_chunk_with_its_rest_as_the_prefix(sim, model, 
     executed: list[np.ndarray] = []
     step = sim.step
     monkeypatch.setattr(sim, "step", lambda a: executed.append(np.asarray(a)) or step(a))
-    _, steps, _, _, _ = run_delayed_episode(sim, ep, spy, 11, Latency(2, overlap=True))
+    _, steps, _, _, _ = run_delayed_episode(sim, ep, spy, 11, PlanLatency(2, overlap=True))
     (t0, p0, first), (t1, p1, second), *_ = spy.calls
     assert (t0, p0) == (0, 0) and (t1, p1) == (3, 2)  # 2 held; at step 3 the chunk's last 2 actions remain
     assert np.allclose(executed[2:5], first) and np.allclose(executed[5:8], second)  # no hold between chunks
