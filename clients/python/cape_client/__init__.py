@@ -6,7 +6,7 @@ This package never imports torch or cape, so a robot needs only httpx, numpy, pi
 from cape_client.client import AsyncCapeClient, CapeClient
 from cape_client.errors import CapeAPIError, CapeClientError, CapeConnectionError, CapeRequestError, CapeTimeoutError
 from cape_client.images import image_b64, image_bytes
-from cape_client.mpc import AsyncMPCController, MPCController, shift_plan
+from cape_client.mpc import AsyncMPCController, MPCController, PlanLatency, play_chunks, shift_plan
 from cape_client.results import PlanResult, PredictResult, RetrievalResult
 from cape_client.transport import RetryPolicy
 from cape_client.wire import (
@@ -57,6 +57,7 @@ __all__ = [
     "ModelEntry",
     "ModelsResponse",
     "PlanDefaults",
+    "PlanLatency",
     "PlanRequest",
     "PlanResponse",
     "PlanResult",
@@ -72,6 +73,7 @@ __all__ = [
     "ServerLimits",
     "image_b64",
     "image_bytes",
+    "play_chunks",
     "shift_plan",
 ]
 __version__ = "0.1.0"
