@@ -15,7 +15,7 @@ import numpy as np
 from pydantic import BaseModel, TypeAdapter, ValidationError
 
 from cape_client.errors import CapeClientError, CapeRequestError
-from cape_client.images import ImageFormat, ImageLike, image_b64
+from cape_client.images import ImageFormat, ImageLike, image_b64, image_bytes
 from cape_client.results import PlanResult, PredictResult, RetrievalResult
 from cape_client.wire import (
     ActionBounds,
@@ -49,13 +49,18 @@ class Call(Generic[T]):
 
 @dataclass(frozen=True)
 class Encoder:
-    """How this client turns images into wire strings."""
+    """How this client turns images into wire strings: the format, and the (height, width) larger images are
+    resized to first (the model's frame size; None: sent as they are)."""
 
     fmt: ImageFormat = "png"
     quality: int = 90
+    size: tuple[int, int] | None = None
 
     def __call__(self, image: ImageLike, field: str) -> str:
-        return image_b64(image, self.fmt, quality=self.quality, field=field)
+        return image_b64(image, self.fmt, quality=self.quality, field=field, size=self.size)
+
+    def bytes(self, image: ImageLike, field: str) -> bytes:
+        return image_bytes(image, self.fmt, quality=self.quality, field=field, size=self.size)
 
 
 def info(model: str | None = None) -> Call[InfoResponse]:

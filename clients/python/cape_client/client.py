@@ -14,6 +14,7 @@ Option names are the wire contract's (`horizon`, `samples`, `iterations`, `elite
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import time
 from collections.abc import Mapping
 from typing import Any, TypeVar
@@ -41,13 +42,17 @@ class _Base:
                  retries: int | None = None, backoff: float = 0.25, max_backoff: float = 8.0,
                  retry_for: float = DEFAULT_RETRY_FOR_S,
                  image_format: ImageFormat = "png", jpeg_quality: int = 90,
-                 headers: Mapping[str, str] | None = None, model: str | None = None) -> None:
-        """`model`: the served model every call goes to (its name from `models()`); None: the server's default."""
+                 headers: Mapping[str, str] | None = None, model: str | None = None, resize: bool = True) -> None:
+        """`model`: the served model every call goes to (its name from `models()`); None: the server's default.
+        `resize`: frames larger than the model's (`info().action_contract.frame_size`, read at the first call
+        that sends images) are resized to it before they are encoded, so they cost the wire only what the model
+        reads; False sends them as they are."""
         if image_format not in ("png", "jpeg"):
             raise ValueError(f"image_format must be 'png' or 'jpeg', got {image_format!r}")
         self.base_url = base_url.rstrip("/")
         self.retry = RetryPolicy(retries=retries, backoff=backoff, max_backoff=max_backoff, retry_for=retry_for)
         self.encoder = calls.Encoder(image_format, jpeg_quality)
+        self._sized = not resize  # whether the encoder knows the frame size (or is told not to resize)
         self.model = calls.model_name(model)
         self._http_args: dict[str, Any] = {"base_url": self.base_url, "timeout": timeout,
                                            "headers": self._headers(api_key, headers)}
@@ -58,6 +63,13 @@ class _Base:
         if api_key:
             headers["Authorization"] = f"Bearer {api_key}"
         return {**headers, **(extra or {})}
+
+    def _size(self, info: InfoResponse) -> None:
+        """The encoder resizes to the model's frame size from now on (none recorded: it sends frames as they are)."""
+        contract = info.action_contract
+        size = tuple(contract.frame_size) if contract is not None and contract.frame_size else None
+        self.encoder = dataclasses.replace(self.encoder, size=size)  # type: ignore[arg-type]
+        self._sized = True
 
     def _plan_call(self, image: ImageLike, goal: ImageLike, options: dict[str, Any]) -> Call[PlanResult]:
         return calls.plan(self.encoder, image, goal, {**options, "model": self.model})
@@ -102,14 +114,20 @@ class CapeClient(_Base):
 
     def encode(self, images: Images) -> np.ndarray:
         """Images -> (n, D) projected state tokens (unit vectors)."""
+        if not self._sized:
+            self._size(self.info())
         return self._run(calls.encode(self.encoder, images, self.model))
 
     def predict(self, image: ImageLike, actions: Any, goal: ImageLike | None = None) -> PredictResult:
         """actions (N, H, A) or one (H, A) sequence, raw units -> predictions (N, H, D) and, with a goal, costs (N,)."""
+        if not self._sized:
+            self._size(self.info())
         return self._run(calls.predict(self.encoder, image, actions, goal, self.model))
 
     def retrieve(self, image: ImageLike, actions: Any, candidates: Images, k: int = 5) -> RetrievalResult:
         """Rank `candidates` by how well they match the predicted outcome of `actions` (H, A) from `image`."""
+        if not self._sized:
+            self._size(self.info())
         return self._run(calls.retrieve(self.encoder, image, actions, candidates, k, self.model))
 
     def plan(self, image: ImageLike, goal: ImageLike, *, horizon: int | None = None, samples: int | None = None,
@@ -120,6 +138,8 @@ class CapeClient(_Base):
 
         `prefix` (P, A): raw actions the robot will still execute from `image` before the plan starts (the rest
         of its current chunk); the plan continues from where they leave it, and starts after them."""
+        if not self._sized:
+            self._size(self.info())
         return self._run(self._plan_call(image, goal, {
             "horizon": horizon, "samples": samples, "iterations": iterations, "elites": elites, "steps": steps,
             "seed": seed, "warm_start": warm_start, "bounds": bounds, "cost": cost,
@@ -182,12 +202,18 @@ class AsyncCapeClient(_Base):
             await asyncio.sleep(interval)
 
     async def encode(self, images: Images) -> np.ndarray:
+        if not self._sized:
+            self._size(await self.info())
         return await self._run(calls.encode(self.encoder, images, self.model))
 
     async def predict(self, image: ImageLike, actions: Any, goal: ImageLike | None = None) -> PredictResult:
+        if not self._sized:
+            self._size(await self.info())
         return await self._run(calls.predict(self.encoder, image, actions, goal, self.model))
 
     async def retrieve(self, image: ImageLike, actions: Any, candidates: Images, k: int = 5) -> RetrievalResult:
+        if not self._sized:
+            self._size(await self.info())
         return await self._run(calls.retrieve(self.encoder, image, actions, candidates, k, self.model))
 
     async def plan(self, image: ImageLike, goal: ImageLike, *, horizon: int | None = None,
@@ -195,6 +221,8 @@ class AsyncCapeClient(_Base):
                    steps: int | None = None, seed: int | None = None, warm_start: Any = None,
                    bounds: BoundsLike | None = None, cost: str | None = None,
                    space: str | None = None, prefix: Any = None) -> PlanResult:
+        if not self._sized:
+            self._size(await self.info())
         return await self._run(self._plan_call(image, goal, {
             "horizon": horizon, "samples": samples, "iterations": iterations, "elites": elites, "steps": steps,
             "seed": seed, "warm_start": warm_start, "bounds": bounds, "cost": cost,

@@ -56,21 +56,35 @@ _SIXTEEN_BIT = frozenset({"I;16", "I;16B", "I;16L", "I;16N"})
 _WIRE = frozenset({"PNG", "JPEG", "MPO"})  # what the server reads as sent (MPO: a JPEG followed by more pictures)
 
 
-def image_bytes(image: ImageLike, fmt: ImageFormat = "png", *, quality: int = 90,
-                field: str = "image") -> bytes:
-    """Any accepted image -> PNG or JPEG bytes. `field` names the argument in errors."""
+def image_bytes(image: ImageLike, fmt: ImageFormat = "png", *, quality: int = 90, field: str = "image",
+                size: tuple[int, int] | None = None) -> bytes:
+    """Any accepted image -> PNG or JPEG bytes. `field` names the argument in errors. `size` (height, width):
+    an image larger than it in either side is first resized to it (antialiased bilinear, as the server and
+    the training data resize), so a 1080p camera frame travels as the few kB the model reads."""
     if isinstance(image, bytes | bytearray | memoryview):
-        return _from_bytes(bytes(image), fmt, quality, field)
+        return _from_bytes(bytes(image), fmt, quality, field, size)
     if isinstance(image, str | os.PathLike):
-        return _from_path(Path(image), fmt, quality, field)
+        return _from_path(Path(image), fmt, quality, field, size)
     if isinstance(image, Image.Image):  # the same mode rules as a file's
-        return _encode(_to_rgb(image, _check_header(image, field)), fmt, quality)
-    return _encode(Image.fromarray(image_array(image, field)), fmt, quality)
+        return _encode(_fit(_to_rgb(image, _check_header(image, field)), size), fmt, quality)
+    return _encode(_fit(Image.fromarray(image_array(image, field)), size), fmt, quality)
 
 
-def image_b64(image: ImageLike, fmt: ImageFormat = "png", *, quality: int = 90, field: str = "image") -> str:
+def image_b64(image: ImageLike, fmt: ImageFormat = "png", *, quality: int = 90, field: str = "image",
+              size: tuple[int, int] | None = None) -> str:
     """Any accepted image -> the base64 string of its PNG/JPEG bytes (what the wire contract calls an image)."""
-    return base64.b64encode(image_bytes(image, fmt, quality=quality, field=field)).decode("ascii")
+    return base64.b64encode(image_bytes(image, fmt, quality=quality, field=field, size=size)).decode("ascii")
+
+
+def _fit(image: Image.Image, size: tuple[int, int] | None) -> Image.Image:
+    """`image` resized to `size` (height, width) when it is larger in either side; else as it is."""
+    if size is None or not _larger(image.size, size):
+        return image
+    return image.resize((size[1], size[0]), Image.Resampling.BILINEAR)
+
+
+def _larger(wh: tuple[int, int], size: tuple[int, int]) -> bool:
+    return wh[0] > size[1] or wh[1] > size[0]
 
 
 def image_array(image: np.ndarray | SupportsArray, field: str = "image") -> np.ndarray:
@@ -134,7 +148,8 @@ def _refuse(array: np.ndarray, why: str, field: str) -> NoReturn:
                            field)
 
 
-def _from_bytes(data: bytes, fmt: ImageFormat, quality: int, field: str) -> bytes:
+def _from_bytes(data: bytes, fmt: ImageFormat, quality: int, field: str,
+                size: tuple[int, int] | None = None) -> bytes:
     """Decoded by the server's rules: refused here as the server would, sent as is when the server reads it so."""
     try:
         with warnings.catch_warnings():
@@ -143,10 +158,10 @@ def _from_bytes(data: bytes, fmt: ImageFormat, quality: int, field: str) -> byte
             with Image.open(io.BytesIO(data)) as im:
                 wide = _check_header(im, field)
                 im.load()  # a truncated file fails here
-                if im.format in _WIRE and not wide:
+                if im.format in _WIRE and not wide and not (size and _larger(im.size, size)):
                     return data
                 ImageOps.exif_transpose(im, in_place=True)
-                return _encode(_to_rgb(im, wide), fmt, quality)
+                return _encode(_fit(_to_rgb(im, wide), size), fmt, quality)
     except CapeRequestError:  # one of the rules (a ValueError too)
         raise
     except Image.DecompressionBombError as exc:
@@ -182,12 +197,13 @@ def _to_rgb(im: Image.Image, wide: bool) -> Image.Image:
     return im if im.mode == "RGB" else im.convert("RGB")
 
 
-def _from_path(path: Path, fmt: ImageFormat, quality: int, field: str) -> bytes:
+def _from_path(path: Path, fmt: ImageFormat, quality: int, field: str,
+               size: tuple[int, int] | None = None) -> bytes:
     try:
         data = path.read_bytes()
     except OSError as exc:
         raise CapeRequestError(f"cannot read image file {path}: {exc.strerror or exc}", field) from exc
-    return _from_bytes(data, fmt, quality, field)
+    return _from_bytes(data, fmt, quality, field, size)
 
 
 def _encode(image: Image.Image, fmt: ImageFormat, quality: int) -> bytes:

@@ -163,8 +163,16 @@ class _MPCState:
         self.reset()
 
     def set_goal(self, goal: ImageLike) -> None:
-        """Encode the goal once: the same bytes every step also hit the server's goal cache."""
+        """Encode the goal once: the same bytes every step also hit the server's goal cache (resized to the
+        model's frame size by the client at the first plan, once)."""
         self.goal = image_bytes(goal, self.client.encoder.fmt, quality=self.client.encoder.quality, field="goal")
+        self._goal_sized = False
+
+    def _goal_for(self) -> bytes:
+        """The goal as the client sends it: resized once to the frame size the client has learnt by now."""
+        if not self._goal_sized and self.client.encoder.size is not None:
+            self.goal, self._goal_sized = self.client.encoder.bytes(self.goal, "goal"), True
+        return self.goal
 
     def reset(self, goal: ImageLike | None = None) -> None:
         """Forget the queue and the previous plan (a new episode); optionally a new goal."""
@@ -260,7 +268,7 @@ class MPCController(_MPCState):
 
     def replan(self, frame: ImageLike) -> PlanResult:
         """Plan now from `frame` (also usable to force a replan, e.g. after a disturbance)."""
-        result = self.client.plan(frame, self.goal, **self._request())
+        result = self.client.plan(frame, self._goal_for(), **self._request())
         self._accept(result)
         return result
 
@@ -280,7 +288,7 @@ class MPCController(_MPCState):
         assert self._pool is not None
         if self.space_limit is None:
             self.space_limit = self._space_limit(self.client.info())
-        return self._pool.submit(self.client.plan, frame, self.goal, **self._request(prefix, self.space_limit))
+        return self._pool.submit(self.client.plan, frame, self._goal_for(), **self._request(prefix, self.space_limit))
 
 
 class AsyncMPCController(_MPCState):
@@ -301,7 +309,7 @@ class AsyncMPCController(_MPCState):
             if self.space_limit is None:
                 self.space_limit = self._space_limit(await self.client.info())
             request = self._request(np.stack(self.queue), self.space_limit)
-            self._next = asyncio.ensure_future(self.client.plan(frame, self.goal, **request))
+            self._next = asyncio.ensure_future(self.client.plan(frame, self._goal_for(), **request))
         if not self.queue:
             self.replanned = True
             if self._next is not None:
@@ -318,6 +326,6 @@ class AsyncMPCController(_MPCState):
             pending.cancel()
 
     async def replan(self, frame: ImageLike) -> PlanResult:
-        result = await self.client.plan(frame, self.goal, **self._request())
+        result = await self.client.plan(frame, self._goal_for(), **self._request())
         self._accept(result)
         return result
