@@ -93,7 +93,7 @@ def main() -> None:
     from cape import BUNDLED_MODELS
     from tests.support.live import IsolatedSettings
 
-    live = LiveServer(IsolatedSettings(checkpoint=Path(BUNDLED_MODELS["pusht"]), threads=2, dtype="auto",
+    live = LiveServer(IsolatedSettings(checkpoint=Path(BUNDLED_MODELS["pusht"]), threads=1, dtype="auto",
                                        access_log=False)).start()
     try:
         for name, size, ms in measure(live.url):
