@@ -82,18 +82,26 @@ def test_kernel_caches_are_bounded_unless_the_user_set_them(monkeypatch):
         bound_kernel_caches(0)
 
 
+# In a fresh process (a test process's heap already holds other tests' free memory): RSS in MiB at the start,
+# after 200 MiB of heap blocks were touched and freed, and after release_free_memory().
+_RELEASE = """
+from cape.allocator import keep_freed_memory, release_free_memory, resident_bytes
+assert keep_freed_memory()
+base = resident_bytes()
+blocks = [bytearray(2 * 2**20) for _ in range(100)]  # below mmap's threshold: heap blocks
+del blocks
+kept = resident_bytes()
+assert release_free_memory()
+print(base >> 20, kept >> 20, resident_bytes() >> 20)
+"""
+
+
 @pytest.mark.skipif(_mallopt() is None, reason="glibc only")
 def test_freed_memory_goes_back_to_the_os_when_released():
-    from cape.allocator import release_free_memory, resident_bytes
-
-    if not keep_freed_memory():
-        pytest.skip("CAPE_MALLOC=system or MALLOC_*_ set: malloc keeps its own defaults")
-    base = resident_bytes()
-    blocks = [bytearray(2 * 2**20) for _ in range(100)]  # 200 MiB of touched heap blocks (below mmap's size)
-    del blocks
-    kept = resident_bytes()
-    assert release_free_memory()
-    released = resident_bytes()
-    assert base is not None and kept is not None and released is not None
-    assert kept > base + 150 * 2**20, "keep_freed_memory keeps freed heap blocks resident"
-    assert released < kept - 150 * 2**20, "release_free_memory hands them back"
+    env = {k: v for k, v in os.environ.items() if k not in ("CAPE_MALLOC", "MALLOC_MMAP_THRESHOLD_",
+                                                            "MALLOC_TRIM_THRESHOLD_")}
+    out = subprocess.run([sys.executable, "-c", _RELEASE], capture_output=True, text=True, env=env, check=True,
+                         cwd=Path(__file__).resolve().parents[2])
+    base, kept, released = map(int, out.stdout.split())
+    assert kept > base + 150, "keep_freed_memory keeps freed heap blocks resident"
+    assert released < kept - 150, "release_free_memory hands them back"
