@@ -43,7 +43,17 @@ from cape.bench.predict import (
 from cape.dtype import TORCH_DTYPES
 from cape.extras import EXTRAS
 from cape.model import CapeModel
-from cape.plan.cem import COST_SPACES, CEMConfig, CostFn, PlanInfo, goal_tokens, plan, space_distance, state_tokens
+from cape.plan.cem import (
+    COST_SPACES,
+    DEFAULTS,
+    CEMConfig,
+    CostFn,
+    PlanInfo,
+    goal_tokens,
+    plan,
+    space_distance,
+    state_tokens,
+)
 
 __all__ = ["engine_costs", "register"]
 
@@ -53,10 +63,10 @@ REFERENCE = "eager"
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("engines", help="predictor forward and CEM plan on OpenVINO / ONNX Runtime vs eager")
     p.add_argument("--preset", default="paper", help="paper | demo | tiny (random weights)")
-    p.add_argument("--horizon", type=int, default=5, help="H")
-    p.add_argument("--samples", type=int, default=300, help="N")
-    p.add_argument("--elites", type=int, default=10, help="K")
-    p.add_argument("--iterations", type=int, default=15, help="J")
+    p.add_argument("--horizon", type=int, default=DEFAULTS.horizon, help=f"H (default {DEFAULTS.horizon})")
+    p.add_argument("--samples", type=int, default=DEFAULTS.samples, help=f"N (default {DEFAULTS.samples})")
+    p.add_argument("--elites", type=int, default=DEFAULTS.elites, help=f"K (default {DEFAULTS.elites})")
+    p.add_argument("--iterations", type=int, default=DEFAULTS.iterations, help=f"J (default {DEFAULTS.iterations})")
     p.add_argument("--repeats", type=int, default=5, help="timed forwards and plans per row (median)")
     p.add_argument("--dtypes", nargs="+", default=list(TORCH_DTYPES), choices=list(TORCH_DTYPES))
     p.add_argument("--engines", nargs="+", default=[e for e in ENGINES if e != REFERENCE],
