@@ -9,6 +9,7 @@ from cape.allocator import keep_freed_memory
 from cape.cli import bench, data, dynamics, evaluate, plan, serve, train
 from cape.envs import registered
 from cape.errors import CapeError
+from cape.eval.cli_support import default_checkpoint
 from cape.extras import missing_extra, require_extras
 
 # The extras each command needs, checked before it starts (before any worker pool); the DINOv2 extra
@@ -51,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     name = "cape " + " ".join(command_path(args))
     try:
         require_extras(*needed_extras(args))
+        default_checkpoint(args)
         return int(args.func(args) or 0)
     except ModuleNotFoundError as exc:
         if (extra := missing_extra(exc)) is None:

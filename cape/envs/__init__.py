@@ -29,6 +29,7 @@ class Registered:
     factory: EnvFactory
     summary: str  # the one-line help of `cape data NAME`
     extras: tuple[str, ...]  # the `cape[...]` extras its simulator needs (checked before a command starts)
+    bundled_model: str = ""  # the `cape.BUNDLED_MODELS` entry trained on it: `--env NAME`'s default checkpoint
 
 
 _REGISTRY: dict[str, Registered] = {}
@@ -36,15 +37,17 @@ _NOT_ENVS = frozenset({"base"})  # modules of this package that define no enviro
 _discovered = False
 
 
-def register_env(name: str, factory: EnvFactory, summary: str = "", extras: tuple[str, ...] = ()) -> None:
-    """Make `factory` the environment `name` (`--env name`, `cape data name`)."""
+def register_env(name: str, factory: EnvFactory, summary: str = "", extras: tuple[str, ...] = (),
+                 bundled_model: str = "") -> None:
+    """Make `factory` the environment `name` (`--env name`, `cape data name`); `bundled_model`: the bundled
+    model trained on it (the default `--checkpoint` of `cape eval ... --env name`)."""
     if not name.replace("-", "_").isidentifier() or name != name.lower():
         raise ValueError(f"environment name {name!r}: must be a lower-case identifier, hyphens allowed (it is a "
                          "command-line choice)")
     known = _REGISTRY.get(name)
     if known is not None and known.factory is not factory:
         raise ValueError(f"environment {name!r} is already registered ({known.factory!r}): pick another name")
-    _REGISTRY[name] = Registered(factory, summary or f"generate {name} trajectories", tuple(extras))
+    _REGISTRY[name] = Registered(factory, summary or f"generate {name} trajectories", tuple(extras), bundled_model)
 
 
 def registered(name: str) -> Registered:

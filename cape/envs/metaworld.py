@@ -159,4 +159,5 @@ class StraightToGoal(Baseline):
 
 
 for _cls in (MetaWorldReach, MetaWorldPush):
-    register_env(_cls.name, _cls, f"generate Meta-World {_cls.task_name} trajectories (MuJoCo)", extras=("arm",))
+    register_env(_cls.name, _cls, f"generate Meta-World {_cls.task_name} trajectories (MuJoCo)", extras=("arm",),
+                 bundled_model="arm")

@@ -211,4 +211,5 @@ def block_centre(state: PushTState) -> np.ndarray:
     return block_points(state.block[None], np.array([state.angle]), np.array([T_COM]))[0, 0]
 
 
-register_env("pusht", PushT, "generate PushT trajectories with the gym-pusht simulator", extras=("sim",))
+register_env("pusht", PushT, "generate PushT trajectories with the gym-pusht simulator", extras=("sim",),
+             bundled_model="pusht")

@@ -17,12 +17,12 @@ import numpy as np
 import torch
 from cape_client.mpc import nan_to_none
 
-from cape import DEMO_CHECKPOINT
+from cape import BUNDLED_MODELS, DEMO_CHECKPOINT
 from cape.atomic import write_text_atomic
 from cape.checkpoint import load_checkpoint
 from cape.data.format import Dataset, Episode, open_dataset
 from cape.data.generate import episode_seeds
-from cape.envs import EnvSpec, Trajectory, env_names, get_env
+from cape.envs import EnvSpec, Trajectory, env_names, get_env, registered
 from cape.errors import CheckpointError
 from cape.model import CapeModel
 from cape.threads import ThreadSetting, install, threads_arg
@@ -30,10 +30,19 @@ from cape.threads import ThreadSetting, install, threads_arg
 DEFAULT_SEED = 1  # not the training data's seed 0
 
 
+def default_checkpoint(args: argparse.Namespace) -> None:
+    """An unset --checkpoint becomes the bundled model of --env (`register_env(bundled_model=...)`), else the
+    demo: a newcomer's `cape eval mpc --env metaworld-reach` plans with the arm model, not PushT's."""
+    if getattr(args, "checkpoint", DEMO_CHECKPOINT) is None:
+        name = registered(args.env).bundled_model if getattr(args, "env", None) else ""
+        args.checkpoint = BUNDLED_MODELS.get(name, DEMO_CHECKPOINT)
+
+
 def add_common_args(p: argparse.ArgumentParser, episodes: int, data: bool = True) -> None:
     """`data=False` for the simulator-based evaluations: they set the simulator to each start and goal state,
     which a dataset file (frames and actions) does not hold, so they offer no --data."""
-    p.add_argument("--checkpoint", type=Path, default=DEMO_CHECKPOINT, help="model (default: the bundled demo)")
+    p.add_argument("--checkpoint", type=Path, default=None,
+                   help="model (default: the bundled model trained on --env: pusht's, or the arm's for Meta-World)")
     p.add_argument("--env", default="pusht", choices=env_names(),
                    help="the environment (cape/envs) whose held-out episodes are generated" + (" (not read with "
                         "--data)" if data else ""))

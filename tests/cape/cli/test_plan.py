@@ -173,3 +173,4 @@ def test_the_readme_command_runs_verbatim(tmp_path):
         out.unlink(missing_ok=True)
         if kept.exists():
             shutil.move(kept, out)
+
