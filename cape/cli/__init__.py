@@ -52,7 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     name = "cape " + " ".join(command_path(args))
     try:
         require_extras(*needed_extras(args))
-        default_checkpoint(args)
+        if args.command == "eval":  # their --checkpoint defaults to the bundled model of their --env
+            default_checkpoint(args)
         return int(args.func(args) or 0)
     except ModuleNotFoundError as exc:
         if (extra := missing_extra(exc)) is None:
