@@ -48,7 +48,10 @@ class LiveServer:
         config = uvicorn_config(self.app, settings, loop="asyncio", lifespan="on")
         self.server = uvicorn.Server(config)
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
-        self.client = httpx.Client(base_url=self.url, timeout=60)
+        # The client drops an idle connection well before the server closes it (keep_alive_s): reusing one the
+        # server is closing that very moment is a reset that no request caused.
+        expiry = min(2.0, settings.keep_alive_s / 2)
+        self.client = httpx.Client(base_url=self.url, timeout=60, limits=httpx.Limits(keepalive_expiry=expiry))
 
     @property
     def worker(self) -> Any:
