@@ -15,13 +15,19 @@ API_KEY = HTTPBearer(auto_error=False, scheme_name="bearer",
                      description="an API key from CAPE_API_KEYS; not needed when the server has none")
 
 
+def presented_key(request: Request) -> str | None:
+    """The key of `Authorization: Bearer <key>`, or None."""
+    scheme, _, token = request.headers.get("authorization", "").partition(" ")
+    return token.strip() or None if scheme.lower() == "bearer" else None
+
+
 def require_api_key(request: Request) -> None:
     """Checked by every /v1 route before its body is read (service.bridge.V1Route); health and metrics are open."""
     keys: list[str] = request.app.state.settings.api_keys
     if not keys:
         return
-    scheme, _, token = request.headers.get("authorization", "").partition(" ")
-    if scheme.lower() != "bearer" or not _matches(token.strip(), keys):
+    token = presented_key(request)
+    if token is None or not _matches(token, keys):
         raise ApiError(401, "unauthorized", "missing or invalid API key (send Authorization: Bearer <key>)",
                        "Authorization", headers={"WWW-Authenticate": "Bearer"})
 

@@ -28,7 +28,7 @@ from pydantic import BaseModel
 from starlette.requests import ClientDisconnect
 
 from cape.config import CapeConfig
-from service.auth import require_api_key
+from service.auth import presented_key, require_api_key
 from service.engine import Engine
 from service.errors import ApiError
 from service.jobs import Job, job_kind
@@ -90,9 +90,8 @@ def client_gone() -> ApiError:
 
 def client_of(request: Request) -> str:
     """Whose share a request counts against: its API key (a digest, never the key), else its address."""
-    scheme, _, token = request.headers.get("authorization", "").partition(" ")
-    if settings_of(request).api_keys and scheme.lower() == "bearer" and token.strip():
-        return "key:" + hashlib.sha256(token.strip().encode()).hexdigest()[:16]
+    if settings_of(request).api_keys and (token := presented_key(request)) is not None:
+        return "key:" + hashlib.sha256(token.encode()).hexdigest()[:16]
     return "address:" + (request.client.host if request.client else "unknown")
 
 

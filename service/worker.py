@@ -271,8 +271,9 @@ class Worker:
                      extra={"dtype": choice.dtype, "dtype_reason": choice.reason})
             for name in self.names:
                 self.engines[name] = load_engine(name, self.settings, self.loader, choice.dtype == "bf16")
+                timings = list(time_default_plans(self.engines[name], self.settings))  # torch: not under the lock
                 with self._cond:
-                    for cost_class, units, ms in time_default_plans(self.engines[name], self.settings):
+                    for cost_class, units, ms in timings:
                         self.costs.record(name, cost_class, units, ms, 1)
                 self.metrics.add_model(name)
                 self.engines[name].metrics = self.metrics  # warm-up does not count in the served metrics

@@ -31,7 +31,7 @@ from cape_client.mpc import success_rate
 from cape.envs import Env, get_env
 from cape.eval.cli_support import add_common_args, data_image_size, load_model, write_json
 from cape.eval.episodes import GOAL_STEPS, GoalEpisode, make_episodes, moving_episodes, step_budget
-from cape.eval.latency import PlanLatency, run_delayed_episode
+from cape.eval.latency import PlanLatency, play_episode, run_delayed_episode
 from cape.eval.policies import CapeMPC, MPCOptions, OracleMPC, Policy, Replay, spec_bounds
 from cape.eval.ranking import rank_costs
 from cape.eval.stats import mcnemar_p
@@ -107,25 +107,9 @@ def options_from(args: argparse.Namespace) -> MPCOptions:
 def run_episode(env: Env, ep: GoalEpisode, policy: Policy, max_steps: int,
                 frames: list[np.ndarray] | None = None) -> EpisodeResult:
     """Play `policy` from the start state until the goal is reached or `max_steps` model steps are spent."""
-    state = env.set_state(ep.start)
-    frame, t = env.render(), 0
-    policy.reset(ep)
-    _record(frames, frame, ep)
-    while not env.reached(state, ep.goal) and t < max_steps:
-        for action in policy.act(frame, t)[:max_steps - t]:
-            state, t = env.step(action), t + 1
-            frame = env.render()
-            _record(frames, frame, ep)
-            if env.reached(state, ep.goal):
-                break
+    reached, steps, state = play_episode(env, ep, policy, max_steps, frames=frames)
     plans, ms = policy.cost()
-    return EpisodeResult(env.reached(state, ep.goal), t, plans=plans, plan_ms=ms,
-                         errors=env.goal_errors(state, ep.goal))
-
-
-def _record(frames: list[np.ndarray] | None, frame: np.ndarray, ep: GoalEpisode) -> None:
-    if frames is not None:
-        frames.append(np.concatenate([frame, ep.goal_frame], axis=1))
+    return EpisodeResult(reached, steps, plans=plans, plan_ms=ms, errors=env.goal_errors(state, ep.goal))
 
 
 # --- evaluation ----------------------------------------------------------------------------------------

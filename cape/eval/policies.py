@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from cape_client.mpc import plan_schedule, plan_seed
+from cape_client.mpc import after_prefix, plan_schedule, plan_seed
 
 from cape.envs import Baseline, Env, EnvSpec, Policy
 from cape.eval.episodes import GOAL_STEPS, GoalEpisode
@@ -105,8 +105,7 @@ class RecedingCEM:
         o = self.opts
         horizon, steps = o.schedule(t)
         if room is not None:
-            horizon = max(1, min(horizon, room))
-            steps = min(steps, horizon)
+            horizon, steps = after_prefix(horizon, steps, room)
         return CEMConfig(horizon=horizon, samples=o.samples, elites=o.elites, iterations=o.iterations,
                          steps=steps, init_std=o.init_std, cost=o.cost, space=o.space)
 

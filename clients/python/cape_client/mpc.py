@@ -47,6 +47,13 @@ def plan_schedule(horizon: int, execute: int, shrink: bool, goal_steps: int, t: 
     return planned, min(execute, planned)
 
 
+def after_prefix(horizon: int, steps: int, room: int) -> tuple[int, int]:
+    """(horizon, steps) of a plan that follows a prefix: the horizon within the `room` the cost space has left
+    after the prefix (at least 1), and at most that many steps to execute."""
+    horizon = max(1, min(horizon, room))
+    return horizon, min(steps, horizon)
+
+
 def plan_seed(seed: int, episode: int, t: int) -> int:
     """The planner seed of model step t of episode `episode` in a run seeded `seed`: reruns give the same plans."""
     return int(np.random.SeedSequence([seed, episode, t]).generate_state(1)[0])
@@ -186,24 +193,20 @@ class _MPCState:
         self._tick: float | None = None  # when act() was last called, and the control period measured
         self.period_s: float | None = None
 
-    def warm_start(self, ahead: int = 0) -> np.ndarray | None:
+    def warm_start(self, ahead: int = 0, horizon: int | None = None) -> np.ndarray | None:
         """The next request's warm start: the previous plan shifted by the executed steps (and the `ahead`
-        queued ones a prefix will execute first)."""
+        queued ones a prefix will execute first), cut or padded to `horizon` (default: the controller's)."""
         if self.last is None or not self.use_warm_start:
             return None
-        return shift_plan(self.last.plan, self.executed + ahead, self.horizon, self.pad)
+        return shift_plan(self.last.plan, self.executed + ahead, horizon or self.horizon, self.pad)
 
     def _request(self, prefix: np.ndarray | None = None, limit: int | None = None) -> dict[str, Any]:
         """The plan knobs; with a prefix, its actions are not planned again, and H + P stays within `limit`."""
-        ahead = 0 if prefix is None else len(prefix)
-        horizon = self.horizon
+        ahead, horizon, steps = 0 if prefix is None else len(prefix), self.horizon, self.replan_every
         if prefix is not None and limit is not None:
-            horizon = max(1, min(horizon or limit, limit - ahead))
-        steps = self.replan_every if horizon is None else min(self.replan_every, horizon)
-        warm = self.warm_start(ahead)
-        if warm is not None and horizon is not None:
-            warm = warm[:horizon]
-        return {"horizon": horizon, "steps": steps, "warm_start": warm, "prefix": prefix, **self.options}
+            horizon, steps = after_prefix(horizon or limit, steps, limit - ahead)
+        return {"horizon": horizon, "steps": steps, "warm_start": self.warm_start(ahead, horizon), "prefix": prefix,
+                **self.options}
 
     def _clock(self) -> None:
         """Measure the control period: the time between act() calls (a moving average)."""

@@ -30,6 +30,7 @@ from cape_client.images import image_bytes
 from cape_client.mpc import (
     Pad,
     PlanLatency,
+    after_prefix,
     nan_to_none,
     plan_schedule,
     plan_seed,
@@ -173,8 +174,7 @@ class RemoteMPC:
         if prefix is not None:
             if self.space_limit is None:
                 raise ValueError("RemoteMPC(space_limit=...) is needed to plan after a prefix")
-            horizon = max(1, min(horizon, self.space_limit - ahead))
-            steps = min(steps, horizon)
+            horizon, steps = after_prefix(horizon, steps, self.space_limit - ahead)
         result = self.client.plan(frame, self.goal, horizon=horizon, steps=steps, samples=o.samples,
                                   elites=o.elites, iterations=o.iterations, cost=o.cost, space=o.space,
                                   seed=plan_seed(self.protocol.seed, self.episode, t), bounds=self.bounds,
