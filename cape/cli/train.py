@@ -42,6 +42,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--state-motion-weight", type=float, default=0.0, metavar="W",
                    help="with --state-weight: predicted-state rows weigh 1 + W x how far the non-pusher features "
                         "move (over its mean), so pushes that move the block count more (0 = all alike)")
+    p.add_argument("--predict-weight", type=float, default=0.0, metavar="W",
+                   help="weight of a latent prediction loss (LeWM): each sample's earlier branch forecasts the later "
+                        "branch's state token, end to end, with SIGReg against collapse (0 = none)")
+    p.add_argument("--sigreg-weight", type=float, default=0.1, metavar="W",
+                   help="with --predict-weight: weight of SIGReg, which keeps the state tokens near an isotropic "
+                        "Gaussian (LeWM: 0.1)")
     p.add_argument("--hard-negatives", action="store_true",
                    help="PushT data: add each target frame re-rendered with only its block turned or moved as a "
                         "negative (the paper's negatives off this switch)")
@@ -86,7 +92,8 @@ def _train(args: argparse.Namespace) -> int:
                       state_weight=args.state_weight, state_derived=not args.no_derived_state,
                       hard_negatives=args.hard_negatives, state_motion_weight=args.state_motion_weight,
                       recon_weight=args.recon_weight, recon_foreground=args.recon_foreground,
-                      recon_patches=args.recon_patches,
+                      recon_patches=args.recon_patches, predict_weight=args.predict_weight,
+                      sigreg_weight=args.sigreg_weight,
                       **({} if args.recon_size is None else {"recon_size": args.recon_size}))
     trainer = Trainer(model_cfg, args.data, args.out, cfg, resume=args.resume, pretrained=not args.no_pretrained,
                       metadata={"init": args.init,

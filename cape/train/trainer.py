@@ -36,6 +36,7 @@ from cape.train.fine_tune import stats_warning, with_heads
 from cape.train.forward import BranchForward, BranchInputs, branch_inputs
 from cape.train.frame_targets import FrameTargets
 from cape.train.hard_negatives import PushTHardNegatives
+from cape.train.latent_prediction import prediction_pairs, sigreg
 from cape.train.run_folder import CURVE_FILE, LOG_FILE, MODEL_FILE, trim_log
 from cape.train.start import fit_config_to_data, head_changes, resolve_start, robot_state_note
 from cape.train.state import TRAIN_STATE, check_resume, load_train_state, save_pair
@@ -77,6 +78,11 @@ class TrainConfig:
     # predicted-state rows weigh 1 + w * (how far the non-pusher features move, over its mean): the rare pushes
     # that move the block count more than the many steps where it stays put (0 = every row alike)
     state_motion_weight: float = 0.0
+    # Weight of the latent prediction loss (cape/train/latent_prediction.py, LeWM): each sample's earlier
+    # branch forecasts the later branch's state token, MSE, no stop-gradient; 0 = none.
+    predict_weight: float = 0.0
+    sigreg_weight: float = 0.1  # with predict_weight: SIGReg on the state tokens, against collapse (LeWM: 0.1)
+    sigreg_directions: int = 256  # random 1-D slices SIGReg tests per step
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.n_group < 1 or self.group_size < 2:
@@ -92,6 +98,11 @@ class TrainConfig:
                              f"{self.recon_foreground} in [0, 1000]")
         if not 0.0 <= self.state_motion_weight <= 100.0:
             raise ValueError(f"state_motion_weight={self.state_motion_weight}: must be in [0, 100]")
+        if not 0.0 <= self.predict_weight <= 100.0 or not 0.0 <= self.sigreg_weight <= 100.0:
+            raise ValueError(f"predict_weight={self.predict_weight} and sigreg_weight={self.sigreg_weight} must be "
+                             "in [0, 100]")
+        if not 1 <= self.sigreg_directions <= 4096:
+            raise ValueError(f"sigreg_directions={self.sigreg_directions}: must be in [1, 4096]")
 
     def lr_at(self, step: int) -> float:
         if step < self.warmup:
@@ -308,12 +319,26 @@ class Trainer:
             if self.model.config.recon_patches:
                 aux, drawn = frames.patch_loss(self.model.recon_patches, tokens)
                 loss, logs = loss + cfg.recon_weight * aux, {**logs, **drawn}
+        if cfg.predict_weight > 0:
+            aux, drawn = self._latent_prediction(state, z, batch.offsets)
+            loss, logs = loss + aux, {**logs, **drawn}
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
         self.opt.step()
         self.step += 1
         return {"loss": out.loss.item(), "accuracy": out.accuracy.item(), "lr": lr, **logs}
+
+    def _latent_prediction(self, state: torch.Tensor, z: torch.Tensor,
+                           offsets: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        """state (2B, d), z (2B, H, d), offsets (2, B) -> the weighted prediction + SIGReg loss, and its logs."""
+        cfg = self.cfg
+        predicted, target = prediction_pairs(state.float(), z.float(), offsets)
+        mse = ((predicted - target) ** 2).mean()
+        generator = torch.Generator().manual_seed(cfg.seed * 1_000_003 + self.step)  # resumes draw alike
+        reg = sigreg(state.float(), cfg.sigreg_directions, generator)
+        logs = {"predict_loss": mse.item(), "sigreg": reg.item()}
+        return cfg.predict_weight * mse + cfg.sigreg_weight * reg, logs
 
     def validate(self) -> dict[str, float]:
         episodes = list(self.split.val[: self.cfg.val_episodes])
