@@ -138,7 +138,7 @@ def _decode(im: PILImage, name: str, field: str, options: DecodeOptions, budget:
         budget.charge(im.size[0] * im.size[1], name)
     # Only frames far above the model's input are shrunk here: smaller ones reach the model as stored, so
     # the server plans on exactly the pixels in-process planning (`cape eval mpc`, `cape plan`) sees.
-    shrink = options.size is not None and max(im.size) > max(EARLY_RESIZE * options.size, EARLY_RESIZE_MIN)
+    shrink = _shrinks(im.size, options)
     if shrink and im.format in _JPEG:
         im.draft(im.mode, (options.size, options.size))  # DCT scaling: at least size x size, far fewer pixels
     im.load()  # a truncated file fails here
@@ -147,6 +147,35 @@ def _decode(im: PILImage, name: str, field: str, options: DecodeOptions, budget:
     if shrink:
         rgb = _resized(rgb, options.size)
     return np.asarray(rgb, dtype=np.uint8).copy()
+
+
+def decode_array(frame: object, name: str, options: DecodeOptions = DecodeOptions(),
+                 budget: PixelBudget | None = None) -> np.ndarray:
+    """An (h, w, 3) uint8 RGB array (an openpi observation's camera frame) -> a frame by the same limits and
+    the same early resize as an encoded image; anything else is refused with what was expected."""
+    if not isinstance(frame, np.ndarray) or frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+        got = (f"{frame.dtype} array of shape {list(frame.shape)}" if isinstance(frame, np.ndarray)
+               else type(frame).__name__)
+        raise ImageError(f"{name}: {got}; send an (h, w, 3) uint8 RGB array (HWC), or PNG/JPEG bytes", name)
+    h, w = frame.shape[:2]
+    if h * w > options.max_pixels:
+        got = f"{w}x{h} = {w * h} pixels"
+        raise ImageTooLargeError(f"{name}: {got} exceeds the limit of {options.max_pixels}", name, got=got,
+                                 limit="image", allowed=options.max_pixels)
+    if 0 in (h, w):
+        raise ImageError(f"{name}: an empty {h}x{w} array; send a camera frame", name)
+    if budget is not None:
+        budget.charge(h * w, name)
+    if not _shrinks((w, h), options):
+        return np.ascontiguousarray(frame)
+    from PIL import Image
+
+    return np.asarray(_resized(Image.fromarray(frame), options.size), dtype=np.uint8).copy()
+
+
+def _shrinks(size: tuple[int, int], options: DecodeOptions) -> bool:
+    """(w, h) -> whether the frame is resized while it is decoded (module docstring: EARLY_RESIZE)."""
+    return options.size is not None and max(size) > max(EARLY_RESIZE * options.size, EARLY_RESIZE_MIN)
 
 
 def check_header(im: PILImage, name: str, field: str, max_pixels: int, formats: frozenset[str] | None) -> bool:

@@ -1,11 +1,12 @@
-"""Optional API keys: `Authorization: Bearer <key>`, compared in constant time. No keys = open server."""
+"""Optional API keys: `Authorization: Bearer <key>` (or openpi's `Api-Key <key>`), compared in constant time. No
+keys = open server."""
 
 from __future__ import annotations
 
 import hmac
 
-from fastapi import Request
 from fastapi.security import HTTPBearer
+from starlette.requests import HTTPConnection
 
 from service.errors import ApiError
 
@@ -15,13 +16,17 @@ API_KEY = HTTPBearer(auto_error=False, scheme_name="bearer",
                      description="an API key from CAPE_API_KEYS; not needed when the server has none")
 
 
-def presented_key(request: Request) -> str | None:
-    """The key of `Authorization: Bearer <key>`, or None."""
+# `Authorization: <scheme> <key>`: Bearer, or Api-Key (the header openpi-client sends).
+_SCHEMES = frozenset({"bearer", "api-key"})
+
+
+def presented_key(request: HTTPConnection) -> str | None:
+    """The key of `Authorization: Bearer <key>` (or `Api-Key <key>`), or None."""
     scheme, _, token = request.headers.get("authorization", "").partition(" ")
-    return token.strip() or None if scheme.lower() == "bearer" else None
+    return token.strip() or None if scheme.lower() in _SCHEMES else None
 
 
-def require_api_key(request: Request) -> None:
+def require_api_key(request: HTTPConnection) -> None:
     """Checked by every /v1 route before its body is read (service.bridge.V1Route); health and metrics are open."""
     keys: list[str] = request.app.state.settings.api_keys
     if not keys:

@@ -25,7 +25,7 @@ from fastapi import Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.routing import APIRoute
 from pydantic import BaseModel
-from starlette.requests import ClientDisconnect
+from starlette.requests import ClientDisconnect, HTTPConnection
 
 from cape.config import CapeConfig
 from service.auth import presented_key, require_api_key
@@ -40,11 +40,11 @@ from service.worker import BusyError, NotReadyError, QueueFullError, ShareExceed
 CLIENT_GONE = 499
 
 
-def settings_of(request: Request) -> Settings:
+def settings_of(request: HTTPConnection) -> Settings:
     return request.app.state.settings
 
 
-def worker_of(request: Request) -> Worker:
+def worker_of(request: HTTPConnection) -> Worker:
     return request.app.state.worker
 
 
@@ -56,7 +56,7 @@ def require_ready(request: Request) -> None:
                        {"Retry-After": "1"})
 
 
-def engine_of(request: Request, name: str | None) -> Engine:
+def engine_of(request: HTTPConnection, name: str | None) -> Engine:
     """The engine of the model a request names (its `model` field; None: the default), or 404 unknown_model.
 
     The served name becomes the request's `model` metrics label (service.middleware)."""
@@ -66,7 +66,7 @@ def engine_of(request: Request, name: str | None) -> Engine:
         raise ApiError(404, "unknown_model", str(exc), "model") from exc
     except NotReadyError as exc:
         raise ApiError(503, "not_ready", str(exc), None, {"Retry-After": "1"}) from exc
-    request.scope["state"]["model"] = served
+    request.scope.setdefault("state", {})["model"] = served
     return engine
 
 
@@ -88,14 +88,14 @@ def client_gone() -> ApiError:
     return ApiError(CLIENT_GONE, "client_disconnect", "the client closed the connection before its answer")
 
 
-def client_of(request: Request) -> str:
+def client_of(request: HTTPConnection) -> str:
     """Whose share a request counts against: its API key (a digest, never the key), else its address."""
     if settings_of(request).api_keys and (token := presented_key(request)) is not None:
         return "key:" + hashlib.sha256(token.encode()).hexdigest()[:16]
     return "address:" + (request.client.host if request.client else "unknown")
 
 
-async def busy(request: Request, exc: BusyError) -> ApiError:
+async def busy(request: HTTPConnection, exc: BusyError) -> ApiError:
     """503 (429 for a client over its share), answered after `refusal_delay_s`, with Retry-After: the rest of
     the estimated wait (at least 1 s).
 
@@ -220,13 +220,20 @@ async def run_job(request: Request, job: Job[Any, A], model: str | None = None) 
         raise client_gone()
     remaining = max(remaining_s(request), 0.001)
     arrived = bool(request.scope["state"].pop("arriving", None))  # set by admission (V1Route)
+    future = await queue_job(request, job, model, remaining, arrived)
+    return await _outcome(request, worker, future, remaining)
+
+
+async def queue_job(conn: HTTPConnection, job: Job[Any, Any], model: str | None, remaining: float,
+                    arrived: bool = False) -> Future:
+    """Hand `job` to the worker's queue (its admission: the queue, the cost and the client's share), or the
+    4xx/5xx that refuses it."""
     try:
-        future = worker.submit(job, remaining, arrived=arrived, model=model, client=client_of(request))
+        return worker_of(conn).submit(job, remaining, arrived=arrived, model=model, client=client_of(conn))
     except BusyError as exc:
-        raise await busy(request, exc) from exc
+        raise await busy(conn, exc) from exc
     except NotReadyError as exc:
         raise ApiError(503, "not_ready", str(exc), None, {"Retry-After": "1"}) from exc
-    return await _outcome(request, worker, future, remaining)
 
 
 async def _outcome(request: Request, worker: Worker, future: Future, remaining: float) -> Any:
@@ -246,9 +253,25 @@ async def _outcome(request: Request, worker: Worker, future: Future, remaining: 
         if withdrawn:
             worker.metrics.abandoned.inc()
         raise client_gone()
-    worker.metrics.timeouts.inc()
-    raise ApiError(504, "timeout", f"the request took longer than request_timeout_s="
-                   f"{settings_of(request).request_timeout_s}", None)
+    raise deadline_passed(request)
+
+
+async def job_result(conn: HTTPConnection, future: Future, remaining: float) -> Any:
+    """The job's result, or 504 once `remaining` seconds pass (the job withdrawn): for connections whose
+    hang-up the caller learns otherwise (a websocket's next receive)."""
+    result = asyncio.wrap_future(future)
+    try:
+        return await asyncio.wait_for(asyncio.shield(result), timeout=remaining)
+    except TimeoutError:
+        worker_of(conn).withdraw(future)
+        result.cancel()
+        raise deadline_passed(conn) from None
+
+
+def deadline_passed(conn: HTTPConnection) -> ApiError:
+    worker_of(conn).metrics.timeouts.inc()
+    return ApiError(504, "timeout", f"the request took longer than request_timeout_s="
+                    f"{settings_of(conn).request_timeout_s}", None)
 
 
 async def _hang_up(request: Request) -> None:

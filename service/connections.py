@@ -103,6 +103,7 @@ class LimitedH11Protocol(H11Protocol):
         self._watching: tuple[Phase, int] = ("closed", 0)
         self._since = time.monotonic()  # when the current phase began: the longest idle is closed first
         self._head = b""  # the start of the head now arriving, up to the limit
+        self._upgraded = False  # a websocket now: the transport has another protocol, our deadlines are off
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
@@ -129,6 +130,15 @@ class LimitedH11Protocol(H11Protocol):
     def connection_lost(self, exc: Exception | None) -> None:
         self._cancel_timer()
         super().connection_lost(exc)
+
+    def handle_websocket_upgrade(self, event: h11.Request) -> None:
+        """The connection becomes a websocket (WS /v1/openpi), with its own limits: the HTTP deadlines stop."""
+        self._upgraded = True
+        self._cancel_timer()
+        if self.timeout_keep_alive_task is not None:
+            self.timeout_keep_alive_task.cancel()
+            self.timeout_keep_alive_task = None
+        super().handle_websocket_upgrade(event)
 
     def send_400_response(self, msg: str) -> None:
         """uvicorn's answer to an unparseable request: 431 when it is the head's size, and our error body."""
@@ -168,7 +178,7 @@ class LimitedH11Protocol(H11Protocol):
         """(Re)arm the deadline when the phase changes; a phase keeps the deadline it started with."""
         phase = self.phase()
         key = (phase, id(self.cycle))
-        if key == self._watching:
+        if key == self._watching or self._upgraded:
             return
         self._cancel_timer()
         self._watching, self._since = key, time.monotonic()
@@ -221,7 +231,10 @@ def uvicorn_config(app: Any, settings: Settings, **overrides: Any) -> uvicorn.Co
     """The server's uvicorn config: our access log replaces uvicorn's, and the connection limits apply."""
     limits = ConnectionLimits.from_settings(settings)
     options: dict[str, Any] = {
-        "host": settings.host, "port": settings.port, "http": protocol_class(limits), "ws": "none",
+        "host": settings.host, "port": settings.port, "http": protocol_class(limits),
+        # WS /v1/openpi: a message is bounded like a body; no compression (openpi-client sends none, and
+        # inflating is work and memory a client could ask for)
+        "ws": "websockets-sansio", "ws_max_size": settings.max_body_bytes, "ws_per_message_deflate": False,
         "h11_max_incomplete_event_size": limits.header_bytes, "timeout_keep_alive": limits.keep_alive_s,
         "log_config": None, "access_log": False, "timeout_graceful_shutdown": 10}
     return uvicorn.Config(app, **{**options, **overrides})

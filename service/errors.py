@@ -108,15 +108,22 @@ async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResp
 
 
 async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
-    first = exc.errors()[0] if exc.errors() else {"loc": ("body",), "msg": "invalid request", "type": ""}
+    error = validation_api_error(exc.errors())
+    return error_response(request, error.status_code, error.code, error.message, error.field)
+
+
+def validation_api_error(errors: Sequence[Any]) -> ApiError:
+    """pydantic's errors (locations from the body, with or without a leading "body") -> the one 4xx: 400
+    malformed_json for unparseable JSON, else 422 naming the first field."""
+    first = errors[0] if errors else {"loc": ("body",), "msg": "invalid request", "type": ""}
     field = field_path(first.get("loc", ("body",)))
     if first.get("type") == "json_invalid":
         reason = (first.get("ctx") or {}).get("error", "cannot parse")
-        return error_response(request, 400, "malformed_json", f"malformed JSON body: {reason}", "body")
+        return ApiError(400, "malformed_json", f"malformed JSON body: {reason}", "body")
     message = f"{field}: {first.get('msg')}"
-    if len(exc.errors()) > 1:
-        message += f" (and {len(exc.errors()) - 1} more errors)"
-    return error_response(request, 422, "invalid_request", message, field)
+    if len(errors) > 1:
+        message += f" (and {len(errors) - 1} more errors)"
+    return ApiError(422, "invalid_request", message, field)
 
 
 async def _cape_input_error(request: Request, exc: CapeInputError) -> JSONResponse:

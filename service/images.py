@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cape.images import DecodeOptions, ImageError, ImageTooLargeError, PixelBudget, decode_image
+from cape.images import DecodeOptions, ImageError, ImageTooLargeError, PixelBudget, decode_array, decode_image
 from service.errors import ApiError
 
 _DATA_URL = re.compile(r"^data:image/[A-Za-z0-9.+-]+;base64,")
@@ -75,6 +75,19 @@ def decode_bytes(raw: bytes, field: str, limits: ImageLimits, budget: PixelBudge
     except ImageError as exc:
         raise ApiError(422, "invalid_image", str(exc), field) from exc
     return Frame(array, hashlib.sha256(raw).hexdigest())
+
+
+def decode_frame(array: object, field: str, limits: ImageLimits, budget: PixelBudget | None = None) -> Frame:
+    """An (h, w, 3) uint8 array -> Frame (the digest covers its shape and pixels); 4xx naming `field`."""
+    try:
+        frame = decode_array(array, field, limits.options, budget)
+    except ImageTooLargeError as exc:
+        raise _too_large(field, exc.got, f"{_PIXEL_SETTINGS[exc.limit]}={exc.allowed}") from exc
+    except ImageError as exc:
+        raise ApiError(422, "invalid_image", str(exc), field) from exc
+    digest = hashlib.sha256(repr(np.shape(array)).encode())
+    digest.update(np.ascontiguousarray(array).data)  # the goal cache's key: the pixels as sent
+    return Frame(frame, digest.hexdigest())
 
 
 def _too_large(field: str, got: str, limit: str) -> ApiError:

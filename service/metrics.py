@@ -40,11 +40,18 @@ class Metrics:
         self.goal_cache = Counter("cape_goal_cache", "goal-encoding cache lookups", ["result", "model"],
                                   registry=r)
         self.ready = Gauge("cape_ready", "1 once every model is loaded and warmed up", registry=r)
+        self.websockets = Gauge("cape_websockets", "open openpi websockets (WS /v1/openpi)", registry=r)
 
     def add_model(self, name: str) -> None:
         """The per-model plan counters at 0, so a served model's series exist before its first plan."""
         for counter in (self.plans, self.cem_iterations, self.plan_forwards):
             counter.labels(model=name)
+
+
+def record_request(metrics: Metrics, endpoint: str, method: str, status: int, model: str, seconds: float) -> None:
+    """One answered request (an HTTP request, or an openpi message with method "WS")."""
+    metrics.latency.labels(endpoint=endpoint, method=method, model=model).observe(seconds)
+    metrics.requests.labels(endpoint=endpoint, method=method, status=str(status), model=model).inc()
 
 
 class RecentTimes:

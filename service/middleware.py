@@ -20,7 +20,7 @@ from cape_client.wire import ErrorBody
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.errors import ApiError, error_body
-from service.metrics import Metrics
+from service.metrics import Metrics, record_request
 
 access_log = logging.getLogger("cape.access")
 log = logging.getLogger("cape.service")
@@ -62,8 +62,7 @@ class RequestContext:
         endpoint = getattr(route, "path", None) or "unmatched"
         method = scope.get("method", "")
         model = scope.get("state", {}).get("model", "")  # set once a /v1 route knows which model answers
-        self.metrics.latency.labels(endpoint=endpoint, method=method, model=model).observe(seconds)
-        self.metrics.requests.labels(endpoint=endpoint, method=method, status=str(status), model=model).inc()
+        record_request(self.metrics, endpoint, method, status, model, seconds)
         if self.enabled:
             client = scope.get("client") or ("", 0)
             access_log.info(json.dumps({"event": "access", "request_id": rid, "method": method,

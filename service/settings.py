@@ -95,6 +95,10 @@ class Settings(BaseSettings):
     # Open connections; above it the oldest one without a request in progress is closed (clamped to the
     # process's file-handle limit at start).
     max_connections: int = Field(256, ge=2)
+    # openpi websockets (WS /v1/openpi, service.routers.openpi): open at once (more are refused 503 at the
+    # handshake), and how long one may send nothing before it is closed. A message is bounded by max_body_bytes.
+    max_websockets: int = Field(64, ge=1)
+    websocket_idle_s: float = Field(300.0, gt=0)
 
     # CEM defaults for knobs a request leaves out: the planner's own (cape.plan.cem.DEFAULTS).
     default_horizon: int = Field(DEFAULTS.horizon, ge=1)

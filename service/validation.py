@@ -16,7 +16,7 @@ from cape.bounds import check_bounds
 from cape.config import CapeConfig
 from cape.images import PixelBudget
 from service.errors import ApiError
-from service.images import Frame, ImageLimits, decode_b64
+from service.images import Frame, ImageLimits, decode_b64, decode_bytes, decode_frame
 from service.settings import Settings
 
 BoundsTuple = tuple[tuple[float, ...], tuple[float, ...]]
@@ -33,8 +33,13 @@ class Decoder:
     def __init__(self, settings: Settings, cfg: CapeConfig) -> None:
         self.limits, self.budget = limits(settings, cfg), PixelBudget(settings.max_request_pixels)
 
-    def __call__(self, text: str, field: str) -> Frame:
-        return decode_b64(text, field, self.limits, self.budget)
+    def __call__(self, image: str | bytes | np.ndarray, field: str) -> Frame:
+        """A base64 string (the JSON wire), raw PNG/JPEG bytes or an (h, w, 3) uint8 array (openpi's wire)."""
+        if isinstance(image, str):
+            return decode_b64(image, field, self.limits, self.budget)
+        if isinstance(image, bytes):
+            return decode_bytes(image, field, self.limits, self.budget)
+        return decode_frame(image, field, self.limits, self.budget)
 
 
 def json_values_limit(settings: Settings, cfgs: list[CapeConfig]) -> int:

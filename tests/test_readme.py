@@ -36,7 +36,8 @@ def test_readme_python_block_runs(index: int, live: LiveServer, tmp_path: Path,
                                   monkeypatch: pytest.MonkeyPatch) -> None:
     code = BLOCKS[index]
     monkeypatch.chdir(ROOT)  # as a user runs them: from the repository root, on the shipped frames
-    exec(compile(code.replace(URL, live.url), f"README.md block {index}", "exec"), {})
+    code = code.replace(URL, live.url).replace(URL.replace("http", "ws"), live.url.replace("http", "ws"))
+    exec(compile(code, f"README.md block {index}", "exec"), {})
 
 
 def test_the_shipped_frames_are_the_documented_pusht_episode() -> None:

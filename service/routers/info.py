@@ -17,6 +17,7 @@ from cape_client.wire import (
 )
 from fastapi import APIRouter, Request
 from pydantic import BaseModel
+from starlette.requests import HTTPConnection
 
 import cape
 from cape import threads
@@ -53,7 +54,7 @@ async def models(request: Request) -> ModelsResponse:
         for i, n in enumerate(names)])
 
 
-def model_card(request: Request, engine: Engine) -> InfoResponse:
+def model_card(request: HTTPConnection, engine: Engine) -> InfoResponse:
     s = settings_of(request)
     cfg = engine.model.config
     checkpoint = getattr(engine.model, "checkpoint_info", None)

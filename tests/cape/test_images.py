@@ -10,7 +10,15 @@ import torch
 from PIL import Image
 
 from cape.errors import CapeInputError
-from cape.images import DecodeOptions, ImageError, ImageTooLargeError, PixelBudget, decode_image, read_frame
+from cape.images import (
+    DecodeOptions,
+    ImageError,
+    ImageTooLargeError,
+    PixelBudget,
+    decode_array,
+    decode_image,
+    read_frame,
+)
 from tests.support.image_cases import ACCEPTED, REFUSED, check_pixels
 
 
@@ -188,3 +196,35 @@ def test_formats_limit_what_is_accepted(tmp_path, pixels):
 def test_a_folder_is_not_an_image(tmp_path):
     with pytest.raises(CapeInputError, match="not a regular file"):
         read_frame(tmp_path)
+
+
+def _png(array: np.ndarray) -> bytes:
+    import io
+
+    out = io.BytesIO()
+    Image.fromarray(array).save(out, format="PNG")
+    return out.getvalue()
+
+
+@pytest.mark.parametrize("side", [20, 300])  # kept as stored, and resized while decoded (> 4 x 64 px)
+def test_an_array_frame_follows_the_rule_of_its_png(side):
+    frame = np.random.default_rng(1).integers(0, 256, (side, side + 8, 3), dtype=np.uint8)
+    options = DecodeOptions(size=64)
+    assert np.array_equal(decode_array(frame, "image", options), decode_image(_png(frame), "image", options))
+
+
+@pytest.mark.parametrize("bad", [np.zeros((8, 8, 3), np.float32), np.zeros((8, 8), np.uint8),
+                                 np.zeros((8, 8, 4), np.uint8), np.zeros((0, 8, 3), np.uint8), [[1, 2, 3]]])
+def test_an_array_frame_that_is_not_hwc_uint8_rgb_is_refused(bad):
+    with pytest.raises(ImageError, match="image"):
+        decode_array(bad, "image")
+
+
+def test_an_array_frame_counts_against_the_limits():
+    frame = np.zeros((100, 100, 3), np.uint8)
+    with pytest.raises(ImageTooLargeError):
+        decode_array(frame, "image", DecodeOptions(max_pixels=9_999))
+    budget = PixelBudget(15_000)
+    decode_array(frame, "image", budget=budget)
+    with pytest.raises(ImageTooLargeError):
+        decode_array(frame, "goal", budget=budget)

@@ -25,7 +25,8 @@ def test_routers_are_found_in_the_package_in_documentation_order():
     found = [(r.prefix, sorted(route.path for route in r.routes)) for r in routers()]  # type: ignore[attr-defined]
     assert found == [("/v1", ["/v1/plan", "/v1/plan/form"]),
                      ("/v1", ["/v1/encode", "/v1/predict", "/v1/retrieve"]),
-                     ("/v1", ["/v1/info", "/v1/models"]), ("", ["/healthz", "/metrics", "/readyz"])]
+                     ("/v1", ["/v1/info", "/v1/models"]), ("", ["/healthz", "/metrics", "/readyz"]),
+                     ("", ["/v1/openpi"])]  # a websocket: under /v1, without the HTTP Bearer dependency
 
 
 def test_the_plan_form_derives_files_and_json_text_from_plan_request():
