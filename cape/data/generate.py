@@ -16,7 +16,7 @@ import numpy as np
 
 from cape.data.format import DatasetMeta, write_dataset
 from cape.envs import Env, Trajectory, get_env
-from cape.envs.base import STATE_VIEWS
+from cape.envs.base import STATE_VIEWS, episode_seeds
 from cape.progress import progress_bar
 
 __all__ = ["GeneratorConfig", "episode_seeds", "generate_dataset", "moving_share"]
@@ -42,10 +42,6 @@ class GeneratorConfig:
             raise ValueError(f"state={self.state!r}: expected one of {list(STATE_VIEWS)}")
         if not 16 <= self.image_size <= 512:
             raise ValueError(f"image_size={self.image_size}: must be in [16, 512]")
-
-
-def episode_seeds(seed: int, episodes: int) -> list[np.random.SeedSequence]:
-    return np.random.SeedSequence(seed).spawn(episodes)
 
 
 def moving_share(env: Env, states: np.ndarray, ends: np.ndarray) -> float:

@@ -14,14 +14,11 @@ in `EnvSpec.state_names` order that datasets record in their `state` column.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from cape.contract import ActionContract
-
-if TYPE_CHECKING:
-    from cape.eval.episodes import GoalEpisode
 
 STATE_VIEWS = ("full", "agent")  # `cape data ENV --state`: every state name, or the robot's own alone
 
@@ -53,6 +50,43 @@ class Trajectory:
         return env.state_from(self.states[i].astype(np.float64))
 
 
+GOAL_STEPS = 5  # model steps from start to goal (DINO-WM: 25 env steps at frame stride 5)
+
+
+def episode_seeds(seed: int, episodes: int) -> list[np.random.SeedSequence]:
+    """The seed of each generated episode: `cape data ENV --seed` and the held-out goals of `cape eval` alike."""
+    return np.random.SeedSequence(seed).spawn(episodes)
+
+
+@dataclass(frozen=True)
+class GoalEpisode:
+    """A held-out goal episode (cape.eval.episodes makes them): start and goal states, and the goal's frame."""
+
+    start: Any  # the environment's state (`EnvState`: `.vector`)
+    goal: Any
+    goal_frame: np.ndarray  # (S, S, 3) the goal state rendered
+    recorded: np.ndarray  # (goal_steps, A) the actions that led from start to goal
+    block_moving: bool  # the task's objects move between start and goal (`Env.objects_moved`)
+    frame_error: float  # max |rendered goal - recorded frame| in pixel levels (0 = identical)
+
+
+@dataclass(frozen=True)
+class PlanningDefaults:
+    """How `cape eval mpc --env E` plans what its flags leave out: the protocol and schedule chosen on E's
+    selection seed. None: the planner's own (`cape.eval.policies.MPCOptions`), or the model's cost space."""
+
+    goal_steps: int = GOAL_STEPS
+    horizon: int | None = None
+    execute: int | None = None
+    shrink: bool | None = None
+    space: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.goal_steps < 1 or any(v is not None and v < 1 for v in (self.horizon, self.execute)):
+            raise ValueError(f"goal_steps={self.goal_steps}, horizon={self.horizon} and execute={self.execute} "
+                             "must be >= 1")
+
+
 @dataclass(frozen=True)
 class EnvSpec:
     """The facts of an environment that do not depend on an instance (frame size, hold steps)."""
@@ -72,6 +106,7 @@ class EnvSpec:
     # the robot's own state (what a real robot dataset records: no object poses), a subset of state_names;
     # `cape data ENV --state agent` writes only these columns
     agent_state: tuple[str, ...] = ()
+    planning: PlanningDefaults = PlanningDefaults()
 
     def __post_init__(self) -> None:
         dims = {len(self.action_names), len(self.action_low), len(self.action_high)}

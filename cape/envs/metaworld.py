@@ -30,10 +30,10 @@ from cape_client.metaworld import (
 )
 
 if TYPE_CHECKING:
-    from cape.eval.episodes import GoalEpisode
+    from cape.envs.base import GoalEpisode
 
 from cape.envs import register_env
-from cape.envs.base import Baseline, DoNothing, EnvSpec, Policy, Trajectory
+from cape.envs.base import Baseline, DoNothing, EnvSpec, PlanningDefaults, Policy, Trajectory
 
 __all__ = ["HAND_SHAPING", "HOLD_STEPS", "SPECS", "STEP_MOVE", "SUCCESS_HAND", "SUCCESS_OBJECT", "TASK_ENVS",
            "MetaWorldPush", "MetaWorldReach", "StraightToGoal", "hand_move"]
@@ -48,15 +48,20 @@ UNITS = ("end-effector move (dx, dy, dz: 1 cm per unit per env step, held for th
          "effort (-1 open .. +1 closed), each in [-1, 1]")
 
 
-def _spec(task: str, headline: str) -> EnvSpec:
+def _spec(task: str, headline: str, planning: PlanningDefaults) -> EnvSpec:
     return EnvSpec(title=f"Meta-World {task}", generator=f"cape.data.metaworld.{task}", state_names=STATE_NAMES,
                    action_names=ACTION_NAMES, action_units=UNITS, action_relative=True,
                    action_low=(-1.0,) * len(ACTION_NAMES), action_high=(1.0,) * len(ACTION_NAMES), sim_hz=ENV_HZ,
                    hold_steps=HOLD_STEPS, error_names=("hand_cm", "object_cm"), headline_error=headline,
-                   agent_state=STATE_NAMES[:4])  # the hand and the gripper: what an arm dataset records
+                   agent_state=STATE_NAMES[:4],  # the hand and the gripper: what an arm dataset records
+                   planning=planning)
 
 
-SPECS = {"reach-v3": _spec("reach-v3", "hand_cm"), "push-v3": _spec("push-v3", "object_cm")}
+# The arm report's settings (docs/arm.md, chosen on seed 2): reach goals 10 steps ahead, planned in the latent
+# space (the state head reads reach frames less well); push goals 20 steps ahead, H 10, m 2, no shrink.
+SPECS = {"reach-v3": _spec("reach-v3", "hand_cm", PlanningDefaults(goal_steps=10, space="latent")),
+         "push-v3": _spec("push-v3", "object_cm", PlanningDefaults(goal_steps=20, horizon=10, execute=2,
+                                                                    shrink=False))}
 
 
 class _MetaWorld(MetaWorldSim):

@@ -36,7 +36,7 @@ from cape.sim.pusht import (
 )
 
 if TYPE_CHECKING:
-    from cape.eval.episodes import GoalEpisode
+    from cape.envs.base import GoalEpisode
 
 __all__ = ["HOLD_STEPS", "SPEC", "PrivilegedPusher", "PushT", "StraightToGoal", "block_centre", "goal_distance",
            "goal_errors", "is_block_moving", "reset_to_state", "straight_line"]

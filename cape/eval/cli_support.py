@@ -21,8 +21,8 @@ from cape import BUNDLED_MODELS, DEMO_CHECKPOINT
 from cape.atomic import write_text_atomic
 from cape.checkpoint import load_checkpoint
 from cape.data.format import Dataset, Episode, open_dataset
-from cape.data.generate import episode_seeds
 from cape.envs import EnvSpec, Trajectory, env_names, get_env, registered
+from cape.envs.base import episode_seeds
 from cape.errors import CheckpointError
 from cape.model import CapeModel
 from cape.threads import ThreadSetting, install, threads_arg

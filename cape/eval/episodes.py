@@ -10,33 +10,19 @@ objects move beyond the success test's tolerance between start and goal (`Env.ob
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
-
 import numpy as np
 
-from cape.data.generate import episode_seeds
 from cape.envs import Env
+from cape.envs.base import GOAL_STEPS, GoalEpisode, episode_seeds
 
 __all__ = ["GOAL_STEPS", "GoalEpisode", "goal_episode", "make_episodes", "moving_episodes"]
 
-GOAL_STEPS = 5  # model steps from start to goal (DINO-WM: 25 env steps at frame stride 5)
 MOVING_DRAWS = 20  # `moving_episodes` draws at most this many episodes per one it keeps
 
 
 def step_budget(goal_steps: int) -> int:
     """Model steps an episode may take: three times the goal's distance (DINO-WM: 15 for 5-step goals)."""
     return 3 * goal_steps
-
-
-@dataclass(frozen=True)
-class GoalEpisode:
-    start: Any  # the environment's state (`cape.envs.EnvState`: `.vector`)
-    goal: Any
-    goal_frame: np.ndarray  # (S, S, 3) the goal state rendered
-    recorded: np.ndarray  # (goal_steps, A) the actions that led from start to goal
-    block_moving: bool  # the task's objects move between start and goal (`Env.objects_moved`)
-    frame_error: float  # max |rendered goal - recorded frame| in pixel levels (0 = identical)
 
 
 def make_episodes(env: Env, seed: int, episodes: int, goal_steps: int = GOAL_STEPS) -> list[GoalEpisode]:

@@ -15,11 +15,11 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from cape.data.generate import episode_seeds
 from cape.envs import RunnerExport, env_names, get_env
+from cape.envs.base import EnvSpec, episode_seeds
 from cape.errors import CapeInputError
 from cape.eval.cli_support import DEFAULT_SEED, write_json
-from cape.eval.episodes import GOAL_STEPS, make_episodes, step_budget
+from cape.eval.episodes import make_episodes, step_budget
 
 PLANNER_SEED = "SeedSequence([seed, episode index, model step]).generate_state(1)[0]"
 
@@ -29,7 +29,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--env", default="pusht", choices=env_names(), help="an environment with a runner's file format")
     p.add_argument("--seed", type=int, default=DEFAULT_SEED, help="as cape eval mpc --seed (episodes and planner)")
     p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--goal-steps", type=int, default=GOAL_STEPS, help="as cape eval mpc --goal-steps")
+    p.add_argument("--goal-steps", type=int, default=None,
+                   help="as cape eval mpc --goal-steps (default: the env's, as there)")
     p.add_argument("--image-size", type=int, default=96, help="frame side of the generator (the states do not "
                                                               "depend on it)")
     p.add_argument("--out", type=Path, required=True, help="the JSON file to write")
@@ -43,10 +44,20 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def export(seed: int, episodes: int, goal_steps: int = GOAL_STEPS, image_size: int = 96,
+def planning_defaults(spec: EnvSpec) -> dict[str, Any]:
+    """The schedule `cape eval mpc` plays this environment with when its flags are left out (EnvSpec.planning),
+    so a runner plays the same by default; unset entries: the server's."""
+    chosen = {"horizon": spec.planning.horizon, "execute": spec.planning.execute, "shrink": spec.planning.shrink,
+              "space": spec.planning.space}
+    return {k: v for k, v in chosen.items() if v is not None}
+
+
+def export(seed: int, episodes: int, goal_steps: int | None = None, image_size: int = 96,
            env_name: str = "pusht") -> dict[str, Any]:
-    """The episodes `cape eval mpc --env env_name --seed seed --episodes episodes --goal-steps goal_steps` plays."""
+    """The episodes `cape eval mpc --env env_name --seed seed --episodes episodes --goal-steps goal_steps` plays
+    (goal_steps None: the environment's, `EnvSpec.planning`)."""
     env = get_env(env_name)(image_size)
+    goal_steps = goal_steps or env.spec.planning.goal_steps
     if not isinstance(env, RunnerExport):
         raise CapeInputError(f"environment {env_name!r} has no runner's episodes format: implement "
                              "cape.envs.RunnerExport on it", "env")
@@ -56,5 +67,6 @@ def export(seed: int, episodes: int, goal_steps: int = GOAL_STEPS, image_size: i
                 **env.runner_episode(ep), "block_moving": ep.block_moving} for i, ep in enumerate(eps)]
     protocol = {"generator": env.spec.generator, **env.runner_protocol(), "seed": seed, "episodes": len(eps),
                 "goal_steps": goal_steps, "hold_steps": env.hold_steps, "max_steps": step_budget(goal_steps),
-                "image_size": image_size, "state_names": list(env.spec.state_names), "planner_seed": PLANNER_SEED}
+                "image_size": image_size, "state_names": list(env.spec.state_names), "planner_seed": PLANNER_SEED,
+                "planning": planning_defaults(env.spec)}
     return {"format": env.episodes_format, "protocol": protocol, "episodes": records}

@@ -29,8 +29,9 @@ import numpy as np
 from cape_client.mpc import success_rate
 
 from cape.envs import Env, get_env
+from cape.envs.base import EnvSpec
 from cape.eval.cli_support import add_common_args, data_image_size, load_model, write_json
-from cape.eval.episodes import GOAL_STEPS, GoalEpisode, make_episodes, moving_episodes, step_budget
+from cape.eval.episodes import GoalEpisode, make_episodes, moving_episodes, step_budget
 from cape.eval.latency import PlanLatency, play_episode, run_delayed_episode
 from cape.eval.policies import CapeMPC, MPCOptions, OracleMPC, Policy, Replay, spec_bounds
 from cape.eval.ranking import rank_costs
@@ -59,24 +60,30 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("mpc", help="closed-loop MPC in a simulator (--env; DINO-WM protocol) with baselines")
     add_common_args(p, episodes=50, data=False)
     d = MPCOptions()
-    p.add_argument("--horizon", type=int, default=d.horizon, help="H: planned actions")
-    p.add_argument("--execute", type=int, default=d.execute, help="m: actions executed before replanning")
-    p.add_argument("--shrink", action=argparse.BooleanOptionalAction, default=d.shrink,
-                   help="plan horizon = steps left to the goal (--goal-steps; at least 1)")
+    # --horizon, --execute, --shrink, --goal-steps, --space: unset, the environment's (EnvSpec.planning), else
+    # the planner's (MPCOptions)
+    p.add_argument("--horizon", type=int, default=None, help=f"H: planned actions (default: the env's, else "
+                   f"{d.horizon})")
+    p.add_argument("--execute", type=int, default=None,
+                   help=f"m: actions executed before replanning (default: the env's, else {d.execute})")
+    p.add_argument("--shrink", action=argparse.BooleanOptionalAction, default=None,
+                   help="plan horizon = steps left to the goal (--goal-steps; at least 1); default: the env's, "
+                        f"else {'on' if d.shrink else 'off'}")
     p.add_argument("--cost", choices=list(COST_MODES), default=d.cost)
     p.add_argument("--space", choices=list(COST_SPACES), default=None,
                    help="cost space: latent (decoder output), projected (the paper's g space), state (the state "
                         "head's features; models trained with --state-weight) or dynamics (the state rolled out by "
-                        "the dynamics head; `cape fit-dynamics`); default: the model's (dynamics for a model with "
-                        "a dynamics head, else latent)")
+                        "the dynamics head; `cape fit-dynamics`); default: the env's (metaworld-reach: latent), "
+                        "else the model's (dynamics for a model with a dynamics head, else latent)")
     p.add_argument("--samples", type=int, default=d.samples)
     p.add_argument("--elites", type=int, default=d.elites)
     p.add_argument("--iterations", type=int, default=d.iterations)
     p.add_argument("--init-std", type=float, default=d.init_std, help="CEM's sigma^0 (normalised units)")
     p.add_argument("--bf16", action="store_true", help="plan with the weights cast to bf16")
     p.add_argument("--no-warm-start", action="store_true")
-    p.add_argument("--goal-steps", type=int, default=GOAL_STEPS,
-                   help="goal this many model steps ahead (default 5: DINO-WM's 25 env steps; 10 is harder)")
+    p.add_argument("--goal-steps", type=int, default=None,
+                   help="goal this many model steps ahead (default: the env's; PushT 5, DINO-WM's 25 env steps; "
+                        "10 is harder)")
     p.add_argument("--moving-only", action="store_true",
                    help="evaluate only goals where the task's objects move (PushT: the block > 20 px or > pi/9), "
                         "the first --episodes of them in the seed's stream, as expert-demo goals are")
@@ -95,6 +102,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--variants", action="store_true",
                    help="also run the receding-horizon variants (m, shrink, cost) on the same episodes")
     p.set_defaults(func=run)
+
+
+def env_defaults(args: argparse.Namespace, spec: EnvSpec) -> None:
+    """Fill the planning flags left unset from the environment's defaults, then the planner's."""
+    planner, env = MPCOptions(), spec.planning
+    for name in ("horizon", "execute", "shrink", "goal_steps"):
+        if getattr(args, name) is None:
+            chosen = getattr(env, name)
+            setattr(args, name, getattr(planner, name) if chosen is None else chosen)
+    args.space = args.space or env.space
 
 
 def options_from(args: argparse.Namespace) -> MPCOptions:
@@ -188,11 +205,12 @@ def variant_grid(base: MPCOptions, spaces: Sequence[str] = ("projected", "latent
 
 
 def run(args: argparse.Namespace) -> int:
-    args.max_steps = args.max_steps or step_budget(args.goal_steps)
     model = load_model(args.checkpoint, args.threads, args.bf16)
+    env = get_env(args.env)(data_image_size(model, args.image_size))
+    env_defaults(args, env.spec)
+    args.max_steps = args.max_steps or step_budget(args.goal_steps)
     args.space = args.space or model_default_space(model.config)
     opts = options_from(args)
-    env = get_env(args.env)(data_image_size(model, args.image_size))
     episodes = (moving_episodes if args.moving_only else make_episodes)(env, args.seed, args.episodes,
                                                                          args.goal_steps)
     gif_frames: list[np.ndarray] = []

@@ -24,7 +24,7 @@ from cape.plan.cem import DEFAULTS, CEMConfig, candidate_costs, goal_tokens
 
 if TYPE_CHECKING:
     from cape.envs import Env
-    from cape.eval.episodes import GoalEpisode
+    from cape.envs.base import GoalEpisode
 
 __all__ = ["CostRanking", "rank_costs"]
 

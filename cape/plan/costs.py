@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import torch
 
@@ -31,12 +31,20 @@ from cape.errors import CapeInputError
 from cape.model import CapeModel, Context
 from cape.state import cost_weights
 
-if TYPE_CHECKING:
-    from cape.plan.cem import CEMConfig
 
-__all__ = ["COST_MODES", "COST_SPACES", "CostMetric", "CostReduction", "candidate_costs", "check_declared",
-           "cost_mode", "goal_tokens", "model_spaces", "register_space", "space_distance", "space_horizon",
-           "space_width", "state_tokens"]
+class CostChoice(Protocol):
+    """What a cost needs of the plan's config (`cape.plan.cem.CEMConfig` is one): its mode and its space."""
+
+    @property
+    def cost(self) -> str: ...
+
+    @property
+    def space(self) -> str: ...
+
+
+__all__ = ["COST_MODES", "COST_SPACES", "CostChoice", "CostMetric", "CostReduction", "candidate_costs",
+           "check_declared", "cost_mode", "goal_tokens", "model_spaces", "register_space", "space_distance",
+           "space_horizon", "space_width", "state_tokens"]
 
 
 @dataclass(frozen=True)
@@ -178,7 +186,7 @@ def space_width(model: CapeModel, space: str) -> tuple[int, str]:
 
 
 def candidate_costs(model: CapeModel, ctx: Context, goal: torch.Tensor, cand: torch.Tensor,
-                    cfg: CEMConfig) -> torch.Tensor:
+                    cfg: CostChoice) -> torch.Tensor:
     """cand: (B, N, H, A) normalised -> costs (B, N), one batched forward pass."""
     mode, metric = COST_MODES[cfg.cost], COST_SPACES[cfg.space]
     if metric.predict is not None:

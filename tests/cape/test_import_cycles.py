@@ -1,7 +1,8 @@
-"""No import cycles inside `cape`: the module-level imports between its modules form a DAG.
+"""No import cycles inside `cape`: the module-level imports between its modules form a DAG, those under
+`TYPE_CHECKING` counted too (a circle there is a circle in the design, even if it never runs).
 
-Read from the source (no module is imported): an import inside a function or under `TYPE_CHECKING` runs
-later or never, so only the module-level ones can make a module see a half-initialised other.
+Read from the source (no module is imported). An import inside a function runs later, as a lazy import for
+start-up time, and is not counted.
 """
 
 from __future__ import annotations
@@ -21,20 +22,14 @@ def module_name(path: Path) -> str:
 MODULES = {module_name(p): p for p in PACKAGE.rglob("*.py")}
 
 
-def _is_type_checking(node: ast.If) -> bool:
-    test = node.test
-    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
-        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
-
-
 def _top_level_imports(tree: ast.Module) -> list[ast.Import | ast.ImportFrom]:
-    """The imports that run when the module does: at module level, or in its try/if blocks (not TYPE_CHECKING)."""
+    """The imports at module level, or in its try/if blocks (`if TYPE_CHECKING:` included)."""
     out, todo = [], list(tree.body)
     while todo:
         node = todo.pop()
         if isinstance(node, ast.Import | ast.ImportFrom):
             out.append(node)
-        elif isinstance(node, ast.If) and not _is_type_checking(node):
+        elif isinstance(node, ast.If):
             todo += node.body + node.orelse
         elif isinstance(node, ast.Try):
             todo += node.body + node.orelse + node.finalbody + [s for h in node.handlers for s in h.body]

@@ -177,3 +177,26 @@ def test_a_missing_or_malformed_episodes_file_ends_the_runner_saying_where(tmp_p
 def test_a_rate_over_no_episodes_is_written_as_null(tmp_path: Path) -> None:
     loop.write_json(tmp_path / "r.json", {"block_moving_success_rate": float("nan"), "rows": [1.0, float("inf")]})
     assert json.loads((tmp_path / "r.json").read_text()) == {"block_moving_success_rate": None, "rows": [1.0, None]}
+
+
+@pytest.mark.parametrize("name", ["reach", "push"])
+def test_the_runner_plays_the_files_planning_defaults_as_cape_eval_mpc_does(name: str) -> None:
+    from cape_client import InfoResponse
+
+    from cape.cli import build_parser
+    from cape.envs import get_env
+    from cape.eval.mpc import env_defaults
+
+    info = InfoResponse(encoder="x", image_size=96, action_dim=4, action_names=["a"] * 4, horizon=5,
+                        checkpoint_sha256="0" * 64, default_space="dynamics", default_cost="final",
+                        defaults={"horizon": 5, "samples": 300, "iterations": 15, "elites": 10})
+    path = ROOT / f"clients/metaworld/episodes_{name}_seed1.json"
+    planning = loop.load_episodes(runner.EpisodesFile, path, 1).protocol.planning
+    opts = loop.options(loop.parse_args([], "", path), info, planning)
+    args = build_parser().parse_args(["eval", "mpc", "--env", f"metaworld-{name}"])
+    env_defaults(args, get_env(f"metaworld-{name}").spec)
+    assert (opts.horizon, opts.execute, opts.shrink) == (args.horizon, args.execute, args.shrink)
+    assert opts.space == (args.space or "dynamics")  # unset in both: the model's (the server's) default
+    flagged = loop.options(loop.parse_args(["--execute", "1", "--shrink", "--space", "projected"], "", path), info,
+                           planning)
+    assert (flagged.execute, flagged.shrink, flagged.space) == (1, True, "projected")

@@ -80,10 +80,21 @@ def contract_of(info: InfoResponse, fallback: Contract | None = None) -> Contrac
 # --- the episodes file (`cape eval episodes` writes it) -------------------------------------------------
 
 
+class Planning(BaseModel):
+    """The schedule `cape eval mpc` plays the file's environment with by default (cape's EnvSpec.planning):
+    the runner's defaults too, so both play the same episodes alike. Unset: the server's."""
+
+    horizon: int | None = Field(None, ge=1)
+    execute: int | None = Field(None, ge=1)
+    shrink: bool | None = None
+    space: str | None = None
+
+
 class EpisodeProtocol(BaseModel):
     seed: int
     goal_steps: int = Field(ge=1)
     max_steps: int = Field(ge=1)
+    planning: Planning = Planning()  # files written before it was recorded: the server's defaults
 
 
 class EpisodeRecord(BaseModel):
@@ -334,15 +345,23 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
 # --- command line ---------------------------------------------------------------------------------------
 
 
-def options(args: argparse.Namespace, info: InfoResponse) -> Options:
-    """The command line's knobs; the server's defaults for those it leaves out (its horizon: within the model's)."""
-    d = info.defaults
+def options(args: argparse.Namespace, info: InfoResponse, planning: Planning | None = None) -> Options:
+    """The command line's knobs; for those it leaves out the episodes file's `planning` (cape eval mpc's
+    defaults for its environment), then the server's (its horizon: within the model's)."""
+    d, o, planning = info.defaults, Options(), planning or Planning()
     if d is None:
         raise SystemExit("the server's /v1/info sends no CEM defaults (an older server?): update the server")
-    return Options(horizon=args.horizon or d.horizon, execute=args.execute, shrink=args.shrink,
+    return Options(horizon=args.horizon or planning.horizon or d.horizon,
+                   execute=_first(args.execute, planning.execute, o.execute),
+                   shrink=_first(args.shrink, planning.shrink, o.shrink),
                    cost=args.cost or info.default_cost, samples=args.samples or d.samples,
                    elites=args.elites or d.elites, iterations=args.iterations or d.iterations,
-                   warm_start=not args.no_warm_start, space=args.space or info.default_space)
+                   warm_start=not args.no_warm_start, space=args.space or planning.space or info.default_space)
+
+
+def _first(*values: Any) -> Any:
+    """The first value that is set (False is set)."""
+    return next(v for v in values if v is not None)
 
 
 def parse_args(argv: list[str] | None, description: str, episodes_file: Path, model: str | None = None
@@ -357,12 +376,16 @@ def parse_args(argv: list[str] | None, description: str, episodes_file: Path, mo
                    help="held-out episodes from `cape eval episodes` (default: the one beside this runner)")
     p.add_argument("--episodes", type=int, default=10, help="the first N episodes of the file (0: all)")
     p.add_argument("--max-steps", type=int, default=None, help="budget in model steps (default: the file's)")
-    p.add_argument("--horizon", type=int, default=None, help="H (default: the server's, within the model's)")
-    p.add_argument("--execute", type=int, default=d.execute, help="m: actions executed per plan (at most H)")
-    p.add_argument("--shrink", action=argparse.BooleanOptionalAction, default=d.shrink)
+    # unset: the episodes file's `planning` (cape eval mpc's defaults for its environment), else the server's
+    p.add_argument("--horizon", type=int, default=None, help="H (default: the file's, else the server's)")
+    p.add_argument("--execute", type=int, default=None,
+                   help=f"m: actions executed per plan, at most H (default: the file's, else {d.execute})")
+    p.add_argument("--shrink", action=argparse.BooleanOptionalAction, default=None,
+                   help=f"shrink H to the goal's steps (default: the file's, else {'on' if d.shrink else 'off'})")
     p.add_argument("--cost", choices=COST_MODE_NAMES, default=None, help="cost mode (default: the server's)")
     p.add_argument("--space", choices=COST_SPACE_NAMES, default=None,
-                   help="cost space, sent with every plan (default: the server's, as cape eval mpc's)")
+                   help="cost space, sent with every plan (default: the file's, else the server's, as cape eval "
+                        "mpc's)")
     p.add_argument("--samples", type=int, default=None, help="CEM N (default: the server's)")
     p.add_argument("--elites", type=int, default=None, help="CEM K (default: the server's)")
     p.add_argument("--iterations", type=int, default=None, help="CEM J (default: the server's)")
@@ -399,7 +422,7 @@ def _run(args: argparse.Namespace, data: EpisodesFileLike, make_world: Callable[
                     model=args.model) as client:
         client.wait_ready(timeout=120)
         info = client.info()
-        opts, contract = options(args, info), contract_of(info, fallback)
+        opts, contract = options(args, info, data.protocol.planning), contract_of(info, fallback)
         print(f"server {args.url}: model {info.name or '?'} ({info.model or '?'}, sha256 "
               f"{info.checkpoint_sha256[:12]}); {opts.label()}, N={opts.samples} K={opts.elites} "
               f"J={opts.iterations}; each action held {contract.hold_steps} steps, within "

@@ -11,8 +11,9 @@ pytest.importorskip("gym_pusht")
 
 from cape.cli import main
 from cape.data import open_dataset
-from cape.data.generate import episode_seeds, moving_share
+from cape.data.generate import moving_share
 from cape.data.pusht import Trajectory, generate_episode, rollout
+from cape.envs.base import episode_seeds
 from cape.envs.pusht import PushT
 from cape.sim.pusht import ACTION_NAMES, PushTSim, PushTState
 

@@ -50,3 +50,22 @@ def test_extras_follow_the_environment_unless_a_file_is_read() -> None:
     assert needed_extras(parse(["eval", "retrieval"])) == ("sim",)
     assert needed_extras(parse(["eval", "probe", "--data", "x.safetensors"])) == ()
     assert needed_extras(parse(["eval", "mpc", "--env", "metaworld-reach"])) == ("arm",)
+
+
+@pytest.mark.parametrize(("env", "expected"), [
+    ("pusht", {"goal_steps": 5, "horizon": 5, "execute": 5, "shrink": True, "space": None}),
+    ("metaworld-reach", {"goal_steps": 10, "horizon": 5, "execute": 5, "shrink": True, "space": "latent"}),
+    ("metaworld-push", {"goal_steps": 20, "horizon": 10, "execute": 2, "shrink": False, "space": None}),
+])
+def test_mpc_flags_left_out_take_the_environments_planning_defaults(env: str, expected: dict) -> None:
+    from cape.envs import get_env
+    from cape.eval.mpc import env_defaults
+
+    args = build_parser().parse_args(["eval", "mpc", "--env", env])
+    env_defaults(args, get_env(env).spec)
+    assert {k: getattr(args, k) for k in expected} == expected
+    given = build_parser().parse_args(["eval", "mpc", "--env", env, "--goal-steps", "7", "--horizon", "3",
+                                       "--execute", "1", "--shrink", "--space", "projected"])
+    env_defaults(given, get_env(env).spec)  # a flag given wins
+    assert (given.goal_steps, given.horizon, given.execute, given.shrink, given.space) == (7, 3, 1, True,
+                                                                                           "projected")
