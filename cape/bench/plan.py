@@ -48,6 +48,12 @@ from cape.dtype import TORCH_DTYPES, CpuInfoError, read_cpu_info
 from cape.model import CapeModel, Context
 from cape.plan.cem import COST_SPACES, DEFAULTS, CEMConfig, candidate_costs, goal_tokens, plan
 
+# The paper's one-decision CEM plan on an RTX 4090 (Table "Computational Efficiency of CEM Planning": N 300,
+# J 15, batch size 2, image encoding excluded), ms by horizon: the row the paper preset's cells are set against.
+PAPER_RTX4090_MS = {1: 335.0, 3: 340.0, 5: 356.0}
+PAPER_CEM = (300, 15)  # (N, J) of those figures
+SQUARE_SIZES = (2048, 4096)  # the independent floor: a plain square matmul of these sides, the faster one
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("plan", help="ms per CEM plan: cached vs naive, lockstep vs sequential, GFLOP/s")
@@ -124,6 +130,17 @@ def matmul_gflops(model: CapeModel, rows: int, repeats: int) -> float:
     return 2 * rows * d * b.shape[1] / (ms * 1e6)
 
 
+def square_matmul_gflops(dtype: torch.dtype, device: torch.device, repeats: int) -> float:
+    """Rate of a plain square `a @ b` in GFLOP/s, the faster of `SQUARE_SIZES`: a floor that owes nothing to
+    the model's shapes (the `x floor` column's matmul is the model's own MLP shape)."""
+    g, rates = torch.Generator().manual_seed(0), []
+    for n in SQUARE_SIZES:
+        a, b = (torch.randn(n, n, generator=g).to(device, dtype) for _ in range(2))
+        ms = median_ms(lambda a=a, b=b: a @ b, max(repeats, 3), warmup=2)
+        rates.append(2 * n**3 / (ms * 1e6))
+    return max(rates)
+
+
 # --- a noisy neighbour ---------------------------------------------------------------------------------
 
 # One spinning core. It says when it spins (so no timing starts before it does) and exits by itself once
@@ -189,10 +206,19 @@ def plan_row(args: argparse.Namespace, model: CapeModel, horizon: int, dtype: st
     naive = scale * time_plan(model, ctx.uncached(), goal, naive_cfg, args.naive_repeats, warmup=args.naive_warmup)
     flops = args.iterations * iteration_flops(model, ctx, goal, cfg)
     rate = matmul_gflops(model, args.samples * horizon, args.repeats)
+    square = square_matmul_gflops(model.dtype, model.action_mean.device, args.repeats)
     achieved = flops / (cached * 1e6)
     return {"preset": model.config.name, "dtype": dtype, "horizon": horizon, "cached_ms": cached,
             "naive_ms": naive, "naive_over_cached": naive / cached, "gflop_per_plan": flops / 1e9,
-            "gflops_achieved": achieved, "gflops_matmul": rate, "x_floor": rate / achieved, **_conditions(args)}
+            "gflops_achieved": achieved, "gflops_matmul": rate, "x_floor": rate / achieved,
+            "gflops_square": square, "x_square_floor": square / achieved,
+            "x_paper_gpu": paper_ratio(args, model.config.name, horizon, cached), **_conditions(args)}
+
+
+def paper_ratio(args: argparse.Namespace, preset: str, horizon: int, ms: float) -> float | None:
+    """This plan's time over the paper's RTX 4090 time for the same plan (paper preset, N 300, J 15), else None."""
+    same = preset == "paper" and (args.samples, args.iterations) == PAPER_CEM and horizon in PAPER_RTX4090_MS
+    return ms / PAPER_RTX4090_MS[horizon] if same else None
 
 
 def lockstep_row(args: argparse.Namespace, model: CapeModel, horizon: int, dtype: str) -> dict[str, Any]:
@@ -212,10 +238,17 @@ def _print_plan_table(rows: Sequence[dict[str, Any]], args: argparse.Namespace) 
     print_table(f"plan: N = {args.samples}, K = {args.elites}, J = {args.iterations}; ms per plan, median of "
                 f"{args.repeats} (naive: {args.naive_repeats} runs of {args.naive_iterations} iteration(s) x J)",
                 ["preset", "dtype", "H", "neighbours", "threads", "cached ms", "naive ms", "naive/cached", "GFLOP",
-                 "GFLOP/s", "matmul GFLOP/s", "x floor"],
+                 "GFLOP/s", "matmul GFLOP/s", "x floor", "square GFLOP/s", "x square floor", "x paper GPU"],
                 [[r["preset"], r["dtype"], r["horizon"], r["neighbours"], r["threads"], r["cached_ms"], r["naive_ms"],
                   r["naive_over_cached"], r["gflop_per_plan"], r["gflops_achieved"], r["gflops_matmul"],
-                  r["x_floor"]] for r in rows])
+                  r["x_floor"], r["gflops_square"], r["x_square_floor"],
+                  "" if r["x_paper_gpu"] is None else r["x_paper_gpu"]] for r in rows]
+                + [["paper (RTX 4090)", "", h, "", "", ms, "", "", "", "", "", "", "", "", 1.0]
+                   for h, ms in PAPER_RTX4090_MS.items() if _compared(rows, h)])
+
+
+def _compared(rows: Sequence[dict[str, Any]], horizon: int) -> bool:
+    return any(r["x_paper_gpu"] is not None and r["horizon"] == horizon for r in rows)
 
 
 def _print_lockstep_table(rows: Sequence[dict[str, Any]], args: argparse.Namespace) -> None:
@@ -243,7 +276,9 @@ def _run(args: argparse.Namespace) -> int:
     if lock_rows:
         _print_lockstep_table(lock_rows, args)
     write_json(args.json, {"environment": {**environment(), **cpu_environment()}, "options": _options(args),
-                           "plan": plan_rows, "lockstep": lock_rows})
+                           "plan": plan_rows, "lockstep": lock_rows,
+                           "paper_rtx4090_ms": {"samples": PAPER_CEM[0], "iterations": PAPER_CEM[1], "batch": 2,
+                                                "ms_by_horizon": PAPER_RTX4090_MS}})
     return 0
 
 

@@ -44,6 +44,19 @@ def test_bench_plan(tmp_path: Path, capsys) -> None:
     for row in data["plan"]:
         assert row["cached_ms"] > 0 and row["naive_ms"] > 0 and row["gflop_per_plan"] > 0
         assert row["gflops_matmul"] > 0 and row["x_floor"] > 0
+        assert row["gflops_square"] > 0 and row["x_square_floor"] > 0
+        assert row["x_paper_gpu"] is None  # only the paper preset at the paper's N 300, J 15 is set against it
+    assert data["paper_rtx4090_ms"]["ms_by_horizon"] == {"1": 335.0, "3": 340.0, "5": 356.0}
+
+
+def test_paper_ratio_only_for_the_papers_plan() -> None:
+    import argparse
+
+    args = argparse.Namespace(samples=300, iterations=15)
+    assert bench_plan.paper_ratio(args, "paper", 5, 178.0) == 0.5
+    assert bench_plan.paper_ratio(args, "demo", 5, 178.0) is None
+    assert bench_plan.paper_ratio(args, "paper", 2, 178.0) is None
+    assert bench_plan.paper_ratio(argparse.Namespace(samples=100, iterations=15), "paper", 5, 178.0) is None
 
 
 def test_flop_count_includes_cpu_attention() -> None:
