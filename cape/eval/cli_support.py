@@ -21,9 +21,9 @@ from cape import BUNDLED_MODELS, DEMO_CHECKPOINT
 from cape.atomic import write_text_atomic
 from cape.checkpoint import load_checkpoint
 from cape.data.format import Dataset, Episode, open_dataset
-from cape.envs import EnvSpec, Trajectory, env_names, get_env, registered
+from cape.envs import Env, EnvSpec, Trajectory, env_names, get_env, registered
 from cape.envs.base import episode_seeds
-from cape.errors import CheckpointError
+from cape.errors import CapeInputError, CheckpointError
 from cape.model import CapeModel
 from cape.threads import ThreadSetting, install, threads_arg
 
@@ -78,6 +78,28 @@ def data_image_size(model: CapeModel, requested: int | None) -> int:
     return int(data_info.get("image_size", 96))
 
 
+def env_for(model: CapeModel, env_name: str, image_size: int | None = None) -> Env:
+    """Environment `env_name` at the model's frame size, once the model is known to plan its actions."""
+    env = get_env(env_name)(data_image_size(model, image_size))
+    check_fits(model, env.spec, env_name)
+    return env
+
+
+def check_fits(model: CapeModel, spec: EnvSpec, env_name: str) -> None:
+    """A model whose actions are not the environment's is refused in one line naming the model to use."""
+    names, wanted = model.config.action_names, spec.action_names
+    if len(names) == len(wanted):
+        return
+    info = getattr(model, "checkpoint_info", None)
+    trained = (info.metadata.get("data_info", {}) if info is not None else {}).get("generator")
+    bundled = registered(env_name).bundled_model
+    fix = (f"leave --checkpoint out for the bundled `{bundled}` model" if bundled
+           else f"train one on `cape data {env_name}` data")
+    raise CapeInputError(f"the checkpoint plans {len(names)}-dim actions ({', '.join(names)})"
+                         f"{f', trained on {trained} data' if trained else ''}; {spec.title} takes {len(wanted)} "
+                         f"({', '.join(wanted)}): {fix}", "checkpoint")
+
+
 @dataclass
 class EpisodeList:
     """Generated episodes behind the same `episode(i)` / `num_episodes` interface as a native Dataset."""
@@ -107,6 +129,7 @@ def held_out(args: argparse.Namespace, model: CapeModel, steps: int) -> tuple[Da
         ds = open_dataset(args.data)
         return ds, list(range(min(args.episodes, ds.num_episodes)))
     size = data_image_size(model, args.image_size)
+    check_fits(model, registered(args.env).factory.spec, args.env)
     return generate_episodes(args.seed, args.episodes, steps, size, args.env), list(range(args.episodes))
 
 

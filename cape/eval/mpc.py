@@ -30,7 +30,7 @@ from cape_client.mpc import success_rate
 
 from cape.envs import Env, get_env
 from cape.envs.base import EnvSpec
-from cape.eval.cli_support import add_common_args, data_image_size, load_model, write_json
+from cape.eval.cli_support import add_common_args, env_for, load_model, write_json
 from cape.eval.episodes import GoalEpisode, make_episodes, moving_episodes, step_budget
 from cape.eval.latency import PlanLatency, play_episode, run_delayed_episode
 from cape.eval.policies import CapeMPC, MPCOptions, OracleMPC, Policy, Replay, spec_bounds
@@ -206,7 +206,7 @@ def variant_grid(base: MPCOptions, spaces: Sequence[str] = ("projected", "latent
 
 def run(args: argparse.Namespace) -> int:
     model = load_model(args.checkpoint, args.threads, args.bf16)
-    env = get_env(args.env)(data_image_size(model, args.image_size))
+    env = env_for(model, args.env, args.image_size)
     env_defaults(args, env.spec)
     args.max_steps = args.max_steps or step_budget(args.goal_steps)
     args.space = args.space or model_default_space(model.config)

@@ -13,8 +13,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from cape.envs import get_env
-from cape.eval.cli_support import add_common_args, data_image_size, load_model, write_json
+from cape.eval.cli_support import add_common_args, env_for, load_model, write_json
 from cape.eval.episodes import GOAL_STEPS, make_episodes
 from cape.eval.ranking import CostRanking, rank_costs
 from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS, model_default_space
@@ -38,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--episodes {args.episodes}: must be >= 1")
     model = load_model(args.checkpoint, args.threads, args.bf16)
     args.space = args.space or model_default_space(model.config)
-    env = get_env(args.env)(data_image_size(model, args.image_size))
+    env = env_for(model, args.env, args.image_size)
     episodes = make_episodes(env, args.seed, args.episodes, args.goal_steps)
     moving = [e.block_moving for e in episodes]
     ranking = rank_costs(model, env, episodes, args.space, args.cost)

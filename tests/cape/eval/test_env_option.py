@@ -69,3 +69,12 @@ def test_mpc_flags_left_out_take_the_environments_planning_defaults(env: str, ex
     env_defaults(given, get_env(env).spec)  # a flag given wins
     assert (given.goal_steps, given.horizon, given.execute, given.shrink, given.space) == (7, 3, 1, True,
                                                                                            "projected")
+
+
+def test_a_checkpoint_of_another_action_space_is_refused_naming_the_model_to_use(
+        arm: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["eval", "mpc", "--checkpoint", str(arm), "--env", "pusht", "--episodes", "1", "--threads", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "4-dim actions" in err[0] and "PushT takes 2" in err[0] and "`pusht` model" in err[0]
+    assert main(["eval", "probe", "--checkpoint", str(arm), "--env", "pusht", "--episodes", "2"]) == 2
+    assert "leave --checkpoint out" in capsys.readouterr().err
