@@ -28,7 +28,7 @@ from torch.profiler import ProfilerActivity, profile
 from cape.bench.plan import cem_config, problems
 from cape.bench.predict import bench_model
 from cape.dtype import TORCH_DTYPES
-from cape.plan import cem, costs
+from cape.plan import cem
 
 KINDS = [  # (kind, op-name pattern), first match wins
     ("matmul", r"addmm|^aten::mm$|bmm|linear|matmul|mkldnn|baddbmm"),

@@ -16,8 +16,8 @@ import torch
 
 from cape.checkpoint import load_checkpoint
 from cape.envs import get_env
-from cape.eval.cli_support import data_image_size
 from cape.eval.episodes import GOAL_STEPS, make_episodes
+from cape.eval.sources import data_image_size
 
 
 def errors(path: str, env_name: str, seed: int, episodes: int, goal_steps: int) -> dict[str, tuple[float, float]]:

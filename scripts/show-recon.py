@@ -17,8 +17,8 @@ from PIL import Image
 
 from cape.checkpoint import load_checkpoint
 from cape.envs import get_env
-from cape.eval.cli_support import data_image_size
 from cape.eval.episodes import moving_episodes
+from cape.eval.sources import data_image_size
 
 
 def rows(path: str, env_name: str, seed: int, episodes: int) -> np.ndarray:

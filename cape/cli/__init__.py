@@ -7,9 +7,9 @@ import sys
 
 from cape.allocator import keep_freed_memory
 from cape.cli import bench, data, dynamics, evaluate, plan, serve, train
+from cape.cli.common import default_checkpoint
 from cape.envs import registered
 from cape.errors import CapeError
-from cape.eval.cli_support import default_checkpoint
 from cape.extras import missing_extra, require_extras
 
 # The extras each command needs, checked before it starts (before any worker pool); the DINOv2 extra

@@ -4,15 +4,19 @@ planning cost, and the export of `cape eval mpc`'s episodes for runners outside 
 from __future__ import annotations
 
 import argparse
-import importlib
 
-EVALS = {"retrieval": "cape.eval.retrieval_cli", "actions": "cape.eval.actions", "mpc": "cape.eval.mpc",
-         "ranking": "cape.eval.ranking_cli", "probe": "cape.eval.probe_cli",
-         "episodes": "cape.eval.episodes_cli"}
+from cape.cli.eval_actions import register as actions
+from cape.cli.eval_episodes import register as episodes
+from cape.cli.eval_mpc import register as mpc
+from cape.cli.eval_probe import register as probe
+from cape.cli.eval_ranking import register as ranking
+from cape.cli.eval_retrieval import register as retrieval
+
+EVALS = (retrieval, actions, mpc, ranking, probe, episodes)  # each adds its sub-command
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="evaluate a checkpoint")
     esub = p.add_subparsers(dest="eval_command", required=True, metavar="EVAL")
-    for module in EVALS.values():
-        importlib.import_module(module).register(esub)
+    for add in EVALS:
+        add(esub)

@@ -22,7 +22,7 @@ from cape_client.wire import PlanResponse
 from cape import DEMO_CHECKPOINT
 from cape.dtype import DEFAULT_DTYPE, DTYPE_REQUESTS, DtypeChoice, choose_dtype
 from cape.errors import CapeInputError
-from cape.eval.cli_support import load_model, write_json
+from cape.eval.sources import load_model, write_json
 from cape.images import read_frame
 from cape.model import CapeModel
 from cape.plan.cem import (

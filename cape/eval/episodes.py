@@ -10,12 +10,16 @@ objects move beyond the success test's tolerance between start and goal (`Env.ob
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
-from cape.envs import Env
-from cape.envs.base import GOAL_STEPS, GoalEpisode, episode_seeds
+from cape.envs import Env, RunnerExport, get_env
+from cape.envs.base import GOAL_STEPS, EnvSpec, GoalEpisode, episode_seeds
+from cape.errors import CapeInputError
 
-__all__ = ["GOAL_STEPS", "GoalEpisode", "goal_episode", "make_episodes", "moving_episodes"]
+__all__ = ["GOAL_STEPS", "PLANNER_SEED", "GoalEpisode", "export", "goal_episode", "make_episodes", "moving_episodes",
+           "planning_defaults"]
 
 MOVING_DRAWS = 20  # `moving_episodes` draws at most this many episodes per one it keeps
 
@@ -57,3 +61,36 @@ def goal_episode(env: Env, seed: np.random.SeedSequence, goal_steps: int) -> Goa
     goal_frame = env.render()
     error = float(np.abs(goal_frame.astype(np.int16) - traj.frames[-1].astype(np.int16)).max())
     return GoalEpisode(start, goal, goal_frame, traj.actions, env.objects_moved(start, goal), error)
+
+
+# --- the runners' episodes file (`cape eval episodes`) --------------------------------------------------
+
+PLANNER_SEED = "SeedSequence([seed, episode index, model step]).generate_state(1)[0]"
+
+
+def planning_defaults(spec: EnvSpec) -> dict[str, Any]:
+    """The schedule `cape eval mpc` plays this environment with when its flags are left out (EnvSpec.planning),
+    so a runner plays the same by default; unset entries: the server's."""
+    chosen = {"horizon": spec.planning.horizon, "execute": spec.planning.execute, "shrink": spec.planning.shrink,
+              "space": spec.planning.space}
+    return {k: v for k, v in chosen.items() if v is not None}
+
+
+def export(seed: int, episodes: int, goal_steps: int | None = None, image_size: int = 96,
+           env_name: str = "pusht") -> dict[str, Any]:
+    """The episodes `cape eval mpc --env env_name --seed seed --episodes episodes --goal-steps goal_steps` plays
+    (goal_steps None: the environment's, `EnvSpec.planning`)."""
+    env = get_env(env_name)(image_size)
+    goal_steps = goal_steps or env.spec.planning.goal_steps
+    if not isinstance(env, RunnerExport):
+        raise CapeInputError(f"environment {env_name!r} has no runner's episodes format: implement "
+                             "cape.envs.RunnerExport on it", "env")
+    eps = make_episodes(env, seed, episodes, goal_steps)
+    seeds = episode_seeds(seed, len(eps))  # the generator's seed of each episode
+    records = [{"index": i, "seed": {"entropy": int(seeds[i].entropy), "spawn_key": list(seeds[i].spawn_key)},
+                **env.runner_episode(ep), "block_moving": ep.block_moving} for i, ep in enumerate(eps)]
+    protocol = {"generator": env.spec.generator, **env.runner_protocol(), "seed": seed, "episodes": len(eps),
+                "goal_steps": goal_steps, "hold_steps": env.hold_steps, "max_steps": step_budget(goal_steps),
+                "image_size": image_size, "state_names": list(env.spec.state_names), "planner_seed": PLANNER_SEED,
+                "planning": planning_defaults(env.spec)}
+    return {"format": env.episodes_format, "protocol": protocol, "episodes": records}

@@ -25,11 +25,10 @@ from cape_client.metaworld import MetaWorldState, StateRecord
 pytest.importorskip("metaworld")
 
 from cape.envs.metaworld import SPECS, MetaWorldPush, MetaWorldReach
-from cape.eval.cli_support import load_model
-from cape.eval.episodes import GoalEpisode, make_episodes
-from cape.eval.episodes_cli import export
+from cape.eval.episodes import GoalEpisode, export, make_episodes
 from cape.eval.mpc import run_episode
 from cape.eval.policies import CapeMPC, MPCOptions, spec_bounds
+from cape.eval.sources import load_model
 from clients.metaworld import run as runner
 from tests.clients.test_pusht import ENV, NO_CAPE, SMALL, Recorder, as_runner
 from tests.support.live import IsolatedSettings, LiveServer, tiny_arm_checkpoint_at
@@ -184,8 +183,8 @@ def test_the_runner_plays_the_files_planning_defaults_as_cape_eval_mpc_does(name
     from cape_client import InfoResponse
 
     from cape.cli import build_parser
+    from cape.cli.eval_mpc import env_defaults
     from cape.envs import get_env
-    from cape.eval.mpc import env_defaults
 
     info = InfoResponse(encoder="x", image_size=96, action_dim=4, action_names=["a"] * 4, horizon=5,
                         checkpoint_sha256="0" * 64, default_space="dynamics", default_cost="final",

@@ -28,11 +28,10 @@ from cape_client import CapeClient
 from cape_client import runner as loop
 
 from cape.envs.pusht import SPEC, PushT
-from cape.eval.cli_support import load_model
-from cape.eval.episodes import GoalEpisode, make_episodes
-from cape.eval.episodes_cli import export
+from cape.eval.episodes import GoalEpisode, export, make_episodes
 from cape.eval.mpc import run_episode
 from cape.eval.policies import CapeMPC, MPCOptions, spec_bounds
+from cape.eval.sources import load_model
 from cape.plan.cem import CEMConfig
 from cape.sim.pusht import PushTSim, PushTState, reached
 from clients.pusht import run as runner

@@ -14,7 +14,7 @@ import pytest
 def test_an_unset_checkpoint_is_the_bundled_model_of_the_env(argv, model):
     from cape import BUNDLED_MODELS
     from cape.cli import build_parser
-    from cape.eval.cli_support import default_checkpoint
+    from cape.cli.common import default_checkpoint
 
     args = build_parser().parse_args(argv)
     default_checkpoint(args)

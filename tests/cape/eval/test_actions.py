@@ -12,7 +12,7 @@ pytest.importorskip("gym_pusht")
 
 from cape.cli import main
 from cape.eval.actions import draw_pairs, score
-from cape.eval.cli_support import generate_episodes
+from cape.eval.sources import generate_episodes
 
 
 def test_score_hand_computed() -> None:

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 from cape.cli import build_parser, main, needed_extras
-from cape.eval.actions import _bounds
-from cape.eval.cli_support import generate_episodes, load_model
+from cape.eval.actions import pair_bounds
+from cape.eval.sources import generate_episodes, load_model
 from tests.support.live import tiny_arm_checkpoint_at
 
 pytest.importorskip("metaworld")
@@ -33,7 +33,7 @@ def test_actions_plan_within_the_arms_range(arm: Path, capsys: pytest.CaptureFix
                  "8", "--elites", "2", "--iterations", "1", "--steps", "4"]) == 0
     assert "3 pairs" in capsys.readouterr().out
     source = generate_episodes(3, 1, 2, 16, "metaworld-reach")
-    bounds = _bounds(load_model(arm), source, source.spec.action_units)
+    bounds = pair_bounds(load_model(arm), source, source.spec.action_units)
     assert bounds is not None and bounds.low.tolist() == [-1.0] * 4 and bounds.high.tolist() == [1.0] * 4
 
 
@@ -58,8 +58,8 @@ def test_extras_follow_the_environment_unless_a_file_is_read() -> None:
     ("metaworld-push", {"goal_steps": 20, "horizon": 10, "execute": 2, "shrink": False, "space": None}),
 ])
 def test_mpc_flags_left_out_take_the_environments_planning_defaults(env: str, expected: dict) -> None:
+    from cape.cli.eval_mpc import env_defaults
     from cape.envs import get_env
-    from cape.eval.mpc import env_defaults
 
     args = build_parser().parse_args(["eval", "mpc", "--env", env])
     env_defaults(args, get_env(env).spec)

@@ -1,13 +1,11 @@
-"""The command-line plumbing every `cape eval` command shares: options, the checkpoint, held-out episodes.
+"""What every evaluation reads: the checkpoint, its environment, held-out episodes, and JSON results.
 
-Without `--data`, held-out episodes are generated from `--seed` with an environment's scripted policy (PushT's
-unless one is named), so any seed is a fresh test set (the demo model trains on `cape data pusht --seed 0`:
-use another seed).
+Held-out episodes are generated from a seed with an environment's scripted policy (PushT's unless one is
+named), so any seed is a fresh test set (the demo model trains on `cape data pusht --seed 0`: use another).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,46 +15,15 @@ import numpy as np
 import torch
 from cape_client.mpc import nan_to_none
 
-from cape import BUNDLED_MODELS, DEMO_CHECKPOINT
+from cape import DEMO_CHECKPOINT
 from cape.atomic import write_text_atomic
 from cape.checkpoint import load_checkpoint
-from cape.data.format import Dataset, Episode, open_dataset
-from cape.envs import Env, EnvSpec, Trajectory, env_names, get_env, registered
+from cape.data.format import Dataset, Episode
+from cape.envs import Env, EnvSpec, Trajectory, get_env, registered
 from cape.envs.base import episode_seeds
 from cape.errors import CapeInputError, CheckpointError
 from cape.model import CapeModel
-from cape.threads import ThreadSetting, install, threads_arg
-
-DEFAULT_SEED = 1  # not the training data's seed 0
-
-
-def default_checkpoint(args: argparse.Namespace) -> None:
-    """An unset --checkpoint becomes the bundled model of --env (`register_env(bundled_model=...)`), else the
-    demo: a newcomer's `cape eval mpc --env metaworld-reach` plans with the arm model, not PushT's."""
-    if getattr(args, "checkpoint", DEMO_CHECKPOINT) is None:
-        name = registered(args.env).bundled_model if getattr(args, "env", None) else ""
-        args.checkpoint = BUNDLED_MODELS.get(name, DEMO_CHECKPOINT)
-
-
-def add_common_args(p: argparse.ArgumentParser, episodes: int, data: bool = True) -> None:
-    """`data=False` for the simulator-based evaluations: they set the simulator to each start and goal state,
-    which a dataset file (frames and actions) does not hold, so they offer no --data."""
-    p.add_argument("--checkpoint", type=Path, default=None,
-                   help="model (default: the bundled model trained on --env: pusht's, or the arm's for Meta-World)")
-    p.add_argument("--env", default="pusht", choices=env_names(),
-                   help="the environment (cape/envs) whose held-out episodes are generated" + (" (not read with "
-                        "--data)" if data else ""))
-    if data:
-        p.add_argument("--data", type=Path, default=None,
-                       help="native dataset of held-out episodes (default: generate --env episodes from --seed)")
-    p.add_argument("--episodes", type=int, default=episodes, help="held-out episodes to evaluate")
-    p.add_argument("--seed", type=int, default=DEFAULT_SEED, help="seed of the generated episodes and the planner")
-    p.add_argument("--json", type=Path, default=None, help="also write the results here")
-    p.add_argument("--threads", type=threads_arg, default=None,
-                   help="torch CPU threads: a count (default: torch's; fixed, so figures replay exactly) or 'auto' "
-                        "(chosen per CEM iteration from measured speed, calm beside a busy neighbour)")
-    p.add_argument("--image-size", type=int, default=None,
-                   help="side of generated frames (default: the checkpoint's training data, else 96)")
+from cape.threads import ThreadSetting, install
 
 
 def load_model(path: Path, threads: ThreadSetting | None = None, bf16: bool = False) -> CapeModel:
@@ -120,17 +87,6 @@ def generate_episodes(seed: int, episodes: int, steps: int, image_size: int, env
     """`episodes` scripted episodes of environment `env`, `steps` model steps each, reproducible from `seed`."""
     sim = get_env(env)(image_size)
     return EpisodeList([sim.scripted_episode(s, steps) for s in episode_seeds(seed, episodes)], sim.spec)
-
-
-def held_out(args: argparse.Namespace, model: CapeModel, steps: int) -> tuple[Dataset | EpisodeList, list[int]]:
-    """The episodes to evaluate: the first `--episodes` of `--data` (a file of held-out episodes: not the
-    training file, whose validation split is random), or freshly generated ones."""
-    if args.data is not None:
-        ds = open_dataset(args.data)
-        return ds, list(range(min(args.episodes, ds.num_episodes)))
-    size = data_image_size(model, args.image_size)
-    check_fits(model, registered(args.env).factory.spec, args.env)
-    return generate_episodes(args.seed, args.episodes, steps, size, args.env), list(range(args.episodes))
 
 
 def action_units(source: Dataset | EpisodeList) -> str:

@@ -13,9 +13,10 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from cape.eval.cli_support import add_common_args, env_for, load_model, write_json
+from cape.cli.common import add_common_args
 from cape.eval.episodes import GOAL_STEPS, make_episodes
 from cape.eval.ranking import CostRanking, rank_costs
+from cape.eval.sources import env_for, load_model, write_json
 from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS, model_default_space
 
 

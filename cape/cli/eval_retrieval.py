@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from cape.eval.cli_support import add_common_args, held_out, load_model, write_json
+from cape.cli.common import add_common_args, held_out
 from cape.eval.retrieval import (
     RetrievalHits,
     pool,
@@ -24,6 +24,7 @@ from cape.eval.retrieval import (
     save_retrieval_png,
     top_matches,
 )
+from cape.eval.sources import load_model, write_json
 from cape.model import CapeModel
 
 KS = (1, 5, 10)
