@@ -26,7 +26,10 @@ _TEST_LIMITS: dict[str, Any] = {
     "threads": 1, "max_batch": 8, "max_wait_ms": 20, "queue_size": 16,
     "request_timeout_s": 60, "max_body_bytes": 1 * MiB, "max_image_bytes": 256 * 1024,
     "max_image_pixels": 512 * 512, "max_samples": 256, "max_iterations": 10, "max_candidates": 8,
-    "max_images": 4, "default_samples": 32, "default_iterations": 3, "default_elites": 8}
+    "max_images": 4, "default_samples": 32, "default_iterations": 3, "default_elites": 8,
+    # Every test client shares one address, and a loaded CPU inflates the estimated cost of slow plans: only
+    # the fairness tests, which set their own, test the share (CAPE_CLIENT_SHARE_S).
+    "client_share_s": 600}
 
 
 def server_settings(checkpoint: Path, **overrides: Any) -> Settings:
