@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from cape_client.gif import save_gif
 
 from cape.cli.common import add_common_args
 from cape.envs import Env, get_env
@@ -25,7 +26,6 @@ from cape.eval.mpc import (
     latency_runs,
     paired_tests,
     print_latency,
-    save_gif,
     variant_grid,
 )
 from cape.eval.policies import CapeMPC, MPCOptions, OracleMPC, spec_bounds

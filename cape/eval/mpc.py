@@ -21,7 +21,6 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -172,12 +171,3 @@ def paired_tests(cape: MethodResult, base: dict[str, MethodResult],
                                                  for v in (ours, theirs)))}
     return out
 
-
-def save_gif(path: Path, frames: list[np.ndarray], scale: int = 2, ms: int = 300) -> Path:
-    """Frames (current | goal) as an animated GIF, upscaled for viewing."""
-    from PIL import Image
-
-    images = [Image.fromarray(f).resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST) for f in frames]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    images[0].save(path, save_all=True, append_images=images[1:], duration=ms, loop=0)
-    return path

@@ -21,11 +21,11 @@ from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
 import numpy as np
-from PIL import Image
 from pydantic import BaseModel, Field, ValidationError
 
 from cape_client.client import CapeClient
 from cape_client.errors import CapeClientError
+from cape_client.gif import save_gif
 from cape_client.images import image_bytes
 from cape_client.mpc import (
     Pad,
@@ -325,14 +325,6 @@ def report(results: list[EpisodeResult], data: EpisodesFileLike, opts: Options, 
                          "block_moving": e.block_moving, "latency_ms": [asdict(x) for x in r.latencies]}
                         for r, e in zip(results, data.episodes, strict=True)],
     }
-
-
-def save_gif(path: Path, frames: list[np.ndarray], scale: int = 2, ms: int = 300) -> Path:
-    """Frames (current | goal) as an animated GIF, upscaled for viewing."""
-    images = [Image.fromarray(f).resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST) for f in frames]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    images[0].save(path, save_all=True, append_images=images[1:], duration=ms, loop=0)
-    return path
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:
