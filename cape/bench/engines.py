@@ -31,7 +31,6 @@ import torch
 from cape.bench.engine_backends import ENGINES, EngineTarget, Forward
 from cape.bench.plan import cpu_environment
 from cape.bench.predict import (
-    add_common,
     bench_model,
     environment,
     median_ms,
@@ -44,8 +43,6 @@ from cape.dtype import TORCH_DTYPES
 from cape.extras import EXTRAS
 from cape.model import CapeModel
 from cape.plan.cem import (
-    COST_SPACES,
-    DEFAULTS,
     CEMConfig,
     CostFn,
     PlanInfo,
@@ -55,25 +52,9 @@ from cape.plan.cem import (
     state_tokens,
 )
 
-__all__ = ["engine_costs", "register"]
+__all__ = ["engine_costs", "run"]
 
 REFERENCE = "eager"
-
-
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("engines", help="predictor forward and CEM plan on OpenVINO / ONNX Runtime vs eager")
-    p.add_argument("--preset", default="paper", help="paper | demo | tiny (random weights)")
-    p.add_argument("--horizon", type=int, default=DEFAULTS.horizon, help=f"H (default {DEFAULTS.horizon})")
-    p.add_argument("--samples", type=int, default=DEFAULTS.samples, help=f"N (default {DEFAULTS.samples})")
-    p.add_argument("--elites", type=int, default=DEFAULTS.elites, help=f"K (default {DEFAULTS.elites})")
-    p.add_argument("--iterations", type=int, default=DEFAULTS.iterations, help=f"J (default {DEFAULTS.iterations})")
-    p.add_argument("--repeats", type=int, default=5, help="timed forwards and plans per row (median)")
-    p.add_argument("--dtypes", nargs="+", default=list(TORCH_DTYPES), choices=list(TORCH_DTYPES))
-    p.add_argument("--engines", nargs="+", default=[e for e in ENGINES if e != REFERENCE],
-                   choices=[e for e in ENGINES if e != REFERENCE], help="engines beside eager (default: all)")
-    p.add_argument("--space", choices=list(COST_SPACES), default="projected", help="CEM cost space")
-    add_common(p)
-    p.set_defaults(func=_run)
 
 
 def engine_costs(forward: Forward, model: CapeModel, goal: torch.Tensor, space: str) -> CostFn:
@@ -229,7 +210,7 @@ def versions() -> dict[str, str | None]:
     return found
 
 
-def _run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     if args.device != "cpu":
         raise ValueError(f"--device {args.device}: cape bench engines measures CPU inference engines (use cpu)")
     setup(args)

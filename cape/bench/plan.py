@@ -34,8 +34,6 @@ from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
 from cape import threads
 from cape.bench.predict import (
-    HORIZONS,
-    add_common,
     bench_model,
     environment,
     median_ms,
@@ -46,36 +44,13 @@ from cape.bench.predict import (
 )
 from cape.dtype import TORCH_DTYPES, CpuInfoError, read_cpu_info
 from cape.model import CapeModel, Context
-from cape.plan.cem import COST_SPACES, DEFAULTS, CEMConfig, candidate_costs, goal_tokens, plan
+from cape.plan.cem import CEMConfig, candidate_costs, goal_tokens, plan
 
 # The paper's one-decision CEM plan on an RTX 4090 (Table "Computational Efficiency of CEM Planning": N 300,
 # J 15, batch size 2, image encoding excluded), ms by horizon: the row the paper preset's cells are set against.
 PAPER_RTX4090_MS = {1: 335.0, 3: 340.0, 5: 356.0}
 PAPER_CEM = (300, 15)  # (N, J) of those figures
 SQUARE_SIZES = (2048, 4096)  # the independent floor: a plain square matmul of these sides, the faster one
-
-
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("plan", help="ms per CEM plan: cached vs naive, lockstep vs sequential, GFLOP/s")
-    p.add_argument("--preset", nargs="+", default=["paper", "demo"], help="presets to time (random weights)")
-    p.add_argument("--horizons", type=int, nargs="+", default=list(HORIZONS))
-    p.add_argument("--dtypes", nargs="+", default=list(TORCH_DTYPES), choices=list(TORCH_DTYPES))
-    p.add_argument("--samples", type=int, default=DEFAULTS.samples, help="N")
-    p.add_argument("--elites", type=int, default=DEFAULTS.elites, help="K")
-    p.add_argument("--iterations", type=int, default=DEFAULTS.iterations, help="J")
-    p.add_argument("--repeats", type=int, default=5, help="timed cached plans per cell (median)")
-    p.add_argument("--naive-repeats", type=int, default=3, help="timed naive runs per cell (median)")
-    p.add_argument("--naive-iterations", type=int, default=1, help="CEM iterations per naive run (scaled to J)")
-    p.add_argument("--lockstep-preset", default="demo")
-    p.add_argument("--lockstep-batch", type=int, default=8)
-    p.add_argument("--lockstep-horizons", type=int, nargs="+", default=[5])
-    p.add_argument("--space", choices=list(COST_SPACES), default="projected",
-                   help="CEM cost space (the paper's projected one by default; latent skips the projection head)")
-    p.add_argument("--quick", action="store_true", help="5 cached repeats, 1 naive run, H = 1 and 5 only")
-    p.add_argument("--neighbours", type=_non_negative, default=0, metavar="K",
-                   help="K busy-spinning processes beside the benchmark, as a noisy neighbour (default 0)")
-    add_common(p)
-    p.set_defaults(func=_run)
 
 
 # --- pieces ----------------------------------------------------------------------------------------------
@@ -173,13 +148,6 @@ def neighbours(count: int) -> Iterator[list[subprocess.Popen[bytes]]]:
                 proc.stdout.close()
 
 
-def _non_negative(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{value}: must be >= 0")
-    return value
-
-
 def cpu_environment() -> dict[str, Any]:
     """The CPU model and the flags that decide bf16's speed, or why they are unknown."""
     try:
@@ -267,7 +235,7 @@ def _apply_quick(args: argparse.Namespace) -> None:
         args.horizons = [h for h in args.horizons if h in (1, 5)] or args.horizons
 
 
-def _run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     setup(args)
     _apply_quick(args)
     with neighbours(args.neighbours):

@@ -23,30 +23,9 @@ import torch
 from cape.atomic import write_text_atomic
 from cape.config import CapeConfig
 from cape.model import CapeModel, Context
-from cape.plan.cem import DEFAULTS
-from cape.threads import install, threads_arg
+from cape.threads import install
 
 HORIZONS = (1, 3, 5)
-
-
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("predict", help="ms per batched predict, cached K/V vs plain context")
-    p.add_argument("--preset", default="paper", help="paper | demo | tiny (random weights)")
-    p.add_argument("--samples", type=int, default=DEFAULTS.samples, help="N sequences per predict")
-    p.add_argument("--horizons", type=int, nargs="+", default=list(HORIZONS))
-    p.add_argument("--repeats", type=int, default=7, help="timed runs per cell (the median is reported)")
-    p.add_argument("--quick", action="store_true", help="5 repeats")
-    add_common(p)
-    p.set_defaults(func=_run)
-
-
-def add_common(p: argparse.ArgumentParser) -> None:
-    """Options every `cape bench` speed table shares."""
-    p.add_argument("--device", default="cpu", help="cpu | cuda")
-    p.add_argument("--threads", type=threads_arg, default=None,
-                   help="torch CPU threads: a count (default: torch's) or 'auto' (cape/threads.py)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", type=Path, default=None, help="also write the table as JSON here")
 
 
 # --- helpers shared with `cape bench plan` ---------------------------------------------------------------
@@ -140,7 +119,7 @@ def predict_rows(model: CapeModel, samples: int, horizons: Sequence[int], repeat
     return rows
 
 
-def _run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     setup(args)
     repeats = 5 if args.quick else args.repeats
     model = bench_model(args.preset, args.device)
