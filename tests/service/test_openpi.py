@@ -132,18 +132,19 @@ def test_a_100_mb_message_is_closed_with_1009_and_the_server_serves_on(server, p
 
 
 def test_idle_connections_close_and_the_count_is_bounded(make_server, pusht_frames):
-    live = make_server(websocket_idle_s=0.5, max_websockets=2, header_timeout_s=0.3)
+    # idle 3 s: long enough that neither connection idles out before the third is refused, even on a busy CPU
+    live = make_server(websocket_idle_s=3.0, max_websockets=2, header_timeout_s=0.3)
     first = WebsocketClientPolicy(host=ws_url(live))
     second = WebsocketClientPolicy(host=ws_url(live))
     with pytest.raises(InvalidStatus) as info:
         WebsocketClientPolicy(host=ws_url(live))
     assert info.value.response.status_code == 503
-    time.sleep(0.35)  # past the HTTP head deadline: a websocket is not an HTTP request in progress
+    time.sleep(0.5)  # past the HTTP head deadline: a websocket is not an HTTP request in progress
     assert first.infer({"image": pusht_frames[0], "goal": pusht_frames[1], **CEM})["actions"].shape == (3, 2)
     with pytest.raises(ConnectionClosed) as closed:
-        second._ws.recv(timeout=5)
+        second._ws.recv(timeout=30)  # silent: closed after websocket_idle_s
     assert closed.value.rcvd is not None and closed.value.rcvd.code == 1001
-    time.sleep(0.6)  # both idle out; room again
+    until(lambda: live.app.state.websockets < 2, 10, "the idle websocket was never let go")
     assert WebsocketClientPolicy(host=ws_url(live)).get_server_metadata()["action_dim"] == 2
 
 
