@@ -6,7 +6,9 @@ use their own temp file. A killed writer leaves its temp file behind: `remove_st
 
 from __future__ import annotations
 
+import json
 import os
+import struct
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -17,10 +19,29 @@ from safetensors.torch import save_file
 
 
 def save_safetensors_atomic(tensors: dict[str, torch.Tensor], path: str | Path, metadata: dict[str, str]) -> Path:
-    """Write `tensors` with string `metadata` to `path` atomically; returns the path."""
+    """Write `tensors` with string `metadata` to `path` atomically; returns the path. The same tensors and
+    metadata give the same bytes (`_sort_metadata`)."""
     with _replacing(Path(path)) as tmp:
         save_file(tensors, tmp, metadata=metadata)
+        _sort_metadata(tmp)
     return Path(path)
+
+
+def _sort_metadata(path: Path) -> None:
+    """Put the header's metadata keys in sorted order, in place. safetensors writes them from a hash map, in
+    an order that changes from one process to the next, so equal files would differ byte for byte. Sorting
+    changes no key, value or length: the JSON is rewritten compactly, as safetensors writes it, within the
+    header's padding (left as written should it not fit, which equal content cannot)."""
+    with path.open("r+b") as f:
+        (size,) = struct.unpack("<Q", f.read(8))
+        header = json.loads(f.read(size))
+        if "__metadata__" not in header:
+            return
+        header["__metadata__"] = dict(sorted(header["__metadata__"].items()))
+        text = json.dumps(header, separators=(",", ":"), ensure_ascii=False).encode()
+        if len(text) <= size:
+            f.seek(8)
+            f.write(text + b" " * (size - len(text)))
 
 
 def write_text_atomic(path: str | Path, text: str) -> Path:

@@ -43,3 +43,28 @@ def test_remove_stale_temps_removes_only_the_targets_temp_files(tmp_path):
     assert not any(p.exists() for p in ours) and all(p.exists() for p in others)
     (tmp_path / ".m.step-3.st.k.tmp").write_bytes(b"")
     assert [p.name for p in remove_stale_temps(tmp_path, "m.step-*.st")] == [".m.step-3.st.k.tmp"]
+
+
+_SAVE = ("import sys, torch; from cape.atomic import save_safetensors_atomic; "
+         "save_safetensors_atomic({'b': torch.arange(6.0), 'a': torch.ones(2, 3)}, sys.argv[1], "
+         "{f'key{i}': str(i) * i for i in range(12)})")
+
+
+def test_the_same_tensors_and_metadata_give_the_same_bytes_in_every_process(tmp_path):
+    import json
+    import struct
+    import subprocess
+    import sys
+
+    from safetensors import safe_open
+
+    paths = [tmp_path / f"{i}.safetensors" for i in range(3)]
+    for path in paths:  # separate processes: safetensors' own metadata order changes with the process
+        subprocess.run([sys.executable, "-c", _SAVE, str(path)], check=True)
+    assert len({p.read_bytes() for p in paths}) == 1
+    raw = paths[0].read_bytes()
+    header = json.loads(raw[8:8 + struct.unpack("<Q", raw[:8])[0]])
+    assert list(header["__metadata__"]) == sorted(header["__metadata__"])
+    with safe_open(str(paths[0]), "pt") as f:
+        assert f.metadata() == {f"key{i}": str(i) * i for i in range(12)}
+        assert f.get_tensor("a").tolist() == [[1.0] * 3] * 2
