@@ -121,12 +121,42 @@ def test_invalid_observations_name_the_field(server, pusht_frames, obs, field):
     assert error["code"] in ("invalid_request", "invalid_image", "invalid_shape", "limit_exceeded")
 
 
-def test_a_100_mb_message_is_closed_with_1009_and_the_server_serves_on(server, pusht_frames):
+def _announce_frame(live, length: int) -> bytes:
+    """A raw websocket that announces a binary frame of `length` bytes and sends none of them: what the server
+    answers (it must refuse by the announced length, before any payload is read)."""
+    import base64
+    import os
+    import socket
+    import struct
+
+    host, port = live.url.removeprefix("http://").split(":")
+    sock = socket.create_connection((host, int(port)), timeout=30)
+    key = base64.b64encode(os.urandom(16)).decode()
+    sock.sendall(f"GET /v1/openpi HTTP/1.1\r\nHost: {host}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                 f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n".encode())
+    data = b""
+    while b"\r\n\r\n" not in data:
+        data += sock.recv(65536)
+    assert data.startswith(b"HTTP/1.1 101"), data[:80]
+    sock.sendall(b"\x82\xff" + struct.pack(">Q", length) + b"\0\0\0\0" + b"\0" * 1024)  # masked, mask 0
+    reply = data.split(b"\r\n\r\n", 1)[1]
+    while True:
+        chunk = sock.recv(65536)
+        if not chunk:
+            break
+        reply += chunk
+    sock.close()
+    return reply
+
+
+def test_a_100_mb_message_is_refused_with_1009_and_the_server_serves_on(server, pusht_frames):
+    reply = _announce_frame(server, 100 * 1024 * 1024)
+    close = reply[reply.rfind(b"\x88"):]  # after the metadata frame: the close frame, code first
+    assert close[:1] == b"\x88" and int.from_bytes(close[2:4], "big") == 1009, reply[-40:]
     policy = WebsocketClientPolicy(host=ws_url(server))
-    with pytest.raises(ConnectionClosed) as info:
+    with pytest.raises(ConnectionClosed):  # openpi-client sending it all: refused too (reset, or the 1009 close)
         policy.infer({"image": np.zeros((100 * 1024 * 1024,), np.uint8), "goal": pusht_frames[1]})
-        policy._ws.recv()  # the close may arrive after the send completed
-    assert info.value.rcvd is not None and info.value.rcvd.code == 1009
+        policy._ws.recv()
     again = WebsocketClientPolicy(host=ws_url(server))
     assert again.infer({"image": pusht_frames[0], "goal": pusht_frames[1], **CEM})["actions"].shape == (3, 2)
 
