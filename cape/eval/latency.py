@@ -13,6 +13,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from cape_client.gif import add_frame
 from cape_client.mpc import PlanLatency, play_chunks
 
 from cape.envs import Env, Policy
@@ -30,12 +31,12 @@ def play_episode(env: Env, ep: GoalEpisode, policy: Policy, max_steps: int, late
     frames. Only a policy that takes a prefix (`RecedingCEM`) can play an overlapping latency."""
     now = {"state": env.set_state(ep.start), "frame": env.render()}
     policy.reset(ep)
-    _record(frames, now["frame"], ep)
+    add_frame(frames, now["frame"], ep.goal_frame)
 
     def step(action: np.ndarray) -> bool:
         now["state"] = env.step(action)
         now["frame"] = env.render()
-        _record(frames, now["frame"], ep)
+        add_frame(frames, now["frame"], ep.goal_frame)
         return bool(env.reached(now["state"], ep.goal))
 
     def act(t: int, prefix: np.ndarray | None) -> np.ndarray:
@@ -56,7 +57,3 @@ def run_delayed_episode(env: Env, ep: GoalEpisode, policy: RecedingCEM, max_step
     plans, ms = policy.cost()
     return reached, steps, plans, ms, env.goal_errors(state, ep.goal)
 
-
-def _record(frames: list[np.ndarray] | None, frame: np.ndarray, ep: GoalEpisode) -> None:
-    if frames is not None:
-        frames.append(np.concatenate([frame, ep.goal_frame], axis=1))

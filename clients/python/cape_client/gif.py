@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-__all__ = ["save_gif"]
+__all__ = ["add_frame", "save_gif"]
 
 
 def save_gif(path: Path, frames: list[np.ndarray], scale: int = 2, ms: int = 300) -> Path:
@@ -18,3 +18,9 @@ def save_gif(path: Path, frames: list[np.ndarray], scale: int = 2, ms: int = 300
     path.parent.mkdir(parents=True, exist_ok=True)
     images[0].save(path, save_all=True, append_images=images[1:], duration=ms, loop=0)
     return path
+
+
+def add_frame(frames: list[np.ndarray] | None, frame: np.ndarray, goal: np.ndarray) -> None:
+    """Append the GIF frame `frame | goal` (side by side) to `frames`; None: no GIF is being recorded."""
+    if frames is not None:
+        frames.append(np.concatenate([frame, goal], axis=1))

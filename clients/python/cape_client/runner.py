@@ -25,7 +25,7 @@ from pydantic import BaseModel, Field, ValidationError
 
 from cape_client.client import CapeClient
 from cape_client.errors import CapeClientError
-from cape_client.gif import save_gif
+from cape_client.gif import add_frame, save_gif
 from cape_client.images import image_bytes
 from cape_client.mpc import (
     Pad,
@@ -248,11 +248,11 @@ def run_episode(world: World[Any], ep: EpisodeRecord, policy: Policy, max_steps:
     goal = world.goal_frame(ep)
     now: dict[str, Any] = dict(zip(("frame", "done"), world.start(ep), strict=True))
     policy.reset(goal, ep.index)
-    _record(frames, now["frame"], goal)
+    add_frame(frames, now["frame"], goal)
 
     def step(action: np.ndarray) -> bool:
         now["frame"], now["done"] = world.step(action)
-        _record(frames, now["frame"], goal)
+        add_frame(frames, now["frame"], goal)
         return bool(now["done"])
 
     delay = latency or Delay(PlanLatency(), 0)
@@ -267,11 +267,6 @@ class Delay:
 
     latency: PlanLatency
     action_dim: int
-
-
-def _record(frames: list[np.ndarray] | None, frame: np.ndarray, goal: np.ndarray) -> None:
-    if frames is not None:
-        frames.append(np.concatenate([frame, goal], axis=1))
 
 
 def play(world: World[Any], policy: Policy, data: EpisodesFileLike, max_steps: int,
