@@ -48,14 +48,15 @@ def test_freed_buffers_are_reused_without_page_faults() -> None:
     applied, tuned = _faults("tuned")
     _, default = _faults("default")
     assert applied
-    # measured: ~12 000 faults by default (freed activations trimmed and faulted back in), 0 tuned; the
-    # kernel's own reclaim (DAMON runs on these VMs) once added ~1 700 to a tuned run: the best of three
+    # measured: ~5 000-12 000 faults by default (freed activations trimmed and faulted back in), 0 tuned; the
+    # kernel's own reclaim (DAMON runs on these VMs) has added ~750-1 700 to a tuned run: the best of three,
+    # against a quarter of the default (without the tuning they are equal)
     for _ in range(2):
-        if tuned < default / 10:
+        if tuned < default / 4:
             break
         tuned = min(tuned, _faults("tuned")[1])
     assert default > 2_000
-    assert tuned < default / 10
+    assert tuned < default / 4
 
 
 @pytest.mark.parametrize(("name", "value"), [("MALLOC_TRIM_THRESHOLD_", "0"), ("CAPE_MALLOC", "system")])
