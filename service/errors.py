@@ -127,7 +127,13 @@ def validation_api_error(errors: Sequence[Any]) -> ApiError:
 
 
 async def _cape_input_error(request: Request, exc: CapeInputError) -> JSONResponse:
-    return error_response(request, 422, "invalid_request", str(exc), exc.field)
+    error = input_api_error(exc)
+    return error_response(request, error.status_code, error.code, error.message, error.field)
+
+
+def input_api_error(exc: CapeInputError) -> ApiError:
+    """A library's input error (a bad shape, a value out of range) as the client's 422, naming its field."""
+    return ApiError(422, "invalid_request", str(exc), exc.field)
 
 
 def install(app: FastAPI) -> None:

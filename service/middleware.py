@@ -64,11 +64,17 @@ class RequestContext:
         model = scope.get("state", {}).get("model", "")  # set once a /v1 route knows which model answers
         record_request(self.metrics, endpoint, method, status, model, seconds)
         if self.enabled:
-            client = scope.get("client") or ("", 0)
-            access_log.info(json.dumps({"event": "access", "request_id": rid, "method": method,
-                                        "path": scope.get("path"), "endpoint": endpoint, "status": status,
-                                        "duration_ms": round(1000 * seconds, 2), "client": client[0],
-                                        **({"model": model} if model else {})}))
+            log_access(scope, method, endpoint, status, model, seconds, rid)
+
+
+def log_access(scope: Scope, method: str, endpoint: str, status: int, model: str, seconds: float,
+               request_id: str | None = None) -> None:
+    """One JSON access-log line: an HTTP request, or an openpi message (method "WS")."""
+    client = scope.get("client") or ("", 0)
+    access_log.info(json.dumps({"event": "access", **({"request_id": request_id} if request_id else {}),
+                                "method": method, "path": scope.get("path"), "endpoint": endpoint, "status": status,
+                                "duration_ms": round(1000 * seconds, 2), "client": client[0],
+                                **({"model": model} if model else {})}))
 
 
 class BodyLimit:

@@ -108,10 +108,10 @@ def prefix_of(rows: Any, cfg: CapeConfig, room: int, bounds: BoundsTuple | None)
         raise ApiError(422, "limit_exceeded", f"prefix has {len(prefix)} actions, but only {room} fit before the "
                        "plan: prefix + horizon must stay within the model's horizon in the cost space (fix: a "
                        "shorter prefix or horizon; /v1/info `space_horizons`)", "prefix")
-    low, high = bounds or ((), ())
-    if bounds is not None and ((prefix < np.asarray(low)) | (prefix > np.asarray(high))).any():
-        raise ApiError(422, "invalid_request", f"prefix has actions outside the bounds low={list(low)} "
-                       f"high={list(high)} (fix: send the actions the robot will execute, within them)", "prefix")
+    if bounds is not None and ((prefix < np.asarray(bounds[0])) | (prefix > np.asarray(bounds[1]))).any():
+        raise ApiError(422, "invalid_request", f"prefix has actions outside the bounds low={list(bounds[0])} "
+                       f"high={list(bounds[1])} (fix: send the actions the robot will execute, within them)",
+                       "prefix")
     return prefix
 
 

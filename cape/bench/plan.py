@@ -96,24 +96,26 @@ def count_flops(fn: Callable[[], object]) -> int:
 
 def matmul_gflops(model: CapeModel, rows: int, repeats: int) -> float:
     """Rate of (rows, d) @ (d, 4d) — the MLP's shape, the model's largest matrix product — in GFLOP/s."""
-    d, dev = model.config.d_model, model.action_mean.device
-    dtype = model.dtype
-    g = torch.Generator().manual_seed(0)
-    a = torch.randn(rows, d, generator=g).to(dev, dtype)
-    b = torch.randn(d, model.config.mlp_ratio * d, generator=g).to(dev, dtype)
-    ms = median_ms(lambda: a @ b, max(repeats, 10) * 4, warmup=3)
-    return 2 * rows * d * b.shape[1] / (ms * 1e6)
+    d = model.config.d_model
+    return _product_gflops((rows, d, model.config.mlp_ratio * d), model.dtype, model.action_mean.device,
+                           max(repeats, 10) * 4, warmup=3)
 
 
 def square_matmul_gflops(dtype: torch.dtype, device: torch.device, repeats: int) -> float:
     """Rate of a plain square `a @ b` in GFLOP/s, the faster of `SQUARE_SIZES`: a floor that owes nothing to
     the model's shapes (the `x floor` column's matmul is the model's own MLP shape)."""
-    g, rates = torch.Generator().manual_seed(0), []
-    for n in SQUARE_SIZES:
-        a, b = (torch.randn(n, n, generator=g).to(device, dtype) for _ in range(2))
-        ms = median_ms(lambda a=a, b=b: a @ b, max(repeats, 3), warmup=2)
-        rates.append(2 * n**3 / (ms * 1e6))
-    return max(rates)
+    return max(_product_gflops((n, n, n), dtype, device, max(repeats, 3), warmup=2) for n in SQUARE_SIZES)
+
+
+def _product_gflops(shape: tuple[int, int, int], dtype: torch.dtype, device: torch.device, repeats: int,
+                    warmup: int) -> float:
+    """GFLOP/s of (m, k) @ (k, n) for shape (m, k, n), random operands, the median of `repeats` runs."""
+    m, k, n = shape
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(m, k, generator=g).to(device, dtype)
+    b = torch.randn(k, n, generator=g).to(device, dtype)
+    ms = median_ms(lambda: a @ b, repeats, warmup=warmup)
+    return 2 * m * k * n / (ms * 1e6)
 
 
 # --- a noisy neighbour ---------------------------------------------------------------------------------

@@ -10,6 +10,7 @@ objects move beyond the success test's tolerance between start and goal (`Env.ob
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -71,8 +72,8 @@ PLANNER_SEED = "SeedSequence([seed, episode index, model step]).generate_state(1
 def planning_defaults(spec: EnvSpec) -> dict[str, Any]:
     """The schedule `cape eval mpc` plays this environment with when its flags are left out (EnvSpec.planning),
     so a runner plays the same by default; unset entries: the server's."""
-    chosen = {"horizon": spec.planning.horizon, "execute": spec.planning.execute, "shrink": spec.planning.shrink,
-              "space": spec.planning.space}
+    chosen = dataclasses.asdict(spec.planning)
+    del chosen["goal_steps"]  # the protocol's own field
     return {k: v for k, v in chosen.items() if v is not None}
 
 

@@ -332,11 +332,11 @@ class Trainer:
     def _latent_prediction(self, state: torch.Tensor, z: torch.Tensor,
                            offsets: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         """state (2B, d), z (2B, H, d), offsets (2, B) -> the weighted prediction + SIGReg loss, and its logs."""
-        cfg = self.cfg
-        predicted, target = prediction_pairs(state.float(), z.float(), offsets)
+        cfg, state = self.cfg, state.float()
+        predicted, target = prediction_pairs(state, z.float(), offsets)
         mse = ((predicted - target) ** 2).mean()
         generator = torch.Generator().manual_seed(cfg.seed * 1_000_003 + self.step)  # resumes draw alike
-        reg = sigreg(state.float(), cfg.sigreg_directions, generator)
+        reg = sigreg(state, cfg.sigreg_directions, generator)
         logs = {"predict_loss": mse.item(), "sigreg": reg.item()}
         return cfg.predict_weight * mse + cfg.sigreg_weight * reg, logs
 

@@ -27,10 +27,11 @@ from starlette.websockets import WebSocketDisconnect
 from cape.errors import CapeInputError
 from service.auth import require_api_key
 from service.bridge import engine_of, job_result, queue_job, require_ready, settings_of, worker_of
-from service.errors import ApiError, error_body, error_response
+from service.engine import Engine
+from service.errors import ApiError, error_body, error_response, input_api_error
 from service.jobs import PlanJob
 from service.metrics import record_request
-from service.middleware import access_log
+from service.middleware import log_access
 from service.openpi import answer_message, observation, pack, unpack
 from service.routers.info import model_card
 
@@ -41,31 +42,32 @@ ENDPOINT = "/v1/openpi"
 
 @router.websocket(ENDPOINT)
 async def openpi(ws: WebSocket) -> None:
+    model = ws.query_params.get("model")
     try:
-        model = _handshake(ws)
+        engine = _handshake(ws, model)
     except ApiError as exc:
-        _record(ws, "", exc.status_code, 0.0)
+        _record(ws, exc.status_code, 0.0)
         await ws.send_denial_response(error_response(None, exc.status_code, exc.code, exc.message, exc.field,
                                                      exc.headers))
         return
     async with _connection(ws):
         await ws.accept()
-        await ws.send_bytes(pack(model_card(ws, engine_of(ws, model)).model_dump()))
+        await ws.send_bytes(pack(model_card(ws, engine).model_dump()))
         while (message := await _receive(ws)) is not None:
             await _answer(ws, message, model)
 
 
-def _handshake(ws: WebSocket) -> str | None:
-    """The connection's model (`?model=`, None: the default), once the key, readiness and room are checked."""
+def _handshake(ws: WebSocket, model: str | None) -> Engine:
+    """The engine of the connection's model (`?model=`, None: the default; 404 now, not on the first message),
+    once the key, readiness and room are checked."""
     require_api_key(ws)
     require_ready(ws)
-    model = ws.query_params.get("model")
-    engine_of(ws, model)  # 404 unknown_model now, not on the first message
+    engine = engine_of(ws, model)
     limit = settings_of(ws).max_websockets
     if getattr(ws.app.state, "websockets", 0) >= limit:
         raise ApiError(503, "too_many_connections", f"the server holds max_websockets={limit} websockets; retry "
                        "shortly", None, {"Retry-After": "1"})
-    return model
+    return engine
 
 
 @asynccontextmanager
@@ -97,17 +99,17 @@ async def _receive(ws: WebSocket) -> dict[str, Any] | None:
 async def _answer(ws: WebSocket, message: dict[str, Any], model: str | None) -> None:
     """One observation -> one plan (a binary frame) or one error (a text frame); metered like a request."""
     t0, status = time.perf_counter(), 500
-    served = model or worker_of(ws).names[0]
     try:
         reply = await _plan(ws, message, model, t0)
         status = 200
-    except ApiError as exc:
-        status, reply = exc.status_code, _error_text(exc.code, exc.message, exc.field)
+    except (ApiError, CapeInputError) as exc:  # CapeInputError: from the build, or the worker's plan
+        error = exc if isinstance(exc, ApiError) else input_api_error(exc)
+        status, reply = error.status_code, _error_text(error.code, error.message, error.field)
     except Exception:  # answered as a plain 500; the connection and the server keep serving
         log.exception("unhandled error in an openpi message", extra={"path": ENDPOINT})
         reply = _error_text("internal", "internal server error (logged)", None)
     finally:
-        _record(ws, served, status, time.perf_counter() - t0)
+        _record(ws, status, time.perf_counter() - t0)
     await (ws.send_bytes(reply) if isinstance(reply, bytes) else ws.send_text(reply))
 
 
@@ -126,10 +128,7 @@ async def _plan(ws: WebSocket, message: dict[str, Any], model: str | None, t0: f
 def _job(ws: WebSocket, raw: bytes, model: str | None) -> tuple[str, PlanJob]:
     req = observation(unpack(raw), model)
     engine = engine_of(ws, req.model)
-    try:
-        return engine.name, PlanJob.build(req, engine.model.config, settings_of(ws))
-    except CapeInputError as exc:
-        raise ApiError(422, "invalid_request", str(exc), exc.field) from exc
+    return engine.name, PlanJob.build(req, engine.model.config, settings_of(ws))
 
 
 def _error_text(code: str, message: str, field: str | None) -> str:
@@ -137,10 +136,10 @@ def _error_text(code: str, message: str, field: str | None) -> str:
     return json.dumps(error_body(code, message, field).model_dump())
 
 
-def _record(ws: WebSocket, model: str, status: int, seconds: float) -> None:
-    """A handshake refusal or a message, in the request metrics and the access log (method "WS")."""
+def _record(ws: WebSocket, status: int, seconds: float) -> None:
+    """A handshake refusal or a message, in the request metrics and the access log (method "WS"), labelled with
+    the model that answered (recorded by `engine_of`, as for HTTP requests)."""
+    model = ws.scope.get("state", {}).get("model", "")
     record_request(worker_of(ws).metrics, ENDPOINT, "WS", status, model, seconds)
     if settings_of(ws).access_log:
-        line = {"event": "access", "method": "WS", "path": ENDPOINT, "endpoint": ENDPOINT, "status": status,
-                "duration_ms": round(1000 * seconds, 2), "client": ws.client.host if ws.client else ""}
-        access_log.info(json.dumps({**line, **({"model": model} if model else {})}))
+        log_access(ws.scope, "WS", ENDPOINT, status, model, seconds)

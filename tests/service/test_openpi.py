@@ -214,3 +214,23 @@ def test_16_websocket_and_16_http_robots_are_batched_together(make_server, pusht
     metrics = live.client.get("/metrics").text
     assert 'cape_requests_total{endpoint="/v1/openpi",method="WS",model="default",status="200"} 16.0' in metrics
     assert "cape_websockets 16.0" in metrics
+
+
+def test_a_prefix_outside_the_models_action_range_is_a_422_frame_as_over_http(tmp_path, pusht_frames, b64):
+    from cape.contract import ActionContract
+    from tests.service.conftest import server_settings
+    from tests.support.live import LiveServer, tiny_checkpoint_at
+
+    contract = ActionContract(units="px", relative=True, hold_steps=5, fps=2.0, low=(-10.0, -10.0),
+                              high=(10.0, 10.0))
+    live = LiveServer(server_settings(tiny_checkpoint_at(tmp_path / "c.safetensors", contract))).start()
+    try:  # no `bounds` in the request: the planner checks the prefix against the model's recorded range
+        http = live.client.post("/v1/plan", json={"image": b64[0], "goal": b64[1], "prefix": [[1e3, 0.0]], **CEM})
+        assert http.status_code == 422 and http.json()["error"]["field"] == "prefix", http.text
+        with pytest.raises(RuntimeError) as info:
+            WebsocketClientPolicy(host=ws_url(live)).infer({"image": pusht_frames[0], "goal": pusht_frames[1],
+                                                            "prefix": np.array([[1e3, 0.0]]), **CEM})
+        error = _error(info.value)
+        assert (error["code"], error["field"]) == (http.json()["error"]["code"], "prefix"), error
+    finally:
+        live.stop()
