@@ -3,12 +3,12 @@
 from pathlib import Path
 
 from cape.allocator import keep_freed_memory
-from cape.checkpoint import load_checkpoint, save_checkpoint
+from cape.checkpoint import ASSETS, load_checkpoint, save_checkpoint
 from cape.config import CapeConfig
 from cape.model import CapeModel, Context
 
 # The bundled demo checkpoint (trained on generated PushT data; see docs/training.md).
-DEMO_CHECKPOINT = Path(__file__).resolve().parent / "assets" / "demo.safetensors"
+DEMO_CHECKPOINT = ASSETS / "demo.safetensors"
 # The bundled arm model (Meta-World reach/push, 4-D end-effector actions; docs/arm.md, docs/training.md).
 ARM_CHECKPOINT = DEMO_CHECKPOINT.with_name("arm_demo.safetensors")
 # The models a server serves when neither CAPE_CHECKPOINT nor CAPE_CHECKPOINTS is set (scripts/serve, the

@@ -13,8 +13,11 @@ import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import torch
+from cape_client.mpc import nan_to_none
 from safetensors.torch import save_file
 
 
@@ -49,6 +52,23 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
     with _replacing(Path(path)) as tmp:
         tmp.write_text(text, encoding="utf-8")
     return Path(path)
+
+
+def write_json(path: Path | None, data: dict[str, Any]) -> None:
+    """`data` as a results JSON at `path` (None: nothing), atomically; a symlink at `path` is replaced, not
+    written through. NaN (e.g. a success rate over an empty subset) is not JSON: it is written as null."""
+    if path is None:
+        return
+    write_text_atomic(path, json.dumps(nan_to_none(data), indent=2, default=_jsonable, allow_nan=False) + "\n")
+    print(f"wrote {path}")
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
 def remove_stale_temps(folder: str | Path, target: str) -> list[Path]:

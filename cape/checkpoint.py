@@ -22,6 +22,10 @@ from cape.config import CapeConfig
 from cape.contract import ActionContract
 from cape.errors import CheckpointError
 from cape.model import CapeModel
+from cape.threads import ThreadSetting, install
+
+# where the bundled models live (cape.BUNDLED_MODELS): a missing one there means a broken install
+ASSETS = Path(__file__).resolve().parent / "assets"
 
 FORMAT = "cape-checkpoint"
 FORMAT_VERSION = 1
@@ -84,6 +88,17 @@ def load_checkpoint(path: str | Path, *, device: str | torch.device = "cpu",
     model.checkpoint_info = CheckpointInfo(path, file_sha256(path), int(meta["format_version"]),
                                            json.loads(meta.get("metadata", "{}")))
     return model.to(device).eval()
+
+
+def load_model(path: Path, threads: ThreadSetting | None = None, bf16: bool = False) -> CapeModel:
+    """A checkpoint to plan with, as `cape plan`, `cape eval` and `cape bench` load it: torch's threads set
+    first (`threads`), the model in eval mode, its weights cast to bf16 with `bf16`."""
+    install(threads)
+    if not path.is_file() and path.resolve().parent == ASSETS:
+        raise CheckpointError(f"the bundled checkpoint {path} is missing: reinstall cape, or train a model "
+                              "(docs/training.md) and pass --checkpoint")
+    model = load_checkpoint(path).eval()
+    return model.cast(torch.bfloat16) if bf16 else model
 
 
 def read_checkpoint_header(path: str | Path) -> dict[str, str]:

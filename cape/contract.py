@@ -30,6 +30,8 @@ class ActionContract:
     low: tuple[float, ...]  # (A,) raw-unit lower bounds: the default CEM bounds
     high: tuple[float, ...]  # (A,)
     frame_size: tuple[int, int] | None = None  # (H, W) of the training frames, before the model's resize
+    # the registered environment (`cape data ENV`) the training data came from; None: imported or unknown data
+    env: str | None = None
 
     def __post_init__(self) -> None:
         if self.hold_steps < 1 or not (math.isfinite(self.fps) and self.fps > 0):
@@ -45,7 +47,7 @@ class ActionContract:
         return cls(units=str(data["units"]), relative=data.get("relative"), hold_steps=int(data["hold_steps"]),
                    fps=float(data["fps"]), low=tuple(float(x) for x in data["low"]),
                    high=tuple(float(x) for x in data["high"]),
-                   frame_size=tuple(int(x) for x in size) if size is not None else None)
+                   frame_size=tuple(int(x) for x in size) if size is not None else None, env=data.get("env"))
 
 
 def dataset_contract(ds: Dataset) -> ActionContract:

@@ -1,9 +1,10 @@
 """Low-dimensional state as regression targets: the one rule that turns a dataset's `state` column into features.
 
 An angle is not a number a regression can fit (−π and π are the same pose), so every state dimension whose
-name contains "angle" becomes two features, sin and cos; every other dimension is kept as it is. A dataset
-generator may register derived features on top (`DERIVED`, keyed by the dataset's `info["generator"]`):
-PushT adds the T's keypoints, which carry its angle as positions — what a conv encoder reads best. The
+name contains "angle" becomes two features, sin and cos; every other dimension is kept as it is. An
+environment may register derived features on top (`register_derived`, keyed by the dataset's
+`info["generator"]`): PushT's package adds the T's keypoints (cape/envs/pusht/features.py), which carry its
+angle as positions — what a conv encoder reads best. The
 feature names are written into the model's config (`CapeConfig.state_features`), so a checkpoint says what
 its state head predicts.
 
@@ -15,17 +16,35 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from cape.errors import CapeInputError
-from cape.sim import pusht
+from cape.plugins import discover_environments
 
-# generator -> (the state names it writes, derived feature names, (N, S) raw state -> (N, k) features)
-DERIVED: dict[str, tuple[tuple[str, ...], tuple[str, ...], Callable[[np.ndarray], np.ndarray]]] = {
-    pusht.GENERATOR: (pusht.STATE_NAMES, pusht.KEYPOINT_NAMES, pusht.keypoint_features),
-}
+Derive = Callable[[np.ndarray], np.ndarray]  # (N, S) raw state -> (N, k) derived features
+
+
+@dataclass(frozen=True)
+class Derived:
+    """Features a generator's data adds to its state's own, computed from the state layout `layout`."""
+
+    layout: tuple[str, ...]  # the state names they are computed from (a dataset of another layout gets none)
+    names: tuple[str, ...]  # the k feature names
+    derive: Derive
+
+
+_DERIVED: dict[str, Derived] = {}  # dataset generator -> its derived features
+
+
+def register_derived(generator: str, derived: Derived) -> None:
+    """Make `derived` the extra state features of `generator`'s datasets (an environment package does this)."""
+    known = _DERIVED.get(generator)
+    if known is not None and known != derived:
+        raise ValueError(f"derived features of {generator!r} are registered already ({known.names})")
+    _DERIVED[generator] = derived
 
 
 # The pusher's features, weighed up in the state cost so that they count as much as the block's (which
@@ -79,10 +98,11 @@ def state_features(state: np.ndarray, state_names: Sequence[str], generator: str
 
 def _derived(state_names: Sequence[str], generator: str | None) -> tuple[tuple[str, ...], Callable]:
     """The generator's derived features, when its dataset has the state layout they are computed from."""
-    layout, names, fn = DERIVED.get(generator or "", ((), (), None))
-    if tuple(state_names) != layout:
+    discover_environments()
+    derived = _DERIVED.get(generator or "")
+    if derived is None or tuple(state_names) != derived.layout:
         return (), lambda s: s[:, :0]
-    return names, fn
+    return derived.names, derived.derive
 
 
 def state_from_features(features: torch.Tensor, feature_names: Sequence[str],

@@ -22,7 +22,8 @@ COPY pyproject.toml README.md ./
 COPY cape ./cape
 COPY service ./service
 COPY clients/python ./clients/python
-# The project itself (cape_client, from clients/python, included): its dependency versions are pinned in
+COPY sims ./sims
+# The project itself (cape_client and cape_sims included): its dependency versions are pinned in
 # pyproject.toml.
 # hadolint ignore=DL3013
 RUN pip install ".[serve]" \

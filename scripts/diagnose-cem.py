@@ -14,13 +14,13 @@ import argparse
 
 import numpy as np
 import torch
+from cape_sims.pusht import GENERATOR, STATE_NAMES, PushTSim, PushTState
 
 from cape import load_checkpoint
 from cape.envs.pusht import PushT, goal_distance
 from cape.eval.episodes import GoalEpisode, make_episodes
 from cape.model import CapeModel
 from cape.plan.cem import DEFAULTS, Bounds, CEMConfig, goal_tokens, plan, space_distance
-from cape.sim.pusht import GENERATOR, STATE_NAMES, PushTSim, PushTState
 from cape.state import state_features
 
 

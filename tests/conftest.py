@@ -9,6 +9,9 @@ import sys
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
+# MuJoCo picks its GL backend once, on import: a test that imports metaworld (`importorskip`) before the
+# simulator wrapper would get GLFW, which needs a display. cape_sims.metaworld sets headless EGL first.
+import cape_sims.metaworld  # noqa: F401
 
 # Let a bare `pytest` (not only `python -m pytest`) import the in-tree packages.
 _ROOT = str(Path(__file__).resolve().parents[1])

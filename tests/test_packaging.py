@@ -1,5 +1,6 @@
 """pyproject.toml: `pip install '.[serve]'` alone is a working server, so the `cape` distribution carries the
-client package (`cape_client`, from clients/python) that the server imports, with that package's dependencies.
+client package (`cape_client`, from clients/python) that the server imports, and the simulator wrappers
+(`cape_sims`, from sims) that its environments step, with those packages' dependencies.
 
 The wheel is built from a copy of the sources (pip would leave build/ in the tree), offline: no index, the
 build backend of this environment.
@@ -18,7 +19,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SOURCES = ("pyproject.toml", "README.md", "cape", "service", "clients/python")
+SOURCES = ("pyproject.toml", "README.md", "cape", "service", "clients/python", "sims")
 
 
 def _names(requirements: list[str]) -> set[str]:
@@ -26,12 +27,15 @@ def _names(requirements: list[str]) -> set[str]:
     return {re.split(r"[\s;\[<>=!~@]", r, maxsplit=1)[0].lower() for r in requirements}
 
 
-def test_cape_depends_on_what_its_client_package_needs():
+@pytest.mark.parametrize("folder", ["clients/python", "sims"])
+def test_cape_depends_on_what_its_carried_packages_need(folder: str):
     cape = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
-    client = tomllib.loads((ROOT / "clients/python/pyproject.toml").read_text())["project"]
-    assert _names(client["dependencies"]) <= _names(cape["dependencies"])
+    carried = tomllib.loads((ROOT / folder / "pyproject.toml").read_text())["project"]
+    assert _names(carried["dependencies"]) <= _names(cape["dependencies"])
     extras = [r for reqs in cape["optional-dependencies"].values() for r in reqs]
-    assert "cape-client" not in _names(cape["dependencies"]) | _names(extras)  # not on an index: carried instead
+    assert carried["name"] not in _names(cape["dependencies"]) | _names(extras)  # not on an index: carried instead
+    for reqs in carried.get("optional-dependencies", {}).values():  # the simulators: the same pins as cape's extras
+        assert set(reqs) <= set(extras), reqs
 
 
 @pytest.mark.integration
@@ -51,6 +55,7 @@ def test_the_wheel_holds_the_server_and_the_client_package(tmp_path: Path):
     [wheel] = (tmp_path / "dist").glob("cape-*.whl")
     files = set(zipfile.ZipFile(wheel).namelist())
     for path in ("cape_client/wire.py", "cape_client/client.py", "service/app.py", "service/routers/plan.py",
-                 "cape/assets/demo.safetensors"):
+                 "cape/assets/demo.safetensors", "cape_sims/pusht.py", "cape_sims/metaworld.py",
+                 "cape/envs/pusht/env.py"):
         assert path in files, path
-    assert not any(f.startswith(("tests/", "clients/")) for f in files)
+    assert not any(f.startswith(("tests/", "clients/", "sims/")) for f in files)

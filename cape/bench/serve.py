@@ -87,7 +87,7 @@ def _checkpoint(args: argparse.Namespace, tmp: Path) -> Path:
 def _frames(size: int) -> tuple[np.ndarray, np.ndarray]:
     """A real PushT frame and a goal a few pushes later; random pixels when gym-pusht is not installed."""
     try:
-        from cape.sim.pusht import PushTSim
+        from cape_sims.pusht import PushTSim
     except ImportError:
         rng = np.random.default_rng(0)
         return tuple(rng.integers(0, 255, (2, size, size, 3), dtype=np.uint8))  # type: ignore[return-value]

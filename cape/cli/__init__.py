@@ -40,10 +40,8 @@ def needed_extras(args: argparse.Namespace) -> tuple[str, ...]:
     path = command_path(args)
     reads_file = path in GENERATES_UNLESS_DATA and getattr(args, "data", None) is not None
     env = getattr(args, "env", None) if not reads_file else None
-    extras = COMMAND_EXTRAS.get(path, ()) + (registered(env).extras if env else ())
-    if getattr(args, "hard_negatives", False):  # cape train --hard-negatives renders PushT frames
-        return (*extras, "sim")
-    return extras
+    # (`cape train --hard-negatives` renders with the data's simulator: a missing one is named by `missing_extra`)
+    return COMMAND_EXTRAS.get(path, ()) + (registered(env).extras if env else ())
 
 
 def main(argv: list[str] | None = None) -> int:

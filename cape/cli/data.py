@@ -6,11 +6,9 @@ import argparse
 import sys
 from dataclasses import fields
 
-from cape.data.generate import GeneratorConfig
 from cape.data.lerobot import ACTION_KINDS, DEFAULT_STATE_KEY
-from cape.envs import env_names, registered
+from cape.envs import env_names, env_tasks, recording, registered
 from cape.envs.base import STATE_VIEWS
-from cape.envs.metaworld import TASK_ENVS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -18,7 +16,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     dsub = p.add_subparsers(dest="data_command", required=True, metavar="SOURCE")
     for name in env_names():
         _register_env(dsub, name)
-    _register_task_alias(dsub)
+    for family, tasks in env_tasks().items():
+        _register_family(dsub, family, tasks)
     le = dsub.add_parser("lerobot", help="import a local LeRobot v3 dataset folder")
     le.add_argument("root", help="dataset folder holding meta/info.json")
     le.add_argument("--out", required=True)
@@ -38,7 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _register_env(dsub: argparse._SubParsersAction, name: str, help_: str | None = None) -> argparse.ArgumentParser:
-    d = GeneratorConfig()
+    d = recording.GeneratorConfig()
     g = dsub.add_parser(name, help=help_ or registered(name).summary)
     g.add_argument("--episodes", type=int, default=d.episodes)
     g.add_argument("--seed", type=int, default=d.seed)
@@ -56,25 +55,23 @@ def _register_env(dsub: argparse._SubParsersAction, name: str, help_: str | None
 
 
 class _TaskEnv(argparse.Action):
-    """`cape data metaworld --task push-v3`: the environment of the task (`TASK_ENVS`)."""
+    """`cape data metaworld --task push-v3`: the environment registered for the family's task."""
 
     def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: object,
                  option_string: str | None = None) -> None:
-        namespace.env = TASK_ENVS[str(values)]
+        namespace.env = env_tasks()[parser.prog.split()[-1]][str(values)]  # prog: "cape data FAMILY"
 
 
-def _register_task_alias(dsub: argparse._SubParsersAction) -> None:
-    """The issue's spelling of the Meta-World environments: one command, the task as an option."""
-    g = _register_env(dsub, "metaworld", f"generate Meta-World trajectories (--task: {', '.join(TASK_ENVS)})")
-    g.add_argument("--task", required=True, choices=list(TASK_ENVS), action=_TaskEnv)
+def _register_family(dsub: argparse._SubParsersAction, family: str, tasks: dict[str, str]) -> None:
+    """One command for a family of environments (`cape data metaworld`), the task as an option."""
+    g = _register_env(dsub, family, f"generate {family} trajectories (--task: {', '.join(tasks)})")
+    g.add_argument("--task", required=True, choices=list(tasks), action=_TaskEnv)
     g.set_defaults(env=None)
 
 
 def _generate(args: argparse.Namespace) -> int:
-    from cape.data import generate
-
-    cfg = GeneratorConfig(**{f.name: getattr(args, f.name) for f in fields(GeneratorConfig)})
-    stats = generate.generate_dataset(args.env, cfg, args.out)
+    cfg = recording.GeneratorConfig(**{f.name: getattr(args, f.name) for f in fields(recording.GeneratorConfig)})
+    stats = recording.generate_dataset(args.env, cfg, args.out)
     print(f"wrote {args.out}: {stats['episodes']} episodes, {stats['frames']} frames; "
           f"block moves in {100 * stats['block_moving_share']:.1f} % of steps")
     return 0

@@ -11,11 +11,12 @@ from typing import Any
 
 import numpy as np
 
+from cape.atomic import write_json
+from cape.checkpoint import load_model
 from cape.cli.common import add_common_args, held_out
-from cape.eval.actions import Score, draw_pairs, pair_bounds, plan_pairs, score
-from cape.eval.sources import action_units, load_model, write_json
+from cape.eval.actions import Score, action_scale, draw_pairs, pair_bounds, plan_pairs, score
+from cape.eval.sources import action_units
 from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS, CEMConfig, model_default_space
-from cape.sim.pusht import ACTION_UNITS, WORKSPACE
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,7 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=int, default=20, help="model steps per generated episode")
     p.add_argument("--position-dims", type=int, default=3, help="the first this-many dims are positions")
     p.add_argument("--scale", type=float, default=None,
-                   help="divisor to normalised units (default: 512 for PushT px, else 1)")
+                   help="divisor to normalised units (default: the environment's, PushT 512 px; else 1)")
     p.add_argument("--cost", choices=list(COST_MODES), default=DEFAULTS.cost,
                    help="CEM cost on the last predicted step (paper) or the mean over all steps")
     p.add_argument("--space", choices=list(COST_SPACES), default=None,
@@ -45,9 +46,9 @@ def run(args: argparse.Namespace) -> int:
     source, episodes = held_out(args, model, args.steps)
     pairs = draw_pairs(source, episodes, args.horizon, args.pairs, args.seed)
     units = action_units(source)
-    scale = args.scale or (WORKSPACE if units == ACTION_UNITS else 1.0)
+    scale = args.scale or action_scale(units)
     dims = min(args.position_dims, model.config.action_dim)
-    planned = plan_pairs(model, pairs, _config(args), pair_bounds(model, source, units), args.seed)
+    planned = plan_pairs(model, pairs, _config(args), pair_bounds(source, units), args.seed)
     truth = np.stack([p.actions for p in pairs])
     scores = {"cape": score(planned, truth, dims, scale),
               "zero_action": score(np.zeros_like(truth), truth, dims, scale)}

@@ -14,10 +14,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from cape.atomic import write_json
 from cape.cli.common import DEFAULT_SEED
 from cape.envs import env_names
 from cape.eval.episodes import export
-from cape.eval.sources import write_json
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -14,6 +14,8 @@ from typing import Any
 import numpy as np
 from cape_client.gif import save_gif
 
+from cape.atomic import write_json
+from cape.checkpoint import load_model
 from cape.cli.common import add_common_args
 from cape.envs import Env, get_env
 from cape.envs.base import EnvSpec, GoalEpisode
@@ -30,7 +32,7 @@ from cape.eval.mpc import (
 )
 from cape.eval.policies import CapeMPC, MPCOptions, OracleMPC, spec_bounds
 from cape.eval.ranking import rank_costs
-from cape.eval.sources import env_for, load_model, write_json
+from cape.eval.sources import env_for
 from cape.plan.cem import COST_MODES, COST_SPACES, model_default_space, model_spaces
 
 

@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import argparse
 
+from cape.atomic import write_json
+from cape.checkpoint import load_model
 from cape.cli.common import add_common_args, held_out
 from cape.eval.probe import SITES, run_probe
-from cape.eval.sources import EpisodeList, load_model, write_json
+from cape.eval.sources import EpisodeList
 from cape.state import dataset_state_names
 
 PROBE_STEPS = 40  # model steps per generated episode, as the training data

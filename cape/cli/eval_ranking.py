@@ -13,10 +13,12 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from cape.atomic import write_json
+from cape.checkpoint import load_model
 from cape.cli.common import add_common_args
 from cape.eval.episodes import GOAL_STEPS, make_episodes
 from cape.eval.ranking import CostRanking, rank_costs
-from cape.eval.sources import env_for, load_model, write_json
+from cape.eval.sources import env_for
 from cape.plan.cem import COST_MODES, COST_SPACES, DEFAULTS, model_default_space
 
 

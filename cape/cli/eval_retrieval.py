@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from cape.atomic import write_json
+from cape.checkpoint import load_model
 from cape.cli.common import add_common_args, held_out
 from cape.eval.retrieval import (
     RetrievalHits,
@@ -24,7 +26,6 @@ from cape.eval.retrieval import (
     save_retrieval_png,
     top_matches,
 )
-from cape.eval.sources import load_model, write_json
 from cape.model import CapeModel
 
 KS = (1, 5, 10)

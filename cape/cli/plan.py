@@ -20,9 +20,10 @@ import torch
 from cape_client.wire import PlanResponse
 
 from cape import DEMO_CHECKPOINT
+from cape.atomic import write_json
+from cape.checkpoint import load_model
 from cape.dtype import DEFAULT_DTYPE, DTYPE_REQUESTS, DtypeChoice, choose_dtype
 from cape.errors import CapeInputError
-from cape.eval.sources import load_model, write_json
 from cape.images import read_frame
 from cape.model import CapeModel
 from cape.plan.cem import (

@@ -10,7 +10,7 @@ scores where it ends.
 How f sees a state is its *frame*, registered by name (`register_frame`; the frame of a dataset is the one
 registered for its generator, else `residual`): what f is given, how its output updates the state, and the
 distance to a goal. `residual` fits any data: the state (angles as sin/cos) and the action in, the change of
-each dimension out. PushT's (cape/dynamics/pusht.py) works in the block's own frame, so a push learnt at one
+each dimension out. PushT's (cape/envs/pusht/dynamics.py) works in the block's own frame, so a push learnt at one
 pose is known at every other, and measures the distance with the success test's terms.
 
     >>> import torch
@@ -30,7 +30,7 @@ import torch
 from torch import nn
 
 from cape.errors import CapeInputError
-from cape.plugins import import_modules
+from cape.plugins import discover_environments
 from cape.state import is_angle
 
 __all__ = ["MAX_ROLLOUT", "DynamicsFrame", "Residual", "StateDynamics", "frame_for", "frame_names", "get_frame",
@@ -115,24 +115,19 @@ def register_frame(name: str, factory: FrameFactory, generator: str | None = Non
         _GENERATOR_FRAMES[generator] = name
 
 
-def _discover() -> None:
-    """Import this package's modules (cape/dynamics/pusht.py, ...): each registers its frames."""
-    import_modules(__name__, __path__)
-
-
 def frame_names() -> list[str]:
-    _discover()
+    discover_environments()
     return sorted(_FRAMES)
 
 
 def frame_for(generator: str | None) -> str:
     """The frame a dataset from `generator` is fitted in: its registered one, else `residual`."""
-    _discover()
+    discover_environments()
     return _GENERATOR_FRAMES.get(generator or "", "residual")
 
 
 def get_frame(name: str, state_names: tuple[str, ...], action_dim: int) -> DynamicsFrame:
-    _discover()
+    discover_environments()
     if name not in _FRAMES:
         raise CapeInputError(f"unknown dynamics frame {name!r}: known are {frame_names()}", "dynamics")
     return _FRAMES[name](state_names, action_dim)

@@ -1,11 +1,13 @@
 """Environments as plug-ins: the `Env` protocol (cape/envs/base.py) and the registry of environments.
 
-A module of this package that calls `register_env(name, factory)` at import is found without a list
-elsewhere: the first lookup imports every module here. An environment defined elsewhere (a test, a user's
-package) registers the same way before the command runs. `cape data ENV`, `cape eval mpc --env ENV` and
+Each environment is one package here (cape/envs/<name>/: the env, its scripted data policy, dynamics frame,
+derived state features, anything of its own) that registers its parts at import, found without a list
+elsewhere: the first lookup imports every package here (`cape.plugins.discover_environments`). An
+environment defined elsewhere (a test, a user's package, or an entry point of the `cape.envs` group)
+registers the same way. `cape data ENV`, `cape eval mpc --env ENV` and
 `cape eval ranking --env ENV` take their choices from `env_names()`.
 
-    register_env("pusht", PushT)          # cape/envs/pusht.py
+    register_env("pusht", PushT)          # cape/envs/pusht/env.py
     env = get_env("pusht")(image_size=96)  # factory(image_size, hold_steps=None) -> Env
 """
 
@@ -16,10 +18,11 @@ from dataclasses import dataclass
 
 from cape.envs.base import Baseline, DoNothing, Env, EnvSpec, EnvState, Policy, RunnerExport, Trajectory
 from cape.errors import CapeInputError
-from cape.plugins import import_modules
+from cape.plugins import discover_environments
 
 __all__ = ["Baseline", "DoNothing", "Env", "EnvFactory", "EnvSpec", "EnvState", "Policy", "Registered", "RunnerExport",
-           "Trajectory", "env_names", "get_env", "register_env", "registered"]
+           "Trajectory", "env_names", "env_of_generator", "env_tasks", "get_env", "register_env", "registered",
+           "spec_of_units"]
 
 EnvFactory = Callable[..., Env]  # (image_size: int, hold_steps: int | None = None) -> Env
 
@@ -30,28 +33,30 @@ class Registered:
     summary: str  # the one-line help of `cape data NAME`
     extras: tuple[str, ...]  # the `cape[...]` extras its simulator needs (checked before a command starts)
     bundled_model: str = ""  # the `cape.BUNDLED_MODELS` entry trained on it: `--env NAME`'s default checkpoint
+    # (family, task): also `cape data FAMILY --task TASK` (Meta-World's ("metaworld", "push-v3")); "" none
+    task: tuple[str, str] | None = None
 
 
 _REGISTRY: dict[str, Registered] = {}
-_NOT_ENVS = frozenset({"base"})  # modules of this package that define no environment
-_discovered = False
 
 
 def register_env(name: str, factory: EnvFactory, summary: str = "", extras: tuple[str, ...] = (),
-                 bundled_model: str = "") -> None:
+                 bundled_model: str = "", task: tuple[str, str] | None = None) -> None:
     """Make `factory` the environment `name` (`--env name`, `cape data name`); `bundled_model`: the bundled
-    model trained on it (the default `--checkpoint` of `cape eval ... --env name`)."""
+    model trained on it (the default `--checkpoint` of `cape eval ... --env name`); `task`: (family, task), the
+    spelling `cape data family --task task` of the same environment."""
     if not name.replace("-", "_").isidentifier() or name != name.lower():
         raise ValueError(f"environment name {name!r}: must be a lower-case identifier, hyphens allowed (it is a "
                          "command-line choice)")
     known = _REGISTRY.get(name)
     if known is not None and known.factory is not factory:
         raise ValueError(f"environment {name!r} is already registered ({known.factory!r}): pick another name")
-    _REGISTRY[name] = Registered(factory, summary or f"generate {name} trajectories", tuple(extras), bundled_model)
+    _REGISTRY[name] = Registered(factory, summary or f"generate {name} trajectories", tuple(extras), bundled_model,
+                                 task)
 
 
 def registered(name: str) -> Registered:
-    _discover()
+    discover_environments()
     if name not in _REGISTRY:
         raise CapeInputError(f"unknown environment {name!r}: known are {env_names()} (register one with "
                              "cape.envs.register_env)", "env")
@@ -63,15 +68,30 @@ def get_env(name: str) -> EnvFactory:
     return registered(name).factory
 
 
+def spec_of_units(units: str) -> EnvSpec | None:
+    """The spec of the registered environment whose actions are in `units` (a dataset's recorded contract)."""
+    discover_environments()
+    specs = [getattr(entry.factory, "spec", None) for entry in _REGISTRY.values()]
+    return next((s for s in specs if s is not None and s.action_units == units), None)
+
+
+def env_of_generator(generator: str | None) -> str | None:
+    """The registered environment whose datasets record `generator` (the first by name), else None."""
+    discover_environments()
+    return next((name for name, entry in sorted(_REGISTRY.items())
+                 if getattr(getattr(entry.factory, "spec", None), "generator", None) == generator), None)
+
+
+def env_tasks() -> dict[str, dict[str, str]]:
+    """family -> {task: environment name}, of the environments registered with a `task`."""
+    discover_environments()
+    out: dict[str, dict[str, str]] = {}
+    for name, entry in sorted(_REGISTRY.items()):
+        if entry.task is not None:
+            out.setdefault(entry.task[0], {})[entry.task[1]] = name
+    return out
+
+
 def env_names() -> list[str]:
-    _discover()
+    discover_environments()
     return sorted(_REGISTRY)
-
-
-def _discover() -> None:
-    """Import the built-in environment modules once: each registers itself."""
-    global _discovered
-    if _discovered:
-        return
-    _discovered = True
-    import_modules(__name__, __path__, _NOT_ENVS)

@@ -92,7 +92,7 @@ class EnvSpec:
     """The facts of an environment that do not depend on an instance (frame size, hold steps)."""
 
     title: str  # how reports name it
-    generator: str  # the `generator` its datasets record in their metadata (keys cape.state.DERIVED)
+    generator: str  # the `generator` its datasets record in their metadata (keys cape.state.register_derived)
     state_names: tuple[str, ...]
     action_names: tuple[str, ...]
     action_units: str
@@ -107,6 +107,8 @@ class EnvSpec:
     # `cape data ENV --state agent` writes only these columns
     agent_state: tuple[str, ...] = ()
     planning: PlanningDefaults = PlanningDefaults()
+    # the divisor of `cape eval actions`' normalised L1 (JEPA-WM's Action Score; PushT: its 512 px workspace)
+    action_scale: float = 1.0
 
     def __post_init__(self) -> None:
         dims = {len(self.action_names), len(self.action_low), len(self.action_high)}

@@ -22,12 +22,11 @@ import numpy as np
 import torch
 
 from cape.data.format import Dataset
-from cape.data.pusht import MAX_MOVE
+from cape.envs import spec_of_units
 from cape.eval.policies import spec_bounds
 from cape.eval.sources import EpisodeList
 from cape.model import CapeModel
 from cape.plan.cem import Bounds, CEMConfig, plan_images
-from cape.sim.pusht import ACTION_UNITS
 
 
 @dataclass(frozen=True)
@@ -79,9 +78,14 @@ def score(planned: np.ndarray, truth: np.ndarray, dims: int, scale: float) -> Sc
     return Score(err, norm, max(0.0, 800.0 * (0.1 - norm)), net)
 
 
-def pair_bounds(model: CapeModel, source: Dataset | EpisodeList, units: str) -> Bounds | None:
-    """Generated episodes: their environment's action range (as `cape eval mpc`); a file of PushT moves: the
-    generator's action scale; other data gets no bounds."""
-    if isinstance(source, EpisodeList):
-        return spec_bounds(source.spec)
-    return Bounds.symmetric(MAX_MOVE, model.config.action_dim) if units == ACTION_UNITS else None
+def pair_bounds(source: Dataset | EpisodeList, units: str) -> Bounds | None:
+    """Generated episodes: their environment's action range (as `cape eval mpc`); a file whose actions are
+    in a registered environment's units: that environment's range; other data gets no bounds."""
+    spec = source.spec if isinstance(source, EpisodeList) else spec_of_units(units)
+    return spec_bounds(spec) if spec is not None else None
+
+
+def action_scale(units: str) -> float:
+    """The divisor to normalised units: the registered environment's (`EnvSpec.action_scale`), else 1."""
+    spec = spec_of_units(units)
+    return spec.action_scale if spec is not None else 1.0

@@ -2,7 +2,7 @@
 
 Each returns the next actions to execute (k, A) in the environment's units, from the current frame and model
 step t. The oracle sees the true state through the environment it is given; CAPE sees pixels only. The
-scripted baselines are the environment's own (`Env.baselines`, e.g. cape/envs/pusht.py).
+scripted baselines are the environment's own (`Env.baselines`, e.g. cape/envs/pusht/env.py).
 
 - `CapeMPC`: CEM on CAPE's predictions, receding horizon (plan H, execute m, replan), warm starts.
 - `OracleMPC`: the same CEM schedule with the real simulator as its world model and the success test's

@@ -113,7 +113,7 @@ def run_probe(model: CapeModel, episode: Callable[[int], Episode], episodes: Seq
               state_names: Sequence[str], horizon: int | None = None, sites: Sequence[str] = SITES,
               generator: str | None = None) -> ProbeResult:
     """Probe `episodes` (first half trains the ridge, second half tests it) at every site; `generator`
-    adds its derived features (cape.state.DERIVED)."""
+    adds its derived features (cape.state.register_derived)."""
     h = horizon or model.config.horizon
     half = max(1, len(episodes) // 2)
     rows: dict[str, dict[str, list[np.ndarray]]] = {s: {"xtr": [], "ytr": [], "xte": [], "yte": []} for s in sites}

@@ -6,34 +6,13 @@ named), so any seed is a fresh test set (the demo model trains on `cape data pus
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
 
-import numpy as np
-import torch
-from cape_client.mpc import nan_to_none
-
-from cape import DEMO_CHECKPOINT
-from cape.atomic import write_text_atomic
-from cape.checkpoint import load_checkpoint
 from cape.data.format import Dataset, Episode
-from cape.envs import Env, EnvSpec, Trajectory, get_env, registered
+from cape.envs import Env, EnvSpec, Trajectory, env_of_generator, get_env, registered
 from cape.envs.base import episode_seeds
-from cape.errors import CapeInputError, CheckpointError
+from cape.errors import CapeInputError
 from cape.model import CapeModel
-from cape.threads import ThreadSetting, install
-
-
-def load_model(path: Path, threads: ThreadSetting | None = None, bf16: bool = False) -> CapeModel:
-    """The checkpoint in eval mode (weights cast to bf16 with `bf16`); a missing bundled demo gets a hint."""
-    install(threads)
-    if not path.is_file() and path == DEMO_CHECKPOINT:
-        raise CheckpointError(f"the bundled demo checkpoint {path} is missing: reinstall cape, or train a model "
-                              "(docs/training.md) and pass --checkpoint")
-    model = load_checkpoint(path).eval()
-    return model.cast(torch.bfloat16) if bf16 else model
 
 
 def data_image_size(model: CapeModel, requested: int | None) -> int:
@@ -53,18 +32,28 @@ def env_for(model: CapeModel, env_name: str, image_size: int | None = None) -> E
 
 
 def check_fits(model: CapeModel, spec: EnvSpec, env_name: str) -> None:
-    """A model whose actions are not the environment's is refused in one line naming the model to use."""
+    """A model whose actions are not the environment's (their count, or the units its contract records) is
+    refused in one line naming the environment it was trained on and the model to use."""
+    contract = model.action_contract
     names, wanted = model.config.action_names, spec.action_names
-    if len(names) == len(wanted):
+    if len(names) == len(wanted) and (contract is None or contract.units == spec.action_units):
         return
-    info = getattr(model, "checkpoint_info", None)
-    trained = (info.metadata.get("data_info", {}) if info is not None else {}).get("generator")
+    trained = trained_env(model)
     bundled = registered(env_name).bundled_model
     fix = (f"leave --checkpoint out for the bundled `{bundled}` model" if bundled
            else f"train one on `cape data {env_name}` data")
     raise CapeInputError(f"the checkpoint plans {len(names)}-dim actions ({', '.join(names)})"
-                         f"{f', trained on {trained} data' if trained else ''}; {spec.title} takes {len(wanted)} "
-                         f"({', '.join(wanted)}): {fix}", "checkpoint")
+                         f"{f', trained on {trained}' if trained else ''}; {spec.title} takes {len(wanted)} "
+                         f"({', '.join(wanted)}) in {spec.action_units!r}: {fix}", "checkpoint")
+
+
+def trained_env(model: CapeModel) -> str | None:
+    """The environment a model's data came from: its contract's, or (a checkpoint from before the contract
+    recorded it) the one its data's generator belongs to."""
+    if model.action_contract is not None and model.action_contract.env:
+        return model.action_contract.env
+    info = getattr(model, "checkpoint_info", None)
+    return env_of_generator((info.metadata.get("data_info", {}) if info is not None else {}).get("generator"))
 
 
 @dataclass
@@ -91,20 +80,3 @@ def generate_episodes(seed: int, episodes: int, steps: int, image_size: int, env
 
 def action_units(source: Dataset | EpisodeList) -> str:
     return source.meta.action_units if isinstance(source, Dataset) else source.spec.action_units
-
-
-def write_json(path: Path | None, data: dict[str, Any]) -> None:
-    """`data` as JSON at `path`, atomically (a symlink at `path` is replaced, not written through)."""
-    if path is None:
-        return
-    # NaN (e.g. a success rate over an empty subset) is not JSON: it is written as null.
-    write_text_atomic(path, json.dumps(nan_to_none(data), indent=2, default=_jsonable, allow_nan=False) + "\n")
-    print(f"wrote {path}")
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")

@@ -19,7 +19,7 @@ class BranchInputs:
     lengths: torch.Tensor  # (2, B) int64: actions in each branch (0 = empty-action state)
     swapped: torch.Tensor  # (2, B, H, A) another same-group sample's actions at the same offsets
     swap_valid: torch.Tensor  # (2, B) bool
-    # (B, h, w, 3) uint8: each target frame re-rendered with its block perturbed (cape/train/hard_negatives.py)
+    # (B, h, w, 3) uint8: each target frame re-rendered with its block perturbed (cape/envs/pusht/hard_negatives.py)
     hard: torch.Tensor | None = None
 
 

@@ -21,7 +21,7 @@ class StateTargets:
 
     def __init__(self, ds: Dataset, train_episodes: tuple[int, ...], derived: bool = True,
                  motion_weight: float = 0.0) -> None:
-        """derived: also the generator's derived features (cape.state.DERIVED; PushT: the T's keypoints);
+        """derived: also the generator's derived features (cape.state.register_derived; PushT: the T's keypoints);
         motion_weight: see `TrainConfig.state_motion_weight`."""
         if ds.state is None:
             raise CapeInputError(f"{ds.path}: --state-weight needs a dataset with a `state` column; regenerate "

@@ -13,7 +13,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -23,10 +23,12 @@ import torch.nn.functional as F
 from cape.atomic import remove_stale_temps
 from cape.checkpoint import load_checkpoint
 from cape.config import CapeConfig
-from cape.contract import dataset_contract
+from cape.contract import ActionContract, dataset_contract
 from cape.data.format import Dataset, open_dataset
+from cape.data.negatives import hard_negatives_for
 from cape.data.sampler import GroupSampler, SamplerConfig
 from cape.data.split import Split, action_stats, split_episodes
+from cape.envs import env_of_generator
 from cape.errors import CapeInputError
 from cape.eval.retrieval import retrieval_eval
 from cape.loss import LossConfig, goal_convergent_loss
@@ -35,7 +37,6 @@ from cape.progress import progress_bar
 from cape.train.fine_tune import stats_warning, with_heads
 from cape.train.forward import BranchForward, BranchInputs, branch_inputs
 from cape.train.frame_targets import FrameTargets
-from cape.train.hard_negatives import PushTHardNegatives
 from cape.train.latent_prediction import prediction_pairs, sigreg
 from cape.train.run_folder import CURVE_FILE, LOG_FILE, MODEL_FILE, trim_log
 from cape.train.start import fit_config_to_data, head_changes, resolve_start, robot_state_note
@@ -67,7 +68,9 @@ class TrainConfig:
     # Weight of the auxiliary state regression (cape/train/state_targets.py); 0 = the paper's objective.
     state_weight: float = 0.0
     state_derived: bool = True  # also regress the generator's derived state features (PushT: T keypoints)
-    hard_negatives: bool = False  # PushT: target frames re-rendered with the block perturbed, as negatives
+    # target frames re-rendered with the objects perturbed, as negatives (the data's environment renders them:
+    # cape.data.negatives; PushT's turn or move the block)
+    hard_negatives: bool = False
     # Weight of the frame reconstruction (cape/train/frame_targets.py): pixels only; needs a model with a frame
     # decoder (`recon_size`, added to an --init checkpoint that has none); 0 = none.
     recon_weight: float = 0.0
@@ -142,6 +145,11 @@ def resize_frames(frames: torch.Tensor, size: int) -> torch.Tensor:
     return x.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1)
 
 
+def data_contract(ds: Dataset) -> ActionContract:
+    """The dataset's action contract, naming the registered environment its generator belongs to."""
+    return replace(dataset_contract(ds), env=env_of_generator(ds.meta.info.get("generator")))
+
+
 class Trainer:
     """Owns the model, optimizer, sampler and files of one training run."""
 
@@ -159,7 +167,7 @@ class Trainer:
         self.notes = [f"start: {self.start.reason}"]  # printed once the run is set up (a failure prints its error)
         self._load_data(data)
         self.model = self._build_model(model_cfg, pretrained)
-        self.model.set_action_contract(dataset_contract(self.ds))  # fine-tuned: the new data's contract
+        self.model.set_action_contract(data_contract(self.ds))  # fine-tuned: the new data's contract
         self._build_training()
         self.metadata = {"data": str(data), "data_info": self.ds.meta.info, "train": asdict(cfg),
                          **(metadata or {}), "preset": self.model.config.name}  # fine-tuned: the checkpoint's
@@ -181,7 +189,7 @@ class Trainer:
         """Frames, sampler, loss and optimizer for the built model; a resumed run's optimizer state and step."""
         cfg, model_cfg = self.cfg, self.model.config  # a resumed or fine-tuned model brings its own config
         self.frames = FrameSource(self.model, self.ds)
-        self.hard = PushTHardNegatives(self.ds, cfg.seed) if cfg.hard_negatives else None
+        self.hard = hard_negatives_for(self.ds, cfg.seed) if cfg.hard_negatives else None
         self.frame_targets = self._frame_targets()
         if self.hard is not None and self.frames.features:
             raise CapeInputError("--hard-negatives renders new frames every step: use a trainable encoder (demo "

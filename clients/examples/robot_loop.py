@@ -50,7 +50,7 @@ class PushTCamera:
     """Real PushT frames from gym-pusht (needs `cape[sim]`): the pusher moves by the actions sent."""
 
     def __init__(self, size: int = 96) -> None:
-        from cape.sim.pusht import PushTSim  # lazy: only this option needs cape and the simulator
+        from cape_sims.pusht import PushTSim  # lazy: only this option needs cape and the simulator
 
         self.sim = PushTSim(image_size=size)
         self.sim.reset(np.random.default_rng(0))

@@ -1,12 +1,12 @@
-"""Play Meta-World reach/push closed loop through a running CAPE server, with only `cape_client` and Meta-World.
+"""Play Meta-World reach/push closed loop through a running CAPE server, with only cape_client, cape_sims, Meta-World.
 
-    pip install './clients/python[metaworld]'         # cape-client and metaworld 3.1.1: no torch, no cape
+    pip install ./clients/python './sims[metaworld]'  # cape-client, cape-sims and metaworld 3.1.1: no torch, no cape
     python clients/metaworld/run.py --url http://127.0.0.1:8000 --model arm --episodes 10 --gif episode.gif
     python clients/metaworld/run.py --episodes-file clients/metaworld/episodes_reach_seed1.json
 
 The model plans RELATIVE end-effector moves (dx, dy, dz) and a gripper effort, each in [-1, 1]. One model step
 holds the action for the contract's hold steps (5 Meta-World env steps: 62.5 ms, up to 5 cm per axis), and the
-frames come from the fixed camera the model was trained with: both are `cape_client.metaworld.MetaWorldSim`,
+frames come from the fixed camera the model was trained with: both are `cape_sims.metaworld.MetaWorldSim`,
 the very simulator wrapper `cape data` and `cape eval mpc` use, so the runner sees the training frames.
 
     sim = MetaWorldSim("push-v3", image_size=96, hold_steps=5)
@@ -29,8 +29,8 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from cape_client.metaworld import ACTION_NAMES, MetaWorldSim, MetaWorldState, StateRecord, within
 from cape_client.runner import Contract, EpisodeProtocol, EpisodeRecord, load_episodes, parse_args, run
+from cape_sims.metaworld import ACTION_NAMES, MetaWorldSim, MetaWorldState, StateRecord, within
 from pydantic import BaseModel, Field
 
 EPISODES_FILE = Path(__file__).with_name("episodes_push_seed1.json")

@@ -79,3 +79,37 @@ def test_cape_has_no_import_cycle() -> None:
     graph = {name: imported(name) for name in MODULES}
     assert "cape.eval.mpc" in graph and "cape.envs" in graph["cape.eval.mpc"]  # the graph is read
     assert find_cycle(graph) is None, " -> ".join(find_cycle(graph) or [])
+
+
+# The packages and top-level modules of `cape`, lowest first: a module imports only from its own layer or
+# the ones before it (docs/design.md §1). Environments sit above the model and below what runs them.
+LAYERS = (
+    {"errors", "atomic", "bounds", "device", "dtype", "extras", "images", "progress", "threads", "allocator",
+     "plugins", "config", "encoders", "heads", "loss"},
+    {"data", "contract", "state"},
+    {"dynamics"},
+    {"model"},
+    {"checkpoint", "cape"},  # "cape": the package's own __init__ (the bundled models, the public names)
+    {"plan"},
+    {"envs"},
+    {"eval"},
+    {"train"},  # validates with eval's retrieval metric
+    {"bench"},
+    {"cli"},
+)
+
+
+def layer_of(module: str) -> int:
+    """`cape.envs.pusht.env` -> the layer of `envs`."""
+    part = module.split(".")[1] if "." in module else "cape"
+    return next(i for i, names in enumerate(LAYERS) if part in names)
+
+
+def test_every_module_is_in_a_layer() -> None:
+    missing = sorted({m.split(".")[1] for m in MODULES if "." in m} - set().union(*LAYERS))
+    assert not missing, f"add {missing} to LAYERS (in the layer of what it imports, below what imports it)"
+
+
+def test_no_import_points_upward() -> None:
+    upward = [f"{a} -> {b}" for a in sorted(MODULES) for b in sorted(imported(a)) if layer_of(b) > layer_of(a)]
+    assert not upward, "imports from a higher layer: " + "; ".join(upward)

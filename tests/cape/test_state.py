@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from cape_sims.pusht import GENERATOR, STATE_NAMES
 
 from cape.errors import CapeInputError
-from cape.sim.pusht import GENERATOR, STATE_NAMES
 from cape.state import state_feature_names, state_features, state_from_features
 
 

@@ -38,7 +38,7 @@ def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="session")
 def frames() -> list[np.ndarray]:
     """Four real 96 px PushT frames: a reset, then the pusher moving (0 = start, the others goals)."""
-    from cape.sim.pusht import PushTSim
+    from cape_sims.pusht import PushTSim
 
     sim = PushTSim(image_size=96)
     sim.reset(np.random.default_rng(0))

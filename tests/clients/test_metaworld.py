@@ -20,15 +20,15 @@ import numpy as np
 import pytest
 from cape_client import CapeClient
 from cape_client import runner as loop
-from cape_client.metaworld import MetaWorldState, StateRecord
+from cape_sims.metaworld import MetaWorldState, StateRecord
 
 pytest.importorskip("metaworld")
 
+from cape.checkpoint import load_model
 from cape.envs.metaworld import SPECS, MetaWorldPush, MetaWorldReach
 from cape.eval.episodes import GoalEpisode, export, make_episodes
 from cape.eval.mpc import run_episode
 from cape.eval.policies import CapeMPC, MPCOptions, spec_bounds
-from cape.eval.sources import load_model
 from clients.metaworld import run as runner
 from tests.clients.test_pusht import ENV, NO_CAPE, SMALL, Recorder, as_runner
 from tests.support.live import IsolatedSettings, LiveServer, tiny_arm_checkpoint_at

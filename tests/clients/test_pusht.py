@@ -26,14 +26,14 @@ import numpy as np
 import pytest
 from cape_client import CapeClient
 from cape_client import runner as loop
+from cape_sims.pusht import PushTSim, PushTState, reached
 
+from cape.checkpoint import load_model
 from cape.envs.pusht import SPEC, PushT
 from cape.eval.episodes import GoalEpisode, export, make_episodes
 from cape.eval.mpc import run_episode
 from cape.eval.policies import CapeMPC, MPCOptions, spec_bounds
-from cape.eval.sources import load_model
 from cape.plan.cem import CEMConfig
-from cape.sim.pusht import PushTSim, PushTState, reached
 from clients.pusht import run as runner
 from tests.clients.conftest import server_settings
 from tests.support.live import LiveServer
@@ -125,7 +125,7 @@ def test_defaults_and_pusht_facts_equal_cape_eval_mpcs() -> None:
     from cape_client import InfoResponse
 
     from cape.config import CapeConfig
-    from cape.data.pusht import MAX_MOVE
+    from cape.envs.pusht.scripted import MAX_MOVE
     from service.settings import Settings
 
     s = Settings()  # a server's defaults, as its /v1/info reports them (service/routers/info.py) for a model

@@ -52,7 +52,7 @@ def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="session")
 def pusht_frames() -> list[np.ndarray]:
     """Ten real 96 px PushT frames: a reset, then the pusher moving (frame 0 = start, later ones = goals)."""
-    from cape.sim.pusht import PushTSim
+    from cape_sims.pusht import PushTSim
 
     sim = PushTSim(image_size=96)
     sim.reset(np.random.default_rng(0))

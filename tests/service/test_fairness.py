@@ -27,7 +27,8 @@ Answer = tuple[str, int, float]  # client, status, seconds
 
 
 def _frames() -> tuple[str, str]:
-    from cape.sim.pusht import PushTSim
+    from cape_sims.pusht import PushTSim
+
     from tests.support.pngs import encode_png, to_b64
 
     sim = PushTSim(image_size=96)

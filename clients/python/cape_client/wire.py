@@ -179,6 +179,8 @@ class ActionContract(_Response):
     high: list[float] | None = Field(None, description="per-dimension upper bound (raw units)")
     frame_size: list[int] | None = Field(None, description="(height, width) of the training frames before they "
                                                            "were resized to `image_size`")
+    env: str | None = Field(None, description="the CAPE environment the training data came from (`cape data ENV`, "
+                                              "e.g. 'pusht'); null for imported data")
 
 
 class PlanDefaults(_Response):

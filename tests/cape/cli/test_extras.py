@@ -112,11 +112,11 @@ def test_a_worker_error_maps_to_its_extra(monkeypatch, tmp_path: Path, capsys) -
     the command still ends in the one line."""
     pytest.importorskip("gym_pusht")  # the up-front check passes; the worker is what fails
     exc = pickle.loads(pickle.dumps(ModuleNotFoundError("No module named 'pymunk'", name="pymunk")))
-    monkeypatch.setattr("cape.data.generate.generate_dataset", raising(exc))
+    monkeypatch.setattr("cape.envs.recording.generate_dataset", raising(exc))
     assert main(["data", "pusht", "--out", str(tmp_path / "p.safetensors")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "needs the `sim` extra (module 'pymunk'" in err
     assert missing_extra(ModuleNotFoundError("No module named 'numpyy'", name="numpyy")) is None
-    monkeypatch.setattr("cape.data.generate.generate_dataset", raising(ModuleNotFoundError("numpyy", name="numpyy")))
+    monkeypatch.setattr("cape.envs.recording.generate_dataset", raising(ModuleNotFoundError("numpyy", name="numpyy")))
     with pytest.raises(ModuleNotFoundError, match="numpyy"):  # not an extra's module: a real bug, not hidden
         main(["data", "pusht", "--out", str(tmp_path / "p.safetensors")])

@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 import torch
+from cape_sims.pusht import GENERATOR, STATE_NAMES, PushTState
 
 from cape.dynamics import StateDynamics, frame_for, frame_names, get_frame, register_frame, wrap_angle
 from cape.envs.pusht import goal_distance
 from cape.errors import CapeInputError
-from cape.sim.pusht import GENERATOR, STATE_NAMES, PushTState
 
 PUSHT = get_frame("pusht", STATE_NAMES, 2)
 

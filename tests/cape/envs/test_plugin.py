@@ -1,5 +1,6 @@
-"""Environments are plug-ins: a toy environment defined only here goes through `cape data`, `cape train` and
-`cape eval mpc` with no change to the package, and the registry finds the built-in ones by itself."""
+"""Environments are plug-ins: a toy environment defined only here, with its own dynamics frame and derived
+state features, goes through `cape data`, `cape train`, `cape fit-dynamics` and `cape eval mpc` with no change
+to the package, and the registry finds the built-in ones (each a package under cape/envs) by itself."""
 
 from __future__ import annotations
 
@@ -10,11 +11,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import cape.dynamics
 import cape.envs
+import cape.state
+from cape import load_checkpoint
 from cape.cli import main
 from cape.data import open_dataset
+from cape.dynamics import Residual, register_frame
 from cape.envs import Baseline, DoNothing, Env, EnvSpec, Policy, Trajectory, env_names, get_env, register_env
 from cape.errors import CapeInputError
+from cape.state import Derived, register_derived
 
 BOX, RADIUS, MOVE = 100.0, 8.0, 15.0  # a 100 x 100 box; success within 8 units; moves of at most 15 per step
 POINT = EnvSpec(title="Point", generator="tests.point", state_names=("x", "y"), action_names=("dx", "dy"),
@@ -103,11 +109,25 @@ class StraightToGoal(Baseline):
         return self.env.straight_line(self.env.state(), self.ep.goal, 1)
 
 
+class PointFrame(Residual):
+    """The toy's own dynamics frame: the residual one under its own name, the default of its data."""
+
+
+def distance_to_centre(state: np.ndarray) -> np.ndarray:
+    """(N, 2) positions -> (N, 1): a derived state feature of the toy's data."""
+    return np.linalg.norm(state - BOX / 2, axis=1, keepdims=True)
+
+
 @pytest.fixture
 def point() -> Iterator[str]:
     register_env("point", PointMass, "generate point-mass trajectories (a test's toy)")
+    register_frame("point", PointFrame, generator=POINT.generator)
+    register_derived(POINT.generator, Derived(POINT.state_names, ("centre_distance",), distance_to_centre))
     yield "point"
-    cape.envs._REGISTRY.pop("point")  # other tests see only the package's environments
+    # other tests see only the package's environments
+    cape.envs._REGISTRY.pop("point")
+    cape.dynamics._FRAMES.pop("point"), cape.dynamics._GENERATOR_FRAMES.pop(POINT.generator)
+    cape.state._DERIVED.pop(POINT.generator)
 
 
 def test_builtin_environments_are_found_and_implement_the_protocol() -> None:
@@ -137,10 +157,17 @@ def test_data_train_and_eval_mpc_on_a_toy_environment(point: str, tmp_path: Path
 
     assert main(["train", "--preset", "tiny", "--data", str(data), "--out", str(run), "--steps", "3",
                  "--n-group", "2", "--group-size", "4", "--warmup", "1", "--val-every", "1000", "--ckpt-every",
-                 "1000", "--no-pretrained", "--threads", "1"]) == 0
-    assert (run / "model.safetensors").is_file()
+                 "1000", "--no-pretrained", "--threads", "1", "--state-weight", "1"]) == 0
+    trained = load_checkpoint(run / "model.safetensors")
+    assert trained.config.state_features == ("x", "y", "centre_distance")
+    assert trained.action_contract is not None and trained.action_contract.env == point  # it names its environment
+    fitted = tmp_path / "fitted.safetensors"  # a point's state is its own move: fitted all the same
+    assert main(["fit-dynamics", "--checkpoint", str(run / "model.safetensors"), "--data", str(data), "--out",
+                 str(fitted), "--steps", "5", "--batch", "8", "--horizon", "2", "--val-every", "5", "--threads", "1",
+                 "--allow-robot-state"]) == 0
+    assert load_checkpoint(fitted).config.dynamics_frame == "point"
 
-    assert main(["eval", "mpc", "--env", point, "--checkpoint", str(run / "model.safetensors"), "--episodes", "2",
+    assert main(["eval", "mpc", "--env", point, "--checkpoint", str(fitted), "--episodes", "2",
                  "--horizon", "4", "--samples", "16", "--elites", "4", "--iterations", "2", "--threads", "1",
                  "--oracle", "--oracle-samples", "16", "--oracle-iterations", "3", "--json", str(report)]) == 0
     out = json.loads(report.read_text())
@@ -148,4 +175,5 @@ def test_data_train_and_eval_mpc_on_a_toy_environment(point: str, tmp_path: Path
     assert out["baselines"]["replay"] == 100.0  # the recorded actions reach every goal: the protocol holds
     assert out["baselines"]["straight_to_goal"] == 100.0  # nothing is in the way of a point
     assert set(out["mcnemar_p"]) == {"straight_to_goal"} and out["protocol"]["stride"] == 1
+    assert out["options"]["space"] == "dynamics"  # planned with the toy's own frame
     assert set(out["per_episode"][0]["cape"]) == {"success", "steps", "plans", "plan_ms", "pos"}

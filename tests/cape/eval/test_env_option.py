@@ -10,7 +10,7 @@ import pytest
 
 from cape.cli import build_parser, main, needed_extras
 from cape.eval.actions import pair_bounds
-from cape.eval.sources import generate_episodes, load_model
+from cape.eval.sources import generate_episodes
 from tests.support.live import tiny_arm_checkpoint_at
 
 pytest.importorskip("metaworld")
@@ -33,7 +33,7 @@ def test_actions_plan_within_the_arms_range(arm: Path, capsys: pytest.CaptureFix
                  "8", "--elites", "2", "--iterations", "1", "--steps", "4"]) == 0
     assert "3 pairs" in capsys.readouterr().out
     source = generate_episodes(3, 1, 2, 16, "metaworld-reach")
-    bounds = pair_bounds(load_model(arm), source, source.spec.action_units)
+    bounds = pair_bounds(source, source.spec.action_units)
     assert bounds is not None and bounds.low.tolist() == [-1.0] * 4 and bounds.high.tolist() == [1.0] * 4
 
 
@@ -78,3 +78,13 @@ def test_a_checkpoint_of_another_action_space_is_refused_naming_the_model_to_use
     assert len(err) == 1 and "4-dim actions" in err[0] and "PushT takes 2" in err[0] and "`pusht` model" in err[0]
     assert main(["eval", "probe", "--checkpoint", str(arm), "--env", "pusht", "--episodes", "2"]) == 2
     assert "leave --checkpoint out" in capsys.readouterr().err
+
+
+def test_a_model_names_the_environment_it_was_trained_on() -> None:
+    from cape import ARM_CHECKPOINT, DEMO_CHECKPOINT
+    from cape.checkpoint import load_model
+    from cape.eval.sources import trained_env
+
+    # the bundled models predate the contract's `env`: their data's generator names it
+    assert (trained_env(load_model(DEMO_CHECKPOINT)), trained_env(load_model(ARM_CHECKPOINT))) == (
+        "pusht", "metaworld-push")

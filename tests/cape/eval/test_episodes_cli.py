@@ -7,11 +7,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cape_sims.pusht import PushTState
 
 from cape.cli import main
 from cape.envs.pusht import PushT, reset_to_state
 from cape.eval.episodes import make_episodes
-from cape.sim.pusht import PushTState
 
 
 def test_writes_the_episodes_cape_eval_mpc_plays(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

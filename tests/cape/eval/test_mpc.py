@@ -12,13 +12,14 @@ from PIL import Image
 
 pytest.importorskip("gym_pusht")
 
+from cape_sims.pusht import SUCCESS_ANGLE, SUCCESS_POS, PushTState
+
 from cape import load_checkpoint
 from cape.cli import main
 from cape.envs.pusht import PushT, goal_errors, is_block_moving
 from cape.eval.episodes import GOAL_STEPS, make_episodes
 from cape.eval.mpc import baselines
 from cape.eval.policies import CapeMPC, MPCOptions
-from cape.sim.pusht import SUCCESS_ANGLE, SUCCESS_POS, PushTState
 
 pytestmark = pytest.mark.integration
 

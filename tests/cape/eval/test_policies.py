@@ -10,13 +10,14 @@ import pytest
 
 pytest.importorskip("gym_pusht")
 
+from cape_sims.pusht import PushTState, reached
+
 from cape.cli import main
 from cape.envs.pusht import PrivilegedPusher, PushT, block_centre, goal_distance
 from cape.eval.episodes import make_episodes
 from cape.eval.mpc import evaluate
 from cape.eval.policies import MPCOptions, OracleMPC
 from cape.eval.stats import mcnemar_p
-from cape.sim.pusht import PushTState, reached
 
 pytestmark = pytest.mark.integration
 

@@ -7,11 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cape_sims.pusht import GENERATOR, STATE_NAMES
 
 from cape import load_checkpoint
 from cape.cli import main
+from cape.envs.pusht.features import keypoint_features
 from cape.eval.probe import SITES, ridge_r2, run_probe
-from cape.sim.pusht import GENERATOR, STATE_NAMES, keypoint_features
 from cape.state import state_feature_names, state_features
 
 

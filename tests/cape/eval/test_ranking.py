@@ -12,13 +12,14 @@ import torch
 
 pytest.importorskip("gym_pusht")
 
+from cape_sims.pusht import PushTState
+
 from cape import load_checkpoint
-from cape.data.pusht import MAX_MOVE
 from cape.envs.pusht import PushT, straight_line
+from cape.envs.pusht.scripted import MAX_MOVE
 from cape.eval.episodes import make_episodes
 from cape.eval.ranking import CostRanking, rank_costs
 from cape.plan.cem import CEMConfig, candidate_costs, goal_tokens
-from cape.sim.pusht import PushTState
 
 
 def test_straight_line_reaches_the_goal_pusher_in_clipped_moves() -> None:
@@ -68,7 +69,7 @@ def test_rank_costs_are_the_planners_costs(tiny_checkpoint: Path, cost: str) -> 
 
 @pytest.mark.integration
 def test_straight_reaches_is_the_simulators_verdict(tiny_checkpoint: Path) -> None:
-    from cape.sim.pusht import reached
+    from cape_sims.pusht import reached
 
     model = load_checkpoint(tiny_checkpoint)
     sim = PushT(image_size=32)

@@ -200,3 +200,9 @@ def test_torchrun_two_processes_on_cpu(dot_data: Path, tmp_path: Path) -> None:
     assert model.checkpoint_info.metadata["step"] == 3
     log = read_log(out)
     assert log[-1]["step"] == 3 and len(log) == 1  # only rank 0 logs
+
+
+def test_hard_negatives_need_data_an_environment_renders(dot_data: Path, tmp_path: Path) -> None:
+    cfg = TrainConfig(steps=1, n_group=2, group_size=4, hard_negatives=True)
+    with pytest.raises(CapeInputError, match=r"re-renders frames with a simulator.*cape\.data\.pusht"):
+        Trainer(CapeConfig.preset("tiny"), dot_data, tmp_path, cfg, pretrained=False)

@@ -13,12 +13,12 @@ import numpy as np
 WORKSPACE = 512.0
 ACTION_NAMES = ("dx", "dy")
 ACTION_UNITS = "px of the 512x512 PushT workspace (relative pusher target)"
-GENERATOR = "cape.data.pusht"  # the `generator` that PushT datasets record in their metadata
+# the `generator` that PushT datasets record in their metadata: a name in every dataset and checkpoint made
+# so far (once the module of the generator), so it stays as it is
+GENERATOR = "cape.data.pusht"
 STATE_NAMES = ("agent_x", "agent_y", "block_x", "block_y", "block_angle")  # PushTState.vector's order
-# gym-pusht's T in the block's own frame (px): the bar spans y 0-30, the stem y 30-120; its centre of mass,
-# and three keypoints that pin its pose (bar ends, stem tip) for state features that a conv net can learn.
+# gym-pusht's T in the block's own frame (px): the bar spans y 0-30, the stem y 30-120; its centre of mass.
 T_COM = (0.0, 45.0)
-T_KEYPOINTS = {"bar_left": (-60.0, 15.0), "bar_right": (60.0, 15.0), "stem_tip": (0.0, 120.0)}
 SUCCESS_POS = 20.0  # DINO-WM: |(agent xy, block xy) - goal| < 20
 SUCCESS_ANGLE = np.pi / 9
 
@@ -47,15 +47,6 @@ def block_points(block: np.ndarray, angle: np.ndarray, local: np.ndarray) -> np.
     c, s = np.cos(angle)[:, None], np.sin(angle)[:, None]
     x, y = local[None, :, 0], local[None, :, 1]
     return np.stack([block[:, None, 0] + c * x - s * y, block[:, None, 1] + s * x + c * y], axis=-1)
-
-
-def keypoint_features(state: np.ndarray) -> np.ndarray:
-    """state (N, 5) in `STATE_NAMES` order -> (N, 6): the T's keypoints x, y (`KEYPOINT_NAMES` order)."""
-    pts = block_points(state[:, 2:4], state[:, 4], np.asarray(list(T_KEYPOINTS.values())))
-    return pts.reshape(len(state), -1)
-
-
-KEYPOINT_NAMES = tuple(f"{k}_{axis}" for k in T_KEYPOINTS for axis in ("x", "y"))
 
 
 def angle_diff(a: float, b: float) -> float:

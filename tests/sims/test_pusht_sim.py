@@ -9,7 +9,7 @@ import pytest
 
 pytest.importorskip("gym_pusht")
 
-from cape.sim.pusht import PushTSim, PushTState, angle_diff, reached
+from cape_sims.pusht import PushTSim, PushTState, angle_diff, reached
 
 pytestmark = pytest.mark.integration
 

@@ -1,8 +1,8 @@
-"""PushT as a CAPE environment: gym-pusht (cape/sim/pusht.py) with DINO-WM's protocol and its baselines.
+"""PushT as a CAPE environment: gym-pusht (sims/cape_sims/pusht.py) with DINO-WM's protocol and its baselines.
 
 Model actions are relative pusher moves in px of the 512 x 512 workspace, each held for 5 simulator steps
 (10 Hz control: 2 model steps per second), within ±80 px per dimension (the data generator's range,
-cape/data/pusht.py). Success (DINO-WM's): the position error of agent and block together < 20 px and the
+cape/envs/pusht/scripted.py). Success (DINO-WM's): the position error of agent and block together < 20 px and the
 block's angle within pi/9. The "block-moving" episodes: the block moves > 20 px or turns > pi/9 from
 start to goal.
 
@@ -16,11 +16,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-
-from cape.data.pusht import MAX_MOVE, clipped_move, generate_episode
-from cape.envs import register_env
-from cape.envs.base import Baseline, DoNothing, EnvSpec, Policy, Trajectory
-from cape.sim.pusht import (
+from cape_sims.pusht import (
     ACTION_NAMES,
     ACTION_UNITS,
     GENERATOR,
@@ -28,12 +24,17 @@ from cape.sim.pusht import (
     SUCCESS_ANGLE,
     SUCCESS_POS,
     T_COM,
+    WORKSPACE,
     PushTSim,
     PushTState,
     angle_diff,
     block_points,
     reached,
 )
+
+from cape.envs import register_env
+from cape.envs.base import Baseline, DoNothing, EnvSpec, Policy, Trajectory
+from cape.envs.pusht.scripted import MAX_MOVE, clipped_move, generate_episode
 
 if TYPE_CHECKING:
     from cape.envs.base import GoalEpisode
@@ -49,7 +50,8 @@ SPEC = EnvSpec(title="PushT", generator=GENERATOR, state_names=STATE_NAMES, acti
                action_units=ACTION_UNITS, action_relative=True, action_low=(-MAX_MOVE,) * len(ACTION_NAMES),
                action_high=(MAX_MOVE,) * len(ACTION_NAMES), sim_hz=10.0, hold_steps=HOLD_STEPS,
                error_names=("agent_px", "block_px", "angle_rad"), headline_error="block_px",
-               agent_state=STATE_NAMES[:2])  # the pusher's xy: lerobot/pusht's observation.state
+               agent_state=STATE_NAMES[:2],  # the pusher's xy: lerobot/pusht's observation.state
+               action_scale=WORKSPACE)
 
 
 class PushT(PushTSim):
@@ -120,7 +122,7 @@ class PushT(PushTSim):
         error = float(np.abs(self.state().vector - np.asarray(state)).max())
         if error > RESET_TOLERANCE:
             raise RuntimeError(f"gym-pusht's reset_to_state {vector} lands {error:.3g} away from {state}: has its "
-                               "reset order changed? (see cape/envs/pusht.py)")
+                               "reset order changed? (see cape/envs/pusht/env.py)")
 
 
 def goal_errors(state: PushTState, goal: PushTState) -> dict[str, float]:

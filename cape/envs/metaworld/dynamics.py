@@ -16,10 +16,10 @@ its error plus `HAND_WEIGHT` x the hand's error / 5 cm (capped at `HAND_CAP`), w
 from __future__ import annotations
 
 import torch
-from cape_client.metaworld import ACTION_SCALE, STATE_NAMES
+from cape_sims.metaworld import ACTION_SCALE, STATE_NAMES
 
 from cape.dynamics import register_frame
-from cape.envs.metaworld import HAND_SHAPING, HOLD_STEPS, SPECS, SUCCESS_HAND, SUCCESS_OBJECT
+from cape.envs.metaworld.env import HAND_SHAPING, HOLD_STEPS, SPECS, SUCCESS_HAND, SUCCESS_OBJECT
 from cape.errors import CapeInputError
 
 __all__ = ["HAND_WEIGHT", "HandFrame"]

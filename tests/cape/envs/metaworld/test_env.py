@@ -6,13 +6,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import cape_client.metaworld  # noqa: F401  first: it picks headless EGL before mujoco is imported
+import cape_sims.metaworld  # noqa: F401  first: it picks headless EGL before mujoco is imported
 import numpy as np
 import pytest
 
 pytest.importorskip("metaworld")
 
-from cape_client.metaworld import STATE_NAMES
+from cape_sims.metaworld import STATE_NAMES
 
 from cape.cli import main
 from cape.data import open_dataset

@@ -9,10 +9,10 @@ target. The distance is the success test's terms: position error / 20 px + angle
 from __future__ import annotations
 
 import torch
+from cape_sims.pusht import GENERATOR, STATE_NAMES, SUCCESS_ANGLE, SUCCESS_POS, T_COM
 
 from cape.dynamics import register_frame, wrap_angle
 from cape.errors import CapeInputError
-from cape.sim.pusht import GENERATOR, STATE_NAMES, SUCCESS_ANGLE, SUCCESS_POS, T_COM
 
 COM_Y = T_COM[1]  # the centre of mass sits on the block's y axis (T_COM[0] == 0)
 

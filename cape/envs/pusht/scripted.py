@@ -3,7 +3,7 @@
 The policy strings together segments — pushes from varied contact points (with lateral offsets that
 turn the block), goal-directed pushes, holds and random walks — so the block moves and turns, and
 successive segments switch contact. Actions are relative pusher moves in workspace px (docs/design.md §4).
-`cape data pusht` runs it through cape/data/generate.py, as every environment's (cape/envs/pusht.py).
+`cape data pusht` runs it through cape/envs/recording.py, as every environment's (cape/envs/pusht/env.py).
 """
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ from collections import deque
 from collections.abc import Callable, Iterator
 
 import numpy as np
+from cape_sims.pusht import PushTSim, PushTState
 
 from cape.envs.base import Trajectory
-from cape.sim.pusht import PushTSim, PushTState
 
 MAX_MOVE = 80.0  # px per model step; the PD controller covers ~96 % of it in 5 sim steps
 SEGMENTS = ("push", "goal_push", "rotate", "hold", "random_walk")

@@ -12,9 +12,8 @@ pytest.importorskip("gym_pusht")
 
 from cape.config import CapeConfig
 from cape.data import open_dataset
-from cape.data.generate import GeneratorConfig, generate_dataset
-from cape.errors import CapeInputError
-from cape.train.hard_negatives import PushTHardNegatives
+from cape.envs.pusht.hard_negatives import PushTHardNegatives
+from cape.envs.recording import GeneratorConfig, generate_dataset
 from cape.train.trainer import TrainConfig, Trainer
 
 pytestmark = pytest.mark.integration
@@ -47,9 +46,3 @@ def test_training_with_hard_negatives(pusht_data: Path, tmp_path: Path) -> None:
     history = Trainer(CapeConfig.preset("tiny"), pusht_data, tmp_path, cfg, pretrained=False).run(progress=False)
     assert len(history) == 3 and np.isfinite([r["loss"] for r in history]).all()
     assert (tmp_path / "model.safetensors").is_file()
-
-
-def test_hard_negatives_need_pusht_data(dot_data: Path, tmp_path: Path) -> None:
-    cfg = TrainConfig(steps=1, n_group=2, group_size=4, hard_negatives=True)
-    with pytest.raises(CapeInputError, match="cape data pusht"):
-        Trainer(CapeConfig.preset("tiny"), dot_data, tmp_path, cfg, pretrained=False)

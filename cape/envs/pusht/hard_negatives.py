@@ -1,11 +1,11 @@
-"""Hard negatives the simulator can make: each target frame re-rendered with only the block turned or moved.
+"""PushT's hard negatives (cape.data.negatives): each target frame re-rendered with only the block turned or moved.
 
 The paper's negatives (temporal neighbours, other episodes, swapped actions) can all be told apart by where
 the pusher is, so a model that ignores the block's pose still scores well. A target frame whose block alone
 is turned by 0.2-0.8 rad (beyond the success test's π/9) or moved by 10-30 px differs from the positive in a
 few hundred pixels of block outline: to rank it below the positive, the encoder must see the block's pose.
 
-    source = PushTHardNegatives(ds, seed=0)
+    source = PushTHardNegatives(ds, seed=0)               # or cape.data.negatives.hard_negatives_for(ds, 0)
     frames = source.frames(batch.target_index, step)      # (B, S, S, 3) uint8, the dataset's frame size
 """
 
@@ -13,10 +13,13 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from cape_sims.pusht import GENERATOR, STATE_NAMES, PushTSim, PushTState
 
 from cape.data.format import Dataset
+from cape.data.negatives import register_hard_negatives
 from cape.errors import CapeInputError
-from cape.sim.pusht import GENERATOR, STATE_NAMES, PushTSim, PushTState
+
+__all__ = ["PushTHardNegatives"]
 
 TURN = (0.2, 0.8)  # rad, either sign
 SHIFT = (10.0, 30.0)  # px
@@ -52,3 +55,6 @@ class PushTHardNegatives:
             vec[2:4] += rng.uniform(*SHIFT) * np.array([np.cos(phi), np.sin(phi)])
         self.sim.set_state(PushTState(vec))
         return self.sim.render()
+
+
+register_hard_negatives(GENERATOR, PushTHardNegatives)

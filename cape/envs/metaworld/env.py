@@ -1,7 +1,7 @@
 """Meta-World reach-v3 and push-v3 (the Sawyer arm, MuJoCo) as CAPE environments: `metaworld-reach`,
 `metaworld-push` (also `cape data metaworld --task reach-v3 | push-v3`).
 
-The simulator (`cape_client.metaworld`, in clients/python: the runner needs it without torch): 4-D actions in [-1,
+The simulator (`cape_sims.metaworld`, torch-free: the runner steps it too): 4-D actions in [-1,
 1] (end-effector dx, dy, dz: 1 cm of the hand's mocap target per unit and env step; gripper effort, -1 open .. +1
 closed), each held for `HOLD_STEPS` = 5 Meta-World env steps (80 Hz; a model step is 62.5 ms, 16 per second, and
 moves the hand up to 5 cm per axis); frames from a fixed camera over the workspace; states are the full MuJoCo
@@ -18,7 +18,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from cape_client.metaworld import (
+from cape_sims.metaworld import (
     ACTION_NAMES,
     ACTION_SCALE,
     ENV_HZ,
@@ -35,7 +35,7 @@ if TYPE_CHECKING:
 from cape.envs import register_env
 from cape.envs.base import Baseline, DoNothing, EnvSpec, PlanningDefaults, Policy, Trajectory
 
-__all__ = ["HAND_SHAPING", "HOLD_STEPS", "SPECS", "STEP_MOVE", "SUCCESS_HAND", "SUCCESS_OBJECT", "TASK_ENVS",
+__all__ = ["HAND_SHAPING", "HOLD_STEPS", "SPECS", "STEP_MOVE", "SUCCESS_HAND", "SUCCESS_OBJECT",
            "MetaWorldPush", "MetaWorldReach", "StraightToGoal", "hand_move"]
 
 HOLD_STEPS = 5  # Meta-World env steps per model step: expert push solves in ~40 model steps (200 env steps)
@@ -43,7 +43,6 @@ SUCCESS_HAND = 0.05  # m: reach's success radius (Meta-World reach-v3: tcp withi
 SUCCESS_OBJECT = 0.05  # m: push's success radius (Meta-World push-v3: TARGET_RADIUS)
 STEP_MOVE = 0.002  # m: a puck moving more than this in one model step is moving
 HAND_SHAPING = 0.2  # push's oracle cost: weight of the hand-to-puck distance while the puck is off its goal
-TASK_ENVS = {"reach-v3": "metaworld-reach", "push-v3": "metaworld-push"}  # `cape data metaworld --task`
 UNITS = ("end-effector move (dx, dy, dz: 1 cm per unit per env step, held for the hold steps) and gripper "
          "effort (-1 open .. +1 closed), each in [-1, 1]")
 
@@ -98,7 +97,7 @@ class _MetaWorld(MetaWorldSim):
         return np.linalg.norm(np.diff(states[:, 4:7], axis=0), axis=1) > STEP_MOVE
 
     def scripted_episode(self, seed: np.random.SeedSequence | int, steps: int) -> Trajectory:
-        from cape.data.metaworld import MIXES, generate_episode
+        from cape.envs.metaworld.scripted import MIXES, generate_episode
 
         return generate_episode(self, seed, steps, MIXES[self.task_name])
 
@@ -118,7 +117,7 @@ class _MetaWorld(MetaWorldSim):
     episodes_format = "cape.metaworld-episodes/1"
 
     def runner_protocol(self) -> dict[str, Any]:
-        return {"env": f"Meta-World {self.task_name} (cape_client.metaworld.MetaWorldSim)", "task": self.task_name,
+        return {"env": f"Meta-World {self.task_name} (cape_sims.metaworld.MetaWorldSim)", "task": self.task_name,
                 "success": {"part": self.success_part, "radius_m": self.success_radius,
                             "rule": f"|{self.success_part} - goal's| < radius_m at any model step within max_steps"}}
 
@@ -165,4 +164,4 @@ class StraightToGoal(Baseline):
 
 for _cls in (MetaWorldReach, MetaWorldPush):
     register_env(_cls.name, _cls, f"generate Meta-World {_cls.task_name} trajectories (MuJoCo)", extras=("arm",),
-                 bundled_model="arm")
+                 bundled_model="arm", task=("metaworld", _cls.task_name))

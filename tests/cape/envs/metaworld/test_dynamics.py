@@ -1,4 +1,4 @@
-"""The arm's dynamics frame (cape/dynamics/metaworld.py): its targets and updates invert each other, it sees
+"""The arm's dynamics frame (cape/envs/metaworld/dynamics.py): its targets and updates invert each other, it sees
 the puck from the hand, and its distance puts the puck first (push's success term, the oracle's shaping) and
 the hand second (what a reach goal asks)."""
 
@@ -7,11 +7,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from cape_client.metaworld import STATE_NAMES, MetaWorldState
+from cape_sims.metaworld import STATE_NAMES, MetaWorldState
 
 from cape.dynamics import frame_for, get_frame
-from cape.dynamics.metaworld import HAND_CAP, HAND_WEIGHT
 from cape.envs.metaworld import SPECS, MetaWorldPush
+from cape.envs.metaworld.dynamics import HAND_CAP, HAND_WEIGHT
 from cape.errors import CapeInputError
 
 ARM = get_frame("metaworld", STATE_NAMES, 4)

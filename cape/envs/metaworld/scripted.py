@@ -19,7 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from cape_client.metaworld import ACTION_SCALE, MetaWorldSim
+from cape_sims.metaworld import ACTION_SCALE, MetaWorldSim
 
 from cape.envs.base import Trajectory
 

@@ -9,13 +9,14 @@ import pytest
 
 pytest.importorskip("gym_pusht")
 
+from cape_sims.pusht import ACTION_NAMES, PushTSim, PushTState
+
 from cape.cli import main
 from cape.data import open_dataset
-from cape.data.generate import moving_share
-from cape.data.pusht import Trajectory, generate_episode, rollout
 from cape.envs.base import episode_seeds
 from cape.envs.pusht import PushT
-from cape.sim.pusht import ACTION_NAMES, PushTSim, PushTState
+from cape.envs.pusht.scripted import Trajectory, generate_episode, rollout
+from cape.envs.recording import moving_share
 
 pytestmark = pytest.mark.integration
 
