@@ -25,7 +25,7 @@ from typing import Any
 import torch
 from torch.profiler import ProfilerActivity, profile
 
-from cape.bench.plan import cem_config, problems
+from cape.bench.plan import problems
 from cape.bench.predict import bench_model
 from cape.dtype import TORCH_DTYPES
 from cape.plan import cem
@@ -125,7 +125,8 @@ def main() -> None:
         model = bench_model(args.preset, "cpu").cast(TORCH_DTYPES[dtype])
         for h in args.horizons:
             ctx, goal = problems(model, 1, args.seed, args.space)
-            cfg = cem_config(args, h)
+            cfg = cem.CEMConfig(horizon=h, samples=args.samples, elites=args.elites, iterations=args.iterations,
+                                space=args.space)
             with torch.no_grad():
                 cell = {"dtype": dtype, "horizon": h, "phases_ms": phases(model, ctx, goal, cfg, args.repeats)}
                 cell["ops_ms"], cell["top_ops"] = ops(model, ctx, goal, cfg)

@@ -19,7 +19,6 @@ An engine that fails to build or run gets a row with its error (the JSON keeps t
 
 from __future__ import annotations
 
-import argparse
 import copy
 import time
 from collections.abc import Sequence
@@ -29,6 +28,7 @@ from typing import Any
 import torch
 
 from cape.bench.engine_backends import ENGINES, EngineTarget, Forward
+from cape.bench.options import BenchOptions, at_least, each_one_of, one_of
 from cape.bench.plan import cpu_environment
 from cape.bench.predict import (
     bench_model,
@@ -39,10 +39,13 @@ from cape.bench.predict import (
     setup,
     write_json,
 )
+from cape.config import PRESETS
 from cape.dtype import TORCH_DTYPES
 from cape.extras import EXTRAS
 from cape.model import CapeModel
 from cape.plan.cem import (
+    COST_SPACES,
+    DEFAULTS,
     CEMConfig,
     CostFn,
     PlanInfo,
@@ -52,9 +55,37 @@ from cape.plan.cem import (
     state_tokens,
 )
 
-__all__ = ["engine_costs", "run"]
+__all__ = ["BESIDE", "REFERENCE", "EnginesBench", "engine_costs", "run"]
 
 REFERENCE = "eager"
+BESIDE = tuple(e for e in ENGINES if e != REFERENCE)  # the engines measured against the reference
+
+
+@dataclass(frozen=True, kw_only=True)
+class EnginesBench(BenchOptions):
+    """`cape bench engines`'s options. These defaults are the command's (CEM's are `cape.plan.cem.DEFAULTS`)."""
+
+    preset: str = "paper"  # random weights of this preset
+    horizon: int = DEFAULTS.horizon  # H
+    samples: int = DEFAULTS.samples  # N
+    elites: int = DEFAULTS.elites  # K
+    iterations: int = DEFAULTS.iterations  # J
+    repeats: int = 5  # timed forwards and plans per row (median)
+    dtypes: tuple[str, ...] = tuple(TORCH_DTYPES)
+    engines: tuple[str, ...] = BESIDE  # engines beside eager
+    space: str = "projected"  # CEM cost space
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        one_of(self, "device", ("cpu",))  # it measures CPU inference engines
+        one_of(self, "preset", PRESETS)
+        for name in ("horizon", "iterations", "repeats"):
+            at_least(self, name, 1)
+        at_least(self, "elites", 2)  # CEM refits a mean and a spread to its elites
+        at_least(self, "samples", self.elites, "elites")  # and keeps K of its N candidates
+        each_one_of(self, "dtypes", TORCH_DTYPES)
+        each_one_of(self, "engines", BESIDE)
+        one_of(self, "space", COST_SPACES)
 
 
 def engine_costs(forward: Forward, model: CapeModel, goal: torch.Tensor, space: str) -> CostFn:
@@ -95,17 +126,18 @@ class Problem:
 
 
 @torch.no_grad()
-def problem(args: argparse.Namespace, fp32: CapeModel, dtype: str) -> Problem:
+def problem(opts: EnginesBench, fp32: CapeModel, dtype: str) -> Problem:
+    """`dtype`'s problem, from the same seeds for every dtype, so rows of different dtypes compare."""
     model = fp32 if dtype == "fp32" else copy.deepcopy(fp32).cast(TORCH_DTYPES[dtype])
-    cfg = CEMConfig(horizon=args.horizon, samples=args.samples, elites=args.elites, iterations=args.iterations,
-                    space=args.space)
-    ctx = random_context(model, 1, args.seed)
-    goal = goal_tokens(model, random_context(model, 1, args.seed + 1), args.space)
-    noise = torch.randn(args.samples, args.horizon, model.config.action_dim,
+    cfg = CEMConfig(horizon=opts.horizon, samples=opts.samples, elites=opts.elites, iterations=opts.iterations,
+                    space=opts.space)
+    ctx = random_context(model, 1, opts.seed)
+    goal = goal_tokens(model, random_context(model, 1, opts.seed + 1), opts.space)
+    noise = torch.randn(opts.samples, opts.horizon, model.config.action_dim,
                         generator=torch.Generator().manual_seed(0))
     cand = noise[None]  # cem_loop's first candidates for seeds=[0]: 0 + 1 * noise, unclipped
-    z_fp32 = fp32.predict_final(random_context(fp32, 1, args.seed), cand).float()
-    target = EngineTarget(fp32, model, ctx, args.horizon, dtype, torch.get_num_threads())
+    z_fp32 = fp32.predict_final(random_context(fp32, 1, opts.seed), cand).float()
+    target = EngineTarget(fp32, model, ctx, opts.horizon, dtype, torch.get_num_threads())
     return Problem(target, goal, cfg, cand, z_fp32)
 
 
@@ -158,13 +190,14 @@ def failed_row(name: str, prob: Problem, exc: Exception) -> dict[str, Any]:
             "status": f"failed: {type(exc).__name__}", "error": f"{type(exc).__name__}: {exc}"}
 
 
-def dtype_rows(args: argparse.Namespace, fp32: CapeModel, dtype: str) -> list[dict[str, Any]]:
-    prob = problem(args, fp32, dtype)
-    ref = measure(REFERENCE, prob, args.repeats)
+def dtype_rows(opts: EnginesBench, fp32: CapeModel, dtype: str) -> list[dict[str, Any]]:
+    """Eager first (every other row is set against it), then each engine of `opts.engines`."""
+    prob = problem(opts, fp32, dtype)
+    ref = measure(REFERENCE, prob, opts.repeats)
     rows = [row(REFERENCE, prob, ref, ref)]
-    for name in args.engines:
+    for name in opts.engines:
         try:
-            rows.append(row(name, prob, measure(name, prob, args.repeats), ref))
+            rows.append(row(name, prob, measure(name, prob, opts.repeats), ref))
         except Exception as exc:  # an engine's failure is a result: record it, go on with the others
             rows.append(failed_row(name, prob, exc))
         print(f"  {dtype} {name}: {rows[-1]['status']}", flush=True)
@@ -179,9 +212,9 @@ COLUMNS = [("engine", "engine"), ("dtype", "dtype"), ("threads", "threads"), ("b
            ("z |d|", "z_max_abs"), ("z |d| fp32", "z_max_abs_fp32"), ("status", "status")]
 
 
-def print_rows(rows: Sequence[dict[str, Any]], args: argparse.Namespace) -> None:
-    print_table(f"engines: preset {args.preset}, H = {args.horizon}, N = {args.samples}, K = {args.elites}, "
-                f"J = {args.iterations}; medians of {args.repeats}; x eager = engine ms / eager ms (same dtype); "
+def print_rows(rows: Sequence[dict[str, Any]], opts: EnginesBench) -> None:
+    print_table(f"engines: preset {opts.preset}, H = {opts.horizon}, N = {opts.samples}, K = {opts.elites}, "
+                f"J = {opts.iterations}; medians of {opts.repeats}; x eager = engine ms / eager ms (same dtype); "
                 "|d| = max abs difference vs eager of the same dtype (z |d| fp32: vs fp32 eager)",
                 [h for h, _ in COLUMNS], [[_cell(r.get(key)) for _, key in COLUMNS] for r in rows])
     for r in rows:
@@ -210,16 +243,15 @@ def versions() -> dict[str, str | None]:
     return found
 
 
-def run(args: argparse.Namespace) -> int:
-    if args.device != "cpu":
-        raise ValueError(f"--device {args.device}: cape bench engines measures CPU inference engines (use cpu)")
-    setup(args)
-    fp32 = bench_model(args.preset, "cpu")
-    if args.horizon > fp32.config.horizon:
-        raise ValueError(f"--horizon {args.horizon} exceeds preset {args.preset}'s max horizon {fp32.config.horizon}")
-    rows = [r for dtype in args.dtypes for r in dtype_rows(args, fp32, dtype)]
-    print_rows(rows, args)
-    options = {k: v for k, v in vars(args).items() if k not in ("func", "command", "bench_command", "json")}
-    write_json(args.json, {"environment": {**environment(), **cpu_environment(), "packages": versions()},
-                           "options": options, "rows": rows})
+def run(opts: EnginesBench) -> int:
+    """Measure every dtype's rows, print the table, write the JSON (`opts.json`)."""
+    setup(opts)
+    fp32 = bench_model(opts.preset, "cpu")
+    if opts.horizon > fp32.config.horizon:
+        raise ValueError(f"EnginesBench.horizon={opts.horizon} exceeds preset {opts.preset}'s max horizon "
+                         f"{fp32.config.horizon}")
+    rows = [r for dtype in opts.dtypes for r in dtype_rows(opts, fp32, dtype)]
+    print_rows(rows, opts)
+    write_json(opts.json, {"environment": {**environment(), **cpu_environment(), "packages": versions()},
+                           "options": opts.recorded(), "rows": rows})
     return 0

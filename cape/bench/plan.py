@@ -22,18 +22,20 @@ The JSON's environment names the CPU model and the flags that decide bf16's spee
 
 from __future__ import annotations
 
-import argparse
 import subprocess
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass, replace
 from typing import Any
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
 from cape import threads
+from cape.bench.options import BenchOptions, at_least, each_at_least, each_one_of, one_of
 from cape.bench.predict import (
+    HORIZONS,
     bench_model,
     environment,
     median_ms,
@@ -42,24 +44,82 @@ from cape.bench.predict import (
     setup,
     write_json,
 )
+from cape.config import PRESETS
 from cape.dtype import TORCH_DTYPES, CpuInfoError, read_cpu_info
 from cape.model import CapeModel, Context
-from cape.plan.cem import CEMConfig, candidate_costs, goal_tokens, plan
+from cape.plan.cem import COST_SPACES, DEFAULTS, CEMConfig, candidate_costs, goal_tokens, plan
 
 # The paper's one-decision CEM plan on an RTX 4090 (Table "Computational Efficiency of CEM Planning": N 300,
 # J 15, batch size 2, image encoding excluded), ms by horizon: the row the paper preset's cells are set against.
 PAPER_RTX4090_MS = {1: 335.0, 3: 340.0, 5: 356.0}
 PAPER_CEM = (300, 15)  # (N, J) of those figures
 SQUARE_SIZES = (2048, 4096)  # the independent floor: a plain square matmul of these sides, the faster one
+QUICK_HORIZONS = (1, 5)  # the horizons `quick` keeps
+QUICK_REPEATS = 5  # the most cached repeats `quick` keeps
+
+
+# --- options ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlanBench(BenchOptions):
+    """`cape bench plan`'s options. These defaults are the command's (CEM's are `cape.plan.cem.DEFAULTS`)."""
+
+    preset: tuple[str, ...] = ("paper", "demo")  # presets to time (random weights)
+    horizons: tuple[int, ...] = HORIZONS
+    dtypes: tuple[str, ...] = tuple(TORCH_DTYPES)
+    samples: int = DEFAULTS.samples  # N
+    elites: int = DEFAULTS.elites  # K
+    iterations: int = DEFAULTS.iterations  # J
+    repeats: int = 5  # timed cached plans per cell (median)
+    naive_repeats: int = 3  # timed naive runs per cell (median)
+    naive_iterations: int = 1  # CEM iterations per naive run (scaled to J)
+    lockstep_preset: str = "demo"
+    lockstep_batch: int = 8
+    lockstep_horizons: tuple[int, ...] = (5,)
+    space: str = "projected"  # the paper's cost space; latent skips the projection head
+    quick: bool = False  # see `measured`
+    neighbours: int = 0  # busy-spinning processes beside the benchmark, as a noisy neighbour
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for name in ("iterations", "repeats", "naive_repeats", "naive_iterations", "lockstep_batch"):
+            at_least(self, name, 1)
+        at_least(self, "elites", 2)  # CEM refits a mean and a spread to its elites
+        at_least(self, "samples", self.elites, "elites")  # and keeps K of its N candidates
+        at_least(self, "neighbours", 0)
+        each_at_least(self, "horizons", 1)
+        each_at_least(self, "lockstep_horizons", 1)
+        each_one_of(self, "preset", PRESETS)
+        each_one_of(self, "dtypes", TORCH_DTYPES)
+        one_of(self, "lockstep_preset", PRESETS)
+        one_of(self, "space", COST_SPACES)
+
+    def measured(self) -> PlanBench:
+        """The options as run: `quick` keeps at most 5 cached repeats, one naive run without a warm-up and
+        H = 1 and 5 (those given); a new object, so the caller's options stay what they asked for."""
+        if not self.quick:
+            return self
+        horizons = tuple(h for h in self.horizons if h in QUICK_HORIZONS) or self.horizons
+        return replace(self, repeats=min(self.repeats, QUICK_REPEATS), naive_repeats=1, horizons=horizons)
+
+    @property
+    def naive_warmup(self) -> int:
+        """Untimed naive runs before the timed ones: none under `quick` (one naive run takes seconds)."""
+        return 0 if self.quick else 1
+
+    def recorded(self) -> dict[str, Any]:
+        """The JSON's options, the naive warm-up included (it decides what the naive column measured)."""
+        return {**super().recorded(), "naive_warmup": self.naive_warmup}
 
 
 # --- pieces ----------------------------------------------------------------------------------------------
 
 
-def cem_config(args: argparse.Namespace, horizon: int, iterations: int | None = None) -> CEMConfig:
+def cem_config(opts: PlanBench, horizon: int, iterations: int | None = None) -> CEMConfig:
     """The model's weights carry the dtype, so no autocast here."""
-    return CEMConfig(horizon=horizon, samples=args.samples, elites=args.elites,
-                     iterations=iterations or args.iterations, space=args.space)
+    return CEMConfig(horizon=horizon, samples=opts.samples, elites=opts.elites,
+                     iterations=iterations or opts.iterations, space=opts.space)
 
 
 @torch.no_grad()
@@ -158,55 +218,55 @@ def cpu_environment() -> dict[str, Any]:
         return {"cpu_model": None, "cpu_flags": None, "cpu_info_error": str(exc)}
 
 
-def _conditions(args: argparse.Namespace) -> dict[str, int]:
+def _conditions(opts: PlanBench) -> dict[str, int | str]:
     """What each row was measured beside: spinning neighbours and torch's intra-op threads."""
-    return {"neighbours": args.neighbours, "threads": threads.describe(args.threads)}
+    return {"neighbours": opts.neighbours, "threads": threads.describe(opts.threads)}
 
 
 # --- tables ----------------------------------------------------------------------------------------------
 
 
-def plan_row(args: argparse.Namespace, model: CapeModel, horizon: int, dtype: str) -> dict[str, Any]:
+def plan_row(opts: PlanBench, model: CapeModel, horizon: int, dtype: str) -> dict[str, Any]:
     """One cell: cached vs naive ms per plan, FLOPs, achieved vs matmul GFLOP/s."""
-    ctx, goal = problems(model, 1, args.seed, args.space)
-    cfg = cem_config(args, horizon)
-    cached = time_plan(model, ctx, goal, cfg, args.repeats)
-    naive_cfg = cem_config(args, horizon, args.naive_iterations)
-    scale = args.iterations / args.naive_iterations
-    naive = scale * time_plan(model, ctx.uncached(), goal, naive_cfg, args.naive_repeats, warmup=args.naive_warmup)
-    flops = args.iterations * iteration_flops(model, ctx, goal, cfg)
-    rate = matmul_gflops(model, args.samples * horizon, args.repeats)
-    square = square_matmul_gflops(model.dtype, model.action_mean.device, args.repeats)
+    ctx, goal = problems(model, 1, opts.seed, opts.space)
+    cfg = cem_config(opts, horizon)
+    cached = time_plan(model, ctx, goal, cfg, opts.repeats)
+    naive_cfg = cem_config(opts, horizon, opts.naive_iterations)
+    scale = opts.iterations / opts.naive_iterations
+    naive = scale * time_plan(model, ctx.uncached(), goal, naive_cfg, opts.naive_repeats, warmup=opts.naive_warmup)
+    flops = opts.iterations * iteration_flops(model, ctx, goal, cfg)
+    rate = matmul_gflops(model, opts.samples * horizon, opts.repeats)
+    square = square_matmul_gflops(model.dtype, model.action_mean.device, opts.repeats)
     achieved = flops / (cached * 1e6)
     return {"preset": model.config.name, "dtype": dtype, "horizon": horizon, "cached_ms": cached,
             "naive_ms": naive, "naive_over_cached": naive / cached, "gflop_per_plan": flops / 1e9,
             "gflops_achieved": achieved, "gflops_matmul": rate, "x_floor": rate / achieved,
             "gflops_square": square, "x_square_floor": square / achieved,
-            "x_paper_gpu": paper_ratio(args, model.config.name, horizon, cached), **_conditions(args)}
+            "x_paper_gpu": paper_ratio(opts, model.config.name, horizon, cached), **_conditions(opts)}
 
 
-def paper_ratio(args: argparse.Namespace, preset: str, horizon: int, ms: float) -> float | None:
+def paper_ratio(opts: PlanBench, preset: str, horizon: int, ms: float) -> float | None:
     """This plan's time over the paper's RTX 4090 time for the same plan (paper preset, N 300, J 15), else None."""
-    same = preset == "paper" and (args.samples, args.iterations) == PAPER_CEM and horizon in PAPER_RTX4090_MS
+    same = preset == "paper" and (opts.samples, opts.iterations) == PAPER_CEM and horizon in PAPER_RTX4090_MS
     return ms / PAPER_RTX4090_MS[horizon] if same else None
 
 
-def lockstep_row(args: argparse.Namespace, model: CapeModel, horizon: int, dtype: str) -> dict[str, Any]:
+def lockstep_row(opts: PlanBench, model: CapeModel, horizon: int, dtype: str) -> dict[str, Any]:
     """B problems in one lockstep plan vs the same B problems planned one after another."""
-    B = args.lockstep_batch
-    ctx, goal = problems(model, B, args.seed, args.space)
-    cfg = cem_config(args, horizon)
-    lockstep = time_plan(model, ctx, goal, cfg, args.repeats)
+    B = opts.lockstep_batch
+    ctx, goal = problems(model, B, opts.seed, opts.space)
+    cfg = cem_config(opts, horizon)
+    lockstep = time_plan(model, ctx, goal, cfg, opts.repeats)
     singles = [(ctx.select(slice(b, b + 1)), goal[b:b + 1]) for b in range(B)]
-    sequential = median_ms(lambda: [plan(model, c, g, cfg, seeds=[0]) for c, g in singles], args.repeats)
+    sequential = median_ms(lambda: [plan(model, c, g, cfg, seeds=[0]) for c, g in singles], opts.repeats)
     return {"preset": model.config.name, "dtype": dtype, "horizon": horizon, "batch": B,
             "sequential_ms": sequential, "lockstep_ms": lockstep, "throughput_ratio": sequential / lockstep,
-            **_conditions(args)}
+            **_conditions(opts)}
 
 
-def _print_plan_table(rows: Sequence[dict[str, Any]], args: argparse.Namespace) -> None:
-    print_table(f"plan: N = {args.samples}, K = {args.elites}, J = {args.iterations}; ms per plan, median of "
-                f"{args.repeats} (naive: {args.naive_repeats} runs of {args.naive_iterations} iteration(s) x J)",
+def _print_plan_table(rows: Sequence[dict[str, Any]], opts: PlanBench) -> None:
+    print_table(f"plan: N = {opts.samples}, K = {opts.elites}, J = {opts.iterations}; ms per plan, median of "
+                f"{opts.repeats} (naive: {opts.naive_repeats} runs of {opts.naive_iterations} iteration(s) x J)",
                 ["preset", "dtype", "H", "neighbours", "threads", "cached ms", "naive ms", "naive/cached", "GFLOP",
                  "GFLOP/s", "matmul GFLOP/s", "x floor", "square GFLOP/s", "x square floor", "x paper GPU"],
                 [[r["preset"], r["dtype"], r["horizon"], r["neighbours"], r["threads"], r["cached_ms"], r["naive_ms"],
@@ -221,49 +281,38 @@ def _compared(rows: Sequence[dict[str, Any]], horizon: int) -> bool:
     return any(r["x_paper_gpu"] is not None and r["horizon"] == horizon for r in rows)
 
 
-def _print_lockstep_table(rows: Sequence[dict[str, Any]], args: argparse.Namespace) -> None:
-    print_table(f"lockstep: B = {args.lockstep_batch} problems in one plan vs one after another "
-                f"(ms for all B, median of {args.repeats})",
+def _print_lockstep_table(rows: Sequence[dict[str, Any]], opts: PlanBench) -> None:
+    print_table(f"lockstep: B = {opts.lockstep_batch} problems in one plan vs one after another "
+                f"(ms for all B, median of {opts.repeats})",
                 ["preset", "dtype", "H", "neighbours", "threads", "sequential ms", "lockstep ms", "throughput x"],
                 [[r["preset"], r["dtype"], r["horizon"], r["neighbours"], r["threads"], r["sequential_ms"],
                   r["lockstep_ms"], r["throughput_ratio"]] for r in rows])
 
 
-def _apply_quick(args: argparse.Namespace) -> None:
-    args.naive_warmup = 1
-    if args.quick:
-        args.repeats = min(args.repeats, 5)
-        args.naive_repeats, args.naive_warmup = 1, 0
-        args.horizons = [h for h in args.horizons if h in (1, 5)] or args.horizons
-
-
-def run(args: argparse.Namespace) -> int:
-    setup(args)
-    _apply_quick(args)
-    with neighbours(args.neighbours):
-        plan_rows, lock_rows = _measure(args)
-    _print_plan_table(plan_rows, args)
+def run(opts: PlanBench) -> int:
+    """Measure, print the tables, write the JSON (`opts.json`); `quick`'s cuts are applied to a copy."""
+    opts = opts.measured()
+    setup(opts)
+    with neighbours(opts.neighbours):
+        plan_rows, lock_rows = _measure(opts)
+    _print_plan_table(plan_rows, opts)
     if lock_rows:
-        _print_lockstep_table(lock_rows, args)
-    write_json(args.json, {"environment": {**environment(), **cpu_environment()}, "options": _options(args),
+        _print_lockstep_table(lock_rows, opts)
+    write_json(opts.json, {"environment": {**environment(), **cpu_environment()}, "options": opts.recorded(),
                            "plan": plan_rows, "lockstep": lock_rows,
                            "paper_rtx4090_ms": {"samples": PAPER_CEM[0], "iterations": PAPER_CEM[1], "batch": 2,
                                                 "ms_by_horizon": PAPER_RTX4090_MS}})
     return 0
 
 
-def _measure(args: argparse.Namespace) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+def _measure(opts: PlanBench) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Every preset x dtype's plan rows, and the lockstep rows of the lockstep preset (one model each)."""
     plan_rows, lock_rows = [], []
-    for preset in args.preset:
-        for dtype in args.dtypes:
-            model = bench_model(preset, args.device).cast(TORCH_DTYPES[dtype])
-            plan_rows += [plan_row(args, model, h, dtype) for h in args.horizons if h <= model.config.horizon]
-            if preset == args.lockstep_preset:
-                lock_rows += [lockstep_row(args, model, h, dtype) for h in args.lockstep_horizons
+    for preset in opts.preset:
+        for dtype in opts.dtypes:
+            model = bench_model(preset, opts.device).cast(TORCH_DTYPES[dtype])
+            plan_rows += [plan_row(opts, model, h, dtype) for h in opts.horizons if h <= model.config.horizon]
+            if preset == opts.lockstep_preset:
+                lock_rows += [lockstep_row(opts, model, h, dtype) for h in opts.lockstep_horizons
                               if h <= model.config.horizon]
     return plan_rows, lock_rows
-
-
-def _options(args: argparse.Namespace) -> dict[str, Any]:
-    return {k: v for k, v in vars(args).items() if k != "func" and not k.endswith("_command")
-            and k not in ("command", "json")}

@@ -10,22 +10,47 @@ speed does not depend on the weights' values.
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from cape.atomic import write_text_atomic
-from cape.config import CapeConfig
+from cape.bench.options import BenchOptions, at_least, each_at_least, one_of
+from cape.config import PRESETS, CapeConfig
 from cape.model import CapeModel, Context
+from cape.plan.cem import DEFAULTS
 from cape.threads import install
 
 HORIZONS = (1, 3, 5)
+QUICK_REPEATS = 5  # `quick`'s repeats
+
+
+@dataclass(frozen=True, kw_only=True)
+class PredictBench(BenchOptions):
+    """`cape bench predict`'s options. These defaults are the command's (N is CEM's `DEFAULTS.samples`)."""
+
+    preset: str = "paper"  # random weights of this preset
+    samples: int = DEFAULTS.samples  # N sequences per predict
+    horizons: tuple[int, ...] = HORIZONS
+    repeats: int = 7  # timed runs per cell (the median is reported)
+    quick: bool = False  # 5 repeats
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        one_of(self, "preset", PRESETS)
+        at_least(self, "samples", 1)
+        at_least(self, "repeats", 1)
+        each_at_least(self, "horizons", 1)
+
+    def measured(self) -> PredictBench:
+        """The options as run: `quick` times 5 repeats; a new object, the caller's stays as it was."""
+        return replace(self, repeats=QUICK_REPEATS) if self.quick else self
 
 
 # --- helpers shared with `cape bench plan` ---------------------------------------------------------------
@@ -64,9 +89,10 @@ def _sync() -> None:
         torch.cuda.synchronize()
 
 
-def setup(args: argparse.Namespace) -> None:
-    install(args.threads)
-    torch.manual_seed(args.seed)
+def setup(opts: BenchOptions) -> None:
+    """Every bench's threads and seed, set before anything is built or timed."""
+    install(opts.threads)
+    torch.manual_seed(opts.seed)
 
 
 def print_table(title: str, headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
@@ -119,15 +145,16 @@ def predict_rows(model: CapeModel, samples: int, horizons: Sequence[int], repeat
     return rows
 
 
-def run(args: argparse.Namespace) -> int:
-    setup(args)
-    repeats = 5 if args.quick else args.repeats
-    model = bench_model(args.preset, args.device)
-    horizons = [h for h in args.horizons if h <= model.config.horizon]
-    rows = predict_rows(model, args.samples, horizons, repeats, args.seed)
-    print_table(f"predict: preset {args.preset}, N = {args.samples}, median of {repeats} runs (ms)",
+def run(opts: PredictBench) -> int:
+    """Measure, print the table, write the JSON (`opts.json`); `quick`'s cut is applied to a copy."""
+    opts = opts.measured()
+    setup(opts)
+    model = bench_model(opts.preset, opts.device)
+    horizons = [h for h in opts.horizons if h <= model.config.horizon]
+    rows = predict_rows(model, opts.samples, horizons, opts.repeats, opts.seed)
+    print_table(f"predict: preset {opts.preset}, N = {opts.samples}, median of {opts.repeats} runs (ms)",
                 ["H", "cached", "plain", "plain/cached"],
                 [[r["horizon"], r["cached_ms"], r["plain_ms"], r["ratio"]] for r in rows])
-    write_json(args.json, {"preset": args.preset, "samples": args.samples, "repeats": repeats,
+    write_json(opts.json, {"preset": opts.preset, "samples": opts.samples, "repeats": opts.repeats,
                            "environment": environment(), "rows": rows})
     return 0

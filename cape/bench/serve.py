@@ -14,7 +14,6 @@ printed beside it: it is immune to the CPU's swings.
 
 from __future__ import annotations
 
-import argparse
 import base64
 import contextlib
 import io
@@ -27,57 +26,97 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from cape.bench.options import at_least, each_at_least, one_of
+from cape.plan.cem import DEFAULTS
+
 _CAPE = [sys.executable, "-c", "import sys; from cape.cli import main; sys.exit(main())"]
+PRESETS = ("tiny", "demo")  # the presets whose random weights it may serve instead of a checkpoint file
 
 
-def run(args: argparse.Namespace) -> int:
+@dataclass(frozen=True, kw_only=True)
+class ServeBench:
+    """`cape bench serve`'s options. These defaults are the command's (CEM's are `cape.plan.cem.DEFAULTS`).
+
+    Not a `BenchOptions`: the servers pick their own device and seeds, and `threads` is a fixed count, the
+    same for the servers (CAPE_THREADS) and the in-process baseline."""
+
+    checkpoint: str | None = None  # None: the bundled demo checkpoint
+    preset: str | None = None  # random weights of this preset instead of a checkpoint file
+    samples: int = DEFAULTS.samples
+    iterations: int = DEFAULTS.iterations
+    elites: int = DEFAULTS.elites
+    horizon: int = DEFAULTS.horizon  # clamped to the model's max horizon
+    requests: int = 10  # requests per client
+    clients: tuple[int, ...] = (1, 4, 8)  # concurrent closed-loop client counts, each measured
+    max_batch: int = 8  # the server's max_batch with batching on
+    max_wait_ms: float = 5.0
+    threads: int | None = None  # torch threads, servers and in-process alike (None: torch's)
+    image_size: int = 96
+    json: Path | None = None  # also write the results to this JSON file
+
+    def __post_init__(self) -> None:
+        one_of(self, "preset", (None, *PRESETS))
+        for name in ("iterations", "horizon", "requests", "max_batch", "image_size"):
+            at_least(self, name, 1)
+        at_least(self, "elites", 2)  # CEM refits a mean and a spread to its elites
+        at_least(self, "samples", self.elites, "elites")
+        at_least(self, "max_wait_ms", 0, whole=False)
+        each_at_least(self, "clients", 1)
+        if self.threads is not None:
+            at_least(self, "threads", 1)
+
+
+def run(opts: ServeBench) -> int:
+    """Measure both servers, print the table, write the JSON (`opts.json`); torch's threads are restored."""
     import torch
 
     previous = torch.get_num_threads()
-    torch.set_num_threads(args.threads or previous)  # the in-process baseline gets the server's thread count
+    torch.set_num_threads(opts.threads or previous)  # the in-process baseline gets the server's thread count
     try:
-        report = _bench(args)
+        report = _bench(opts)
     finally:
         torch.set_num_threads(previous)
     print(_table(report))
-    if args.json:
-        Path(args.json).write_text(json.dumps(report, indent=2))
+    if opts.json:
+        Path(opts.json).write_text(json.dumps(report, indent=2))
     return 0
 
 
-def _bench(args: argparse.Namespace) -> dict[str, Any]:
+def _bench(opts: ServeBench) -> dict[str, Any]:
+    """Both servers up at once, so every client count measures batching on and off back to back."""
     with tempfile.TemporaryDirectory() as tmp:
-        checkpoint = _checkpoint(args, Path(tmp))
-        body, in_process = _in_process(checkpoint, _frames(args.image_size), args)
-        with _server(checkpoint, args.max_batch, args) as on, _server(checkpoint, 1, args) as off:
+        checkpoint = _checkpoint(opts, Path(tmp))
+        body, in_process = _in_process(checkpoint, _frames(opts.image_size), opts)
+        with _server(checkpoint, opts.max_batch, opts) as on, _server(checkpoint, 1, opts) as off:
             urls = {"on": on, "off": off}
-            overhead = _overhead(in_process, body, urls, max(5, args.requests))
-            rows = [_measure(urls[mode], body, mode, c, args.requests)
-                    for c in _client_counts(args.clients) for mode in urls]
+            overhead = _overhead(in_process, body, urls, max(5, opts.requests))
+            rows = [_measure(urls[mode], body, mode, c, opts.requests)
+                    for c in opts.clients for mode in urls]
     keys = ("checkpoint", "preset", "samples", "iterations", "elites", "horizon", "requests", "max_batch",
             "max_wait_ms", "threads")
     return {"rows": sorted(rows, key=lambda r: (r["batching"] == "off", r["clients"])), "overhead": overhead,
-            "config": {k: getattr(args, k) for k in keys}}
+            "config": {k: getattr(opts, k) for k in keys}}
 
 
 # --- inputs ----------------------------------------------------------------------------------------------
 
 
-def _checkpoint(args: argparse.Namespace, tmp: Path) -> Path:
+def _checkpoint(opts: ServeBench, tmp: Path) -> Path:
     """A checkpoint file for the server: the given one, the demo, or random weights of a preset."""
     from cape import DEMO_CHECKPOINT, CapeConfig, CapeModel, save_checkpoint
 
-    if args.preset:
+    if opts.preset:
         import torch
 
         torch.manual_seed(0)
-        return save_checkpoint(CapeModel(CapeConfig.preset(args.preset)), tmp / f"{args.preset}.safetensors")
-    path = Path(args.checkpoint) if args.checkpoint else DEMO_CHECKPOINT
+        return save_checkpoint(CapeModel(CapeConfig.preset(opts.preset)), tmp / f"{opts.preset}.safetensors")
+    path = Path(opts.checkpoint) if opts.checkpoint else DEMO_CHECKPOINT
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist (fix: --checkpoint PATH, or --preset demo "
                                 "for random weights)")
@@ -108,7 +147,7 @@ def _png_b64(array: np.ndarray) -> str:
 
 
 def _in_process(checkpoint: Path, images: tuple[np.ndarray, np.ndarray],
-                args: argparse.Namespace) -> tuple[dict[str, Any], Callable[[int], float]]:
+                opts: ServeBench) -> tuple[dict[str, Any], Callable[[int], float]]:
     """The /plan body, and a function running the same plan in this process (ms): encode both + CEM."""
     import torch
 
@@ -116,9 +155,9 @@ def _in_process(checkpoint: Path, images: tuple[np.ndarray, np.ndarray],
     from cape.plan.cem import CEMConfig, goal_tokens, plan
 
     model = load_checkpoint(checkpoint)
-    horizon = min(args.horizon, model.config.horizon)
+    horizon = min(opts.horizon, model.config.horizon)
     # The request names its cost space (the default), so the in-process baseline does exactly the server's work.
-    cfg = CEMConfig(horizon=horizon, samples=args.samples, elites=args.elites, iterations=args.iterations)
+    cfg = CEMConfig(horizon=horizon, samples=opts.samples, elites=opts.elites, iterations=opts.iterations)
     frame, goal = (torch.from_numpy(x)[None] for x in images)
     with torch.inference_mode():
         # The server caches the goal's encoding (an MPC loop repeats it), so the baseline precomputes it too.
@@ -131,7 +170,7 @@ def _in_process(checkpoint: Path, images: tuple[np.ndarray, np.ndarray],
         return 1000 * (time.perf_counter() - t0)
 
     body = {"image": _png_b64(images[0]), "goal": _png_b64(images[1]), "horizon": horizon,
-            "samples": args.samples, "iterations": args.iterations, "elites": args.elites, "space": cfg.space}
+            "samples": opts.samples, "iterations": opts.iterations, "elites": opts.elites, "space": cfg.space}
     return body, run
 
 
@@ -139,15 +178,15 @@ def _in_process(checkpoint: Path, images: tuple[np.ndarray, np.ndarray],
 
 
 @contextlib.contextmanager
-def _server(checkpoint: Path, max_batch: int, args: argparse.Namespace) -> Iterator[str]:
+def _server(checkpoint: Path, max_batch: int, opts: ServeBench) -> Iterator[str]:
     """`cape serve` in a subprocess on a free loopback port; yields its URL once /readyz is 200."""
     port = _free_port()
-    env = {**os.environ, "CAPE_MAX_BATCH": str(max_batch), "CAPE_MAX_WAIT_MS": str(args.max_wait_ms),
+    env = {**os.environ, "CAPE_MAX_BATCH": str(max_batch), "CAPE_MAX_WAIT_MS": str(opts.max_wait_ms),
            "CAPE_ACCESS_LOG": "false", "CAPE_LOG_LEVEL": "warning", "CAPE_API_KEYS": "",
-           "CAPE_QUEUE_SIZE": "1024", "CAPE_MAX_SAMPLES": str(max(args.samples, 2)),
-           "CAPE_MAX_ITERATIONS": str(args.iterations)}
-    if args.threads:
-        env["CAPE_THREADS"] = str(args.threads)
+           "CAPE_QUEUE_SIZE": "1024", "CAPE_MAX_SAMPLES": str(max(opts.samples, 2)),
+           "CAPE_MAX_ITERATIONS": str(opts.iterations)}
+    if opts.threads:
+        env["CAPE_THREADS"] = str(opts.threads)
     with tempfile.TemporaryFile() as log:
         proc = subprocess.Popen([*_CAPE, "serve", "--host", "127.0.0.1", "--port", str(port), "--checkpoint",
                                  str(checkpoint)], env=env, stdout=log, stderr=log)
@@ -248,13 +287,6 @@ def _post(http: Any, body: dict[str, Any], seed: int) -> tuple[float, dict[str, 
     r.raise_for_status()
     answer = r.json()
     return e2e, {**answer["timing_ms"], "batch_size": answer["batch_size"]}
-
-
-def _client_counts(text: str) -> list[int]:
-    counts = [int(x) for x in text.split(",") if x.strip()]
-    if not counts or min(counts) < 1:
-        raise ValueError(f"--clients {text!r}: need positive integers, e.g. 1,4,8")
-    return counts
 
 
 def _table(report: dict[str, Any]) -> str:

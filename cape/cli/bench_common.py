@@ -1,23 +1,47 @@
-"""Options every `cape bench` speed table shares."""
+"""Options every `cape bench` speed table shares, and the bridge from parsed arguments to a bench's options.
+
+The benches (`cape/bench/`) take typed, frozen options dataclasses; their field defaults are the parsers'
+defaults, so each default is written once, there."""
 
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
+from dataclasses import fields
 from pathlib import Path
+from typing import Any, TypeVar
 
+from cape.bench.options import BenchOptions
 from cape.threads import threads_arg
+
+T = TypeVar("T")
+COMMON = BenchOptions()  # the shared options' defaults
 
 
 def add_common(p: argparse.ArgumentParser) -> None:
-    """Options every `cape bench` speed table shares."""
-    p.add_argument("--device", default="cpu", help="cpu | cuda")
-    p.add_argument("--threads", type=threads_arg, default=None,
+    """Options every `cape bench` speed table shares (the fields of `BenchOptions`)."""
+    p.add_argument("--device", default=COMMON.device, help="cpu | cuda")
+    p.add_argument("--threads", type=threads_arg, default=COMMON.threads,
                    help="torch CPU threads: a count (default: torch's) or 'auto' (cape/threads.py)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", type=Path, default=None, help="also write the table as JSON here")
+    p.add_argument("--seed", type=int, default=COMMON.seed)
+    p.add_argument("--json", type=Path, default=COMMON.json, help="also write the table as JSON here")
+
+
+def options(cls: type[T], args: argparse.Namespace) -> T:
+    """`cls` (a bench's options dataclass) from the parsed command line: each field from the option of its
+    name, argparse's lists as the fields' tuples. A field with no option is an error here, not a default."""
+    values: dict[str, Any] = {f.name: getattr(args, f.name) for f in fields(cls)}  # type: ignore[arg-type]
+    return cls(**{name: tuple(v) if isinstance(v, list) else v for name, v in values.items()})
+
+
+def command(cls: type[T], run: Callable[[T], int]) -> Callable[[argparse.Namespace], int]:
+    """A bench sub-command's `func`: its options built from the parsed arguments (refused values raise
+    ValueError, which `cape` reports in one line), then the bench run on them."""
+    return lambda args: run(options(cls, args))
 
 
 def non_negative(text: str) -> int:
+    """argparse type of a count that may be 0 (refused at parse time, with the usage)."""
     value = int(text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"{value}: must be >= 0")

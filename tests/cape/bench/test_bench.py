@@ -15,7 +15,7 @@ import torch.nn.functional as F
 
 from cape import dtype as dtype_module
 from cape.bench import plan as bench_plan
-from cape.bench.plan import count_flops, iteration_flops, problems
+from cape.bench.plan import PlanBench, count_flops, iteration_flops, problems
 from cape.bench.predict import bench_model
 from cape.cli import build_parser, main
 from cape.plan.cem import CEMConfig
@@ -50,13 +50,11 @@ def test_bench_plan(tmp_path: Path, capsys) -> None:
 
 
 def test_paper_ratio_only_for_the_papers_plan() -> None:
-    import argparse
-
-    args = argparse.Namespace(samples=300, iterations=15)
-    assert bench_plan.paper_ratio(args, "paper", 5, 178.0) == 0.5
-    assert bench_plan.paper_ratio(args, "demo", 5, 178.0) is None
-    assert bench_plan.paper_ratio(args, "paper", 2, 178.0) is None
-    assert bench_plan.paper_ratio(argparse.Namespace(samples=100, iterations=15), "paper", 5, 178.0) is None
+    opts = PlanBench(samples=300, iterations=15)
+    assert bench_plan.paper_ratio(opts, "paper", 5, 178.0) == 0.5
+    assert bench_plan.paper_ratio(opts, "demo", 5, 178.0) is None
+    assert bench_plan.paper_ratio(opts, "paper", 2, 178.0) is None
+    assert bench_plan.paper_ratio(PlanBench(samples=100, iterations=15), "paper", 5, 178.0) is None
 
 
 def test_flop_count_includes_cpu_attention() -> None:
@@ -91,9 +89,9 @@ def test_bench_plan_with_a_neighbour_records_it_and_kills_it(tmp_path: Path, mon
             if bench_plan._SPINNER in args[0]:  # not the subprocesses libraries run (ldconfig -p ...)
                 started.append(self)
 
-    def measure(args):
+    def measure(opts):
         alive_while_measuring.extend(p.poll() is None for p in started)
-        return real_measure(args)
+        return real_measure(opts)
 
     real_measure = bench_plan._measure
     monkeypatch.setattr(bench_plan.subprocess, "Popen", Recording)
