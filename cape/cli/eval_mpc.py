@@ -28,7 +28,7 @@ from cape.eval.mpc import (
     print_latency,
     variant_grid,
 )
-from cape.eval.policies import CapeMPC, MPCOptions, OracleMPC, spec_bounds
+from cape.eval.policies import LocalPolicy, MPCOptions, OracleMPC, spec_bounds
 from cape.eval.ranking import rank_costs
 from cape.eval.sources import env_for, load_model, write_json
 from cape.plan.cem import COST_MODES, COST_SPACES, model_default_space, model_spaces
@@ -122,15 +122,15 @@ def run(args: argparse.Namespace) -> int:
                                                                          args.goal_steps)
     gif_frames: list[np.ndarray] = []
     bounds = spec_bounds(env.spec)
-    cape = evaluate(env, episodes, CapeMPC(model, opts, args.seed, bounds), "cape", args.max_steps,
+    cape = evaluate(env, episodes, LocalPolicy(model, opts, args.seed, bounds), "cape", args.max_steps,
                     (args.gif_episode, gif_frames) if args.gif else None)
     base = baselines(env, episodes, args.max_steps)
     if args.oracle:
         base["oracle"] = oracle(env, episodes, opts, args)
-    variants = [(v, evaluate(env, episodes, CapeMPC(model, v, args.seed, bounds), v.label(), args.max_steps))
+    variants = [(v, evaluate(env, episodes, LocalPolicy(model, v, args.seed, bounds), v.label(), args.max_steps))
                 for v in (variant_grid(opts, model_spaces(model)) if args.variants else [])]
-    delayed = {} if args.latency_steps is None else latency_runs(env, episodes, CapeMPC(model, opts, args.seed, bounds),
-                                                                 args.latency_steps, args.max_steps)
+    delayed = {} if args.latency_steps is None else latency_runs(
+        env, episodes, LocalPolicy(model, opts, args.seed, bounds), args.latency_steps, args.max_steps)
     ranking, moving = rank_costs(model, env, episodes, opts.space, opts.cost), [e.block_moving for e in episodes]
     print_report(env, episodes, opts, cape, base, variants, args)
     print_latency(delayed, moving)

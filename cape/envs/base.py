@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+from cape_client.episode import Policy  # the one policy protocol, torch-free: the runners play it too
 
 from cape.contract import ActionContract
 
@@ -207,35 +208,30 @@ class RunnerExport(Protocol):
         """The episode's start and goal in the form the runner resets its simulator to (checked here)."""
 
 
-class Policy(Protocol):
-    """What `cape eval mpc` plays: the next actions (k, A) from the current frame and model step t."""
-
-    def reset(self, ep: GoalEpisode) -> None: ...
-
-    def act(self, frame: np.ndarray, t: int) -> np.ndarray: ...
-
-    def cost(self) -> tuple[int, float]: ...  # plans made and their total ms in this episode
-
-
 class Baseline:
-    """A scripted policy: it sees the true state through the environment it is given and costs no planning."""
+    """A scripted `Policy` (cape_client.episode): it sees the true state through the environment it is given (the
+    goal's in `self.ep`) and costs no planning. It acts from the state now, so it takes no prefix (an overlapping
+    latency is CAPE's alone). A subclass says what to do in `scripted`."""
 
     def __init__(self, env: Env) -> None:
         self.env = env
         self.ep: GoalEpisode | None = None
 
-    def reset(self, ep: GoalEpisode) -> None:
+    def reset(self, ep: GoalEpisode, goal: np.ndarray) -> None:
         self.ep = ep
 
-    def cost(self) -> tuple[int, float]:
-        return 0, 0.0
+    def act(self, frame: np.ndarray, t: int, prefix: np.ndarray | None = None) -> np.ndarray:
+        if prefix is not None:
+            raise NotImplementedError(f"{type(self).__name__} acts from the true state now; it takes no prefix")
+        return self.scripted(frame, t)
 
-    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
+    def scripted(self, frame: np.ndarray, t: int) -> np.ndarray:
+        """(k, A) the next actions at model step t, from the true state (`self.env.state()`)."""
         raise NotImplementedError
 
 
 class DoNothing(Baseline):
     """Zero actions: holding still, for a relative action contract."""
 
-    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
+    def scripted(self, frame: np.ndarray, t: int) -> np.ndarray:
         return np.zeros((1, len(self.env.spec.action_names)), np.float32)

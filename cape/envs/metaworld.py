@@ -159,7 +159,7 @@ def hand_move(hand: np.ndarray, target: np.ndarray, hold_steps: int) -> np.ndarr
 class StraightToGoal(Baseline):
     env: _MetaWorld
 
-    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
+    def scripted(self, frame: np.ndarray, t: int) -> np.ndarray:
         return hand_move(self.env.state().hand, self.ep.goal.hand, self.env.hold_steps)[None]
 
 

@@ -154,7 +154,7 @@ def straight_line(start: PushTState, goal: PushTState, steps: int) -> np.ndarray
 class StraightToGoal(Baseline):
     env: PushT
 
-    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
+    def scripted(self, frame: np.ndarray, t: int) -> np.ndarray:
         return clipped_move(self.env.state().agent, self.ep.goal.agent)[None].astype(np.float32)
 
 
@@ -170,7 +170,7 @@ class PrivilegedPusher(Baseline):
     near = 8.0  # px: block close enough, go for the pusher's goal
     speed = 40.0  # px per model step while pushing, inside the generator's 15-50
 
-    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
+    def scripted(self, frame: np.ndarray, t: int) -> np.ndarray:
         s, g = self.env.state(), self.ep.goal
         com, goal_com = block_centre(s), block_centre(g)
         delta = goal_com - com

@@ -13,6 +13,14 @@ per-dimension moves clipped to the action scale, 80 px, and the privileged pushe
 recorded actions (a check of the protocol itself: must be ~100 %). The block-moving subset = goals where
 the task's objects move (`Env.objects_moved`; PushT: the block moves > 20 px or turns > pi/9).
 
+Every method plays through the one episode loop, `cape_client.episode.play_episode` (the runners' too), on the
+environment as its `World` (`cape.eval.world.EnvWorld`). `--latency-steps D` plays plans that take D model steps
+while the simulator runs on, as a robot's would (`cape_client.mpc.PlanLatency`, the schedule the runners' flag
+plays too): blocking, the robot holds still (zero actions, what PushT's and the arm's relative actions mean) for
+the D steps of every plan; overlapping (`MPCController(overlap=True)`), it keeps executing its chunk and plans D
+steps before the chunk ends, with the chunk's rest as the plan's `prefix`. D = 0 (the default) is the usual
+step-synchronous protocol.
+
 The command: `cape eval mpc` (cape/cli/eval_mpc.py).
 """
 
@@ -21,16 +29,17 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
-from cape_client.mpc import success_rate
+from cape_client.episode import Delay, Policy, play_episode
+from cape_client.mpc import PlanLatency, success_rate
 
 from cape.envs import Env
 from cape.eval.episodes import GoalEpisode
-from cape.eval.latency import PlanLatency, play_episode, run_delayed_episode
-from cape.eval.policies import CapeMPC, MPCOptions, Policy, Replay
+from cape.eval.policies import LocalPolicy, MPCOptions, Replay
 from cape.eval.stats import mcnemar_p
+from cape.eval.world import EnvWorld
 from cape.plan.cem import COST_MODES
 
 UNPAIRED = ("do_nothing", "replay")  # baselines CAPE is not tested against: neither tries to reach the goal
@@ -51,12 +60,28 @@ class EpisodeResult:
                 **self.errors}
 
 
-def run_episode(env: Env, ep: GoalEpisode, policy: Policy, max_steps: int,
-                frames: list[np.ndarray] | None = None) -> EpisodeResult:
-    """Play `policy` from the start state until the goal is reached or `max_steps` model steps are spent."""
-    reached, steps, state = play_episode(env, ep, policy, max_steps, frames=frames)
-    plans, ms = policy.cost()
-    return EpisodeResult(reached, steps, plans=plans, plan_ms=ms, errors=env.goal_errors(state, ep.goal))
+@runtime_checkable
+class Metered(Protocol):
+    """A policy that reports what its plans cost in the episode (CAPE's, the oracle's): the report's plans and ms
+    (none for a policy that does not, as a scripted baseline)."""
+
+    def cost(self) -> tuple[int, float]: ...  # plans made and their total ms in this episode
+
+
+NO_LATENCY = PlanLatency()  # the usual protocol: the simulator waits for every plan
+
+
+def run_episode(env: Env, ep: GoalEpisode, policy: Policy[GoalEpisode], max_steps: int,
+                frames: list[np.ndarray] | None = None, latency: PlanLatency = NO_LATENCY) -> EpisodeResult:
+    """Play `policy` through the episode loop from the start state until the goal is reached or `max_steps` model
+    steps are spent, with plans that take `latency` (holding still is zero actions); `frames` collects the GIF's
+    (current | goal). Only a policy that takes a prefix (`LocalPolicy`) can play an overlapping latency."""
+    world = EnvWorld(env)
+    played = play_episode(world, ep, policy, max_steps, delay=Delay(latency, len(env.spec.action_low)),
+                          frames=frames)
+    plans, ms = policy.cost() if isinstance(policy, Metered) else (0, 0.0)
+    return EpisodeResult(played.success, played.steps, plans=plans, plan_ms=ms,
+                         errors=env.goal_errors(world.state, ep.goal))
 
 
 # --- evaluation ----------------------------------------------------------------------------------------
@@ -97,7 +122,7 @@ class MethodResult:
         return sum(r.plan_ms for r in self.results) / plans if plans else 0.0
 
 
-def evaluate(env: Env, episodes: list[GoalEpisode], policy: Policy, name: str, max_steps: int,
+def evaluate(env: Env, episodes: list[GoalEpisode], policy: Policy[GoalEpisode], name: str, max_steps: int,
              gif: tuple[int, list[np.ndarray]] | None = None) -> MethodResult:
     out = MethodResult(name, env.spec.error_names)
     for i, ep in enumerate(episodes):
@@ -122,15 +147,13 @@ def variant_grid(base: MPCOptions, spaces: Sequence[str] = ("projected", "latent
     return [v for v in grid if v != base]
 
 
-def latency_runs(env: Env, episodes: list[GoalEpisode], policy: CapeMPC, steps: int,
+def latency_runs(env: Env, episodes: list[GoalEpisode], policy: LocalPolicy, steps: int,
                  max_steps: int) -> dict[str, MethodResult]:
     """CAPE with plans that take `steps` model steps, blocking and overlapping, on the same episodes."""
     out = {}
     for latency in (PlanLatency(steps, overlap=False), PlanLatency(steps, overlap=True)):
         method = MethodResult(f"cape_{latency.name}", env.spec.error_names)
-        for ep in episodes:
-            ok, t, plans, ms, errors = run_delayed_episode(env, ep, policy, max_steps, latency)
-            method.results.append(EpisodeResult(ok, t, plans=plans, plan_ms=ms, errors=errors))
+        method.results = [run_episode(env, ep, policy, max_steps, latency=latency) for ep in episodes]
         print(f"  {method.name}: {method.rate():.1f} % of {len(episodes)} episodes", file=sys.stderr)
         out[method.name] = method
     return out

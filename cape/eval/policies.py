@@ -1,10 +1,12 @@
 """The methods `cape eval mpc` plays on the same goal episodes: CAPE's MPC, the oracle ceiling, the replay.
 
-Each returns the next actions to execute (k, A) in the environment's units, from the current frame and model
-step t. The oracle sees the true state through the environment it is given; CAPE sees pixels only. The
-scripted baselines are the environment's own (`Env.baselines`, e.g. cape/envs/pusht.py).
+Each is a `Policy` of the one episode loop (cape_client.episode, the runners' too): `reset(ep, goal)`, then
+`act(frame, t, prefix)` -> the next actions to execute (k, A) in the environment's units, from the current frame
+and model step t. The oracle sees the true state through the environment it is given; CAPE sees pixels only.
+The scripted baselines are the environment's own (`Env.baselines`, e.g. cape/envs/pusht.py).
 
-- `CapeMPC`: CEM on CAPE's predictions, receding horizon (plan H, execute m, replan), warm starts.
+- `LocalPolicy`: CEM on CAPE's predictions in process, receding horizon (plan H, execute m, replan), warm
+  starts; the runners' `cape_client.runner.RemotePolicy` plans the same through the HTTP API.
 - `OracleMPC`: the same CEM schedule with the real simulator as its world model and the success test's
   terms as its cost (`Env.goal_distance`): how far CEM itself can go on the protocol (the ceiling).
 - `Replay`: the recorded actions (a check of the protocol, ~100 %).
@@ -20,13 +22,13 @@ import numpy as np
 import torch
 from cape_client.mpc import after_prefix, plan_schedule, plan_seed
 
-from cape.envs import Baseline, Env, EnvSpec, Policy
+from cape.envs import Baseline, Env, EnvSpec
 from cape.eval.episodes import GOAL_STEPS, GoalEpisode
 from cape.model import CapeModel
 from cape.plan.cem import COST_MODES, DEFAULTS, Bounds, CEMConfig, cem_loop, goal_tokens, plan
 from cape.plan.costs import space_horizon
 
-__all__ = ["CapeMPC", "MPCOptions", "OracleMPC", "Policy", "RecedingCEM", "Replay", "spec_bounds"]
+__all__ = ["LocalPolicy", "MPCOptions", "OracleMPC", "RecedingCEM", "Replay", "spec_bounds"]
 
 
 @dataclass(frozen=True)
@@ -61,7 +63,7 @@ class MPCOptions:
 class Replay(Baseline):
     """The recorded actions, then holding still."""
 
-    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
+    def scripted(self, frame: np.ndarray, t: int) -> np.ndarray:
         recorded = self.ep.recorded
         return recorded[t:] if t < len(recorded) else np.zeros((1, recorded.shape[1]), np.float32)
 
@@ -72,12 +74,13 @@ def spec_bounds(spec: EnvSpec) -> Bounds:
 
 
 class RecedingCEM:
-    """What CAPE's MPC and the oracle share: the plan schedule, warm starts and per-step seeds."""
+    """What CAPE's MPC and the oracle share: the plan schedule, warm starts and per-step seeds. The planner seed's
+    episode is the count of `reset`s (`cape eval mpc` plays its episodes in order, as a runner's file indexes them)."""
 
     def __init__(self, opts: MPCOptions, seed: int) -> None:
         self.opts, self.seed, self.episode = opts, seed, -1
 
-    def reset(self, ep: GoalEpisode) -> None:
+    def reset(self, ep: GoalEpisode, goal: np.ndarray) -> None:
         self.mean: torch.Tensor | None = None
         self.plans, self.ms, self.episode = 0, 0.0, self.episode + 1
         self.ep = ep
@@ -124,18 +127,18 @@ class RecedingCEM:
         return plan_seed(self.seed, self.episode, t)
 
 
-class CapeMPC(RecedingCEM):
-    """CEM on CAPE's predictions: plan from the current frame to the goal frame, execute m, replan."""
+class LocalPolicy(RecedingCEM):
+    """CEM on CAPE's predictions, in process: plan from the current frame to the goal frame, execute m, replan."""
 
     def __init__(self, model: CapeModel, opts: MPCOptions, seed: int, bounds: Bounds | None = None) -> None:
         super().__init__(opts, seed)
         # `cape eval mpc` passes the environment's action range (`spec_bounds`); None: the planner's default
         self.model, self.bounds = model, bounds
 
-    def reset(self, ep: GoalEpisode) -> None:
-        super().reset(ep)
+    def reset(self, ep: GoalEpisode, goal: np.ndarray) -> None:
+        super().reset(ep, goal)
         with torch.no_grad():
-            goal_ctx = self.model.context(torch.from_numpy(ep.goal_frame[None]))
+            goal_ctx = self.model.context(torch.from_numpy(goal[None]))
             self.goal = goal_tokens(self.model, goal_ctx, self.opts.space)
 
     def plan(self, frame: np.ndarray, cfg: CEMConfig, seed: int, warm: torch.Tensor | None,

@@ -1,6 +1,7 @@
 """The one episode loop (`cape_client.episode.play_episode`) on a toy world and a toy policy, torch-free: the
 goal reached ends it, the budget caps it, the GIF gets every frame, and a plan latency holds still (blocking)
-or plans during the chunk with its rest as the prefix (overlap)."""
+or plans during the chunk with its rest as the prefix (overlap). `cape eval mpc` and the runners play this one
+function (the last tests)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from cape_client import episode, runner
 from cape_client.episode import Delay, Outcome, play_episode
 from cape_client.mpc import PlanLatency
 
@@ -115,3 +117,9 @@ def test_an_overlapping_latency_plans_during_the_chunk_after_its_rest() -> None:
     assert world.executed[2:5] == pytest.approx([1.0] * 3) and world.executed[5:8] == pytest.approx([1.003] * 3)
     assert p2 is not None and len(p2) == 2
 
+
+def test_cape_eval_mpc_and_the_runners_play_the_one_loop_and_policy_protocol() -> None:
+    """The runner's episodes go through `play_episode` itself (cape's side: tests/cape/eval/test_world.py)."""
+    assert runner.play_episode is episode.play_episode
+    assert not hasattr(runner, "Policy") and not hasattr(runner, "RemoteMPC")  # no second protocol, no old name
+    assert runner.Delay is episode.Delay

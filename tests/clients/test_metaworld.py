@@ -27,7 +27,7 @@ pytest.importorskip("metaworld")
 from cape.envs.metaworld import SPECS, MetaWorldPush, MetaWorldReach
 from cape.eval.episodes import GoalEpisode, export, make_episodes
 from cape.eval.mpc import run_episode
-from cape.eval.policies import CapeMPC, MPCOptions, spec_bounds
+from cape.eval.policies import LocalPolicy, MPCOptions, spec_bounds
 from cape.eval.sources import load_model
 from clients.metaworld import run as runner
 from tests.clients.test_pusht import ENV, NO_CAPE, SMALL, Recorder, as_runner
@@ -114,11 +114,11 @@ def test_http_runner_plans_and_plays_what_cape_eval_mpc_does(
         arm_server: tuple[LiveServer, Path], exported: tuple[dict[str, Any], list[GoalEpisode]]) -> None:
     (live, arm), data = arm_server, runner.EpisodesFile.model_validate(exported[0])
     opts, env = MPCOptions(**SMALL), MetaWorldReach(96)
-    local = Recorder(CapeMPC(load_model(arm, threads=1), opts, seed=3, bounds=spec_bounds(SPECS["reach-v3"])))
+    local = Recorder(LocalPolicy(load_model(arm, threads=1), opts, seed=3, bounds=spec_bounds(SPECS["reach-v3"])))
     with CapeClient(live.url, model=runner.MODEL) as client:
         contract = loop.contract_of(client.info())
         world = runner.ArmWorld(contract, data.protocol)
-        remote = Recorder(loop.RemoteMPC(client, as_runner(opts), contract, data.protocol, pad="zero"))
+        remote = Recorder(loop.RemotePolicy(client, as_runner(opts), contract, data.protocol, pad="zero"))
         for ep, goal in zip(data.episodes, exported[1], strict=True):
             a = run_episode(env, goal, local, max_steps=6)
             b = loop.run_episode(world, ep, remote, max_steps=6)

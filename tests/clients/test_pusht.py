@@ -30,7 +30,7 @@ from cape_client import runner as loop
 from cape.envs.pusht import SPEC, PushT
 from cape.eval.episodes import GoalEpisode, export, make_episodes
 from cape.eval.mpc import run_episode
-from cape.eval.policies import CapeMPC, MPCOptions, spec_bounds
+from cape.eval.policies import LocalPolicy, MPCOptions, spec_bounds
 from cape.eval.sources import load_model
 from cape.plan.cem import CEMConfig
 from cape.sim.pusht import PushTSim, PushTState, reached
@@ -174,7 +174,7 @@ def test_an_absolute_action_contract_is_refused() -> None:
 
 
 class Recorder:
-    """Keeps every chunk of actions a policy hands out (cape's Policy protocol or the runner's)."""
+    """Keeps every chunk of actions a policy of the episode loop hands out (`cape_client.episode.Policy`)."""
 
     def __init__(self, policy: Any) -> None:
         self.policy, self.actions = policy, []
@@ -182,8 +182,8 @@ class Recorder:
     def __getattr__(self, name: str) -> Any:
         return getattr(self.policy, name)
 
-    def reset(self, *args: Any) -> None:
-        self.policy.reset(*args)
+    def reset(self, ep: Any, goal: np.ndarray) -> None:
+        self.policy.reset(ep, goal)
 
     def act(self, frame: np.ndarray, t: int, prefix: np.ndarray | None = None) -> np.ndarray:
         out = np.asarray(self.policy.act(frame, t, prefix), dtype=np.float32)
@@ -199,11 +199,11 @@ def test_http_runner_plans_and_plays_what_cape_eval_mpc_does(
         fp32_server: LiveServer, tiny_checkpoint: Path, exported: tuple[dict[str, Any], list[GoalEpisode]]) -> None:
     data, episodes = runner_episodes(exported[0]), exported[1]
     opts, sim = MPCOptions(**SMALL), PushT(image_size=96)
-    local = Recorder(CapeMPC(load_model(tiny_checkpoint, threads=1), opts, seed=3,  # as the server's worker
+    local = Recorder(LocalPolicy(load_model(tiny_checkpoint, threads=1), opts, seed=3,  # as the server's worker
                              bounds=spec_bounds(SPEC)))
     world = runner.PushTWorld(runner.PUSHT, data.protocol.success)
     with CapeClient(fp32_server.url) as client:
-        remote = Recorder(loop.RemoteMPC(client, as_runner(opts), runner.PUSHT, data.protocol, pad="zero"))
+        remote = Recorder(loop.RemotePolicy(client, as_runner(opts), runner.PUSHT, data.protocol, pad="zero"))
         for ep, goal in zip(data.episodes, episodes, strict=True):
             a = run_episode(sim, goal, local, max_steps=8)
             b = loop.run_episode(world, ep, remote, max_steps=8)
@@ -220,19 +220,17 @@ def test_http_runner_plays_a_plan_latency_as_cape_eval_mpc_does(
     """--latency-steps 1 [--overlap]: the runner's holds and prefixes are cape eval mpc's, action for action."""
     from cape_client.mpc import PlanLatency
 
-    from cape.eval.latency import run_delayed_episode
-
     data, episodes = runner_episodes(exported[0]), exported[1]
     opts, sim, latency = MPCOptions(**{**SMALL, "horizon": 3}), PushT(image_size=96), PlanLatency(1, overlap)
-    local = Recorder(CapeMPC(load_model(tiny_checkpoint, threads=1), opts, seed=3, bounds=spec_bounds(SPEC)))
+    local = Recorder(LocalPolicy(load_model(tiny_checkpoint, threads=1), opts, seed=3, bounds=spec_bounds(SPEC)))
     world = runner.PushTWorld(runner.PUSHT, data.protocol.success)
     with CapeClient(fp32_server.url) as client:
         limit = client.info().space_horizons[opts.space]
-        remote = Recorder(loop.RemoteMPC(client, as_runner(opts), runner.PUSHT, data.protocol, "zero", limit))
+        remote = Recorder(loop.RemotePolicy(client, as_runner(opts), runner.PUSHT, data.protocol, "zero", limit))
         for ep, goal in zip(data.episodes, episodes, strict=True):
-            ok, steps, plans, _, _ = run_delayed_episode(sim, goal, local, 8, latency)
-            b = loop.run_episode(world, ep, remote, max_steps=8, latency=loop.Delay(latency, 2))
-            assert (ok, steps, plans) == (b.success, b.steps, len(b.latencies))
+            a = run_episode(sim, goal, local, 8, latency=latency)
+            b = loop.run_episode(world, ep, remote, max_steps=8, delay=loop.Delay(latency, 2))
+            assert (a.success, a.steps, a.plans) == (b.success, b.steps, len(b.latencies))
     assert len(local.actions) == len(remote.actions) > 2
     for x, y in zip(local.actions, remote.actions, strict=True):
         np.testing.assert_allclose(y, x, atol=1e-4)

@@ -3,8 +3,9 @@
 `cape eval mpc` plays held-out goal episodes in process; `cape eval episodes` exports them to a JSON file; a
 runner (clients/pusht/run.py, clients/metaworld/run.py) replays that file through the HTTP API with the same
 protocol: the receding-horizon schedule, the per-step planner seeds and the warm starts of `cape_client.mpc`.
-What differs per simulator is a `World`: the goal frame of an episode, its start, and one model step (the
-plan's action -> the simulator's command, held for the contract's hold steps) with the success test.
+What differs per simulator is a `World` (`cape_client.episode`): the goal frame of an episode, its start, and
+one model step (the plan's action -> the simulator's command, held for the contract's hold steps) with the
+success test. The episode loop is `cape_client.episode.play_episode`, the one `cape eval mpc` plays.
 
     args = parse_args(argv, "my runner", Path("episodes.json"))
     data = load_episodes(MyEpisodesFile, args.episodes_file, args.episodes)   # a pydantic model of the file
@@ -24,8 +25,9 @@ import numpy as np
 from pydantic import BaseModel, Field, ValidationError
 
 from cape_client.client import CapeClient
+from cape_client.episode import NO_DELAY, Delay, World, play_episode
 from cape_client.errors import CapeClientError
-from cape_client.gif import add_frame, save_gif
+from cape_client.gif import save_gif
 from cape_client.images import image_bytes
 from cape_client.mpc import (
     Pad,
@@ -34,15 +36,14 @@ from cape_client.mpc import (
     nan_to_none,
     plan_schedule,
     plan_seed,
-    play_chunks,
     shift_plan,
     success_rate,
 )
 from cape_client.results import PlanResult
 from cape_client.wire import COST_MODE_NAMES, COST_SPACE_NAMES, InfoResponse
 
-__all__ = ["Contract", "EpisodeProtocol", "EpisodeRecord", "EpisodeResult", "Latency", "Options", "RemoteMPC",
-           "World", "contract_of", "load_episodes", "options", "parse_args", "play", "run", "run_episode",
+__all__ = ["Contract", "Delay", "EpisodeProtocol", "EpisodeRecord", "EpisodeResult", "Latency", "Options",
+           "RemotePolicy", "contract_of", "load_episodes", "options", "parse_args", "play", "run", "run_episode",
            "save_gif"]
 
 
@@ -162,8 +163,9 @@ class Latency:
     plan: float
 
 
-class RemoteMPC:
-    """Receding-horizon CEM on the server: plan from the frame, execute m moves, replan warm-started."""
+class RemotePolicy:
+    """The loop's `Policy` through a `CapeClient`: receding-horizon CEM on the server, plan from the frame, execute
+    m moves, replan warm-started (what cape's `LocalPolicy` does in process)."""
 
     def __init__(self, client: CapeClient, opts: Options, contract: Contract, protocol: EpisodeProtocol,
                  pad: Pad, space_limit: int | None = None) -> None:
@@ -172,19 +174,19 @@ class RemoteMPC:
         # the steps the cost space predicts (/v1/info `space_horizons`): a prefix and the plan share them
         self.space_limit = space_limit
 
-    def reset(self, goal: np.ndarray, episode: int) -> None:
-        self.goal, self.episode = image_bytes(goal), episode  # encoded once; the server caches its token
+    def reset(self, ep: EpisodeRecord, goal: np.ndarray) -> None:
+        self.goal, self.episode = image_bytes(goal), ep.index  # encoded once; the server caches its token
         self.last: PlanResult | None = None
         self.latencies: list[Latency] = []
 
     def act(self, frame: np.ndarray, t: int, prefix: np.ndarray | None = None) -> np.ndarray:
         """(m, A) actions in the contract's units; after `prefix` (P, A), those that follow it (the plan starts
-        at step t + P, within the space's horizon less P), as `cape eval mpc`'s CapeMPC plans."""
+        at step t + P, within the space's horizon less P), as `cape eval mpc`'s LocalPolicy plans."""
         o, ahead = self.opts, 0 if prefix is None else len(prefix)
         horizon, steps = plan_schedule(o.horizon, o.execute, o.shrink, self.protocol.goal_steps, t + ahead)
         if prefix is not None:
             if self.space_limit is None:
-                raise ValueError("RemoteMPC(space_limit=...) is needed to plan after a prefix")
+                raise ValueError("RemotePolicy(space_limit=...) is needed to plan after a prefix")
             horizon, steps = after_prefix(horizon, steps, self.space_limit - ahead)
         result = self.client.plan(frame, self.goal, horizon=horizon, steps=steps, samples=o.samples,
                                   elites=o.elites, iterations=o.iterations, cost=o.cost, space=o.space,
@@ -201,36 +203,13 @@ class RemoteMPC:
         return shift_plan(self.last.plan, len(self.last.actions), horizon, self.pad)
 
 
-class Policy(Protocol):
-    latencies: list[Latency]
-
-    def reset(self, goal: np.ndarray, episode: int) -> None: ...
-
-    def act(self, frame: np.ndarray, t: int, prefix: np.ndarray | None = None) -> np.ndarray: ...
-
-
 def warm_pad(info: InfoResponse) -> Pad:
     """cape eval mpc pads warm starts with the CEM prior's mean: the action mean in raw units (`action_mean`),
     or raw zero from a server that does not report it (exact for zero-mean actions)."""
     return np.asarray(info.action_mean, dtype=np.float32) if info.action_mean is not None else "zero"
 
 
-# --- the episode loop -----------------------------------------------------------------------------------
-
-
-E_contra = TypeVar("E_contra", bound=EpisodeRecord, contravariant=True)
-
-
-class World(Protocol[E_contra]):
-    """The simulator side of a runner: frames (S, S, 3) uint8 at the contract's frame size."""
-
-    def goal_frame(self, ep: E_contra) -> np.ndarray: ...
-
-    def start(self, ep: E_contra) -> tuple[np.ndarray, bool]:
-        """Reset to the episode's start: its frame, and whether the goal is already reached."""
-
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, bool]:
-        """One model step of `action` (A,): the new frame, and whether the goal is reached."""
+# --- the episodes ----------------------------------------------------------------------------------------
 
 
 @dataclass
@@ -240,41 +219,21 @@ class EpisodeResult:
     latencies: list[Latency] = field(default_factory=list)
 
 
-def run_episode(world: World[Any], ep: EpisodeRecord, policy: Policy, max_steps: int,
-                frames: list[np.ndarray] | None = None, latency: Delay | None = None) -> EpisodeResult:
-    """Play from the start until the goal is reached or `max_steps` model steps are spent (cape eval mpc's), with
-    plans that take `latency.steps` model steps, blocking or overlapping (default: none, step-synchronous);
-    holding still is zero moves of the world's action width."""
-    goal = world.goal_frame(ep)
-    now: dict[str, Any] = dict(zip(("frame", "done"), world.start(ep), strict=True))
-    policy.reset(goal, ep.index)
-    add_frame(frames, now["frame"], goal)
-
-    def step(action: np.ndarray) -> bool:
-        now["frame"], now["done"] = world.step(action)
-        add_frame(frames, now["frame"], goal)
-        return bool(now["done"])
-
-    delay = latency or Delay(PlanLatency(), 0)
-    t = 0 if now["done"] else play_chunks(lambda t, prefix: policy.act(now["frame"], t, prefix), step,
-                                          delay.latency, np.zeros(delay.action_dim, np.float32), max_steps)
-    return EpisodeResult(bool(now["done"]), t, list(policy.latencies))
+def run_episode(world: World[Any], ep: EpisodeRecord, policy: RemotePolicy, max_steps: int,
+                frames: list[np.ndarray] | None = None, delay: Delay = NO_DELAY) -> EpisodeResult:
+    """`cape_client.episode.play_episode` (cape eval mpc's loop) with the plans' latencies: from the start until
+    the goal is reached or `max_steps` model steps are spent, with plans that take `delay`'s model steps,
+    blocking or overlapping (default: none, step-synchronous)."""
+    played = play_episode(world, ep, policy, max_steps, delay=delay, frames=frames)
+    return EpisodeResult(played.success, played.steps, list(policy.latencies))
 
 
-@dataclass(frozen=True)
-class Delay:
-    """The plan latency a runner plays, and the width of the world's actions (its holds)."""
-
-    latency: PlanLatency
-    action_dim: int
-
-
-def play(world: World[Any], policy: Policy, data: EpisodesFileLike, max_steps: int,
-         gif: tuple[int, list[np.ndarray]] | None = None, latency: Delay | None = None) -> list[EpisodeResult]:
+def play(world: World[Any], policy: RemotePolicy, data: EpisodesFileLike, max_steps: int,
+         gif: tuple[int, list[np.ndarray]] | None = None, delay: Delay = NO_DELAY) -> list[EpisodeResult]:
     results = []
     for i, ep in enumerate(data.episodes):
         frames = gif[1] if gif is not None and gif[0] == i else None
-        results.append(run_episode(world, ep, policy, max_steps, frames, latency))
+        results.append(run_episode(world, ep, policy, max_steps, frames, delay))
         print_episode(i, ep, results[-1])
     return results
 
@@ -415,7 +374,7 @@ def _run(args: argparse.Namespace, data: EpisodesFileLike, make_world: Callable[
               f"J={opts.iterations}; each action held {contract.hold_steps} steps, within "
               f"{contract.low}..{contract.high} {contract.units}", flush=True)
         limit = (info.space_horizons or {}).get(opts.space or info.default_space, info.horizon)
-        policy = RemoteMPC(client, opts, contract, data.protocol, warm_pad(info), limit)
+        policy = RemotePolicy(client, opts, contract, data.protocol, warm_pad(info), limit)
         keep = (args.gif_episode, gif) if args.gif else None
         delay = Delay(PlanLatency(args.latency_steps, args.overlap), len(contract.low))
         results = play(make_world(contract), policy, data, args.max_steps, keep, delay)

@@ -99,7 +99,7 @@ class PointMass:
 
 
 class StraightToGoal(Baseline):
-    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
+    def scripted(self, frame: np.ndarray, t: int) -> np.ndarray:
         return self.env.straight_line(self.env.state(), self.ep.goal, 1)
 
 

@@ -10,23 +10,24 @@ import pytest
 
 pytest.importorskip("gym_pusht")
 
+from cape_client.mpc import PlanLatency
+
 from cape import load_checkpoint
 from cape.cli import main
 from cape.eval.episodes import make_episodes
-from cape.eval.latency import PlanLatency, run_delayed_episode
 from cape.eval.mpc import run_episode
-from cape.eval.policies import CapeMPC, MPCOptions
+from cape.eval.policies import LocalPolicy, MPCOptions
 
 pytestmark = pytest.mark.integration
 OPTS = MPCOptions(horizon=5, execute=3, samples=12, elites=3, iterations=2, space="latent")
 FIXED = MPCOptions(horizon=5, execute=3, samples=12, elites=3, iterations=2, space="latent", shrink=False)
 
 
-class Spy(CapeMPC):
-    """CapeMPC that records when it is asked, with which prefix, and what it answered."""
+class Spy(LocalPolicy):
+    """LocalPolicy that records when it is asked, with which prefix, and what it answered."""
 
-    def reset(self, ep):
-        super().reset(ep)
+    def reset(self, ep, goal):
+        super().reset(ep, goal)
         self.calls: list[tuple[int, int, np.ndarray]] = []
 
     def act(self, frame, t, prefix=None):
@@ -42,19 +43,18 @@ def model(tiny_checkpoint: Path):
 
 def test_no_latency_is_the_usual_protocol_blocking_or_not(sim, model) -> None:
     ep = make_episodes(sim, 0, 2)[1]
-    usual = run_episode(sim, ep, CapeMPC(model, OPTS, seed=0), max_steps=9)
+    usual = run_episode(sim, ep, LocalPolicy(model, OPTS, seed=0), max_steps=9)
     for overlap in (False, True):
-        ok, steps, plans, _, errors = run_delayed_episode(sim, ep, CapeMPC(model, OPTS, seed=0), 9,
-                                                          PlanLatency(0, overlap))
-        assert (ok, steps, plans, errors) == (usual.success, usual.steps, usual.plans, usual.errors)
+        r = run_episode(sim, ep, LocalPolicy(model, OPTS, seed=0), 9, latency=PlanLatency(0, overlap))
+        assert (r.success, r.steps, r.plans, r.errors) == (usual.success, usual.steps, usual.plans, usual.errors)
 
 
 def test_blocking_holds_still_for_each_plan(sim, model) -> None:
     ep = make_episodes(sim, 0, 1)[0]
     spy = Spy(model, FIXED, seed=0)
-    _, steps, plans, _, _ = run_delayed_episode(sim, ep, spy, 10, PlanLatency(2, overlap=False))
-    assert [t for t, _, _ in spy.calls] == [0, 5, 10][:plans]  # 2 held + 3 executed per plan
-    assert all(p == 0 for _, p, _ in spy.calls) and steps == 10
+    r = run_episode(sim, ep, spy, 10, latency=PlanLatency(2, overlap=False))
+    assert [t for t, _, _ in spy.calls] == [0, 5, 10][:r.plans]  # 2 held + 3 executed per plan
+    assert all(p == 0 for _, p, _ in spy.calls) and r.steps == 10
 
 
 def test_overlap_plans_during_the_chunk_with_its_rest_as_the_prefix(sim, model, monkeypatch) -> None:
@@ -63,7 +63,7 @@ def test_overlap_plans_during_the_chunk_with_its_rest_as_the_prefix(sim, model, 
     executed: list[np.ndarray] = []
     step = sim.step
     monkeypatch.setattr(sim, "step", lambda a: executed.append(np.asarray(a)) or step(a))
-    _, steps, _, _, _ = run_delayed_episode(sim, ep, spy, 11, PlanLatency(2, overlap=True))
+    steps = run_episode(sim, ep, spy, 11, latency=PlanLatency(2, overlap=True)).steps
     (t0, p0, first), (t1, p1, second), *_ = spy.calls
     assert (t0, p0) == (0, 0) and (t1, p1) == (3, 2)  # 2 held; at step 3 the chunk's last 2 actions remain
     assert np.allclose(executed[2:5], first) and np.allclose(executed[5:8], second)  # no hold between chunks

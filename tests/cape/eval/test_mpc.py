@@ -17,7 +17,7 @@ from cape.cli import main
 from cape.envs.pusht import PushT, goal_errors, is_block_moving
 from cape.eval.episodes import GOAL_STEPS, make_episodes
 from cape.eval.mpc import baselines
-from cape.eval.policies import CapeMPC, MPCOptions
+from cape.eval.policies import LocalPolicy, MPCOptions
 from cape.sim.pusht import SUCCESS_ANGLE, SUCCESS_POS, PushTState
 
 pytestmark = pytest.mark.integration
@@ -52,10 +52,10 @@ def test_block_moving() -> None:
 
 def test_shrinking_horizon_and_warm_start_shift(tiny_checkpoint: Path) -> None:
     model = load_checkpoint(tiny_checkpoint)
-    mpc = CapeMPC(model, MPCOptions(horizon=5, execute=2, shrink=True), seed=0)
+    mpc = LocalPolicy(model, MPCOptions(horizon=5, execute=2, shrink=True), seed=0)
     assert [mpc.config(t).horizon for t in range(8)] == [5, 4, 3, 2, 1, 1, 1, 1]
     assert [mpc.config(t).steps for t in range(6)] == [2, 2, 2, 2, 1, 1]
-    assert CapeMPC(model, MPCOptions(shrink=False), 0).config(7).horizon == 5
+    assert LocalPolicy(model, MPCOptions(shrink=False), 0).config(7).horizon == 5
     mpc.mean, mpc.executed = torch.arange(10.0).view(5, 2), 2
     warm = mpc._warm_start(4)
     assert warm.shape == (1, 4, 2)
@@ -98,8 +98,9 @@ def test_variant_grid_and_cost_space(tiny_checkpoint: Path) -> None:
     assert [v for v in grid if v.space != base.space] == [MPCOptions(space="projected")]  # the paper's cost
     model = load_checkpoint(tiny_checkpoint)
     for space, dim in (("latent", model.config.d_model), ("projected", model.config.proj_dim)):
-        mpc = CapeMPC(model, MPCOptions(space=space), seed=0)
-        mpc.reset(make_episodes(PushT(image_size=32), 3, 1)[0])
+        mpc = LocalPolicy(model, MPCOptions(space=space), seed=0)
+        ep = make_episodes(PushT(image_size=32), 3, 1)[0]
+        mpc.reset(ep, ep.goal_frame)
         assert mpc.goal.shape == (1, dim) and mpc.config(0).space == space
 
 

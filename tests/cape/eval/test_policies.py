@@ -51,7 +51,7 @@ def test_privileged_pusher_moves_the_block_towards_its_goal(sim: PushT) -> None:
     episodes = make_episodes(sim, seed=7, episodes=1)
     ep = type(episodes[0])(start, goal, episodes[0].goal_frame, episodes[0].recorded, True, 0.0)
     pusher = PrivilegedPusher(sim)
-    pusher.reset(ep)
+    pusher.reset(ep, ep.goal_frame)
     state = sim.set_state(start)
     before = np.linalg.norm(block_centre(state) - block_centre(goal))
     for t in range(12):
