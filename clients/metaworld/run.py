@@ -71,7 +71,7 @@ def reached(state: MetaWorldState, goal: MetaWorldState, success: Success) -> bo
 
 
 class ArmWorld:
-    """`cape_client.runner.World` on Meta-World: exact resets to the file's states, one model step per action."""
+    """`cape_client.episode.World` on Meta-World: exact resets to the file's states, one model step per action."""
 
     def __init__(self, contract: Contract, protocol: ArmProtocol) -> None:
         if contract.hold_steps != protocol.hold_steps or len(contract.low) != len(ACTION_NAMES):

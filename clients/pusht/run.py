@@ -18,7 +18,8 @@ episodes_seed1.json beside this file (`--episodes-file` for others). Everything 
 protocol: its success test (`reached`), receding-horizon schedule and per-step planner seeds (`plan_schedule`,
 `plan_seed` and `success_rate` from cape_client.mpc: the very functions cape eval mpc uses) and warm starts.
 With the same checkpoint, the per-episode outcomes match `cape eval mpc`'s (tests/clients/test_pusht.py
-checks it). The loop, the HTTP planner and the output are `cape_client.runner`'s, shared with the arm's runner.
+checks it). The loop is `cape_client.episode.play_episode`, the one `cape eval mpc` plays; the HTTP planner and the
+output are `cape_client.runner`'s, shared with the arm's runner.
 """
 
 from __future__ import annotations
@@ -86,7 +87,7 @@ def reached(info: dict[str, Any], goal: State, success: Success) -> bool:
 
 
 class PushTWorld:
-    """`cape_client.runner.World` on gym-pusht: resets to the file's states, holds each move."""
+    """`cape_client.episode.World` on gym-pusht: resets to the file's states, holds each move."""
 
     def __init__(self, contract: Contract, success: Success) -> None:
         if len(contract.low) != 2:
