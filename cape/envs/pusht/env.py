@@ -156,12 +156,12 @@ def straight_line(start: PushTState, goal: PushTState, steps: int) -> np.ndarray
 class StraightToGoal(Baseline):
     env: PushT
 
-    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
+    def scripted(self, frame: np.ndarray, t: int) -> np.ndarray:
         return clipped_move(self.env.state().agent, self.ep.goal.agent)[None].astype(np.float32)
 
 
 class PrivilegedPusher(Baseline):
-    """The generator's goal-directed push (cape.data.pusht), closed loop on the true poses: get behind the
+    """The generator's goal-directed push (cape/envs/pusht/scripted.py), closed loop on the true poses: get behind the
     block's centre of mass on the line to the goal's, going round the block rather than through it, push
     along that line, then drive the pusher to the goal's pusher position. Like the generator, it does not
     steer the angle."""
@@ -172,7 +172,7 @@ class PrivilegedPusher(Baseline):
     near = 8.0  # px: block close enough, go for the pusher's goal
     speed = 40.0  # px per model step while pushing, inside the generator's 15-50
 
-    def act(self, frame: np.ndarray, t: int) -> np.ndarray:
+    def scripted(self, frame: np.ndarray, t: int) -> np.ndarray:
         s, g = self.env.state(), self.ep.goal
         com, goal_com = block_centre(s), block_centre(g)
         delta = goal_com - com
