@@ -18,11 +18,12 @@ from dataclasses import dataclass
 
 from cape.envs.base import Baseline, DoNothing, Env, EnvSpec, EnvState, Policy, RunnerExport, Trajectory
 from cape.errors import CapeInputError
+from cape.model import CapeModel
 from cape.plugins import discover_environments
 
 __all__ = ["Baseline", "DoNothing", "Env", "EnvFactory", "EnvSpec", "EnvState", "Policy", "Registered", "RunnerExport",
-           "Trajectory", "env_names", "env_of_generator", "env_tasks", "get_env", "register_env", "registered",
-           "spec_of_units"]
+           "Trajectory", "env_names", "env_of_generator", "env_of_model", "env_tasks", "get_env", "register_env",
+           "registered", "spec_of_units"]
 
 EnvFactory = Callable[..., Env]  # (image_size: int, hold_steps: int | None = None) -> Env
 
@@ -80,6 +81,15 @@ def env_of_generator(generator: str | None) -> str | None:
     discover_environments()
     return next((name for name, entry in sorted(_REGISTRY.items())
                  if getattr(getattr(entry.factory, "spec", None), "generator", None) == generator), None)
+
+
+def env_of_model(model: CapeModel) -> str | None:
+    """The environment a model's data came from: its contract's, or (a checkpoint from before the contract
+    recorded it, e.g. the bundled models) the one its data's generator belongs to."""
+    if model.action_contract is not None and model.action_contract.env:
+        return model.action_contract.env
+    info = getattr(model, "checkpoint_info", None)
+    return env_of_generator((info.metadata.get("data_info", {}) if info is not None else {}).get("generator"))
 
 
 def env_tasks() -> dict[str, dict[str, str]]:

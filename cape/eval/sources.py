@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from cape.data.format import Dataset, Episode
-from cape.envs import Env, EnvSpec, Trajectory, env_of_generator, get_env, registered
+from cape.envs import Env, EnvSpec, Trajectory, env_of_model, get_env, registered
 from cape.envs.base import episode_seeds
 from cape.errors import CapeInputError
 from cape.model import CapeModel
@@ -38,22 +38,13 @@ def check_fits(model: CapeModel, spec: EnvSpec, env_name: str) -> None:
     names, wanted = model.config.action_names, spec.action_names
     if len(names) == len(wanted) and (contract is None or contract.units == spec.action_units):
         return
-    trained = trained_env(model)
+    trained = env_of_model(model)
     bundled = registered(env_name).bundled_model
     fix = (f"leave --checkpoint out for the bundled `{bundled}` model" if bundled
            else f"train one on `cape data {env_name}` data")
     raise CapeInputError(f"the checkpoint plans {len(names)}-dim actions ({', '.join(names)})"
                          f"{f', trained on {trained}' if trained else ''}; {spec.title} takes {len(wanted)} "
                          f"({', '.join(wanted)}) in {spec.action_units!r}: {fix}", "checkpoint")
-
-
-def trained_env(model: CapeModel) -> str | None:
-    """The environment a model's data came from: its contract's, or (a checkpoint from before the contract
-    recorded it) the one its data's generator belongs to."""
-    if model.action_contract is not None and model.action_contract.env:
-        return model.action_contract.env
-    info = getattr(model, "checkpoint_info", None)
-    return env_of_generator((info.metadata.get("data_info", {}) if info is not None else {}).get("generator"))
 
 
 @dataclass

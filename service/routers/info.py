@@ -21,6 +21,7 @@ from starlette.requests import HTTPConnection
 
 import cape
 from cape import threads
+from cape.envs import env_of_model
 from cape.model import CapeModel
 from cape.plan.cem import DEFAULTS
 from cape.plan.costs import model_spaces, space_horizon
@@ -76,7 +77,9 @@ def model_card(request: HTTPConnection, engine: Engine) -> InfoResponse:
 
 def _contract(model: CapeModel) -> ActionContract | None:
     c = model.action_contract
-    return None if c is None else ActionContract(names=list(model.config.action_names), **c.to_dict())
+    if c is None:
+        return None
+    return ActionContract(names=list(model.config.action_names), **{**c.to_dict(), "env": env_of_model(model)})
 
 
 def from_settings(model: type[M], settings: Settings) -> M:

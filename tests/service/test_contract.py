@@ -54,7 +54,7 @@ def test_demo_info_has_pushts_contract_and_recent_plan_times(live: LiveServer, b
     assert info["action_contract"] == {
         "names": ["dx", "dy"], "units": "px of the 512x512 PushT workspace (relative pusher target)",
         "relative": True, "hold_steps": 5, "fps": 2.0, "low": [-80.0, -80.0], "high": [80.0, 80.0],
-        "frame_size": [96, 96]}
+        "frame_size": [96, 96], "env": "pusht"}  # the bundled model's data generator names it
     with CapeClient(live.url) as client:  # the SDK's typed view of the same card
         sdk = client.info().action_contract
     assert sdk is not None and (sdk.hold_steps, sdk.relative, sdk.high) == (5, True, [80.0, 80.0])
