@@ -59,14 +59,14 @@ class _TaskEnv(argparse.Action):
 
     def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: object,
                  option_string: str | None = None) -> None:
-        namespace.env = env_tasks()[parser.prog.split()[-1]][str(values)]  # prog: "cape data FAMILY"
+        namespace.env = env_tasks()[namespace.family][str(values)]
 
 
 def _register_family(dsub: argparse._SubParsersAction, family: str, tasks: dict[str, str]) -> None:
     """One command for a family of environments (`cape data metaworld`), the task as an option."""
     g = _register_env(dsub, family, f"generate {family} trajectories (--task: {', '.join(tasks)})")
     g.add_argument("--task", required=True, choices=list(tasks), action=_TaskEnv)
-    g.set_defaults(env=None)
+    g.set_defaults(env=None, family=family)  # defaults are set before the options are read
 
 
 def _generate(args: argparse.Namespace) -> int:
