@@ -101,6 +101,13 @@ def load_model(path: Path, threads: ThreadSetting | None = None, bf16: bool = Fa
     return model.cast(torch.bfloat16) if bf16 else model
 
 
+def data_info(model: CapeModel) -> dict[str, Any]:
+    """The training data's metadata a loaded checkpoint records (its generator, image size, state names...);
+    {} for a model that was not loaded from a file or whose run recorded none."""
+    info = getattr(model, "checkpoint_info", None)
+    return info.metadata.get("data_info", {}) if info is not None else {}
+
+
 def read_checkpoint_header(path: str | Path) -> dict[str, str]:
     """The CAPE header of a checkpoint (config, weights_sha256, metadata... as JSON strings), reading no tensors."""
     path = Path(path)

@@ -12,24 +12,14 @@ from __future__ import annotations
 
 import importlib
 import pkgutil
-from collections.abc import Iterable
 from importlib.metadata import entry_points
 from pathlib import Path
 
-__all__ = ["ENTRY_POINT_GROUP", "discover_environments", "import_modules"]
+__all__ = ["ENTRY_POINT_GROUP", "discover_environments"]
 
 ENTRY_POINT_GROUP = "cape.envs"  # [project.entry-points."cape.envs"] name = "package.module"
-_ENVS = ("cape.envs", Path(__file__).resolve().parent / "envs")
+ENVS_PATH = Path(__file__).resolve().parent / "envs"  # cape.envs, found by path: this module cannot import it
 _discovered = False
-
-
-def import_modules(package: str, path: Iterable[str], skip: frozenset[str] = frozenset(),
-                   packages_only: bool = False) -> None:
-    """Import every module of `package` (its `__path__`) but the private ones and those in `skip`; with
-    `packages_only`, its sub-packages alone."""
-    for module in pkgutil.iter_modules(path):
-        if module.name not in skip and not module.name.startswith("_") and (module.ispkg or not packages_only):
-            importlib.import_module(f"{package}.{module.name}")
 
 
 def discover_environments() -> None:
@@ -38,7 +28,8 @@ def discover_environments() -> None:
     if _discovered:
         return
     _discovered = True
-    name, path = _ENVS
-    import_modules(name, [str(path)], packages_only=True)
+    for module in pkgutil.iter_modules([str(ENVS_PATH)]):
+        if module.ispkg and not module.name.startswith("_"):
+            importlib.import_module(f"cape.envs.{module.name}")
     for point in entry_points(group=ENTRY_POINT_GROUP):
         importlib.import_module(point.value)

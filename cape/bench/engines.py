@@ -27,6 +27,7 @@ from typing import Any
 
 import torch
 
+from cape.atomic import write_json
 from cape.bench.engine_backends import ENGINES, EngineTarget, Forward
 from cape.bench.options import BenchOptions, at_least, each_one_of, one_of
 from cape.bench.plan import cpu_environment
@@ -37,7 +38,6 @@ from cape.bench.predict import (
     print_table,
     random_context,
     setup,
-    write_json,
 )
 from cape.config import PRESETS
 from cape.dtype import TORCH_DTYPES

@@ -33,6 +33,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
 from cape import threads
+from cape.atomic import write_json
 from cape.bench.options import BenchOptions, at_least, each_at_least, each_one_of, one_of
 from cape.bench.predict import (
     HORIZONS,
@@ -42,7 +43,6 @@ from cape.bench.predict import (
     print_table,
     random_context,
     setup,
-    write_json,
 )
 from cape.config import PRESETS
 from cape.dtype import TORCH_DTYPES, CpuInfoError, read_cpu_info

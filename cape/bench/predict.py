@@ -10,17 +10,15 @@ speed does not depend on the weights' values.
 
 from __future__ import annotations
 
-import json
 import statistics
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
-from pathlib import Path
 from typing import Any
 
 import torch
 
-from cape.atomic import write_text_atomic
+from cape.atomic import write_json
 from cape.bench.options import BenchOptions, at_least, each_at_least, one_of
 from cape.config import PRESETS, CapeConfig
 from cape.model import CapeModel, Context
@@ -109,12 +107,6 @@ def _fmt(v: Any) -> str:
     if isinstance(v, float):
         return f"{v:.1f}" if abs(v) >= 10 else f"{v:.2f}"
     return str(v)
-
-
-def write_json(path: Path | None, data: dict[str, Any]) -> None:
-    if path is not None:
-        write_text_atomic(path, json.dumps(data, indent=2) + "\n")
-        print(f"\nwrote {path}")
 
 
 def environment() -> dict[str, Any]:

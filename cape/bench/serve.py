@@ -17,7 +17,6 @@ from __future__ import annotations
 import base64
 import contextlib
 import io
-import json
 import os
 import socket
 import subprocess
@@ -32,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from cape.atomic import write_json
 from cape.bench.options import at_least, each_at_least, one_of
 from cape.plan.cem import DEFAULTS
 
@@ -83,8 +83,7 @@ def run(opts: ServeBench) -> int:
     finally:
         torch.set_num_threads(previous)
     print(_table(report))
-    if opts.json:
-        Path(opts.json).write_text(json.dumps(report, indent=2))
+    write_json(opts.json, report)
     return 0
 
 

@@ -7,11 +7,11 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Callable
-from dataclasses import fields
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TypeVar
 
 from cape.bench.options import BenchOptions
+from cape.cli.common import options
 from cape.threads import threads_arg
 
 T = TypeVar("T")
@@ -25,13 +25,6 @@ def add_common(p: argparse.ArgumentParser) -> None:
                    help="torch CPU threads: a count (default: torch's) or 'auto' (cape/threads.py)")
     p.add_argument("--seed", type=int, default=COMMON.seed)
     p.add_argument("--json", type=Path, default=COMMON.json, help="also write the table as JSON here")
-
-
-def options(cls: type[T], args: argparse.Namespace) -> T:
-    """`cls` (a bench's options dataclass) from the parsed command line: each field from the option of its
-    name, argparse's lists as the fields' tuples. A field with no option is an error here, not a default."""
-    values: dict[str, Any] = {f.name: getattr(args, f.name) for f in fields(cls)}  # type: ignore[arg-type]
-    return cls(**{name: tuple(v) if isinstance(v, list) else v for name, v in values.items()})
 
 
 def command(cls: type[T], run: Callable[[T], int]) -> Callable[[argparse.Namespace], int]:

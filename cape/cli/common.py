@@ -4,7 +4,9 @@ environment, held-out episodes from --data or generated from --seed, threads and
 from __future__ import annotations
 
 import argparse
+from dataclasses import fields
 from pathlib import Path
+from typing import Any, TypeVar
 
 from cape import BUNDLED_MODELS, DEMO_CHECKPOINT
 from cape.data.format import Dataset, open_dataset
@@ -14,6 +16,15 @@ from cape.model import CapeModel
 from cape.threads import threads_arg
 
 DEFAULT_SEED = 1  # not the training data's seed 0
+T = TypeVar("T")
+
+
+def options(cls: type[T], args: argparse.Namespace) -> T:
+    """`cls` (a command's config dataclass: a bench's options, `cape data`'s generator config) from the parsed
+    command line: each field from the option of its name, argparse's lists as the fields' tuples. A field with
+    no option is an error here, not a default."""
+    values: dict[str, Any] = {f.name: getattr(args, f.name) for f in fields(cls)}  # type: ignore[arg-type]
+    return cls(**{name: tuple(v) if isinstance(v, list) else v for name, v in values.items()})
 
 
 def default_checkpoint(args: argparse.Namespace) -> None:

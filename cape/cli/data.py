@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import fields
 
+from cape.cli.common import options
 from cape.data.lerobot import ACTION_KINDS, DEFAULT_STATE_KEY
 from cape.envs import env_names, env_tasks, recording, registered
 from cape.envs.base import STATE_VIEWS
@@ -70,7 +70,7 @@ def _register_family(dsub: argparse._SubParsersAction, family: str, tasks: dict[
 
 
 def _generate(args: argparse.Namespace) -> int:
-    cfg = recording.GeneratorConfig(**{f.name: getattr(args, f.name) for f in fields(recording.GeneratorConfig)})
+    cfg = options(recording.GeneratorConfig, args)
     stats = recording.generate_dataset(args.env, cfg, args.out)
     print(f"wrote {args.out}: {stats['episodes']} episodes, {stats['frames']} frames; "
           f"block moves in {100 * stats['block_moving_share']:.1f} % of steps")

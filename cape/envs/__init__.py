@@ -16,6 +16,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from cape.checkpoint import data_info
 from cape.envs.base import Baseline, DoNothing, Env, EnvSpec, EnvState, Policy, RunnerExport, Trajectory
 from cape.errors import CapeInputError
 from cape.model import CapeModel
@@ -69,18 +70,21 @@ def get_env(name: str) -> EnvFactory:
     return registered(name).factory
 
 
+def _specs() -> dict[str, EnvSpec]:
+    """name -> spec of the registered environments whose factory carries one (a class's `spec`), by name."""
+    discover_environments()
+    specs = {name: getattr(entry.factory, "spec", None) for name, entry in sorted(_REGISTRY.items())}
+    return {name: spec for name, spec in specs.items() if spec is not None}
+
+
 def spec_of_units(units: str) -> EnvSpec | None:
     """The spec of the registered environment whose actions are in `units` (a dataset's recorded contract)."""
-    discover_environments()
-    specs = [getattr(entry.factory, "spec", None) for entry in _REGISTRY.values()]
-    return next((s for s in specs if s is not None and s.action_units == units), None)
+    return next((s for s in _specs().values() if s.action_units == units), None)
 
 
 def env_of_generator(generator: str | None) -> str | None:
     """The registered environment whose datasets record `generator` (the first by name), else None."""
-    discover_environments()
-    return next((name for name, entry in sorted(_REGISTRY.items())
-                 if getattr(getattr(entry.factory, "spec", None), "generator", None) == generator), None)
+    return next((name for name, spec in _specs().items() if spec.generator == generator), None)
 
 
 def env_of_model(model: CapeModel) -> str | None:
@@ -88,8 +92,7 @@ def env_of_model(model: CapeModel) -> str | None:
     recorded it, e.g. the bundled models) the one its data's generator belongs to."""
     if model.action_contract is not None and model.action_contract.env:
         return model.action_contract.env
-    info = getattr(model, "checkpoint_info", None)
-    return env_of_generator((info.metadata.get("data_info", {}) if info is not None else {}).get("generator"))
+    return env_of_generator(data_info(model).get("generator"))
 
 
 def env_tasks() -> dict[str, dict[str, str]]:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from cape.checkpoint import data_info
 from cape.data.format import Dataset, Episode
 from cape.envs import Env, EnvSpec, Trajectory, env_of_model, get_env, registered
 from cape.envs.base import episode_seeds
@@ -19,9 +20,7 @@ def data_image_size(model: CapeModel, requested: int | None) -> int:
     """Frame side the model was trained on (its checkpoint's data info), unless one is requested."""
     if requested:
         return requested
-    info = getattr(model, "checkpoint_info", None)
-    data_info = info.metadata.get("data_info", {}) if info is not None else {}
-    return int(data_info.get("image_size", 96))
+    return int(data_info(model).get("image_size", 96))
 
 
 def env_for(model: CapeModel, env_name: str, image_size: int | None = None) -> Env:

@@ -9,7 +9,7 @@ from cape.bench.plan import PlanBench
 from cape.bench.predict import PredictBench
 from cape.bench.serve import ServeBench
 from cape.cli import build_parser, main
-from cape.cli.bench_common import options
+from cape.cli.common import options
 
 
 @pytest.mark.parametrize(("bench", "cls"), [
