@@ -34,7 +34,7 @@ from cape.plugins import discover_environments
 from cape.state import is_angle
 
 __all__ = ["MAX_ROLLOUT", "DynamicsFrame", "Residual", "StateDynamics", "frame_for", "frame_names", "get_frame",
-           "register_frame", "wrap_angle"]
+           "register_frame", "require_layout", "wrap_angle"]
 
 # Steps a dynamics rollout may plan: the MLP is not bound to the decoder's horizon, and B x N x H x S floats
 # stay small (one plan of N 300 x H 20 x 7: 168 KB)
@@ -68,6 +68,15 @@ class DynamicsFrame(Protocol):
 
     def distance(self, state: torch.Tensor, goal: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
         """-> (...) the planning cost of ending at `state`."""
+
+
+def require_layout(frame: str, state_names: tuple[str, ...], action_dim: int, layout: tuple[str, ...],
+                   action_width: int) -> None:
+    """A frame made for one state layout and action width refuses any other, naming the fix (`residual` fits
+    any data)."""
+    if tuple(state_names) != layout or action_dim != action_width:
+        raise CapeInputError(f"the {frame} dynamics frame needs state {list(layout)} and {action_width}-D actions, "
+                             f"got {list(state_names)} and {action_dim}-D (fit with --frame residual)", "dynamics")
 
 
 class Residual:

@@ -18,9 +18,8 @@ from __future__ import annotations
 import torch
 from cape_sims.metaworld import ACTION_SCALE, STATE_NAMES
 
-from cape.dynamics import register_frame
+from cape.dynamics import register_frame, require_layout
 from cape.envs.metaworld.env import HAND_SHAPING, HOLD_STEPS, SPECS, SUCCESS_HAND, SUCCESS_OBJECT
-from cape.errors import CapeInputError
 
 __all__ = ["HAND_WEIGHT", "HandFrame"]
 
@@ -34,9 +33,7 @@ class HandFrame:
     widths = (13, 7)
 
     def __init__(self, state_names: tuple[str, ...], action_dim: int) -> None:
-        if tuple(state_names) != STATE_NAMES or action_dim != 4:
-            raise CapeInputError(f"the metaworld dynamics frame needs state {list(STATE_NAMES)} and 4-D actions, "
-                                 f"got {list(state_names)} and {action_dim}-D (fit with --frame residual)", "dynamics")
+        require_layout("metaworld", state_names, action_dim, STATE_NAMES, 4)
 
     def inputs(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         hand, puck = state[..., HAND], state[..., PUCK]

@@ -11,8 +11,7 @@ from __future__ import annotations
 import torch
 from cape_sims.pusht import GENERATOR, STATE_NAMES, SUCCESS_ANGLE, SUCCESS_POS, T_COM
 
-from cape.dynamics import register_frame, wrap_angle
-from cape.errors import CapeInputError
+from cape.dynamics import register_frame, require_layout, wrap_angle
 
 COM_Y = T_COM[1]  # the centre of mass sits on the block's y axis (T_COM[0] == 0)
 
@@ -36,9 +35,7 @@ class BlockFrame:
     widths = (12, 5)
 
     def __init__(self, state_names: tuple[str, ...], action_dim: int) -> None:
-        if tuple(state_names) != STATE_NAMES or action_dim != 2:
-            raise CapeInputError(f"the pusht dynamics frame needs state {list(STATE_NAMES)} and 2-D actions, got "
-                                 f"{list(state_names)} and {action_dim}-D (fit with --frame residual)", "dynamics")
+        require_layout("pusht", state_names, action_dim, STATE_NAMES, 2)
 
     def inputs(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         com, c, s = _com(state)
