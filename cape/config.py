@@ -62,11 +62,17 @@ class CapeConfig:
     # Patch decoder (cape.heads.PatchDecoder): each context token redraws its own patch of the recon_size
     # frame, so the encoder keeps local shape (a T's bars) where the single state token cannot yet.
     recon_patches: bool = False
+    # Inverse dynamics head (cape.inverse): hidden width of its MLP over (z_t, z_goal, steps), fitted by
+    # `cape fit-inverse` on frames and actions alone; 0 = no head (the paper's model).
+    inverse_hidden: int = 0
+    inverse_layers: int = 3
 
     def __post_init__(self) -> None:
         _positive(self, "image_size", "encoder_dim", "d_model", "n_heads", "n_dec_layers",
                   "mlp_ratio", "horizon", "action_dim", "proj_hidden", "proj_dim", "state_hidden",
-                  "dynamics_hidden", "dynamics_layers")
+                  "dynamics_hidden", "dynamics_layers", "inverse_layers")
+        if self.inverse_hidden < 0:
+            raise ValueError(f"inverse_hidden={self.inverse_hidden}: must be >= 0 (0 = no inverse head)")
         if self.encoder not in ("dinov2", "conv"):
             raise ValueError(f"encoder={self.encoder!r}: expected 'dinov2' or 'conv'")
         if self.n_ctx_layers < 0:

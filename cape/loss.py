@@ -84,6 +84,13 @@ def dynamics_loss(head: torch.nn.Module, pred: torch.Tensor, target: torch.Tenso
     return (head.errors(pred, target) ** 2).mean()
 
 
+def inverse_loss(pred: torch.Tensor, target: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+    """The inverse head's loss: pred, target (B, H, A) normalised actions, steps (B,) how many of them lead to
+    the goal -> scalar squared error per action (summed over A), averaged over the first `steps` rows only."""
+    mask = (torch.arange(pred.shape[1], device=pred.device)[None] < steps[:, None]).to(pred.dtype)  # (B, H)
+    return (((pred - target) ** 2).sum(-1) * mask).sum() / mask.sum()
+
+
 def recon_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None,
                weight: torch.Tensor | None = None) -> torch.Tensor:
     """Frame reconstruction: pred, target (M, 3, S, S) normalised pixels; mask (M,) bool rows kept; weight

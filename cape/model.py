@@ -33,6 +33,7 @@ from cape.dynamics import MAX_ROLLOUT, StateDynamics
 from cape.encoders import build_encoder
 from cape.errors import CapeInputError
 from cape.heads import FrameDecoder, PatchDecoder
+from cape.inverse import InverseDynamics
 from cape.state import state_from_features
 
 KV = tuple[torch.Tensor, torch.Tensor]
@@ -245,6 +246,8 @@ class CapeModel(nn.Module):
             self.recon = FrameDecoder(cfg)
         if cfg.recon_patches:  # and each context token its own patch of it
             self.recon_patches = PatchDecoder(cfg)
+        if cfg.inverse_hidden:  # inverse dynamics (z_t, z_goal, h) -> actions (cape.inverse), `cape fit-inverse`
+            self.inverse = InverseDynamics(d, cfg.horizon, cfg.action_dim, cfg.inverse_hidden, cfg.inverse_layers)
         self.register_buffer("action_mean", torch.zeros(cfg.action_dim))
         self.register_buffer("action_std", torch.ones(cfg.action_dim))
         self.register_buffer("pixel_mean", torch.tensor(self.encoder.mean).view(1, 3, 1, 1), persistent=False)
@@ -329,6 +332,14 @@ class CapeModel(nn.Module):
             raise CapeInputError("this model has no frame decoder (config.recon_size is 0); train one with "
                                  "`cape train --recon-weight W`", "recon")
         return self.recon(z)
+
+    def propose(self, z: torch.Tensor, goal: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+        """State tokens z, goal (B, d) and step counts (B,) in 1..H -> the inverse head's normalised actions
+        (B, H, A) from z to the goal in that many steps (rows past a count: not trained)."""
+        if not self.config.inverse_hidden:
+            raise CapeInputError("this model has no inverse dynamics head (config.inverse_hidden is 0); fit one "
+                                 "with `cape fit-inverse`", "planner")
+        return self.inverse(z, goal, steps)
 
     def read_pose(self, z: torch.Tensor, names: tuple[str, ...] | None = None) -> torch.Tensor:
         """z: (..., d) state tokens -> the raw state (..., S) of `names` (default: the state the dynamics head

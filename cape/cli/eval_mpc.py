@@ -30,7 +30,7 @@ from cape.eval.mpc import (
     print_latency,
     variant_grid,
 )
-from cape.eval.policies import LocalPolicy, MPCOptions, OracleMPC, spec_bounds
+from cape.eval.policies import PLANNERS, LocalPolicy, MPCOptions, OracleMPC, make_policy, spec_bounds
 from cape.eval.ranking import rank_costs
 from cape.eval.sources import env_for
 from cape.plan.cem import COST_MODES, COST_SPACES, model_default_space, model_spaces
@@ -55,6 +55,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "head's features; models trained with --state-weight) or dynamics (the state rolled out by "
                         "the dynamics head; `cape fit-dynamics`); default: the env's (metaworld-reach: latent), "
                         "else the model's (dynamics for a model with a dynamics head, else latent)")
+    p.add_argument("--planner", choices=list(PLANNERS), default=d.planner,
+                   help="cem: CEM on the decoder's predictions in --space; inverse: the inverse dynamics head's "
+                        "proposal, no search (models with one: `cape fit-inverse`; its --execute default: 1)")
     p.add_argument("--samples", type=int, default=d.samples)
     p.add_argument("--elites", type=int, default=d.elites)
     p.add_argument("--iterations", type=int, default=d.iterations)
@@ -87,6 +90,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def env_defaults(args: argparse.Namespace, spec: EnvSpec) -> None:
     """Fill the planning flags left unset from the environment's defaults, then the planner's."""
     planner, env = MPCOptions(), spec.planning
+    if args.execute is None:
+        args.execute = PLANNERS[args.planner].execute
     for name in ("horizon", "execute", "shrink", "goal_steps"):
         if getattr(args, name) is None:
             chosen = getattr(env, name)
@@ -98,7 +103,7 @@ def options_from(args: argparse.Namespace) -> MPCOptions:
     return MPCOptions(horizon=args.horizon, execute=args.execute, shrink=args.shrink, cost=args.cost,
                       samples=args.samples, elites=args.elites, iterations=args.iterations,
                       init_std=args.init_std, bf16=args.bf16, warm_start=not args.no_warm_start,
-                      space=args.space, goal_steps=args.goal_steps)
+                      space=args.space, goal_steps=args.goal_steps, planner=args.planner)
 
 
 def oracle_options(opts: MPCOptions, args: argparse.Namespace) -> MPCOptions:
@@ -124,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
                                                                          args.goal_steps)
     gif_frames: list[np.ndarray] = []
     bounds = spec_bounds(env.spec)
-    cape = evaluate(env, episodes, LocalPolicy(model, opts, args.seed, bounds), "cape", args.max_steps,
+    cape = evaluate(env, episodes, make_policy(model, opts, args.seed, bounds), "cape", args.max_steps,
                     (args.gif_episode, gif_frames) if args.gif else None)
     base = baselines(env, episodes, args.max_steps)
     if args.oracle:

@@ -126,6 +126,10 @@ class Dataset:
         state = None if self.state is None else self.state[start:end]
         return Episode(self._frames[start:end], self.actions[start:end - 1], state)
 
+    def frame_rows(self, start: int, stop: int) -> np.ndarray:
+        """Frames [start, stop) of the whole file (N, H, W, 3) uint8, read lazily; stop is clipped to the end."""
+        return np.ascontiguousarray(self._frames[start:min(stop, self.num_frames)])
+
     def all_frames(self) -> np.ndarray:
         """(N, H, W, 3) uint8, read whole (for in-memory training)."""
         return self._file.get_tensor("frames")

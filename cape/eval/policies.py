@@ -23,12 +23,15 @@ import torch
 from cape_client.mpc import after_prefix, plan_schedule, plan_seed
 
 from cape.envs import Baseline, Env, EnvSpec
+from cape.errors import CapeInputError
 from cape.eval.episodes import GOAL_STEPS, GoalEpisode
 from cape.model import CapeModel
 from cape.plan.cem import COST_MODES, DEFAULTS, Bounds, CEMConfig, cem_loop, goal_tokens, plan
 from cape.plan.costs import space_horizon
+from cape.plan.inverse import plan_inverse
 
-__all__ = ["LocalPolicy", "MPCOptions", "OracleMPC", "RecedingCEM", "Replay", "spec_bounds"]
+__all__ = ["PLANNERS", "InversePolicy", "LocalPolicy", "MPCOptions", "OracleMPC", "Planner", "RecedingCEM", "Replay",
+           "make_policy", "spec_bounds"]
 
 
 @dataclass(frozen=True)
@@ -50,8 +53,15 @@ class MPCOptions:
     # ("projected", the paper's), or the state head's features ("state")
     space: str = DEFAULTS.space
     goal_steps: int = GOAL_STEPS  # how far ahead the goal is, in model steps (the shrinking horizon's end)
+    planner: str = "cem"  # a name in PLANNERS: CEM on the decoder's predictions, or the inverse head's proposal
+
+    def __post_init__(self) -> None:
+        if self.planner not in PLANNERS:
+            raise CapeInputError(f"planner={self.planner!r}: expected one of {sorted(PLANNERS)}", "planner")
 
     def label(self) -> str:
+        if self.planner != "cem":
+            return f"{self.planner} H={self.horizon} m={self.execute} shrink={'on' if self.shrink else 'off'}"
         return (f"H={self.horizon} m={self.execute} shrink={'on' if self.shrink else 'off'} cost={self.cost} "
                 f"space={self.space}")
 
@@ -153,6 +163,54 @@ class LocalPolicy(RecedingCEM):
     def room(self, prefix: np.ndarray | None) -> int | None:
         """What the cost space can predict, less the prefix."""
         return None if prefix is None else space_horizon(self.model.config, self.opts.space) - len(prefix)
+
+
+class InversePolicy:
+    """The inverse head's proposal (`cape.plan.inverse`) from the current frame to the goal frame, in process: the
+    receding-horizon schedule's h and m (h capped at the model's horizon), no search."""
+
+    def __init__(self, model: CapeModel, opts: MPCOptions, seed: int, bounds: Bounds | None = None) -> None:
+        self.model, self.opts, self.bounds = model, opts, bounds  # seed: unused, nothing is sampled
+
+    def reset(self, ep: GoalEpisode, goal: np.ndarray) -> None:
+        self.plans, self.ms = 0, 0.0
+        with torch.no_grad():
+            self.goal = self.model.encode_state(self.model.context(torch.from_numpy(goal[None])))
+
+    def act(self, frame: np.ndarray, t: int, prefix: np.ndarray | None = None) -> np.ndarray:
+        if prefix is not None:
+            raise CapeInputError("the inverse planner proposes from the current frame only, not after a prefix "
+                                 "(fix: play it without an overlapping --latency-steps)", "prefix")
+        t0 = time.perf_counter()
+        horizon, steps = self.opts.schedule(t)
+        h = min(horizon, self.model.config.horizon)
+        with torch.no_grad():
+            actions, _ = plan_inverse(self.model, self.model.context(torch.from_numpy(frame[None])), self.goal, h,
+                                      bounds=self.bounds)
+        self.plans, self.ms = self.plans + 1, self.ms + 1000 * (time.perf_counter() - t0)
+        return actions[0, :steps].numpy()
+
+    def cost(self) -> tuple[int, float]:
+        return self.plans, self.ms
+
+
+@dataclass(frozen=True)
+class Planner:
+    """A planner `cape eval mpc --planner` can play: its policy class, and its m when none is given (None: the
+    environment's, else `MPCOptions.execute`)."""
+
+    policy: type[LocalPolicy] | type[InversePolicy]
+    execute: int | None = None
+
+
+# inverse: m = 1, re-proposing after every step, was 36 % against 29 % with m = 5 (docs/evaluation.md, seed 2)
+PLANNERS: dict[str, Planner] = {"cem": Planner(LocalPolicy), "inverse": Planner(InversePolicy, execute=1)}
+
+
+def make_policy(model: CapeModel, opts: MPCOptions, seed: int,
+                bounds: Bounds | None = None) -> LocalPolicy | InversePolicy:
+    """The policy of `opts.planner` on `model`."""
+    return PLANNERS[opts.planner].policy(model, opts, seed, bounds)
 
 
 class OracleMPC(RecedingCEM):

@@ -15,6 +15,7 @@ import sys
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -29,8 +30,8 @@ from cape.model import CapeModel
 from cape.state import dataset_state_names, state_from_features
 from cape.train.fine_tune import with_heads
 
-__all__ = ["DynamicsFitConfig", "Transitions", "check_sees_objects", "fit_dynamics", "rollout_windows", "transitions",
-           "with_dynamics_head"]
+__all__ = ["DynamicsFitConfig", "Transitions", "check_sees_objects", "fit_dynamics", "fit_schedule", "fit_summary",
+           "rollout_windows", "transitions", "with_dynamics_head"]
 
 
 @dataclass(frozen=True)
@@ -145,7 +146,7 @@ def _optimise(head: torch.nn.Module, state: torch.Tensor, actions: torch.Tensor,
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     opt = torch.optim.AdamW(head.parameters(), cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: _schedule(i, cfg.steps))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: fit_schedule(i, cfg.steps))
     log, t0 = [], time.perf_counter()
     head.train()
     for step in range(1, cfg.steps + 1):
@@ -162,7 +163,7 @@ def _optimise(head: torch.nn.Module, state: torch.Tensor, actions: torch.Tensor,
     return log
 
 
-def _schedule(step: int, steps: int) -> float:
+def fit_schedule(step: int, steps: int) -> float:
     """Linear warm-up over the first 5 % of the steps, then a cosine decay to 0."""
     warmup = max(1, steps // 20)
     return min(1.0, (step + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(step, steps) / steps))
@@ -193,6 +194,6 @@ def _validate(head: torch.nn.Module, state: torch.Tensor, actions: torch.Tensor,
     return {"val_loss": loss, **{f"val_error_{n}": float(e) for n, e in zip(head.state_names, err, strict=True)}}
 
 
-def fit_summary(cfg: DynamicsFitConfig, log: list[dict], data: Sequence[str]) -> dict:
-    """What the checkpoint's metadata records of the fit."""
+def fit_summary(cfg: Any, log: list[dict], data: Sequence[str]) -> dict:
+    """What the checkpoint's metadata records of a head's fit (`cfg`: its frozen config dataclass)."""
     return {"data": list(data), "config": asdict(cfg), "final": log[-1] if log else {}}

@@ -177,3 +177,13 @@ def test_data_train_and_eval_mpc_on_a_toy_environment(point: str, tmp_path: Path
     assert set(out["mcnemar_p"]) == {"straight_to_goal"} and out["protocol"]["stride"] == 1
     assert out["options"]["space"] == "dynamics"  # planned with the toy's own frame
     assert set(out["per_episode"][0]["cape"]) == {"success", "steps", "plans", "plan_ms", "pos"}
+
+    inverse = tmp_path / "inverse.safetensors"  # frames and actions alone: the same chain without a state column
+    assert main(["fit-inverse", "--checkpoint", str(fitted), "--data", str(data), "--out", str(inverse), "--steps",
+                 "5", "--batch", "8", "--hidden", "16", "--layers", "1", "--val-every", "5", "--val-pairs", "16",
+                 "--threads", "1"]) == 0
+    assert main(["eval", "mpc", "--env", point, "--checkpoint", str(inverse), "--episodes", "2", "--planner",
+                 "inverse", "--threads", "1", "--json", str(report)]) == 0
+    out = json.loads(report.read_text())
+    assert out["options"]["planner"] == "inverse" and out["options"]["execute"] == 1  # the planner's own m
+    assert all(e["cape"]["plans"] == e["cape"]["steps"] for e in out["per_episode"])  # one proposal per step

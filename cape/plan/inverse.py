@@ -1,0 +1,47 @@
+"""The inverse planner: the inverse dynamics head's proposal (cape.inverse) from the current frame to the goal.
+
+No search: one pass of the head over (z_t, z_goal, h) gives the h actions it learnt lead there (a
+goal-conditioned policy read from the world model's own state tokens). The model's latent cost of the
+proposal comes back in the `PlanInfo`, so an answer says how far the decoder expects it to get.
+
+    >>> actions, info = plan_inverse(model, ctx, model.encode_state(goal_ctx), steps=5)  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import time
+
+import torch
+
+from cape.bounds import Bounds
+from cape.errors import CapeInputError
+from cape.model import CapeModel, Context
+from cape.plan.cem import DEFAULTS, CEMConfig, PlanInfo, candidate_costs, default_bounds, state_tokens
+
+__all__ = ["plan_inverse"]
+
+
+@torch.no_grad()
+def plan_inverse(model: CapeModel, ctx: Context, goal: torch.Tensor, steps: int, *,
+                 bounds: Bounds | None = None) -> tuple[torch.Tensor, PlanInfo]:
+    """ctx: Context of B current images; goal: (B, d) the goal frames' state tokens (`model.encode_state`);
+    steps: h, the actions to reach the goal in (1..the model's horizon). bounds: raw-unit limits; None = the
+    model's recorded action range. Returns actions (B, h, A) raw, and a PlanInfo (std 0: nothing sampled)."""
+    t0, H = time.perf_counter(), model.config.horizon
+    if not 1 <= steps <= H:
+        raise CapeInputError(f"steps={steps}: the inverse head plans 1 to {H} steps (its horizon)", "horizon")
+    if goal.dim() != 2 or goal.shape != (ctx.batch, model.config.d_model):
+        raise CapeInputError(f"goal must be (B, d) = {(ctx.batch, model.config.d_model)} state tokens, got "
+                             f"{tuple(goal.shape)}", "goal")
+    z = model.encode_state(ctx)
+    h = torch.full((ctx.batch,), steps, dtype=torch.long, device=z.device)
+    raw = model.denormalize_actions(model.propose(z, goal, h)[:, :steps].float())
+    bounds = bounds if bounds is not None else default_bounds(model)
+    if bounds is not None:
+        raw = torch.clamp(raw, bounds.low.to(raw.device), bounds.high.to(raw.device))
+    mean = model.normalize_actions(raw)
+    cfg = CEMConfig(horizon=steps, space=DEFAULTS.space)
+    cost = candidate_costs(model, ctx, state_tokens(model, goal, cfg.space), mean[:, None], cfg)[:, 0]
+    info = PlanInfo(plan=raw, mean=mean, std=torch.zeros_like(mean), cost=cost, costs=cost[:, None],
+                    timing_ms={"plan": 1000 * (time.perf_counter() - t0)})
+    return raw, info

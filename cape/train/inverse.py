@@ -1,0 +1,170 @@
+"""Fitting the inverse dynamics head (cape.inverse) on a model's own state tokens: frames and actions only.
+
+The model is frozen. Every frame of the datasets is encoded once into its state token (the empty-action
+query); the head then learns, for every start row t of a training episode and every h in 1..H with t + h in
+the episode, the recorded actions a_t .. a_{t+h-1} from (z_t, z_{t+h}, h), with a squared error in normalised
+units over those h actions (`cape.loss.inverse_loss`). Validation: held-out episodes (the trainer's split).
+Encoding PushT's 82,000 frames takes ~2.5 min at 2 threads, a 6,000-step fit ~1.5 min.
+
+    model, log = fit_inverse(load_checkpoint("model.safetensors"), [open_dataset("pusht.safetensors")])
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from cape.data.format import Dataset
+from cape.data.split import split_episodes
+from cape.errors import CapeInputError
+from cape.loss import inverse_loss
+from cape.model import CapeModel
+from cape.progress import progress_bar
+from cape.train.dynamics import fit_schedule, fit_summary
+from cape.train.fine_tune import with_heads
+
+__all__ = ["InverseFitConfig", "Tokens", "encode_tokens", "fit_inverse", "fit_summary", "goal_windows",
+           "with_inverse_head"]
+
+
+@dataclass(frozen=True)
+class InverseFitConfig:
+    steps: int = 6000
+    batch: int = 512  # (start, goal) pairs per step
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    hidden: int = 512
+    layers: int = 3
+    val_fraction: float = 0.1  # held-out episodes, split as `cape train` splits them
+    val_every: int = 500
+    val_pairs: int = 8000  # fixed validation pairs, drawn once
+    encode_batch: int = 500  # frames per encoder forward
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch", "hidden", "layers", "val_every", "val_pairs", "encode_batch"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)!r}: must be a positive integer")
+        if not self.lr > 0:
+            raise ValueError(f"lr={self.lr}: must be > 0")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction={self.val_fraction}: must be in (0, 1)")
+
+
+@dataclass(frozen=True)
+class Tokens:
+    """The state tokens of one or more datasets' frames, end to end, with their actions."""
+
+    z: torch.Tensor  # (M, d) fp32
+    actions: torch.Tensor  # (M, A) normalised: row t leads from frame t to t + 1 (an episode's last: padding)
+    episode_ends: np.ndarray  # (E,)
+
+
+@torch.no_grad()
+def encode_tokens(model: CapeModel, datasets: Sequence[Dataset], batch: int = 500) -> Tokens:
+    """Every frame's state token (the frozen model's), and the normalised actions."""
+    if not datasets:
+        raise CapeInputError("no dataset given", "data")
+    for ds in datasets:
+        if ds.action_dim != model.config.action_dim:
+            raise CapeInputError(f"{ds.path} has {ds.action_dim}-D actions, the model {model.config.action_dim}-D",
+                                 "data")
+    model.eval()
+    zs: list[torch.Tensor] = []
+    total = sum(ds.num_frames for ds in datasets)
+    with progress_bar(total=total, desc="encode", unit="frame") as bar:
+        for ds in datasets:
+            for i in range(0, ds.num_frames, batch):
+                frames = torch.from_numpy(ds.frame_rows(i, i + batch))
+                zs.append(model.encode_state(model.context(frames)).float())
+                bar.update(len(frames))
+    actions = torch.tensor(np.concatenate([ds.actions for ds in datasets]), dtype=torch.float32)
+    offsets = np.cumsum([0] + [d.num_frames for d in datasets[:-1]])
+    ends = np.concatenate([d.episode_ends + o for d, o in zip(datasets, offsets, strict=True)])
+    return Tokens(torch.cat(zs), model.normalize_actions(actions).float(), ends)
+
+
+def goal_windows(episode_ends: np.ndarray, episodes: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Start rows t of `episodes` that have a later frame, and each one's episode end row (exclusive)."""
+    starts, ends = [], []
+    for i in episodes:
+        begin, end = (int(episode_ends[i - 1]) if i else 0), int(episode_ends[i])
+        starts.append(np.arange(begin, end - 1))
+        ends.append(np.full(max(end - 1 - begin, 0), end))
+    if not starts:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return np.concatenate(starts), np.concatenate(ends)
+
+
+def with_inverse_head(model: CapeModel, cfg: InverseFitConfig) -> CapeModel:
+    """A copy of `model` with a new, unfitted inverse head (its other weights kept)."""
+    config = model.config.replace(inverse_hidden=cfg.hidden, inverse_layers=cfg.layers)
+    return with_heads(model, config, fresh=("inverse.",)).eval()  # a refit starts from a new head
+
+
+def fit_inverse(model: CapeModel, datasets: Sequence[Dataset],
+                cfg: InverseFitConfig | None = None) -> tuple[CapeModel, list[dict]]:
+    """-> (`model` with an inverse head fitted on its own state tokens of the datasets' frames, the log)."""
+    cfg = cfg or InverseFitConfig()
+    data = encode_tokens(model, datasets, cfg.encode_batch)
+    torch.manual_seed(cfg.seed)  # the new head's initial weights: the same fit gives the same head
+    model = with_inverse_head(model, cfg)
+    split = split_episodes(len(data.episode_ends), cfg.val_fraction, seed=cfg.seed)
+    train, val = goal_windows(data.episode_ends, split.train), goal_windows(data.episode_ends, split.val)
+    if not len(train[0]) or not len(val[0]):
+        raise CapeInputError("episodes need at least 2 frames each for the inverse head", "data")
+    val_batch = _pairs(data, val, np.random.default_rng(cfg.seed + 1), cfg.val_pairs, model.config.horizon)
+    return model, _optimise(model, data, train, val_batch, cfg)
+
+
+def _pairs(data: Tokens, windows: tuple[np.ndarray, np.ndarray], rng: np.random.Generator, n: int,
+           horizon: int) -> tuple[torch.Tensor, ...]:
+    """n random (z_t, z_{t+h}, h, actions (n, H, A)) with h uniform in 1..min(H, frames left)."""
+    starts, ends = windows
+    pick = rng.integers(0, len(starts), n)
+    t, left = starts[pick], ends[pick] - 1 - starts[pick]
+    h = 1 + (rng.random(n) * np.minimum(horizon, left)).astype(np.int64)
+    rows = torch.as_tensor(t)[:, None] + torch.arange(horizon)  # rows past h: masked by the loss
+    rows = rows.clamp(max=len(data.actions) - 1)
+    return data.z[t], data.z[t + h], torch.as_tensor(h), data.actions[rows]
+
+
+def _optimise(model: CapeModel, data: Tokens, train: tuple[np.ndarray, np.ndarray],
+              val: tuple[torch.Tensor, ...], cfg: InverseFitConfig) -> list[dict]:
+    head, horizon = model.inverse, model.config.horizon
+    rng = np.random.default_rng(cfg.seed)
+    opt = torch.optim.AdamW(head.parameters(), cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: fit_schedule(i, cfg.steps))
+    log, t0 = [], time.perf_counter()
+    head.train()
+    for step in range(1, cfg.steps + 1):
+        z, goal, h, target = _pairs(data, train, rng, cfg.batch, horizon)
+        loss = inverse_loss(head(z, goal, h), target, h)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % cfg.val_every == 0 or step == cfg.steps:
+            log.append({"step": step, "loss": loss.item(), **_validate(model, val),
+                        "seconds": time.perf_counter() - t0})
+            print("  ".join(f"{k} {v:.4g}" for k, v in log[-1].items()), file=sys.stderr)
+    head.eval()
+    return log
+
+
+@torch.no_grad()
+def _validate(model: CapeModel, val: tuple[torch.Tensor, ...]) -> dict[str, float]:
+    """Validation loss, and the median distance between proposed and recorded actions in raw units."""
+    z, goal, h, target = val
+    model.inverse.eval()
+    pred = model.inverse(z, goal, h)
+    loss = inverse_loss(pred, target, h).item()
+    keep = torch.arange(pred.shape[1])[None] < h[:, None]
+    err = (model.denormalize_actions(pred) - model.denormalize_actions(target)).norm(dim=-1)[keep]
+    model.inverse.train()
+    return {"val_loss": loss, "val_action_error": float(err.median())}
