@@ -48,6 +48,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sigreg-weight", type=float, default=0.1, metavar="W",
                    help="with --predict-weight: weight of SIGReg, which keeps the state tokens near an isotropic "
                         "Gaussian (LeWM: 0.1)")
+    p.add_argument("--inverse-weight", type=float, default=0.0, metavar="W",
+                   help="weight of an inverse dynamics loss (PLDM): the state tokens of two frames of a window name "
+                        "the actions between them, end to end into the encoder; the head it trains plans with "
+                        "`cape eval mpc --planner inverse` (0 = none)")
     p.add_argument("--hard-negatives", action="store_true",
                    help="PushT data: add each target frame re-rendered with only its block turned or moved as a "
                         "negative (the paper's negatives off this switch)")
@@ -93,7 +97,7 @@ def _train(args: argparse.Namespace) -> int:
                       hard_negatives=args.hard_negatives, state_motion_weight=args.state_motion_weight,
                       recon_weight=args.recon_weight, recon_foreground=args.recon_foreground,
                       recon_patches=args.recon_patches, predict_weight=args.predict_weight,
-                      sigreg_weight=args.sigreg_weight,
+                      sigreg_weight=args.sigreg_weight, inverse_weight=args.inverse_weight,
                       **({} if args.recon_size is None else {"recon_size": args.recon_size}))
     trainer = Trainer(model_cfg, args.data, args.out, cfg, resume=args.resume, pretrained=not args.no_pretrained,
                       metadata={"init": args.init,

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from cape.config import CapeConfig
 from cape.data.format import Dataset
 from cape.data.split import split_episodes
 from cape.errors import CapeInputError
@@ -28,8 +29,8 @@ from cape.progress import progress_bar
 from cape.train.dynamics import fit_schedule, fit_summary
 from cape.train.fine_tune import with_heads
 
-__all__ = ["InverseFitConfig", "Tokens", "encode_tokens", "fit_inverse", "fit_summary", "goal_windows",
-           "with_inverse_head"]
+__all__ = ["InverseFitConfig", "Tokens", "branch_pairs", "encode_tokens", "fit_inverse", "fit_summary",
+           "goal_windows", "with_inverse_head"]
 
 
 @dataclass(frozen=True)
@@ -39,7 +40,7 @@ class InverseFitConfig:
     lr: float = 1e-3
     weight_decay: float = 1e-4
     hidden: int = 512
-    layers: int = 3
+    layers: int = CapeConfig.inverse_layers
     val_fraction: float = 0.1  # held-out episodes, split as `cape train` splits them
     val_every: int = 500
     val_pairs: int = 8000  # fixed validation pairs, drawn once
@@ -168,3 +169,22 @@ def _validate(model: CapeModel, val: tuple[torch.Tensor, ...]) -> dict[str, floa
     err = (model.denormalize_actions(pred) - model.denormalize_actions(target)).norm(dim=-1)[keep]
     model.inverse.train()
     return {"val_loss": loss, "val_action_error": float(err.median())}
+
+
+def branch_pairs(state: torch.Tensor, actions: torch.Tensor,
+                 offsets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The trainer's end-to-end inverse pairs (`cape train --inverse-weight`): each goal-convergent sample's
+    two branches start at offsets k1 != k2 of one window, so the earlier branch's state token, the later one's
+    and the earlier branch's first |k2 - k1| actions are an inverse pair, at no extra encoder cost.
+
+    state: (2B, d) branch-major state tokens; actions: (2, B, H, A) each branch's actions from its own frame,
+    left-aligned; offsets: (2, B) -> (z (M, d), goal (M, d), steps (M,), actions (M, H, A)) over the M samples
+    whose branches differ."""
+    offsets = offsets.to(state.device)
+    B = offsets.shape[1]
+    early = (offsets[1] < offsets[0]).long()  # (B,) which branch starts first
+    late, rows = 1 - early, torch.arange(B, device=state.device)
+    steps = offsets[late, rows] - offsets[early, rows]  # (B,) >= 0
+    keep = steps > 0
+    return (state[early * B + rows][keep], state[late * B + rows][keep], steps[keep],
+            actions[early, rows][keep])

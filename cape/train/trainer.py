@@ -31,12 +31,13 @@ from cape.data.split import Split, action_stats, split_episodes
 from cape.envs import env_of_generator
 from cape.errors import CapeInputError
 from cape.eval.retrieval import retrieval_eval
-from cape.loss import LossConfig, goal_convergent_loss
+from cape.loss import LossConfig, goal_convergent_loss, inverse_loss
 from cape.model import CapeModel
 from cape.progress import progress_bar
 from cape.train.fine_tune import stats_warning, with_heads
 from cape.train.forward import BranchForward, BranchInputs, branch_inputs
 from cape.train.frame_targets import FrameTargets
+from cape.train.inverse import InverseFitConfig, branch_pairs
 from cape.train.latent_prediction import prediction_pairs, sigreg
 from cape.train.run_folder import CURVE_FILE, LOG_FILE, MODEL_FILE, trim_log
 from cape.train.start import fit_config_to_data, head_changes, resolve_start, robot_state_note
@@ -86,6 +87,10 @@ class TrainConfig:
     predict_weight: float = 0.0
     sigreg_weight: float = 0.1  # with predict_weight: SIGReg on the state tokens, against collapse (LeWM: 0.1)
     sigreg_directions: int = 256  # random 1-D slices SIGReg tests per step
+    # Weight of the inverse dynamics loss (cape.inverse, PLDM's auxiliary): the earlier branch's and the later
+    # branch's state tokens name the actions between them, end to end into the encoder; 0 = none.
+    inverse_weight: float = 0.0
+    inverse_hidden: int = InverseFitConfig.hidden  # the head's width when the run adds one
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.n_group < 1 or self.group_size < 2:
@@ -104,6 +109,9 @@ class TrainConfig:
         if not 0.0 <= self.predict_weight <= 100.0 or not 0.0 <= self.sigreg_weight <= 100.0:
             raise ValueError(f"predict_weight={self.predict_weight} and sigreg_weight={self.sigreg_weight} must be "
                              "in [0, 100]")
+        if not 0.0 <= self.inverse_weight <= 100.0 or self.inverse_hidden < 1:
+            raise ValueError(f"inverse_weight={self.inverse_weight} must be in [0, 100], inverse_hidden="
+                             f"{self.inverse_hidden} >= 1")
         if not 1 <= self.sigreg_directions <= 4096:
             raise ValueError(f"sigreg_directions={self.sigreg_directions}: must be in [1, 4096]")
 
@@ -240,7 +248,7 @@ class Trainer:
         if self.start.source == "init":
             return self._fine_tune_from(self.start.path, pretrained)
         model_cfg, notes = fit_config_to_data(model_cfg, self.ds, self.targets.names if self.targets else None,
-                                              self.recon_size, self.cfg.recon_patches)
+                                              self.recon_size, self.cfg.recon_patches, self.inverse_hidden)
         self.notes += [f"config: {line}" for line in notes]
         model = CapeModel(model_cfg, pretrained=pretrained)
         mean, std = action_stats(self.ds, self.split.train)
@@ -267,7 +275,7 @@ class Trainer:
 
     def _add_heads(self, model: CapeModel, names: tuple[str, ...] | None) -> CapeModel:
         """The --init model with the heads this run's objective trains and it lacks (a state head, a decoder)."""
-        changes, _ = head_changes(model.config, names, self.recon_size, self.cfg.recon_patches)
+        changes, _ = head_changes(model.config, names, self.recon_size, self.cfg.recon_patches, self.inverse_hidden)
         if not changes:
             return model
         self.notes.append(f"config: --init gains {', '.join(changes)} (new heads, every other weight kept)")
@@ -275,6 +283,11 @@ class Trainer:
         if "state_features" in changes:
             model.set_state_stats(torch.from_numpy(self.targets.mean), torch.from_numpy(self.targets.std))
         return model
+
+    @property
+    def inverse_hidden(self) -> int:
+        """The inverse head's width this run adds (0: no inverse loss)."""
+        return self.cfg.inverse_hidden if self.cfg.inverse_weight > 0 else 0
 
     @property
     def recon_size(self) -> int:
@@ -330,6 +343,9 @@ class Trainer:
         if cfg.predict_weight > 0:
             aux, drawn = self._latent_prediction(state, z, batch.offsets)
             loss, logs = loss + aux, {**logs, **drawn}
+        if cfg.inverse_weight > 0:
+            aux = self._inverse(state, inputs.actions, batch.offsets)
+            loss, logs = loss + cfg.inverse_weight * aux, {**logs, "inverse_loss": aux.item()}
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
@@ -347,6 +363,13 @@ class Trainer:
         reg = sigreg(state, cfg.sigreg_directions, generator)
         logs = {"predict_loss": mse.item(), "sigreg": reg.item()}
         return cfg.predict_weight * mse + cfg.sigreg_weight * reg, logs
+
+    def _inverse(self, state: torch.Tensor, actions: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+        """state (2B, d), actions (2, B, H, A), offsets (2, B) -> the inverse head's loss on the branch pairs."""
+        z, goal, steps, target = branch_pairs(state.float(), actions.float(), offsets)
+        if not len(steps):  # every sample's branches start at one frame: nothing to name
+            return state.sum() * 0.0
+        return inverse_loss(self.model.inverse(z, goal, steps), target, steps)
 
     def validate(self) -> dict[str, float]:
         episodes = list(self.split.val[: self.cfg.val_episodes])

@@ -21,7 +21,7 @@ from cape.errors import CapeInputError
 from cape.eval.policies import InversePolicy, MPCOptions
 from cape.model import CapeModel
 from cape.plan.inverse import plan_inverse
-from cape.train.inverse import InverseFitConfig, encode_tokens, fit_inverse, goal_windows
+from cape.train.inverse import InverseFitConfig, branch_pairs, encode_tokens, fit_inverse, goal_windows
 from cape.train.trainer import TrainConfig, Trainer
 
 FIT = InverseFitConfig(steps=800, batch=128, hidden=64, layers=2, lr=3e-3, val_every=100, val_pairs=500)
@@ -143,3 +143,22 @@ def test_the_inverse_policy_plays_the_schedule(fitted, dot_data: Path) -> None:
         policy.act(frames[0], 0, prefix=np.zeros((1, 2), np.float32))
     with pytest.raises(CapeInputError, match="planner='nope'"):
         MPCOptions(planner="nope")
+
+
+def test_branch_pairs_name_the_actions_between_the_branches() -> None:
+    state = torch.arange(6, dtype=torch.float32)[:, None].expand(6, 4)  # (2B, d), B = 3: row = its index
+    actions = torch.arange(2 * 3 * 5 * 2, dtype=torch.float32).view(2, 3, 5, 2)
+    offsets = torch.tensor([[0, 3, 2], [2, 1, 2]])  # sample 2's branches start at one frame: no pair
+    z, goal, steps, acts = branch_pairs(state, actions, offsets)
+    assert steps.tolist() == [2, 2]
+    assert z[:, 0].tolist() == [0.0, 4.0] and goal[:, 0].tolist() == [3.0, 1.0]  # early, then late branch rows
+    assert torch.equal(acts, torch.stack([actions[0, 0], actions[1, 1]]))
+
+
+def test_training_with_the_inverse_loss_adds_and_trains_the_head(dot_data: Path, tmp_path: Path) -> None:
+    cfg = TrainConfig(steps=150, n_group=4, group_size=8, lr=3e-3, warmup=10, log_every=1, val_every=10_000,
+                      ckpt_every=10_000, inverse_weight=1.0, inverse_hidden=32)
+    history = Trainer(CapeConfig.preset("tiny"), dot_data, tmp_path, cfg, pretrained=False).run(progress=False)
+    inv = np.array([r["inverse_loss"] for r in history])
+    assert np.isfinite(inv).all() and inv[-30:].mean() < inv[:30].mean() - 0.2, (inv[:30].mean(), inv[-30:].mean())
+    assert load_checkpoint(tmp_path / "model.safetensors").config.inverse_hidden == 32
