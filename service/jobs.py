@@ -22,6 +22,7 @@ from pydantic import BaseModel
 from cape.config import CapeConfig
 from cape.plan.cem import DEFAULTS, CEMConfig, default_elites
 from cape.plan.costs import space_horizon
+from cape.plan.inverse import model_default_planner, model_planners
 from service.errors import ApiError
 from service.images import Frame
 from service.settings import Settings
@@ -95,25 +96,37 @@ class PlanJob(Job[wire.PlanRequest, wire.PlanResponse]):
     warm_start: np.ndarray | None  # (H, A) raw units
     bounds: BoundsTuple | None
     prefix: np.ndarray | None = None  # (P, A) raw units, executed before the plan's first action
+    planner: str = "cem"  # "inverse": the inverse head's proposal (cape.plan.inverse), cfg's CEM knobs unused
 
     @property
     def key(self) -> Hashable:
         # plan() runs B problems in lockstep only with one config, one set of bounds and one prefix length.
-        return (self.kind, self.cfg, self.bounds, 0 if self.prefix is None else len(self.prefix))
+        return (self.kind, self.planner, self.cfg, self.bounds, 0 if self.prefix is None else len(self.prefix))
 
     @property
     def units(self) -> float:
         predicted = self.cfg.horizon + (0 if self.prefix is None else len(self.prefix))
+        if self.planner == "inverse":
+            return float(predicted)  # one head pass and one 1-candidate forward
         return self.cfg.samples * (self.cfg.iterations + 1) * predicted  # candidate steps predicted
 
     @property
     def cost_class(self) -> Hashable:
-        return (self.kind, self.cfg.space)  # a step costs far more in some spaces (pixels) than in others
+        # a step costs far more in some spaces (pixels) than in others, and a proposal almost nothing
+        return (self.kind, self.planner, self.cfg.space)
 
     @classmethod
     def build(cls, req: wire.PlanRequest, cfg: CapeConfig, settings: Settings) -> PlanJob:
-        space = req.space or settings.space_for(cfg)
+        space, planner = req.space or settings.space_for(cfg), req.planner or model_default_planner(cfg)
+        if planner not in model_planners(cfg):
+            raise ApiError(422, "invalid_request", f"planner={planner!r}: this model has no inverse dynamics head "
+                           "(fix: plan with 'cem', or fit one with `cape fit-inverse`)", "planner")
         H, limit = req.horizon or min(settings.default_horizon, cfg.horizon), space_horizon(cfg, space)
+        if planner == "inverse":
+            limit = cfg.horizon  # the head proposes up to the decoder's horizon, whatever the space
+            if req.prefix is not None:
+                raise ApiError(422, "invalid_request", "planner='inverse' proposes from the image only and takes no "
+                               "prefix (fix: send the frame after the prefix, or plan with 'cem')", "prefix")
         if limit < H:
             raise ApiError(422, "limit_exceeded", f"horizon={H} exceeds the model's max horizon {limit} in "
                            f"space={space!r}", "horizon")
@@ -131,7 +144,7 @@ class PlanJob(Job[wire.PlanRequest, wire.PlanResponse]):
         decode = Decoder(settings, cfg)
         return cls(image=decode(req.image, "image"), goal=decode(req.goal, "goal"),
                    cfg=dataclasses.replace(cem, steps=None), seed=seed_of(req.seed),
-                   steps=req.steps or H, warm_start=warm, bounds=bounds, prefix=prefix)
+                   steps=req.steps or H, warm_start=warm, bounds=bounds, prefix=prefix, planner=planner)
 
 
 @dataclass(frozen=True, eq=False)

@@ -20,14 +20,15 @@ from typing import Any
 
 import numpy as np
 import torch
-from cape_client.mpc import after_prefix, plan_schedule, plan_seed
+from cape_client.mpc import PLANNER_EXECUTE, after_prefix, plan_schedule, plan_seed
+from cape_client.wire import PLANNER_NAMES
 
 from cape.envs import Baseline, Env, EnvSpec
 from cape.errors import CapeInputError
 from cape.eval.episodes import GOAL_STEPS, GoalEpisode
 from cape.model import CapeModel
 from cape.plan.cem import COST_MODES, DEFAULTS, Bounds, CEMConfig, cem_loop, goal_tokens, plan
-from cape.plan.costs import space_horizon
+from cape.plan.costs import check_declared, space_horizon
 from cape.plan.inverse import plan_inverse
 
 __all__ = ["PLANNERS", "InversePolicy", "LocalPolicy", "MPCOptions", "OracleMPC", "Planner", "RecedingCEM", "Replay",
@@ -203,8 +204,9 @@ class Planner:
     execute: int | None = None
 
 
-# inverse: m = 1, re-proposing after every step, was 36 % against 29 % with m = 5 (docs/evaluation.md, seed 2)
-PLANNERS: dict[str, Planner] = {"cem": Planner(LocalPolicy), "inverse": Planner(InversePolicy, execute=1)}
+PLANNERS: dict[str, Planner] = {"cem": Planner(LocalPolicy),
+                                "inverse": Planner(InversePolicy, execute=PLANNER_EXECUTE["inverse"])}
+check_declared("cape_client.wire.PlannerName", PLANNER_NAMES, PLANNERS)
 
 
 def make_policy(model: CapeModel, opts: MPCOptions, seed: int,

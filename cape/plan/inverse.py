@@ -14,11 +14,24 @@ import time
 import torch
 
 from cape.bounds import Bounds
+from cape.config import CapeConfig
 from cape.errors import CapeInputError
 from cape.model import CapeModel, Context
 from cape.plan.cem import DEFAULTS, CEMConfig, PlanInfo, candidate_costs, default_bounds, state_tokens
 
-__all__ = ["plan_inverse"]
+__all__ = ["model_default_planner", "model_planners", "plan_inverse"]
+
+
+def model_planners(config: CapeConfig) -> tuple[str, ...]:
+    """The planners (cape_client.wire.PLANNER_NAMES) this model can run: CEM always, "inverse" with an inverse head."""
+    return ("cem", "inverse") if config.inverse_hidden else ("cem",)
+
+
+def model_default_planner(config: CapeConfig) -> str:
+    """The planner a plan of this model uses when none is named: "inverse" for a model with an inverse head and
+    no dynamics head (from pixels alone it plans better than CEM in the latent space; with a dynamics head, CEM
+    there plans as well: docs/evaluation.md), else "cem"."""
+    return "inverse" if config.inverse_hidden and not config.dynamics_frame else "cem"
 
 
 @torch.no_grad()

@@ -25,6 +25,7 @@ from cape.envs import env_of_model
 from cape.model import CapeModel
 from cape.plan.cem import DEFAULTS
 from cape.plan.costs import model_spaces, space_horizon
+from cape.plan.inverse import model_default_planner, model_planners
 from service.bridge import V1Route, engine_of, settings_of, worker_of
 from service.engine import Engine
 from service.errors import ERRORS, MODEL_ERRORS
@@ -68,7 +69,8 @@ def model_card(request: HTTPConnection, engine: Engine) -> InfoResponse:
         dtype_reason=s.dtype_choice.reason, threads=threads.describe(s.threads), version=cape.__version__,
         defaults=PlanDefaults(horizon=min(s.default_horizon, cfg.horizon), samples=s.default_samples,
                               iterations=s.default_iterations, elites=s.default_elites),
-        default_space=s.space_for(cfg), default_cost=DEFAULTS.cost,
+        default_space=s.space_for(cfg), default_cost=DEFAULTS.cost, default_planner=model_default_planner(cfg),
+        planners=list(model_planners(cfg)),
         limits=from_settings(ServerLimits, s), batching=from_settings(Batching, s),
         action_mean=engine.model.action_mean.tolist(), action_std=engine.model.action_std.tolist(),
         action_contract=_contract(engine.model), name=engine.name,

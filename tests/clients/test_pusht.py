@@ -126,12 +126,14 @@ def test_defaults_and_pusht_facts_equal_cape_eval_mpcs() -> None:
 
     from cape.config import CapeConfig
     from cape.envs.pusht.scripted import MAX_MOVE
+    from cape.plan.inverse import model_default_planner
     from service.settings import Settings
 
     s = Settings()  # a server's defaults, as its /v1/info reports them (service/routers/info.py) for a model
     space = s.space_for(CapeConfig.preset("demo"))  # without a dynamics head
     info = InfoResponse(encoder="x", image_size=96, action_dim=2, action_names=["x", "y"], horizon=5,
                         checkpoint_sha256="0" * 64, default_space=space, default_cost=CEMConfig.cost,
+                        default_planner=model_default_planner(CapeConfig.preset("demo")),
                         defaults={"horizon": s.default_horizon, "samples": s.default_samples,
                                   "iterations": s.default_iterations, "elites": s.default_elites})
     opts = loop.options(loop.parse_args([], "", runner.EPISODES_FILE), info)
@@ -287,3 +289,18 @@ def test_runner_in_a_fresh_venv_with_only_cape_client_and_gym_pusht(fp32_server:
                                cwd=user)
         assert found.returncode != 0 and f"No module named '{module}'" in found.stderr
     compare_with_cape_eval_mpc(py, user / "run.py", fp32_server.url, tiny_checkpoint, user)
+
+
+def test_a_model_that_proposes_is_replanned_after_every_step() -> None:
+    """A server whose model plans with its inverse head by default: the runner sends that planner and, unless
+    told otherwise, executes one action per plan (PLANNER_EXECUTE, cape eval mpc's m for it)."""
+    from cape_client import InfoResponse
+
+    info = InfoResponse(encoder="x", image_size=96, action_dim=2, action_names=["x", "y"], horizon=5,
+                        checkpoint_sha256="0" * 64, default_space="latent", default_cost="final",
+                        default_planner="inverse", defaults={"horizon": 5, "samples": 300, "iterations": 15,
+                                                             "elites": 10})
+    opts = loop.options(loop.parse_args([], "", runner.EPISODES_FILE), info)
+    assert (opts.planner, opts.execute) == ("inverse", 1)
+    opts = loop.options(loop.parse_args(["--execute", "3", "--planner", "cem"], "", runner.EPISODES_FILE), info)
+    assert (opts.planner, opts.execute) == ("cem", 3)

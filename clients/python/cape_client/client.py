@@ -133,17 +133,19 @@ class CapeClient(_Base):
     def plan(self, image: ImageLike, goal: ImageLike, *, horizon: int | None = None, samples: int | None = None,
              iterations: int | None = None, elites: int | None = None, steps: int | None = None,
              seed: int | None = None, warm_start: Any = None, bounds: BoundsLike | None = None,
-             cost: str | None = None, space: str | None = None, prefix: Any = None) -> PlanResult:
+             cost: str | None = None, space: str | None = None, prefix: Any = None,
+             planner: str | None = None) -> PlanResult:
         """CEM from `image` towards `goal`. `.actions` (steps, A) raw units; `.plan` (H, A); `.cost`, `.costs`.
 
         `prefix` (P, A): raw actions the robot will still execute from `image` before the plan starts (the rest
-        of its current chunk); the plan continues from where they leave it, and starts after them."""
+        of its current chunk); the plan continues from where they leave it, and starts after them. `planner`:
+        "cem" or "inverse" (the model's inverse dynamics head; /v1/info `planners`), default the model's."""
         if not self._sized:
             self._size(self.info())
         return self._run(self._plan_call(image, goal, {
             "horizon": horizon, "samples": samples, "iterations": iterations, "elites": elites, "steps": steps,
             "seed": seed, "warm_start": warm_start, "bounds": bounds, "cost": cost,
-            "space": space, "prefix": prefix}))
+            "space": space, "prefix": prefix, "planner": planner}))
 
     def _run(self, call: Call[T]) -> T:
         t0, attempt = time.perf_counter(), 0
@@ -220,13 +222,13 @@ class AsyncCapeClient(_Base):
                    samples: int | None = None, iterations: int | None = None, elites: int | None = None,
                    steps: int | None = None, seed: int | None = None, warm_start: Any = None,
                    bounds: BoundsLike | None = None, cost: str | None = None,
-                   space: str | None = None, prefix: Any = None) -> PlanResult:
+                   space: str | None = None, prefix: Any = None, planner: str | None = None) -> PlanResult:
         if not self._sized:
             self._size(await self.info())
         return await self._run(self._plan_call(image, goal, {
             "horizon": horizon, "samples": samples, "iterations": iterations, "elites": elites, "steps": steps,
             "seed": seed, "warm_start": warm_start, "bounds": bounds, "cost": cost,
-            "space": space, "prefix": prefix}))
+            "space": space, "prefix": prefix, "planner": planner}))
 
     async def _run(self, call: Call[T]) -> T:
         t0, attempt = time.perf_counter(), 0

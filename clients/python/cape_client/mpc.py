@@ -40,6 +40,11 @@ from cape_client.results import PlanResult
 Pad = Literal["zero", "last"] | Sequence[float] | np.ndarray
 
 
+# m, actions executed per plan, of a planner that plays best with another than the loop's default: the inverse
+# head re-proposed after every step (36 % against 29 % with m = 5 on PushT's selection goals, docs/evaluation.md)
+PLANNER_EXECUTE: dict[str, int] = {"inverse": 1}
+
+
 def plan_schedule(horizon: int, execute: int, shrink: bool, goal_steps: int, t: int) -> tuple[int, int]:
     """(horizon, steps to execute) of the plan made at model step t: plan `horizon` actions, shrunk with
     `shrink` to the steps left to a goal `goal_steps` ahead (at least 1), and execute up to `execute`."""

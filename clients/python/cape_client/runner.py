@@ -30,6 +30,7 @@ from cape_client.errors import CapeClientError
 from cape_client.gif import save_gif
 from cape_client.images import image_bytes
 from cape_client.mpc import (
+    PLANNER_EXECUTE,
     Pad,
     PlanLatency,
     after_prefix,
@@ -40,7 +41,7 @@ from cape_client.mpc import (
     success_rate,
 )
 from cape_client.results import PlanResult
-from cape_client.wire import COST_MODE_NAMES, COST_SPACE_NAMES, InfoResponse
+from cape_client.wire import COST_MODE_NAMES, COST_SPACE_NAMES, PLANNER_NAMES, InfoResponse
 
 __all__ = ["Contract", "Delay", "EpisodeProtocol", "EpisodeRecord", "EpisodeResult", "Latency", "Options",
            "RemotePolicy", "contract_of", "load_episodes", "options", "parse_args", "play", "run", "run_episode",
@@ -148,6 +149,7 @@ class Options:
     iterations: int | None = None
     warm_start: bool = True
     space: str | None = None
+    planner: str | None = None  # None: the model's (/v1/info `default_planner`)
 
     def label(self) -> str:
         return (f"H={self.horizon} m={self.execute} shrink={'on' if self.shrink else 'off'} cost={self.cost} "
@@ -191,7 +193,7 @@ class RemotePolicy:
         result = self.client.plan(frame, self.goal, horizon=horizon, steps=steps, samples=o.samples,
                                   elites=o.elites, iterations=o.iterations, cost=o.cost, space=o.space,
                                   seed=plan_seed(self.protocol.seed, self.episode, t), bounds=self.bounds,
-                                  warm_start=self._warm_start(horizon), prefix=prefix)
+                                  warm_start=self._warm_start(horizon), prefix=prefix, planner=o.planner)
         self.last = result
         self.latencies.append(Latency(result.latency_ms, result.timing_ms.get("total", 0.0),
                                       result.timing_ms.get("plan", 0.0)))
@@ -297,12 +299,14 @@ def options(args: argparse.Namespace, info: InfoResponse, planning: Planning | N
     d, o, planning = info.defaults, Options(), planning or Planning()
     if d is None:
         raise SystemExit("the server's /v1/info sends no CEM defaults (an older server?): update the server")
+    planner = args.planner or info.default_planner
     return Options(horizon=args.horizon or planning.horizon or d.horizon,
-                   execute=_first(args.execute, planning.execute, o.execute),
+                   execute=_first(args.execute, PLANNER_EXECUTE.get(planner or ""), planning.execute, o.execute),
                    shrink=_first(args.shrink, planning.shrink, o.shrink),
                    cost=args.cost or info.default_cost, samples=args.samples or d.samples,
                    elites=args.elites or d.elites, iterations=args.iterations or d.iterations,
-                   warm_start=not args.no_warm_start, space=args.space or planning.space or info.default_space)
+                   warm_start=not args.no_warm_start, space=args.space or planning.space or info.default_space,
+                   planner=planner)
 
 
 def _first(*values: Any) -> Any:
@@ -326,6 +330,8 @@ def parse_args(argv: list[str] | None, description: str, episodes_file: Path, mo
     p.add_argument("--horizon", type=int, default=None, help="H (default: the file's, else the server's)")
     p.add_argument("--execute", type=int, default=None,
                    help=f"m: actions executed per plan, at most H (default: the file's, else {d.execute})")
+    p.add_argument("--planner", choices=PLANNER_NAMES, default=None,
+                   help="cem or inverse (the model's inverse dynamics head; default: the server's for the model)")
     p.add_argument("--shrink", action=argparse.BooleanOptionalAction, default=None,
                    help=f"shrink H to the goal's steps (default: the file's, else {'on' if d.shrink else 'off'})")
     p.add_argument("--cost", choices=COST_MODE_NAMES, default=None, help="cost mode (default: the server's)")

@@ -42,6 +42,9 @@ CostMode = Literal["final", "all"]
 CostSpace = Literal["latent", "projected", "state", "dynamics", "pixels"]
 COST_MODE_NAMES: tuple[str, ...] = get_args(CostMode)
 COST_SPACE_NAMES: tuple[str, ...] = get_args(CostSpace)
+# "cem": CEM over the decoder's predictions in a cost space; "inverse": the inverse dynamics head's proposal
+PlannerName = Literal["cem", "inverse"]
+PLANNER_NAMES: tuple[str, ...] = get_args(PlannerName)
 
 # A real 4x4 grey PNG, so the /docs examples can be sent as they are.
 EXAMPLE_PNG = "iVBORw0KGgoAAAANSUhEUgAAAAQAAAAECAIAAAAmkwkpAAAAFElEQVR4nGNsaGhggAEmBiSAmwMATAQBiKsEou0AAAAASUVORK5CYII="
@@ -97,6 +100,11 @@ class PlanRequest(_Request):
                           "trained with a state head), of the state rolled out by the dynamics head ('dynamics'), "
                           "or of the frames the frame decoder redraws ('pixels'); default: the server's "
                           "CAPE_DEFAULT_SPACE, else the model's (/v1/info `default_space`)")
+    planner: PlannerName | None = Field(
+        None, description="'cem': CEM over the decoder's predictions in `space`; 'inverse': the inverse dynamics "
+                          "head's proposal from the image to the goal in `horizon` steps, no search (models with "
+                          "one: /v1/info `planners`; the CEM fields are then unused); default: the model's "
+                          "(/v1/info `default_planner`)")
     model: ModelName | None = None
 
 
@@ -246,6 +254,10 @@ class InfoResponse(_Response):
                                                         "model with a dynamics head)")
     default_cost: str | None = Field(None, description="the CEM cost mode /v1/plan uses when a request names "
                                                        "none: 'final' or 'all'")
+    default_planner: str | None = Field(None, description="the planner /v1/plan uses when a request names none: "
+                                                          "'inverse' for a model with an inverse dynamics head "
+                                                          "and no dynamics head, else 'cem'")
+    planners: list[str] | None = Field(None, description="the planners this model can run")
     limits: ServerLimits | None = None
     batching: Batching | None = None
     action_mean: list[float] | None = Field(default=None, description="raw-unit mean of the training actions "
