@@ -14,10 +14,11 @@ from __future__ import annotations
 import argparse
 import json
 import secrets
+import time
 from pathlib import Path
 
 import torch
-from cape_client.wire import PlanResponse
+from cape_client.wire import PLANNER_NAMES, PlanResponse
 
 from cape import DEMO_CHECKPOINT
 from cape.atomic import write_json
@@ -37,6 +38,7 @@ from cape.plan.cem import (
     model_default_space,
     plan_images,
 )
+from cape.plan.inverse import model_default_planner, plan_inverse
 from cape.threads import DEFAULT_THREADS, threads_arg
 
 
@@ -54,6 +56,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--space", choices=list(COST_SPACES), default=None,
                    help="cost space (default: the model's, as the server: dynamics for a model with a dynamics "
                         "head, else latent)")
+    p.add_argument("--planner", choices=PLANNER_NAMES, default=None,
+                   help="cem, or inverse: the model's inverse dynamics head proposes the H actions, no search "
+                        "(`cape fit-inverse`); default: the model's, as the server's")
     p.add_argument("--cost", choices=list(COST_MODES), default=DEFAULTS.cost,
                    help=f"cost mode: the final step or all (default: {DEFAULTS.cost})")
     p.add_argument("--low", type=float, nargs="+", default=None, help="lower action bound per dimension, raw units "
@@ -87,13 +92,32 @@ def _run(args: argparse.Namespace) -> int:
                     cost=args.cost, space=args.space or model_default_space(model.config))
     seed = args.seed if args.seed is not None else secrets.randbits(63)
     prefix = None if args.prefix is None else _normalised_prefix(model, args.prefix).to(args.device)
-    actions, info = plan_images(model, image[None].to(args.device), goal[None].to(args.device), cfg,
-                                bounds=bounds, seeds=[seed], prefix=prefix)
+    frames = image[None].to(args.device), goal[None].to(args.device)
+    args.planner = args.planner or model_default_planner(model.config)
+    if args.planner == "inverse":
+        actions, info = _propose(model, *frames, cfg, bounds, prefix)
+    else:
+        actions, info = plan_images(model, *frames, cfg, bounds=bounds, seeds=[seed], prefix=prefix)
     result = _result(actions[0].tolist(), info, seed, cfg.horizon)
     _print(args, cfg, result, model.config.action_names, dtype)
     if args.json is not None:
         _write(args.json, result)
     return 0
+
+
+@torch.no_grad()
+def _propose(model: CapeModel, image: torch.Tensor, goal: torch.Tensor, cfg: CEMConfig, bounds: Bounds | None,
+             prefix: torch.Tensor | None) -> tuple[torch.Tensor, PlanInfo]:
+    """The inverse planner's answer, shaped as `plan_images`'s: the first m of its H actions."""
+    if prefix is not None:
+        raise CapeInputError("--planner inverse proposes from IMAGE only and takes no --prefix (fix: plan from the "
+                             "frame after the prefix, or --planner cem)", "prefix")
+    t0 = time.perf_counter()
+    ctx, goal_ctx = model.context(image), model.context(goal)
+    encode_ms = 1000 * (time.perf_counter() - t0)
+    actions, info = plan_inverse(model, ctx, model.encode_state(goal_ctx), cfg.horizon, bounds=bounds)
+    info.timing_ms["encode"] = encode_ms
+    return actions[:, :cfg.steps or cfg.horizon], info
 
 
 def _prefix_arg(text: str) -> torch.Tensor:
@@ -161,11 +185,12 @@ def _result(actions: list[list[float]], info: PlanInfo, seed: int, horizon: int)
 def _print(args: argparse.Namespace, cfg: CEMConfig, result: PlanResponse, names: tuple[str, ...],
            dtype: DtypeChoice) -> None:
     t = result.timing_ms
-    print(f"{args.image} -> {args.goal} ({args.checkpoint.name}): H = {cfg.horizon}, N = {cfg.samples}, "
-          f"K = {cfg.elites}, J = {cfg.iterations}, space {cfg.space}, seed {result.seed}")
+    search = (f"N = {cfg.samples}, K = {cfg.elites}, J = {cfg.iterations}, space {cfg.space}, seed {result.seed}"
+              if args.planner == "cem" else "the inverse head's proposal (no search)")
+    print(f"{args.image} -> {args.goal} ({args.checkpoint.name}): H = {cfg.horizon}, {search}")
     print(f"dtype {dtype.dtype} ({dtype.reason})")
     print(f"cost {result.cost:.4f} (best candidate: {result.costs[0]:.4f} at iteration 1, "
-          f"{result.costs[-1]:.4f} at {cfg.iterations}); encode {t['encode']:.1f} ms, plan {t['plan']:.1f} ms")
+          f"{result.costs[-1]:.4f} at {len(result.costs)}); encode {t['encode']:.1f} ms, plan {t['plan']:.1f} ms")
     print("step  " + "  ".join(f"{n:>9}" for n in names))
     executed = len(result.actions)
     for i, row in enumerate(result.plan, start=1):

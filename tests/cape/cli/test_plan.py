@@ -174,3 +174,19 @@ def test_the_readme_command_runs_verbatim(tmp_path):
         if kept.exists():
             shutil.move(kept, out)
 
+
+
+def test_the_inverse_planner_proposes_from_the_files(files, capsys):
+    """A model with an inverse head plans with it by default (no search: the seed changes nothing); without the
+    head, --planner inverse exits 2 with the fix."""
+    save_checkpoint(CapeModel(CapeConfig.preset("tiny").replace(inverse_hidden=16)), files / "inv.safetensors")
+    plans = []
+    for seed in ("1", "2"):
+        assert main(["plan", str(files / "frame.png"), str(files / "goal.png"), "--checkpoint",
+                     str(files / "inv.safetensors"), "--steps", "1", "--seed", seed, "--json",
+                     str(files / "inv.json")]) == 0
+        plans.append(json.loads((files / "inv.json").read_text()))
+    assert plans[0]["plan"] == plans[1]["plan"] and len(plans[0]["actions"]) == 1
+    assert np.array(plans[0]["plan"]).shape == (4, 2)
+    assert run(files, "--planner", "inverse") == 2
+    assert "cape fit-inverse" in capsys.readouterr().err
