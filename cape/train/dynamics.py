@@ -10,12 +10,8 @@ steps takes ~5 min on one CPU core.
 
 from __future__ import annotations
 
-import math
-import sys
-import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -29,8 +25,9 @@ from cape.loss import dynamics_loss
 from cape.model import CapeModel
 from cape.state import dataset_state_names, state_from_features
 from cape.train.fine_tune import with_heads
+from cape.train.head_fit import fit_summary, optimise_head
 
-__all__ = ["DynamicsFitConfig", "Transitions", "check_sees_objects", "fit_dynamics", "fit_schedule", "fit_summary",
+__all__ = ["DynamicsFitConfig", "Transitions", "check_sees_objects", "fit_dynamics", "fit_summary",
            "rollout_windows", "transitions", "with_dynamics_head"]
 
 
@@ -144,29 +141,11 @@ def fit_dynamics(model: CapeModel, datasets: Sequence[Dataset],
 def _optimise(head: torch.nn.Module, state: torch.Tensor, actions: torch.Tensor, train: np.ndarray,
               val: np.ndarray, cfg: DynamicsFitConfig) -> list[dict]:
     torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    opt = torch.optim.AdamW(head.parameters(), cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: fit_schedule(i, cfg.steps))
-    log, t0 = [], time.perf_counter()
-    head.train()
-    for step in range(1, cfg.steps + 1):
-        loss = _window_loss(head, state, actions, train[rng.integers(0, len(train), cfg.batch)], cfg.horizon)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        if step % cfg.val_every == 0 or step == cfg.steps:
-            log.append({"step": step, "loss": loss.item(), **_validate(head, state, actions, val, cfg.horizon),
-                        "seconds": time.perf_counter() - t0})
-            print("  ".join(f"{k} {v:.4g}" for k, v in log[-1].items()), file=sys.stderr)
-    head.eval()
-    return log
 
+    def batch_loss(rng: np.random.Generator) -> torch.Tensor:
+        return _window_loss(head, state, actions, train[rng.integers(0, len(train), cfg.batch)], cfg.horizon)
 
-def fit_schedule(step: int, steps: int) -> float:
-    """Linear warm-up over the first 5 % of the steps, then a cosine decay to 0."""
-    warmup = max(1, steps // 20)
-    return min(1.0, (step + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(step, steps) / steps))
+    return optimise_head(head, batch_loss, lambda: _validate(head, state, actions, val, cfg.horizon), cfg)
 
 
 def _rollout(head: torch.nn.Module, state: torch.Tensor, actions: torch.Tensor, starts: np.ndarray,
@@ -192,8 +171,3 @@ def _validate(head: torch.nn.Module, state: torch.Tensor, actions: torch.Tensor,
     err = head.errors(pred[:, -1], true[:, -1]).abs().median(0).values
     head.train()
     return {"val_loss": loss, **{f"val_error_{n}": float(e) for n, e in zip(head.state_names, err, strict=True)}}
-
-
-def fit_summary(cfg: Any, log: list[dict], data: Sequence[str]) -> dict:
-    """What the checkpoint's metadata records of a head's fit (`cfg`: its frozen config dataclass)."""
-    return {"data": list(data), "config": asdict(cfg), "final": log[-1] if log else {}}

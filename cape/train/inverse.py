@@ -11,8 +11,6 @@ Encoding PushT's 82,000 frames takes ~2.5 min at 2 threads, a 6,000-step fit ~1.
 
 from __future__ import annotations
 
-import sys
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -26,8 +24,8 @@ from cape.errors import CapeInputError
 from cape.loss import inverse_loss
 from cape.model import CapeModel
 from cape.progress import progress_bar
-from cape.train.dynamics import fit_schedule, fit_summary
 from cape.train.fine_tune import with_heads
+from cape.train.head_fit import fit_summary, optimise_head
 
 __all__ = ["InverseFitConfig", "Tokens", "branch_pairs", "encode_tokens", "fit_inverse", "fit_summary",
            "goal_windows", "with_inverse_head"]
@@ -138,24 +136,12 @@ def _pairs(data: Tokens, windows: tuple[np.ndarray, np.ndarray], rng: np.random.
 def _optimise(model: CapeModel, data: Tokens, train: tuple[np.ndarray, np.ndarray],
               val: tuple[torch.Tensor, ...], cfg: InverseFitConfig) -> list[dict]:
     head, horizon = model.inverse, model.config.horizon
-    rng = np.random.default_rng(cfg.seed)
-    opt = torch.optim.AdamW(head.parameters(), cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: fit_schedule(i, cfg.steps))
-    log, t0 = [], time.perf_counter()
-    head.train()
-    for step in range(1, cfg.steps + 1):
+
+    def batch_loss(rng: np.random.Generator) -> torch.Tensor:
         z, goal, h, target = _pairs(data, train, rng, cfg.batch, horizon)
-        loss = inverse_loss(head(z, goal, h), target, h)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        if step % cfg.val_every == 0 or step == cfg.steps:
-            log.append({"step": step, "loss": loss.item(), **_validate(model, val),
-                        "seconds": time.perf_counter() - t0})
-            print("  ".join(f"{k} {v:.4g}" for k, v in log[-1].items()), file=sys.stderr)
-    head.eval()
-    return log
+        return inverse_loss(head(z, goal, h), target, h)
+
+    return optimise_head(head, batch_loss, lambda: _validate(model, val), cfg)
 
 
 @torch.no_grad()
