@@ -46,6 +46,8 @@ def plan_inverse(model: CapeModel, ctx: Context, goal: torch.Tensor, steps: int,
     if goal.dim() != 2 or goal.shape != (ctx.batch, model.config.d_model):
         raise CapeInputError(f"goal must be (B, d) = {(ctx.batch, model.config.d_model)} state tokens, got "
                              f"{tuple(goal.shape)}", "goal")
+    if not torch.isfinite(goal).all():
+        raise CapeInputError("goal state tokens contain NaN or Inf", "goal")
     z = model.encode_state(ctx)
     h = torch.full((ctx.batch,), steps, dtype=torch.long, device=z.device)
     raw = model.denormalize_actions(model.propose(z, goal, h)[:, :steps].float())

@@ -97,6 +97,8 @@ def test_plan_inverse_returns_h_bounded_actions(fitted, dot_data: Path) -> None:
         plan_inverse(model, ctx, goal, 0)
     with pytest.raises(CapeInputError, match="goal must be"):
         plan_inverse(model, ctx, goal[:1], 2)
+    with pytest.raises(CapeInputError, match="NaN"):
+        plan_inverse(model, ctx, torch.full_like(goal, float("nan")), 2)
 
 
 def test_a_model_without_the_head_says_how_to_fit_one() -> None:
