@@ -11,14 +11,18 @@ from cape.model import CapeModel, Context
 DEMO_CHECKPOINT = ASSETS / "demo.safetensors"
 # The bundled arm model (Meta-World reach/push, 4-D end-effector actions; docs/arm.md, docs/training.md).
 ARM_CHECKPOINT = DEMO_CHECKPOINT.with_name("arm_demo.safetensors")
+# The bundled pixel-only PushT model: frames, actions and the pusher's xy, no object pose; plans with its inverse
+# dynamics head (docs/evaluation.md "Session 15", docs/training.md run 9).
+PIXELS_CHECKPOINT = DEMO_CHECKPOINT.with_name("pusht_pixels.safetensors")
 # The models a server serves when neither CAPE_CHECKPOINT nor CAPE_CHECKPOINTS is set (scripts/serve, the
 # docker image), by name; the first is the default (docs/service.md, "Several models").
-BUNDLED_MODELS: dict[str, Path] = {"pusht": DEMO_CHECKPOINT, "arm": ARM_CHECKPOINT}
+BUNDLED_MODELS: dict[str, Path] = {"pusht": DEMO_CHECKPOINT, "arm": ARM_CHECKPOINT, "pusht-pixels": PIXELS_CHECKPOINT}
 
 __all__ = [
     "ARM_CHECKPOINT",
     "BUNDLED_MODELS",
     "DEMO_CHECKPOINT",
+    "PIXELS_CHECKPOINT",
     "CapeConfig",
     "CapeModel",
     "Context",

@@ -34,6 +34,7 @@ from cape.eval.policies import PLANNERS, LocalPolicy, MPCOptions, OracleMPC, mak
 from cape.eval.ranking import rank_costs
 from cape.eval.sources import env_for
 from cape.plan.cem import COST_MODES, COST_SPACES, model_default_space, model_spaces
+from cape.plan.inverse import model_default_planner
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -55,9 +56,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "head's features; models trained with --state-weight) or dynamics (the state rolled out by "
                         "the dynamics head; `cape fit-dynamics`); default: the env's (metaworld-reach: latent), "
                         "else the model's (dynamics for a model with a dynamics head, else latent)")
-    p.add_argument("--planner", choices=list(PLANNERS), default=d.planner,
+    p.add_argument("--planner", choices=list(PLANNERS), default=None,
                    help="cem: CEM on the decoder's predictions in --space; inverse: the inverse dynamics head's "
-                        "proposal, no search (models with one: `cape fit-inverse`; its --execute default: 1)")
+                        "proposal, no search (models with one: `cape fit-inverse`; its --execute default: 1); "
+                        "default: the model's (inverse for a model with that head and no dynamics head)")
     p.add_argument("--samples", type=int, default=d.samples)
     p.add_argument("--elites", type=int, default=d.elites)
     p.add_argument("--iterations", type=int, default=d.iterations)
@@ -90,7 +92,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def env_defaults(args: argparse.Namespace, spec: EnvSpec) -> None:
     """Fill the planning flags left unset from the environment's defaults, then the planner's."""
     planner, env = MPCOptions(), spec.planning
-    if args.execute is None:
+    if args.execute is None and args.planner:  # the planner's own m first (set from the model by `run`)
         args.execute = PLANNERS[args.planner].execute
     for name in ("horizon", "execute", "shrink", "goal_steps"):
         if getattr(args, name) is None:
@@ -121,6 +123,7 @@ def oracle(env: Env, episodes: list[GoalEpisode], opts: MPCOptions, args: argpar
 def run(args: argparse.Namespace) -> int:
     model = load_model(args.checkpoint, args.threads, args.bf16)
     env = env_for(model, args.env, args.image_size)
+    args.planner = args.planner or model_default_planner(model.config)
     env_defaults(args, env.spec)
     args.max_steps = args.max_steps or step_budget(args.goal_steps)
     args.space = args.space or model_default_space(model.config)

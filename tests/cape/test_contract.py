@@ -9,7 +9,15 @@ import numpy as np
 import pytest
 import torch
 
-from cape import ARM_CHECKPOINT, DEMO_CHECKPOINT, CapeConfig, CapeModel, load_checkpoint, save_checkpoint
+from cape import (
+    ARM_CHECKPOINT,
+    DEMO_CHECKPOINT,
+    PIXELS_CHECKPOINT,
+    CapeConfig,
+    CapeModel,
+    load_checkpoint,
+    save_checkpoint,
+)
 from cape.contract import ActionContract, dataset_contract
 from cape.data import DatasetMeta, open_dataset, write_dataset
 from cape.errors import CheckpointError
@@ -95,6 +103,21 @@ def test_the_arm_checkpoint_carries_meta_worlds_contract_and_state_head() -> Non
     assert model.config.action_names == ("dx", "dy", "dz", "gripper")
     assert model.config.state_features == ("hand_x", "hand_y", "hand_z", "gripper", "object_x", "object_y", "object_z")
     assert ARM_CHECKPOINT.stat().st_size < 20e6  # the issue's bound on a bundled model
+
+
+def test_the_pixel_only_checkpoint_learned_from_no_object_pose() -> None:
+    """`pusht-pixels`: its state head and its training data know the pusher's xy alone (what lerobot/pusht
+    records), it plans with its inverse head by default, and it fits the bound on a bundled model."""
+    from cape.plan.inverse import model_default_planner
+
+    model = load_checkpoint(PIXELS_CHECKPOINT)
+    info = model.checkpoint_info.metadata["data_info"]
+    assert model.config.state_features == ("agent_x", "agent_y") and not model.config.dynamics_frame
+    assert info["state_view"] == "agent" and info["state_names"] == ["agent_x", "agent_y"]
+    assert model.config.inverse_hidden > 0 and model_default_planner(model.config) == "inverse"
+    c = model.action_contract
+    assert c is not None and (c.relative, c.hold_steps, c.low, c.high) == (True, 5, (-80.0, -80.0), (80.0, 80.0))
+    assert PIXELS_CHECKPOINT.stat().st_size < 20e6
 
 
 def test_the_planner_stays_within_the_recorded_bounds_by_default() -> None:

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 from pydantic import ValidationError
 
-from cape import ARM_CHECKPOINT, BUNDLED_MODELS, DEMO_CHECKPOINT
+from cape import ARM_CHECKPOINT, BUNDLED_MODELS, DEMO_CHECKPOINT, PIXELS_CHECKPOINT
 from service import Settings
 from service.settings import DEFAULT_MODEL_NAME
 
@@ -23,7 +23,8 @@ def test_one_checkpoint_is_the_model_default_and_nothing_set_is_the_bundled_list
     assert Settings().model_paths == {DEFAULT_MODEL_NAME: Path("/m/mine.safetensors")}
     monkeypatch.delenv("CAPE_CHECKPOINT")
     assert Settings().model_paths == BUNDLED_MODELS
-    assert BUNDLED_MODELS == {"pusht": DEMO_CHECKPOINT, "arm": ARM_CHECKPOINT}  # PushT's stays the default
+    assert BUNDLED_MODELS == {"pusht": DEMO_CHECKPOINT, "arm": ARM_CHECKPOINT,  # PushT's stays the default
+                              "pusht-pixels": PIXELS_CHECKPOINT}
     assert all(path.is_file() for path in BUNDLED_MODELS.values())  # no default names a missing file
 
 
