@@ -24,7 +24,7 @@ from pydantic import BaseModel, ValidationError
 from cape.errors import CapeInputError
 from cape.model import CapeModel, Context
 from cape.plan.cem import Bounds, CEMConfig, candidate_costs, goal_tokens, plan
-from cape.plan.inverse import plan_inverse
+from cape.plan.inverse import plan_inverse_images
 from service.images import Frame
 from service.jobs import EncodeJob, Job, PlanJob, PredictJob, RetrieveJob
 from service.metrics import Metrics
@@ -70,12 +70,9 @@ class Engine:
         """One proposal per request on its own image (batch of one: bit-identical to an unbatched request)."""
         cfg, out = jobs[0].cfg, []
         for j in jobs:
-            t0 = time.perf_counter()
-            ctx = self.model.context(_batch([j.image]))
-            goal = self.model.encode_state(self.model.context(_batch([j.goal])))
-            encode_ms = 1000 * (time.perf_counter() - t0)
-            _, info = plan_inverse(self.model, ctx, goal, cfg.horizon, bounds=_bounds(j))
-            timing = {"encode": encode_ms, "plan": info.timing_ms["plan"]}
+            _, info = plan_inverse_images(self.model, _batch([j.image]), _batch([j.goal]), cfg.horizon,
+                                          bounds=_bounds(j))
+            timing = {"encode": info.timing_ms["encode"], "plan": info.timing_ms["plan"]}
             out.append(PlanResponse(actions=info.plan[0, : j.steps].tolist(), plan=info.plan[0].tolist(),
                                     cost=float(info.cost[0]), costs=info.costs[0].tolist(), timing_ms=timing,
                                     seed=j.seed, horizon=cfg.horizon, batch_size=len(jobs)))

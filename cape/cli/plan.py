@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import secrets
-import time
 from pathlib import Path
 
 import torch
@@ -38,7 +37,7 @@ from cape.plan.cem import (
     model_default_space,
     plan_images,
 )
-from cape.plan.inverse import model_default_planner, plan_inverse
+from cape.plan.inverse import model_default_planner, plan_inverse_images
 from cape.threads import DEFAULT_THREADS, threads_arg
 
 
@@ -105,18 +104,13 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-@torch.no_grad()
 def _propose(model: CapeModel, image: torch.Tensor, goal: torch.Tensor, cfg: CEMConfig, bounds: Bounds | None,
              prefix: torch.Tensor | None) -> tuple[torch.Tensor, PlanInfo]:
     """The inverse planner's answer, shaped as `plan_images`'s: the first m of its H actions."""
     if prefix is not None:
         raise CapeInputError("--planner inverse proposes from IMAGE only and takes no --prefix (fix: plan from the "
                              "frame after the prefix, or --planner cem)", "prefix")
-    t0 = time.perf_counter()
-    ctx, goal_ctx = model.context(image), model.context(goal)
-    encode_ms = 1000 * (time.perf_counter() - t0)
-    actions, info = plan_inverse(model, ctx, model.encode_state(goal_ctx), cfg.horizon, bounds=bounds)
-    info.timing_ms["encode"] = encode_ms
+    actions, info = plan_inverse_images(model, image, goal, cfg.horizon, bounds=bounds)
     return actions[:, :cfg.steps or cfg.horizon], info
 
 

@@ -5,6 +5,7 @@ goal-conditioned policy read from the world model's own state tokens). The model
 proposal comes back in the `PlanInfo`, so an answer says how far the decoder expects it to get.
 
     >>> actions, info = plan_inverse(model, ctx, model.encode_state(goal_ctx), steps=5)  # doctest: +SKIP
+    >>> actions, info = plan_inverse_images(model, frames, goal_frames, steps=5)         # doctest: +SKIP
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from cape.errors import CapeInputError
 from cape.model import CapeModel, Context
 from cape.plan.cem import DEFAULTS, CEMConfig, PlanInfo, candidate_costs, default_bounds, state_tokens
 
-__all__ = ["model_default_planner", "model_planners", "plan_inverse"]
+__all__ = ["model_default_planner", "model_planners", "plan_inverse", "plan_inverse_images"]
 
 
 def model_planners(config: CapeConfig) -> tuple[str, ...]:
@@ -60,3 +61,17 @@ def plan_inverse(model: CapeModel, ctx: Context, goal: torch.Tensor, steps: int,
     info = PlanInfo(plan=raw, mean=mean, std=torch.zeros_like(mean), cost=cost, costs=cost[:, None],
                     timing_ms={"plan": 1000 * (time.perf_counter() - t0)})
     return raw, info
+
+
+@torch.no_grad()
+def plan_inverse_images(model: CapeModel, images: torch.Tensor, goals: torch.Tensor, steps: int, *,
+                        bounds: Bounds | None = None) -> tuple[torch.Tensor, PlanInfo]:
+    """images, goals: (B, h, w, 3) uint8 camera frames -> `plan_inverse` (encoding time in info.timing_ms), as
+    `cape.plan.cem.plan_images` is to `plan`."""
+    t0 = time.perf_counter()
+    ctx = model.context(images)
+    goal = model.encode_state(model.context(goals))
+    encode_ms = 1000 * (time.perf_counter() - t0)
+    actions, info = plan_inverse(model, ctx, goal, steps, bounds=bounds)
+    info.timing_ms["encode"] = encode_ms
+    return actions, info

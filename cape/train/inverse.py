@@ -24,6 +24,7 @@ from cape.errors import CapeInputError
 from cape.loss import inverse_loss
 from cape.model import CapeModel
 from cape.progress import progress_bar
+from cape.train.dynamics import rollout_windows
 from cape.train.fine_tune import with_heads
 from cape.train.head_fit import fit_summary, optimise_head
 
@@ -90,14 +91,8 @@ def encode_tokens(model: CapeModel, datasets: Sequence[Dataset], batch: int = 50
 
 def goal_windows(episode_ends: np.ndarray, episodes: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
     """Start rows t of `episodes` that have a later frame, and each one's episode end row (exclusive)."""
-    starts, ends = [], []
-    for i in episodes:
-        begin, end = (int(episode_ends[i - 1]) if i else 0), int(episode_ends[i])
-        starts.append(np.arange(begin, end - 1))
-        ends.append(np.full(max(end - 1 - begin, 0), end))
-    if not starts:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    return np.concatenate(starts), np.concatenate(ends)
+    starts = rollout_windows(episode_ends, episodes, 1)
+    return starts, np.asarray(episode_ends)[np.searchsorted(episode_ends, starts, side="right")]
 
 
 def with_inverse_head(model: CapeModel, cfg: InverseFitConfig) -> CapeModel:
