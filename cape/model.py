@@ -32,6 +32,7 @@ from cape.contract import ActionContract
 from cape.dynamics import MAX_ROLLOUT, StateDynamics
 from cape.encoders import build_encoder
 from cape.errors import CapeInputError
+from cape.fused import linear_gelu
 from cape.heads import FrameDecoder, PatchDecoder
 from cape.inverse import InverseDynamics
 from cape.state import state_from_features
@@ -71,7 +72,7 @@ class MLP(nn.Module):
         self.drop = nn.Dropout(dropout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.drop(self.proj(F.gelu(self.fc(x))))
+        return self.drop(self.proj(linear_gelu(x, self.fc)))
 
 
 class SelfAttention(nn.Module):
