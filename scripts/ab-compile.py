@@ -11,12 +11,12 @@ the raw actions and of the per-iteration best costs; the first iteration's elite
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 from typing import Any
 
 import torch
+from ab_common import finish
 
 from cape.bench.plan import problems
 from cape.bench.predict import bench_model, median_ms
@@ -72,10 +72,7 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     rows = [cell(args, pr, d, h) for pr in args.preset for d in args.dtypes for h in args.horizons]
-    for r in rows:
-        print({k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()}, flush=True)
-    if args.json:
-        args.json.write_text(json.dumps({"options": vars(args) | {"json": str(args.json)}, "rows": rows}, indent=2))
+    finish(args, rows)
 
 
 if __name__ == "__main__":

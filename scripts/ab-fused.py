@@ -12,13 +12,13 @@ alike), the medians of each and the median of the per-round ratios, and the plan
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
 from pathlib import Path
 from typing import Any
 
 import torch
+from ab_common import finish
 
 from cape import fused
 from cape.bench.plan import problems
@@ -65,10 +65,7 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     rows = [cell(c, args.rounds) for c in args.cells]
-    for r in rows:
-        print({k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()}, flush=True)
-    if args.json:
-        args.json.write_text(json.dumps({"options": vars(args) | {"json": str(args.json)}, "rows": rows}, indent=2))
+    finish(args, rows)
 
 
 if __name__ == "__main__":

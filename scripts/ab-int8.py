@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import statistics
 import time
 import warnings
@@ -20,6 +19,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import torch
+from ab_common import finish
 from torch import nn
 
 WIDTHS = {"paper": 384, "demo": 128}
@@ -68,10 +68,7 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     rows = [cell(preset, args.repeats) for preset in args.presets]
-    for r in rows:
-        print({k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()}, flush=True)
-    if args.json:
-        args.json.write_text(json.dumps({"options": vars(args) | {"json": str(args.json)}, "rows": rows}, indent=2))
+    finish(args, rows)
 
 
 if __name__ == "__main__":
