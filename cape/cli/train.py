@@ -55,6 +55,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--hard-negatives", action="store_true",
                    help="PushT data: add each target frame re-rendered with only its block turned or moved as a "
                         "negative (the paper's negatives off this switch)")
+    p.add_argument("--mined-negatives", type=int, default=0, metavar="N",
+                   help="any data: the first N targets of each batch also get, as a negative, the frame of another "
+                        "episode that the model's own tokens find nearest (hard-negative mining from the frames "
+                        "alone, no simulator; not with --hard-negatives; 0 = none)")
     p.add_argument("--val-every", type=int, default=500)
     p.add_argument("--ckpt-every", type=int, default=500)
     p.add_argument("--seed", type=int, default=0)
@@ -94,7 +98,8 @@ def _train(args: argparse.Namespace) -> int:
                       pairing="direct" if args.direct_alignment else "goal_convergent",
                       val_every=args.val_every, ckpt_every=args.ckpt_every, seed=args.seed,
                       state_weight=args.state_weight, state_derived=not args.no_derived_state,
-                      hard_negatives=args.hard_negatives, state_motion_weight=args.state_motion_weight,
+                      hard_negatives=args.hard_negatives, mined_negatives=args.mined_negatives,
+                      state_motion_weight=args.state_motion_weight,
                       recon_weight=args.recon_weight, recon_foreground=args.recon_foreground,
                       recon_patches=args.recon_patches, predict_weight=args.predict_weight,
                       sigreg_weight=args.sigreg_weight, inverse_weight=args.inverse_weight,

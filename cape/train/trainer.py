@@ -25,7 +25,7 @@ from cape.checkpoint import load_checkpoint
 from cape.config import CapeConfig
 from cape.contract import ActionContract, dataset_contract
 from cape.data.format import Dataset, open_dataset
-from cape.data.negatives import hard_negatives_for
+from cape.data.negatives import HardNegatives, hard_negatives_for
 from cape.data.sampler import GroupSampler, SamplerConfig
 from cape.data.split import Split, action_stats, split_episodes
 from cape.envs import env_of_generator
@@ -39,6 +39,7 @@ from cape.train.forward import BranchForward, BranchInputs, branch_inputs
 from cape.train.frame_targets import FrameTargets
 from cape.train.inverse import InverseFitConfig, branch_pairs
 from cape.train.latent_prediction import prediction_pairs, sigreg
+from cape.train.mined_negatives import MinedConfig, MinedNegatives
 from cape.train.run_folder import CURVE_FILE, LOG_FILE, MODEL_FILE, trim_log
 from cape.train.start import fit_config_to_data, head_changes, resolve_start, robot_state_note
 from cape.train.state import TRAIN_STATE, check_resume, load_train_state, save_pair
@@ -72,6 +73,9 @@ class TrainConfig:
     # target frames re-rendered with the objects perturbed, as negatives (the data's environment renders them:
     # cape.data.negatives; PushT's turn or move the block)
     hard_negatives: bool = False
+    # each of the first N targets of a batch also gets the nearest other-episode frame in the model's own token
+    # space as a negative (cape/train/mined_negatives.py: frames only, no simulator); 0 = none
+    mined_negatives: int = 0
     # Weight of the frame reconstruction (cape/train/frame_targets.py): pixels only; needs a model with a frame
     # decoder (`recon_size`, added to an --init checkpoint that has none); 0 = none.
     recon_weight: float = 0.0
@@ -112,6 +116,9 @@ class TrainConfig:
         if not 0.0 <= self.inverse_weight <= 100.0 or self.inverse_hidden < 1:
             raise ValueError(f"inverse_weight={self.inverse_weight} must be in [0, 100], inverse_hidden="
                              f"{self.inverse_hidden} >= 1")
+        if not 0 <= self.mined_negatives <= 4096 or (self.mined_negatives and self.hard_negatives):
+            raise ValueError(f"mined_negatives={self.mined_negatives}: must be in [0, 4096], and not with "
+                             "hard_negatives (one source of extra negatives per run)")
         if not 1 <= self.sigreg_directions <= 4096:
             raise ValueError(f"sigreg_directions={self.sigreg_directions}: must be in [1, 4096]")
 
@@ -197,11 +204,8 @@ class Trainer:
         """Frames, sampler, loss and optimizer for the built model; a resumed run's optimizer state and step."""
         cfg, model_cfg = self.cfg, self.model.config  # a resumed or fine-tuned model brings its own config
         self.frames = FrameSource(self.model, self.ds)
-        self.hard = hard_negatives_for(self.ds, cfg.seed) if cfg.hard_negatives else None
+        self.hard = self._hard_negatives()
         self.frame_targets = self._frame_targets()
-        if self.hard is not None and self.frames.features:
-            raise CapeInputError("--hard-negatives renders new frames every step: use a trainable encoder (demo "
-                                 "preset), not a frozen feature cache", "hard_negatives")
         self.sampler = GroupSampler(self.ds, self.split.train, SamplerConfig(
             model_cfg.horizon, cfg.n_group, cfg.group_size, cfg.pairing), seed=cfg.seed)
         self.loss_cfg = LossConfig(model_cfg.temperature, cfg.swap_negatives)
@@ -211,6 +215,19 @@ class Trainer:
         if self.start.source == "resume" and (self.out / TRAIN_STATE).exists():
             self.step, self.history = load_train_state(self.out / TRAIN_STATE, self.opt)
         self.forward = self._wrap(BranchForward(self.model))
+
+    def _hard_negatives(self) -> HardNegatives | MinedNegatives | None:
+        """The run's extra negatives: rendered by the data's simulator, mined from its frames, or none."""
+        cfg = self.cfg
+        if (cfg.hard_negatives or cfg.mined_negatives) and self.frames.features:
+            raise CapeInputError("--hard-negatives and --mined-negatives encode new frames every step: use a "
+                                 "trainable encoder (demo preset), not a frozen feature cache", "hard_negatives")
+        if cfg.hard_negatives:
+            return hard_negatives_for(self.ds, cfg.seed)
+        if cfg.mined_negatives:
+            return MinedNegatives(self.model, self.frames.data, self.ds, list(self.split.train),
+                                  MinedConfig(count=cfg.mined_negatives), cfg.seed)
+        return None
 
     def _frame_targets(self) -> FrameTargets | None:
         """Every frame at the decoder's side, with the encoder's pixel normalisation (with --recon-weight)."""
