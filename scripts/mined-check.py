@@ -20,8 +20,8 @@ import torch
 
 from cape.checkpoint import load_model
 from cape.data.format import open_dataset
+from cape.train.frames import FrameSource
 from cape.train.mined_negatives import MinedConfig, MinedNegatives
-from cape.train.trainer import FrameSource
 
 
 def distances(state: np.ndarray, names: list[str], a: np.ndarray, b: np.ndarray) -> dict[str, float]:

@@ -18,7 +18,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from cape.atomic import remove_stale_temps
 from cape.checkpoint import load_checkpoint
@@ -37,6 +36,7 @@ from cape.progress import progress_bar
 from cape.train.fine_tune import stats_warning, with_heads
 from cape.train.forward import BranchForward, BranchInputs, branch_inputs
 from cape.train.frame_targets import FrameTargets
+from cape.train.frames import FrameSource, resize_frames
 from cape.train.inverse import InverseFitConfig, branch_pairs
 from cape.train.latent_prediction import prediction_pairs, sigreg
 from cape.train.mined_negatives import MinedConfig, MinedNegatives
@@ -45,7 +45,7 @@ from cape.train.start import fit_config_to_data, head_changes, resolve_start, ro
 from cape.train.state import TRAIN_STATE, check_resume, load_train_state, save_pair
 from cape.train.state_targets import StateTargets
 
-__all__ = ["FrameSource", "TrainConfig", "Trainer", "plot_curve", "resize_frames"]
+__all__ = ["TrainConfig", "Trainer", "plot_curve"]
 
 
 @dataclass(frozen=True)
@@ -127,37 +127,6 @@ class TrainConfig:
             return self.lr * (step + 1) / self.warmup
         progress = (step - self.warmup) / max(1, self.steps - self.warmup)
         return self.lr * (self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
-
-
-class FrameSource:
-    """Per-frame inputs of the whole dataset, prepared once: resized frames, or frozen-encoder features."""
-
-    def __init__(self, model: CapeModel, ds: Dataset, batch: int = 256) -> None:
-        frames = torch.from_numpy(ds.all_frames())
-        size = model.config.image_size
-        self.features = model.encoder.frozen
-        parts = []
-        with torch.no_grad():
-            for i in range(0, len(frames), batch):
-                chunk = frames[i:i + batch]
-                if self.features:  # frozen encoder: each frame encoded once, reused every epoch
-                    parts.append(model.features(chunk).half())
-                else:
-                    parts.append(resize_frames(chunk, size))
-        self.data = torch.cat(parts)
-
-    def __getitem__(self, index: torch.Tensor) -> torch.Tensor:
-        x = self.data[index]
-        return x.float() if self.features else x
-
-
-def resize_frames(frames: torch.Tensor, size: int) -> torch.Tensor:
-    """(B, h, w, 3) uint8 -> (B, size, size, 3) uint8, as `CapeModel.preprocess` resizes (antialiased bilinear)."""
-    if frames.shape[1:3] == (size, size):
-        return frames
-    x = F.interpolate(frames.permute(0, 3, 1, 2).float(), size=(size, size), mode="bilinear", antialias=True,
-                      align_corners=False)
-    return x.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1)
 
 
 def data_contract(ds: Dataset) -> ActionContract:

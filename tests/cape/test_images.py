@@ -157,7 +157,7 @@ def test_size_resizes_while_decoding_and_drafts_jpeg(monkeypatch):
 
 def test_the_resize_is_the_training_resize(tmp_path):
     """Antialiased bilinear: within a grey level of training's resize_frames (torch), which the model saw."""
-    from cape.train.trainer import resize_frames
+    from cape.train.frames import resize_frames
 
     pixels = np.random.default_rng(3).integers(0, 256, (160, 136, 3), dtype=np.uint8)  # > EARLY_RESIZE_MIN
     Image.fromarray(pixels).save(tmp_path / "f.png")

@@ -10,8 +10,9 @@ import torch
 
 from cape import CapeConfig, CapeModel
 from cape.data.format import open_dataset
+from cape.train.frames import FrameSource
 from cape.train.mined_negatives import MinedConfig, MinedNegatives
-from cape.train.trainer import FrameSource, TrainConfig, Trainer
+from cape.train.trainer import TrainConfig, Trainer
 
 
 def mined(dot_data: Path, cfg: MinedConfig) -> tuple[MinedNegatives, CapeModel, torch.Tensor]:

@@ -17,7 +17,8 @@ from cape import CapeModel, load_checkpoint, save_checkpoint
 from cape.cli import main
 from cape.config import CapeConfig
 from cape.errors import CapeInputError
-from cape.train.trainer import FrameSource, TrainConfig, Trainer
+from cape.train.frames import FrameSource
+from cape.train.trainer import TrainConfig, Trainer
 
 TINY = CapeConfig.preset("tiny")
 ROOT = Path(__file__).resolve().parents[3]
