@@ -7,7 +7,8 @@ inductor emits for the same pattern) applies bias and exact-erf GELU to the fp32
 bf16 store. In bf16 on AMX that halves the decoder MLP's time (docs/benchmarks.md, "Lever 2"); in fp32 the
 GEMM is the cost and fusing gains nothing, so fp32 keeps the eager path and its bit-exact results.
 
-The kernel has no autograd formula, so anything that needs a gradient takes the eager path too.
+The kernel has no autograd formula, so anything that needs a gradient takes the eager path too, and so does a
+graph torch.compile traces (inductor fuses the same pattern on its own).
 """
 
 from __future__ import annotations
@@ -29,9 +30,10 @@ _ONEDNN_BF16 = _onednn_bf16()  # a property of this build and CPU: asked once
 
 
 def fusable(x: torch.Tensor, linear: nn.Linear) -> bool:
-    """Whether `linear_gelu(x, linear)` takes the fused kernel: bf16 on a CPU oneDNN supports, no gradient."""
+    """Whether `linear_gelu(x, linear)` takes the fused kernel: bf16 on a CPU oneDNN supports, no gradient,
+    not under torch.compile (inductor lowers this op only for frozen weights, and fuses the eager form itself)."""
     needs_grad = torch.is_grad_enabled() and (x.requires_grad or linear.weight.requires_grad)
-    return (_ONEDNN_BF16 and not needs_grad and x.device.type == "cpu" and linear.bias is not None
+    return (_ONEDNN_BF16 and not needs_grad and not torch.compiler.is_compiling() and x.device.type == "cpu" and linear.bias is not None
             and x.dtype == linear.weight.dtype == torch.bfloat16)
 
 

@@ -59,3 +59,15 @@ def test_bf16_model_predicts_as_with_eager_mlp(monkeypatch: pytest.MonkeyPatch) 
         want = model.predict(ctx, actions)
     assert not torch.equal(got, want)  # the fused kernel ran
     assert torch.allclose(got.float(), want.float(), atol=0.1, rtol=0.05)
+
+
+@needs_onednn
+def test_a_compiled_bf16_mlp_traces_the_eager_form() -> None:
+    linear, x = layer(torch.bfloat16)
+
+    @torch.compile(backend="eager", fullgraph=True)  # dynamo only: what is traced, without inductor's compile
+    def traced(x: torch.Tensor) -> torch.Tensor:
+        return fused.linear_gelu(x, linear)
+
+    with torch.no_grad():
+        assert torch.equal(traced(x), F.gelu(linear(x)))  # inductor cannot lower the oneDNN op unfrozen
