@@ -37,7 +37,7 @@ def run_fit(args: argparse.Namespace, command: str, key: str, fit: Fit, cfg: Any
 
     from cape.checkpoint import load_checkpoint, save_checkpoint
     from cape.data.format import open_dataset
-    from cape.train.head_fit import fit_summary
+    from cape.train.head_fit import best_row, fit_summary
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -49,5 +49,5 @@ def run_fit(args: argparse.Namespace, command: str, key: str, fit: Fit, cfg: Any
     meta[key] = {**fit_summary(cfg, log, args.data), "checkpoint": str(args.checkpoint),
                  "command": f"cape {command} " + " ".join(sys.argv[2:])}
     save_checkpoint(model, args.out, metadata=meta)
-    print(json.dumps(log[-1]))
+    print(json.dumps({"kept": best_row(log), "last": log[-1]}))  # the head keeps its best validated weights
     return model

@@ -13,7 +13,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-__all__ = ["HeadFit", "fit_schedule", "fit_summary", "optimise_head"]
+__all__ = ["HeadFit", "best_row", "fit_schedule", "fit_summary", "optimise_head"]
 
 
 class HeadFit(Protocol):
@@ -29,11 +29,15 @@ class HeadFit(Protocol):
 def optimise_head(head: torch.nn.Module, batch_loss: Callable[[np.random.Generator], torch.Tensor],
                   validate: Callable[[], dict[str, float]], cfg: HeadFit) -> list[dict]:
     """AdamW over `cfg.steps` steps of `batch_loss(rng)` (rng seeded with `cfg.seed`), warm-up then cosine; every
-    `cfg.val_every` steps and at the last, one log row: the step, the batch loss, `validate()`, the seconds."""
+    `cfg.val_every` steps and at the last, one log row: the step, the batch loss, `validate()`, the seconds.
+
+    The head ends with the weights of the row with the lowest `val_loss`, so a head that overfits late (a wide
+    one: docs/evaluation.md, Session 16) keeps its best validated state instead of its last."""
     rng = np.random.default_rng(cfg.seed)
     opt = torch.optim.AdamW(head.parameters(), cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: fit_schedule(i, cfg.steps))
     log, t0 = [], time.perf_counter()
+    best: tuple[float, dict[str, torch.Tensor]] = (math.inf, {})
     head.train()
     for step in range(1, cfg.steps + 1):
         loss = batch_loss(rng)
@@ -44,8 +48,17 @@ def optimise_head(head: torch.nn.Module, batch_loss: Callable[[np.random.Generat
         if step % cfg.val_every == 0 or step == cfg.steps:
             log.append({"step": step, "loss": loss.item(), **validate(), "seconds": time.perf_counter() - t0})
             print("  ".join(f"{k} {v:.4g}" for k, v in log[-1].items()), file=sys.stderr)
+            if log[-1]["val_loss"] < best[0]:
+                best = (log[-1]["val_loss"], {k: t.detach().clone() for k, t in head.state_dict().items()})
+    if best[1]:  # no finite val_loss at all: the last weights stay (the log shows why)
+        head.load_state_dict(best[1])
     head.eval()
     return log
+
+
+def best_row(log: list[dict]) -> dict:
+    """The log row whose weights the head kept: the lowest `val_loss` (the first of equals)."""
+    return min(log, key=lambda r: r["val_loss"]) if log else {}
 
 
 def fit_schedule(step: int, steps: int) -> float:
@@ -56,4 +69,4 @@ def fit_schedule(step: int, steps: int) -> float:
 
 def fit_summary(cfg: Any, log: list[dict], data: Sequence[str]) -> dict:
     """What the checkpoint's metadata records of a head's fit (`cfg`: its frozen config dataclass)."""
-    return {"data": list(data), "config": asdict(cfg), "final": log[-1] if log else {}}
+    return {"data": list(data), "config": asdict(cfg), "final": log[-1] if log else {}, "kept": best_row(log)}
