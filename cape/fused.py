@@ -31,10 +31,14 @@ _ONEDNN_BF16 = _onednn_bf16()  # a property of this build and CPU: asked once
 
 def fusable(x: torch.Tensor, linear: nn.Linear) -> bool:
     """Whether `linear_gelu(x, linear)` takes the fused kernel: bf16 on a CPU oneDNN supports, no gradient,
-    not under torch.compile (inductor lowers this op only for frozen weights, and fuses the eager form itself)."""
-    needs_grad = torch.is_grad_enabled() and (x.requires_grad or linear.weight.requires_grad)
-    return (_ONEDNN_BF16 and not needs_grad and not torch.compiler.is_compiling() and x.device.type == "cpu" and linear.bias is not None
-            and x.dtype == linear.weight.dtype == torch.bfloat16)
+    not traced (inductor lowers this op only for frozen weights and fuses the eager form itself; ONNX export
+    has no symbolic for it)."""
+    if linear.bias is None or not _ONEDNN_BF16 or x.device.type != "cpu":
+        return False
+    needs_grad = torch.is_grad_enabled() and (x.requires_grad or linear.weight.requires_grad
+                                              or linear.bias.requires_grad)
+    traced = torch.compiler.is_compiling() or torch.jit.is_tracing() or torch.jit.is_scripting()
+    return not needs_grad and not traced and x.dtype == linear.weight.dtype == torch.bfloat16
 
 
 def linear_gelu(x: torch.Tensor, linear: nn.Linear) -> torch.Tensor:

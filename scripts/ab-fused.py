@@ -49,7 +49,8 @@ def cell(spec: str, rounds: int) -> dict[str, Any]:
         for fuse in (False, True):
             times[fuse].append(one_plan(model, ctx, goal, cfg, fuse)[1])
     ratios = [e / f for e, f in zip(times[False], times[True], strict=True)]
-    return {"cell": spec, "eager_ms": statistics.median(times[False]), "fused_ms": statistics.median(times[True]),
+    return {"cell": spec, "onednn_bf16": ONEDNN,
+            "eager_ms": statistics.median(times[False]), "fused_ms": statistics.median(times[True]),
             "speedup": statistics.median(ratios), "rounds": rounds,
             "max_action_diff": float((plan[0] - eager[0]).abs().max()),
             "max_best_cost_diff": float((plan[1].costs - eager[1].costs).abs().max())}

@@ -21,7 +21,7 @@ import torch
 from cape.checkpoint import load_model
 from cape.data.format import open_dataset
 from cape.train.frames import FrameSource
-from cape.train.mined_negatives import MinedConfig, MinedNegatives
+from cape.train.mined_negatives import MAX_COUNT, MinedConfig, MinedNegatives
 
 
 def distances(state: np.ndarray, names: list[str], a: np.ndarray, b: np.ndarray) -> dict[str, float]:
@@ -37,7 +37,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", type=Path, required=True)
     p.add_argument("--data", type=Path, required=True)
-    p.add_argument("--targets", type=int, default=512)
+    p.add_argument("--targets", type=int, default=512, help=f"frames to mine for, at most {MAX_COUNT}")
     p.add_argument("--pool", type=int, default=MinedConfig.pool)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", type=Path, default=None)
@@ -48,10 +48,10 @@ def main() -> None:
     mined = MinedNegatives(model, FrameSource(model, ds).data, ds, list(range(ds.num_episodes)),
                            MinedConfig(count=args.targets, pool=args.pool), args.seed)
     targets = torch.randperm(ds.num_frames, generator=torch.Generator().manual_seed(args.seed))[:args.targets]
-    mined.frames(targets, step=0)  # embeds the pool
-    sim = mined._embed(targets) @ mined.pool_tokens.T
+    nearest = mined.nearest(targets, step=0).numpy()  # count = targets: every target is mined for
+    if len(nearest) != len(targets):
+        raise SystemExit("some targets' pool holds only their own episode: pass more episodes or a larger --pool")
     same = mined.episode_of[targets][:, None] == mined.episode_of[mined.pool_index][None, :]
-    nearest = mined.pool_index[sim.masked_fill(same, float("-inf")).argmax(1)].numpy()
     rng = np.random.default_rng(args.seed)
     other = np.array([rng.choice(mined.pool_index[~row].numpy()) for row in same])
     state, t = ds.state, targets.numpy()

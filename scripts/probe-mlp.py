@@ -50,7 +50,7 @@ def mlp_predict(xtr: np.ndarray, ytr: np.ndarray, xte: np.ndarray, steps: int, s
     net = nn.Sequential(nn.Linear(x.shape[1], 256), nn.GELU(), nn.Linear(256, 256), nn.GELU(),
                         nn.Linear(256, y.shape[1]))
     opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-4)
-    best, best_state = float("inf"), None
+    best, best_state = float("inf"), {k: t.clone() for k, t in net.state_dict().items()}
     for step in range(steps):
         idx = tr[torch.randint(len(tr), (256,))]
         loss = ((net(x[idx]) - y[idx]) ** 2).mean()

@@ -56,9 +56,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="PushT data: add each target frame re-rendered with only its block turned or moved as a "
                         "negative (the paper's negatives off this switch)")
     p.add_argument("--mined-negatives", type=int, default=0, metavar="N",
-                   help="any data: the first N targets of each batch also get, as a negative, the frame of another "
-                        "episode that the model's own tokens find nearest (hard-negative mining from the frames "
-                        "alone, no simulator; not with --hard-negatives; 0 = none)")
+                   help="any data, with a trainable encoder: N targets of each batch (spread over its groups) "
+                        "each bring the frame of another episode that the model's own tokens find nearest, an "
+                        "extra negative for every anchor (hard-negative mining from the frames alone, no "
+                        "simulator; not with --hard-negatives; 0 = none)")
     p.add_argument("--val-every", type=int, default=500)
     p.add_argument("--ckpt-every", type=int, default=500)
     p.add_argument("--seed", type=int, default=0)

@@ -19,7 +19,8 @@ class BranchInputs:
     lengths: torch.Tensor  # (2, B) int64: actions in each branch (0 = empty-action state)
     swapped: torch.Tensor  # (2, B, H, A) another same-group sample's actions at the same offsets
     swap_valid: torch.Tensor  # (2, B) bool
-    # (B, h, w, 3) uint8: each target frame re-rendered with its block perturbed (cape/envs/pusht/hard_negatives.py)
+    # (K, h, w, 3) uint8 extra negatives: target frames re-rendered with the block perturbed (cape.data.negatives)
+    # or frames mined from other episodes (cape/train/mined_negatives.py)
     hard: torch.Tensor | None = None
 
 
@@ -62,7 +63,7 @@ class BranchForward(nn.Module):
     u (2, B, p): the projected final prediction (or state) of each branch; swap (2, B, p): the same for
     the swapped-action twins; state (2B, d): empty-action state tokens of the branch contexts, branch-major;
     z (2B, H, d): the predicted tokens after each of the branch's actions (for the state loss);
-    hard (B, p): the projected state tokens of the hard-negative frames, or (0, p) without them;
+    hard (K, p): the projected state tokens of the hard-negative frames, or (0, p) without them;
     tokens (2B, T, d): the branch contexts' tokens c_t (for the patch decoder).
     """
 

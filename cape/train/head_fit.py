@@ -37,7 +37,7 @@ def optimise_head(head: torch.nn.Module, batch_loss: Callable[[np.random.Generat
     opt = torch.optim.AdamW(head.parameters(), cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: fit_schedule(i, cfg.steps))
     log, t0 = [], time.perf_counter()
-    best: tuple[float, dict[str, torch.Tensor]] = (math.inf, {})
+    kept: dict[str, torch.Tensor] = {}
     head.train()
     for step in range(1, cfg.steps + 1):
         loss = batch_loss(rng)
@@ -48,17 +48,17 @@ def optimise_head(head: torch.nn.Module, batch_loss: Callable[[np.random.Generat
         if step % cfg.val_every == 0 or step == cfg.steps:
             log.append({"step": step, "loss": loss.item(), **validate(), "seconds": time.perf_counter() - t0})
             print("  ".join(f"{k} {v:.4g}" for k, v in log[-1].items()), file=sys.stderr)
-            if log[-1]["val_loss"] < best[0]:
-                best = (log[-1]["val_loss"], {k: t.detach().clone() for k, t in head.state_dict().items()})
-    if best[1]:  # no finite val_loss at all: the last weights stay (the log shows why)
-        head.load_state_dict(best[1])
+            if best_row(log) is log[-1]:
+                kept = {k: t.detach().clone() for k, t in head.state_dict().items()}
+    head.load_state_dict(kept)
     head.eval()
     return log
 
 
 def best_row(log: list[dict]) -> dict:
-    """The log row whose weights the head kept: the lowest `val_loss` (the first of equals)."""
-    return min(log, key=lambda r: r["val_loss"]) if log else {}
+    """The log row whose weights the head keeps: the first lowest finite `val_loss`, else the last row."""
+    finite = [r for r in log if math.isfinite(r["val_loss"])]
+    return min(finite, key=lambda r: r["val_loss"]) if finite else (log[-1] if log else {})
 
 
 def fit_schedule(step: int, steps: int) -> float:

@@ -39,7 +39,7 @@ from cape.train.frame_targets import FrameTargets
 from cape.train.frames import FrameSource, resize_frames
 from cape.train.inverse import InverseFitConfig, branch_pairs
 from cape.train.latent_prediction import prediction_pairs, sigreg
-from cape.train.mined_negatives import MinedConfig, MinedNegatives
+from cape.train.mined_negatives import MAX_COUNT, MinedConfig, MinedNegatives
 from cape.train.run_folder import CURVE_FILE, LOG_FILE, MODEL_FILE, trim_log
 from cape.train.start import fit_config_to_data, head_changes, resolve_start, robot_state_note
 from cape.train.state import TRAIN_STATE, check_resume, load_train_state, save_pair
@@ -116,8 +116,8 @@ class TrainConfig:
         if not 0.0 <= self.inverse_weight <= 100.0 or self.inverse_hidden < 1:
             raise ValueError(f"inverse_weight={self.inverse_weight} must be in [0, 100], inverse_hidden="
                              f"{self.inverse_hidden} >= 1")
-        if not 0 <= self.mined_negatives <= 4096 or (self.mined_negatives and self.hard_negatives):
-            raise ValueError(f"mined_negatives={self.mined_negatives}: must be in [0, 4096], and not with "
+        if not 0 <= self.mined_negatives <= MAX_COUNT or (self.mined_negatives and self.hard_negatives):
+            raise ValueError(f"mined_negatives={self.mined_negatives}: must be in [0, {MAX_COUNT}], and not with "
                              "hard_negatives (one source of extra negatives per run)")
         if not 1 <= self.sigreg_directions <= 4096:
             raise ValueError(f"sigreg_directions={self.sigreg_directions}: must be in [1, 4096]")
@@ -189,8 +189,9 @@ class Trainer:
         """The run's extra negatives: rendered by the data's simulator, mined from its frames, or none."""
         cfg = self.cfg
         if (cfg.hard_negatives or cfg.mined_negatives) and self.frames.features:
-            raise CapeInputError("--hard-negatives and --mined-negatives encode new frames every step: use a "
-                                 "trainable encoder (demo preset), not a frozen feature cache", "hard_negatives")
+            flag = "hard_negatives" if cfg.hard_negatives else "mined_negatives"
+            raise CapeInputError(f"--{flag.replace('_', '-')} encodes new frames every step: use a trainable "
+                                 "encoder (demo preset), not a frozen feature cache", flag)
         if cfg.hard_negatives:
             return hard_negatives_for(self.ds, cfg.seed)
         if cfg.mined_negatives:
@@ -302,8 +303,8 @@ class Trainer:
         batch = self.sampler.batch(self.step, self.rank)
         window = self.model.normalize_actions(batch.window)
         inputs = branch_inputs(self.frames[batch.frame_index.reshape(-1)], window, batch.offsets, batch.group)
-        if self.hard is not None:
-            inputs.hard = resize_frames(self.hard.frames(batch.target_index, self.step), self.model.config.image_size)
+        if self.hard is not None and len(hard := self.hard.frames(batch.target_index, self.step)):
+            inputs.hard = resize_frames(hard, self.model.config.image_size)
         inputs = _to(inputs, self.device)
         lr = cfg.lr_at(self.step)
         for g in self.opt.param_groups:

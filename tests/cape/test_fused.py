@@ -41,6 +41,15 @@ def test_fp32_and_gradients_take_the_eager_path() -> None:
     assert linear16.weight.grad is not None and linear16.weight.grad.abs().sum() > 0
 
 
+@needs_onednn
+def test_a_trainable_bias_alone_takes_the_eager_path() -> None:
+    linear, x = layer(torch.bfloat16)
+    linear.weight.requires_grad_(False)
+    assert not fused.fusable(x, linear)
+    fused.linear_gelu(x, linear).float().sum().backward()
+    assert linear.bias.grad is not None and linear.bias.grad.abs().sum() > 0
+
+
 def test_no_bias_takes_the_eager_path() -> None:
     linear = nn.Linear(8, 8, bias=False).to(torch.bfloat16)
     with torch.no_grad():

@@ -10,17 +10,20 @@ import torch
 
 from cape import CapeConfig, CapeModel
 from cape.data.format import open_dataset
+from cape.errors import CapeInputError
 from cape.train.frames import FrameSource
 from cape.train.mined_negatives import MinedConfig, MinedNegatives
 from cape.train.trainer import TrainConfig, Trainer
 
 
-def mined(dot_data: Path, cfg: MinedConfig) -> tuple[MinedNegatives, CapeModel, torch.Tensor]:
+def mined(dot_data: Path, cfg: MinedConfig, episodes: list[int] | None = None
+          ) -> tuple[MinedNegatives, CapeModel, torch.Tensor]:
     torch.manual_seed(0)
     model = CapeModel(CapeConfig.preset("tiny"))
     ds = open_dataset(dot_data)
     frames = FrameSource(model, ds).data
-    return MinedNegatives(model, frames, ds, list(range(ds.num_episodes)), cfg, seed=0), model, frames
+    episodes = list(range(ds.num_episodes)) if episodes is None else episodes
+    return MinedNegatives(model, frames, ds, episodes, cfg, seed=0), model, frames
 
 
 def test_each_negative_is_the_nearest_frame_of_another_episode(dot_data: Path) -> None:
@@ -50,6 +53,21 @@ def test_the_pool_is_redrawn_every_refresh_steps_and_alike_for_a_step(dot_data: 
     assert torch.equal(again.pool_index, source.pool_index)  # the draw depends on the seed and step only
 
 
+def test_targets_are_spread_over_the_batch_and_the_pool_stays_in_the_training_episodes(dot_data: Path) -> None:
+    train = [1, 4, 7, 9]
+    source, _, _ = mined(dot_data, MinedConfig(count=2, pool=10_000), episodes=train)
+    targets = torch.tensor([source.candidates[i] for i in range(0, 40, 5)])  # 8 targets of the training frames
+    picked = source.nearest(targets, step=0)
+    assert len(picked) == 2 and set(source.episode_of[source.pool_index].tolist()) == set(train)
+    mined_for = source.episode_of[targets[[0, 4]]]  # count 2 of 8: every fourth target
+    assert (source.episode_of[picked] != mined_for).all() and mined_for[0] != mined_for[1]
+
+
+def test_one_training_episode_is_refused(dot_data: Path) -> None:
+    with pytest.raises(CapeInputError, match="needs >= 2 training episodes"):
+        mined(dot_data, MinedConfig(), episodes=[3])
+
+
 def test_config_and_flags_are_checked() -> None:
     with pytest.raises(ValueError, match="count=0"):
         MinedConfig(count=0)
@@ -57,8 +75,18 @@ def test_config_and_flags_are_checked() -> None:
         TrainConfig(mined_negatives=8, hard_negatives=True)
 
 
-def test_training_with_mined_negatives(dot_data: Path, tmp_path: Path) -> None:
+def test_training_with_mined_negatives(dot_data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    sizes: list[int] = []
+    frames = MinedNegatives.frames
+
+    def counted(self: MinedNegatives, target_index: torch.Tensor, step: int) -> torch.Tensor:
+        out = frames(self, target_index, step)
+        sizes.append(len(out))
+        return out
+
+    monkeypatch.setattr(MinedNegatives, "frames", counted)
     cfg = TrainConfig(steps=3, n_group=2, group_size=4, warmup=1, log_every=1, val_every=10_000,
                       ckpt_every=10_000, mined_negatives=4)
     history = Trainer(CapeConfig.preset("tiny"), dot_data, tmp_path, cfg, pretrained=False).run(progress=False)
     assert len(history) == 3 and np.isfinite([r["loss"] for r in history]).all()
+    assert sizes == [4, 4, 4]  # every step brought its 4 mined negatives
