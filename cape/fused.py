@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["fusable", "linear_gelu"]
+__all__ = ["available", "fusable", "linear_gelu"]
 
 
 def _onednn_bf16() -> bool:
@@ -27,6 +27,11 @@ def _onednn_bf16() -> bool:
 
 
 _ONEDNN_BF16 = _onednn_bf16()  # a property of this build and CPU: asked once
+
+
+def available() -> bool:
+    """Whether this build and CPU have the fused bf16 kernel at all (benchmarks record it)."""
+    return _ONEDNN_BF16
 
 
 def fusable(x: torch.Tensor, linear: nn.Linear) -> bool:

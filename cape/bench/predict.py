@@ -18,6 +18,7 @@ from typing import Any
 
 import torch
 
+from cape import fused
 from cape.atomic import write_json
 from cape.bench.options import BenchOptions, at_least, each_at_least, one_of
 from cape.config import PRESETS, CapeConfig
@@ -112,7 +113,8 @@ def _fmt(v: Any) -> str:
 def environment() -> dict[str, Any]:
     """What the numbers were measured on."""
     dev = torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu"
-    return {"torch": torch.__version__, "threads": torch.get_num_threads(), "device_name": dev}
+    return {"torch": torch.__version__, "threads": torch.get_num_threads(), "device_name": dev,
+            "fused_bf16_mlp": fused.available()}  # whether bf16 CPU rows ran the fused MLP (cape.fused)
 
 
 # --- this benchmark --------------------------------------------------------------------------------------

@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 
 from cape import dtype as dtype_module
+from cape import fused
 from cape.bench import plan as bench_plan
 from cape.bench.plan import PlanBench, count_flops, iteration_flops, problems
 from cape.bench.predict import bench_model
@@ -115,6 +116,7 @@ def test_bench_plan_with_a_neighbour_records_it_and_kills_it(tmp_path: Path, mon
     assert set(env["cpu_flags"] or {}) >= {"amx_bf16", "amx_tile", "avx512_bf16", "avx512f", "avx2"} \
         or env.get("cpu_info_error")
     assert env["threads"] == 1
+    assert env["fused_bf16_mlp"] is fused.available()  # says whether bf16 rows ran cape.fused's kernel
     assert "neighbours" in capsys.readouterr().out
 
 
