@@ -22,6 +22,7 @@ The JSON's environment names the CPU model and the flags that decide bf16's spee
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 from collections.abc import Callable, Iterator, Sequence
@@ -138,6 +139,11 @@ def _cpu_sdpa_flops(query_shape: Any, key_shape: Any, value_shape: Any, *args: A
     return sdpa_flop_count(query_shape, key_shape, value_shape)
 
 
+def _fused_linear_flops(input_shape: Any, weight_shape: Any, *args: Any, **kwargs: Any) -> int:
+    """oneDNN's linear + post-op (cape.fused): the GEMM's 2 x rows x in x out, as for addmm."""
+    return 2 * math.prod(input_shape[:-1]) * weight_shape[1] * weight_shape[0]
+
+
 @torch.no_grad()
 def iteration_flops(model: CapeModel, ctx: Context, goal: torch.Tensor, cfg: CEMConfig) -> int:
     """FLOPs of one CEM iteration's batched forward (the refit and sampling are negligible)."""
@@ -147,8 +153,10 @@ def iteration_flops(model: CapeModel, ctx: Context, goal: torch.Tensor, cfg: CEM
 
 def count_flops(fn: Callable[[], object]) -> int:
     """FLOPs of `fn` by FlopCounterMode, CPU attention included."""
-    # FlopCounterMode has no formula for the CPU flash-attention op that SDPA dispatches to here.
-    extra = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_sdpa_flops}
+    # FlopCounterMode has no formula for the CPU flash-attention op that SDPA dispatches to here, nor for the
+    # fused bf16 MLP's oneDNN linear (cape.fused), which it would count as free.
+    extra = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_sdpa_flops,
+             torch.ops.mkldnn._linear_pointwise: _fused_linear_flops}
     with FlopCounterMode(display=False, custom_mapping=extra) as counter:
         fn()
     return counter.get_total_flops()

@@ -151,3 +151,13 @@ def test_cpu_environment_when_cpuinfo_is_unreadable(tmp_path: Path, monkeypatch)
 def test_negative_neighbours_are_refused() -> None:
     with pytest.raises(SystemExit):
         build_parser().parse_args(["bench", "plan", "--neighbours", "-1"])
+
+
+@pytest.mark.skipif(not fused.available(), reason="this CPU/build has no oneDNN bf16 linear")
+def test_the_fused_bf16_mlp_counts_the_flops_eager_would(monkeypatch: pytest.MonkeyPatch) -> None:
+    model = bench_model("tiny", "cpu").cast(torch.bfloat16)
+    ctx, goal = problems(model, 1, 0, "projected")
+    cfg = CEMConfig(horizon=3, samples=8, elites=2, space="projected")
+    fused_flops = iteration_flops(model, ctx, goal, cfg)
+    monkeypatch.setattr(fused, "_ONEDNN_BF16", False)
+    assert fused_flops == iteration_flops(model, ctx, goal, cfg) > 0
