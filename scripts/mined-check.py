@@ -17,20 +17,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from mined_common import state_medians
 
 from cape.checkpoint import load_model
 from cape.data.format import open_dataset
 from cape.train.frames import FrameSource
 from cape.train.mined_negatives import MAX_COUNT, MinedConfig, MinedNegatives
-
-
-def distances(state: np.ndarray, names: list[str], a: np.ndarray, b: np.ndarray) -> dict[str, float]:
-    col = {n: i for i, n in enumerate(names)}
-    pusher = np.hypot(*(state[a, col[k]] - state[b, col[k]] for k in ("agent_x", "agent_y")))
-    block = np.hypot(*(state[a, col[k]] - state[b, col[k]] for k in ("block_x", "block_y")))
-    turn = np.angle(np.exp(1j * (state[a, col["block_angle"]] - state[b, col["block_angle"]])))
-    return {"pusher_px": float(np.median(pusher)), "block_px": float(np.median(block)),
-            "angle_deg": float(np.degrees(np.median(np.abs(turn))))}
 
 
 def main() -> None:
@@ -55,7 +47,7 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     other = np.array([rng.choice(mined.pool_index[~row].numpy()) for row in same])
     state, t = ds.state, targets.numpy()
-    out = {"mined": distances(state, names, t, nearest), "random": distances(state, names, t, other)}
+    out = {"mined": state_medians(state, names, t, nearest), "random": state_medians(state, names, t, other)}
     for k, v in out.items():
         print(f"{k:7s} " + "  ".join(f"{n} {x:6.1f}" for n, x in v.items()))
     if args.json:

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from mined_common import state_medians
 
 from cape.checkpoint import load_model
 from cape.data.format import open_dataset
@@ -48,14 +49,6 @@ def nearest(x: np.ndarray, targets: np.ndarray, allowed: np.ndarray) -> np.ndarr
     return np.where(allowed, x[targets] @ x.T, -np.inf).argmax(1)
 
 
-def medians(state: np.ndarray, col: dict[str, int], targets: np.ndarray, picked: np.ndarray) -> dict[str, float]:
-    def dist(a: str, b: str) -> float:
-        return float(np.median(np.hypot(*(state[targets][:, [col[a], col[b]]] - state[picked][:, [col[a], col[b]]]).T)))
-    turn = np.angle(np.exp(1j * (state[targets, col["block_angle"]] - state[picked, col["block_angle"]])))
-    return {"pusher_px": dist("agent_x", "agent_y"), "block_px": dist("block_x", "block_y"),
-            "angle_deg": float(np.degrees(np.median(np.abs(turn))))}
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", type=Path, required=True)
@@ -64,7 +57,8 @@ def main() -> None:
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args()
     model, ds = load_model(args.checkpoint, 2), open_dataset(args.data)
-    col = {n: i for i, n in enumerate(ds.meta.info["state_names"])}
+    names = list(ds.meta.info["state_names"])
+    col = {n: i for i, n in enumerate(names)}
     state, episode = ds.state, np.repeat(np.arange(ds.num_episodes), np.diff(ds.episode_ends, prepend=0))
     z, u = tokens(model, FrameSource(model, ds).data)
     pusher, block = state[:, [col["agent_x"], col["agent_y"]]], state[:, [col["block_x"], col["block_y"]]]
@@ -72,7 +66,7 @@ def main() -> None:
     other = episode[targets][:, None] != episode[None, :]
     near = other & (np.linalg.norm(pusher[targets][:, None] - pusher[None], axis=2) < 15)
     same_block = near & (np.linalg.norm(block[targets][:, None] - block[None], axis=2) < 20)
-    rows = {name: medians(state, col, targets, nearest(x, targets, allowed))
+    rows = {name: state_medians(state, names, targets, nearest(x, targets, allowed))
             for name, x, allowed in [("projected tokens", u, other), ("state tokens", z, other),
                                      ("state tokens - pusher fit", pusher_residual(z, pusher), other),
                                      ("projected tokens, pusher < 15 px", u, near),

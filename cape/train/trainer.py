@@ -73,8 +73,8 @@ class TrainConfig:
     # target frames re-rendered with the objects perturbed, as negatives (the data's environment renders them:
     # cape.data.negatives; PushT's turn or move the block)
     hard_negatives: bool = False
-    # each of the first N targets of a batch also gets the nearest other-episode frame in the model's own token
-    # space as a negative (cape/train/mined_negatives.py: frames only, no simulator); 0 = none
+    # N targets of a batch, spread over its groups, each bring the nearest other-episode frame in the model's own
+    # token space as an extra negative (cape/train/mined_negatives.py: frames only, no simulator); 0 = none
     mined_negatives: int = 0
     # Weight of the frame reconstruction (cape/train/frame_targets.py): pixels only; needs a model with a frame
     # decoder (`recon_size`, added to an --init checkpoint that has none); 0 = none.
