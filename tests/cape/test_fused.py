@@ -80,3 +80,64 @@ def test_a_compiled_bf16_mlp_traces_the_eager_form() -> None:
 
     with torch.no_grad():
         assert torch.equal(traced(x), F.gelu(linear(x)))  # inductor cannot lower the oneDNN op unfrozen
+
+
+@needs_onednn
+def test_packed_linear_is_bit_identical_to_eager_linear() -> None:
+    torch.manual_seed(0)
+    layer, x = fused.Linear(64, 96).to(torch.bfloat16), torch.randn(7, 3, 64, dtype=torch.bfloat16)
+    with torch.no_grad():
+        assert fused.fusable(x, layer)
+        assert torch.equal(layer(x), F.linear(x, layer.weight, layer.bias))
+        rows = slice(32, 64)
+        assert torch.equal(fused.linear(x, layer, rows=rows), F.linear(x, layer.weight[rows], layer.bias[rows]))
+    assert fused.Linear(64, 96).state_dict().keys() == nn.Linear(64, 96).state_dict().keys()
+
+
+@needs_onednn
+def test_the_packed_weight_follows_the_weight() -> None:
+    torch.manual_seed(0)
+    layer, x = fused.Linear(16, 8).to(torch.bfloat16), torch.randn(4, 16, dtype=torch.bfloat16)
+    with torch.no_grad():
+        before = layer(x)
+        layer.weight.mul_(2)  # in place: a new version
+        assert torch.equal(layer(x), F.linear(x, layer.weight, layer.bias)) and not torch.equal(layer(x), before)
+        layer.weight = nn.Parameter(torch.randn(8, 16, dtype=torch.bfloat16))  # replaced: a new tensor
+        assert torch.equal(layer(x), F.linear(x, layer.weight, layer.bias))
+        layer.load_state_dict({"weight": torch.zeros(8, 16), "bias": torch.zeros(8)})  # copy_ into the parameter
+        assert torch.equal(layer(x), torch.zeros(4, 8, dtype=torch.bfloat16))
+
+
+def test_fp32_linear_takes_the_eager_path_and_trains() -> None:
+    torch.manual_seed(0)
+    layer, x = fused.Linear(16, 8), torch.randn(4, 16)
+    with torch.no_grad():
+        assert not fused.fusable(x, layer) and torch.equal(layer(x), F.linear(x, layer.weight, layer.bias))
+    layer.to(torch.bfloat16)(x.bfloat16()).float().sum().backward()  # bf16 with gradients: eager, differentiable
+    assert layer.weight.grad is not None and layer.weight.grad.abs().sum() > 0
+
+
+@needs_onednn
+def test_bf16_model_predicts_bit_identically_with_packed_weights(monkeypatch: pytest.MonkeyPatch) -> None:
+    torch.manual_seed(0)
+    model = CapeModel(CapeConfig.preset("tiny")).eval().cast(torch.bfloat16)
+    with torch.no_grad():
+        ctx = model.context(torch.randint(0, 255, (2, 16, 16, 3), dtype=torch.uint8))
+        actions = torch.randn(2, 6, 1, 2)  # H = 1 also takes the value rows of qkv alone
+        got = model.predict(ctx, actions), model.project(model.encode_state(ctx))
+        monkeypatch.setattr(fused, "packed", lambda owner, name, weight: weight)  # oneDNN on the plain weight
+        want = model.predict(ctx, actions), model.project(model.encode_state(ctx))
+    assert all(torch.equal(g, w) for g, w in zip(got, want, strict=True))
+
+
+@needs_onednn
+def test_gelu_mlp_is_the_sequential_it_replaces() -> None:
+    torch.manual_seed(0)
+    mlp, x = fused.GeluMLP(16, 32, 8), torch.randn(5, 16)
+    plain = nn.Sequential(nn.Linear(16, 32), nn.GELU(), nn.Linear(32, 8))
+    plain.load_state_dict(mlp.state_dict())  # the same keys and shapes
+    with torch.no_grad():
+        assert torch.equal(mlp(x), plain(x))  # fp32: the eager path, bit for bit
+        mlp16, plain16 = mlp.to(torch.bfloat16), plain.to(torch.bfloat16)
+        got, want = mlp16(x.bfloat16()), plain16(x.bfloat16())
+    assert not torch.equal(got, want) and torch.allclose(got.float(), want.float(), atol=0.05, rtol=0.02)
