@@ -13,21 +13,14 @@ plans the same cached-K/V CEM problem (random weights and features, fixed seeds)
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 from pathlib import Path
-from typing import Any
 
 import torch
 import torch.nn.functional as F
-from ab_common import finish
+from ab_common import alternate, finish
 from torch import nn
 
 from cape import fused
-from cape.bench.plan import problems
-from cape.bench.predict import bench_model
-from cape.dtype import TORCH_DTYPES
-from cape.plan import cem
 
 LEVER3 = fused.linear, fused.linear_gelu, fused.GeluMLP.forward
 
@@ -52,32 +45,6 @@ def use(lever3: bool) -> None:
                                                                                     lever2_head)
 
 
-def one_plan(model: Any, ctx: Any, goal: torch.Tensor, cfg: cem.CEMConfig, lever3: bool) -> tuple[Any, float]:
-    use(lever3)
-    t0 = time.perf_counter()
-    with torch.no_grad():
-        out = cem.plan(model, ctx, goal, cfg, seeds=[0])
-    return out, 1000 * (time.perf_counter() - t0)
-
-
-def cell(spec: str, rounds: int) -> dict[str, Any]:
-    preset, space, dtype, horizon = spec.split(":")
-    model = bench_model(preset, "cpu").cast(TORCH_DTYPES[dtype])
-    cfg = cem.CEMConfig(horizon=int(horizon), space=space)
-    ctx, goal = problems(model, 1, 0, space)
-    (old, _), (new, _) = one_plan(model, ctx, goal, cfg, False), one_plan(model, ctx, goal, cfg, True)  # warm
-    times: dict[bool, list[float]] = {False: [], True: []}
-    for _ in range(rounds):
-        for lever3 in (False, True):
-            times[lever3].append(one_plan(model, ctx, goal, cfg, lever3)[1])
-    ratios = [a / b for a, b in zip(times[False], times[True], strict=True)]
-    return {"cell": spec, "onednn_bf16": fused.available(),
-            "lever2_ms": statistics.median(times[False]), "lever3_ms": statistics.median(times[True]),
-            "speedup": statistics.median(ratios), "rounds": rounds,
-            "max_action_diff": float((new[0] - old[0]).abs().max()),
-            "max_best_cost_diff": float((new[1].costs - old[1].costs).abs().max())}
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--cells", nargs="+", default=["paper:projected:bf16:1", "paper:projected:bf16:5"],
@@ -87,7 +54,8 @@ def main() -> None:
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    finish(args, [cell(c, args.rounds) for c in args.cells])
+    finish(args, [alternate(c, args.rounds, use, ("lever2", "lever3")) | {"onednn_bf16": fused.available()}
+                  for c in args.cells])
 
 
 if __name__ == "__main__":

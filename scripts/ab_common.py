@@ -1,10 +1,52 @@
-"""What the lever A/B scripts (scripts/ab-*.py) share: their rows printed and, with --json, written."""
+"""What the lever A/B scripts (scripts/ab-*.py) share: one plan under each arm in alternation, and the rows
+printed and, with --json, written."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
+import time
+from collections.abc import Callable
 from typing import Any
+
+import torch
+
+from cape.bench.plan import problems
+from cape.bench.predict import bench_model
+from cape.dtype import TORCH_DTYPES
+from cape.plan import cem
+
+
+def one_plan(model: Any, ctx: Any, goal: torch.Tensor, cfg: cem.CEMConfig) -> tuple[Any, float]:
+    """((actions, info), ms) of one cached-K/V CEM plan, seed 0."""
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        out = cem.plan(model, ctx, goal, cfg, seeds=[0])
+    return out, 1000 * (time.perf_counter() - t0)
+
+
+def alternate(spec: str, rounds: int, arm: Callable[[bool], None], names: tuple[str, str]) -> dict[str, Any]:
+    """Cell `preset:space:dtype:horizon` (random weights and features): one plan with `arm(False)`, one with
+    `arm(True)`, `rounds` times, so a noisy neighbour slows both alike. Medians of each, the median per-round
+    ratio (False over True) and the plans' agreement."""
+    preset, space, dtype, horizon = spec.split(":")
+    model = bench_model(preset, "cpu").cast(TORCH_DTYPES[dtype])
+    cfg = cem.CEMConfig(horizon=int(horizon), space=space)
+    ctx, goal = problems(model, 1, 0, space)
+    plans, times = {}, {False: [], True: []}
+    for on in (False, True):  # warm-up, and the plans compared
+        arm(on)
+        plans[on] = one_plan(model, ctx, goal, cfg)[0]
+    for _ in range(rounds):
+        for on in (False, True):
+            arm(on)
+            times[on].append(one_plan(model, ctx, goal, cfg)[1])
+    ratios = [a / b for a, b in zip(times[False], times[True], strict=True)]
+    return {"cell": spec, f"{names[0]}_ms": statistics.median(times[False]),
+            f"{names[1]}_ms": statistics.median(times[True]), "speedup": statistics.median(ratios), "rounds": rounds,
+            "max_action_diff": float((plans[True][0] - plans[False][0]).abs().max()),
+            "max_best_cost_diff": float((plans[True][1].costs - plans[False][1].costs).abs().max())}
 
 
 def finish(args: argparse.Namespace, rows: list[dict[str, Any]]) -> None:

@@ -1,0 +1,187 @@
+"""Issue 24 diagnostic: can the demo's conv stem learn the PushT block's angle at all, and from which signal?
+
+Outside CAPE's model, on frames alone (64 px in, the demo encoder's stem: 32-64-128 channels, an 8 x 8 grid):
+
+- `supervised`: the stem, flattened, and an MLP regress (sin, cos) of the angle directly: how many steps the
+  angle takes when it is the target. `--front` puts a fixed oriented-gradient map before the stem (Sobel
+  gradients as doubled-angle channels: a generic image filter, not a detector of any object).
+- `autoencoder`: the stem, flattened, to a 128-number code, and a decoder redraws the 32 px frame with the
+  foreground-weighted MSE of `cape train --recon-foreground 100`: the reconstruction signal alone, with no
+  contrastive objective or transformer between. `--decoder deconv` is `cape.heads.FrameDecoder`'s shape;
+  `broadcast` is a spatial broadcast decoder (the code tiled over the grid with x / y channels, Watters et
+  al. 2019). At the end a ridge and an MLP probe read the angle and the block's xy from the code.
+
+Trains on the first 80 % of the episodes and scores on the rest. The data needs the full state (`cape data
+pusht` writes it by default):
+
+    cape data pusht --episodes 200 --seed 2 --out /tmp/pusht_full_seed2.safetensors
+    PYTHONPATH=. python scripts/angle-premise.py --data /tmp/pusht_full_seed2.safetensors supervised --steps 400
+    PYTHONPATH=. python scripts/angle-premise.py --data /tmp/pusht_full_seed2.safetensors autoencoder --steps 1500
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from cape.data.format import open_dataset
+
+
+def frames_and_targets(path: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
+    """64 px and 32 px frames in [-1, 1], targets (block x, block y, sin, cos) and the train/test split row."""
+    ds = open_dataset(path)
+    names = ds.meta.info.get("state_names", [])
+    if ds.state is None or "block_angle" not in names:
+        raise SystemExit(f"{path} has no block_angle in its state ({names}); write it with `cape data pusht`")
+    raw = torch.from_numpy(ds.all_frames()).permute(0, 3, 1, 2).float() / 255
+    x64, x32 = (F.interpolate(raw, size=s, mode="bilinear", antialias=True) * 2 - 1 for s in (64, 32))
+    st = torch.from_numpy(ds.state)
+    ang = st[:, names.index("block_angle")]
+    y = torch.stack([st[:, names.index("block_x")], st[:, names.index("block_y")], ang.sin(), ang.cos()], 1)
+    return x64, x32, y, int(ds.episode_ends[int(0.8 * ds.num_episodes) - 1])
+
+
+class Orient(nn.Module):
+    """(B, 3, S, S) -> (B, 6, S, S): the frame and its grey gradients as (cos 2θ, sin 2θ, magnitude) maps."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        k = torch.tensor([[-1.0, 0, 1], [-2, 0, 2], [-1, 0, 1]]) / 8
+        self.register_buffer("k", torch.stack([k, k.t()])[:, None])
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        gx, gy = F.conv2d(x.mean(1, keepdim=True), self.k, padding=1).unbind(1)
+        mag = (gx * gx + gy * gy).clamp_min(1e-8).sqrt()
+        return torch.cat([x, 8 * torch.stack([(gx * gx - gy * gy) / mag, 2 * gx * gy / mag, mag], 1)], 1)
+
+
+def stem(front: bool) -> nn.Sequential:
+    layers: list[nn.Module] = [Orient()] if front else []
+    width = 6 if front else 3
+    for out in (32, 64, 128):
+        layers += [nn.Conv2d(width, out, 3, 2, 1), nn.GroupNorm(8, out), nn.GELU(), nn.Conv2d(out, out, 3, padding=1),
+                   nn.GELU()]
+        width = out
+    return nn.Sequential(*layers, nn.Flatten())
+
+
+class Deconv(nn.Module):
+    """code (B, 128) -> (B, 3, 32, 32): a 4 x 4 grid and three transposed convs (FrameDecoder's shape)."""
+
+    def __init__(self, width: int = 128) -> None:
+        super().__init__()
+        self.width, self.grid = width, nn.Linear(128, width * 16)
+        layers: list[nn.Module] = []
+        for i in range(3):
+            layers += [nn.GELU(), nn.ConvTranspose2d(width >> i, 3 if i == 2 else width >> (i + 1), 4, 2, 1)]
+        self.up = nn.Sequential(*layers)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        return self.up(self.grid(z).view(-1, self.width, 4, 4))
+
+
+class Broadcast(nn.Module):
+    """code (B, 128) -> (B, 3, 32, 32): the code at every pixel beside its x / y, then stride-1 convs."""
+
+    def __init__(self, size: int = 32, hidden: int = 64) -> None:
+        super().__init__()
+        c = torch.linspace(-1, 1, size)
+        self.register_buffer("xy", torch.stack(torch.meshgrid(c, c, indexing="xy"))[None])
+        self.net = nn.Sequential(nn.Conv2d(130, hidden, 1), nn.GELU(), nn.Conv2d(hidden, hidden, 3, padding=1),
+                                 nn.GELU(), nn.Conv2d(hidden, hidden, 3, padding=1), nn.GELU(), nn.Conv2d(hidden, 3, 1))
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        B, S = z.shape[0], self.xy.shape[-1]
+        return self.net(torch.cat([z[:, :, None, None].expand(B, -1, S, S), self.xy.expand(B, -1, -1, -1)], 1))
+
+
+def r2(pred: torch.Tensor, y: torch.Tensor) -> list[float]:
+    return (1 - ((pred - y) ** 2).sum(0) / ((y - y.mean(0)) ** 2).sum(0)).tolist()
+
+
+def ridge_r2(z: torch.Tensor, y: torch.Tensor, split: int, lam: float = 1e-2) -> list[float]:
+    a = torch.cat([(z - z[:split].mean(0)) / (z[:split].std(0) + 1e-6), torch.ones(len(z), 1)], 1)
+    w = torch.linalg.solve(a[:split].T @ a[:split] + lam * split * torch.eye(a.shape[1]), a[:split].T @ y[:split])
+    return r2(a[split:] @ w, y[split:])
+
+
+def mlp_r2(z: torch.Tensor, y: torch.Tensor, split: int, steps: int = 3000) -> list[float]:
+    zn = (z - z[:split].mean(0)) / (z[:split].std(0) + 1e-6)
+    ym, ys = y[:split].mean(0), y[:split].std(0)
+    mlp = nn.Sequential(nn.Linear(z.shape[1], 256), nn.GELU(), nn.Linear(256, 256), nn.GELU(), nn.Linear(256, 4))
+    opt = torch.optim.AdamW(mlp.parameters(), 1e-3, weight_decay=1e-2)
+    for _ in range(steps):
+        i = torch.randint(0, split, (256,))
+        loss = F.mse_loss(mlp(zn[i]), (y[i] - ym) / ys)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        return r2(mlp(zn[split:]) * ys + ym, y[split:])
+
+
+def supervised(args: argparse.Namespace, x64: torch.Tensor, y: torch.Tensor, split: int) -> None:
+    net = nn.Sequential(stem(args.front), nn.Linear(128 * 64, 256), nn.GELU(), nn.Linear(256, 2))
+    opt, t0 = torch.optim.AdamW(net.parameters(), args.lr), time.time()
+    for step in range(1, args.steps + 1):
+        i = torch.randint(0, split, (64,))
+        loss = F.mse_loss(net(x64[i]), y[i, 2:])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step % 50 == 0:
+            with torch.no_grad():
+                s, c = r2(net(x64[split:]), y[split:, 2:])
+            print(f"step {step}: train MSE {loss.item():.3f}, test R² sin / cos {s:.2f} / {c:.2f} "
+                  f"({time.time() - t0:.0f} s)", flush=True)
+
+
+def autoencoder(args: argparse.Namespace, x64: torch.Tensor, x32: torch.Tensor, y: torch.Tensor, split: int) -> None:
+    enc = nn.Sequential(stem(False), nn.Linear(128 * 64, 128))
+    dec = Broadcast() if args.decoder == "broadcast" else Deconv()
+    weight = 1 + 100 * (x32 - x32[:split].mean(0)).abs().mean(1, keepdim=True)  # --recon-foreground 100
+    opt, t0 = torch.optim.AdamW([*enc.parameters(), *dec.parameters()], args.lr), time.time()
+    for step in range(1, args.steps + 1):
+        i = torch.randint(0, split, (64,))
+        loss = ((dec(enc(x64[i])) - x32[i]) ** 2 * weight[i]).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step % 100 == 0:
+            print(f"step {step}: reconstruction loss {loss.item():.4f} ({time.time() - t0:.0f} s)", flush=True)
+    with torch.no_grad():
+        z = torch.cat([enc(x64[j:j + 512]) for j in range(0, len(x64), 512)])
+    for name, fit in (("ridge", ridge_r2), ("MLP", mlp_r2)):
+        bx, by, s, c = fit(z, y, split)
+        print(f"{name} probe of the code, test R²: block x / y {bx:.2f} / {by:.2f}, sin / cos(angle) {s:.2f} / {c:.2f}")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True, help="a `cape data pusht` dataset with the full state")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    sub = p.add_subparsers(dest="mode", required=True)
+    sup = sub.add_parser("supervised")
+    sup.add_argument("--front", action="store_true", help="the fixed oriented-gradient map before the stem")
+    ae = sub.add_parser("autoencoder")
+    ae.add_argument("--decoder", choices=["deconv", "broadcast"], default="deconv")
+    for s in (sup, ae):
+        s.add_argument("--steps", type=int, default=400)
+        s.add_argument("--lr", type=float, default=1e-3)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    x64, x32, y, split = frames_and_targets(args.data)
+    if args.mode == "supervised":
+        supervised(args, x64, y, split)
+    else:
+        autoencoder(args, x64, x32, y, split)
+
+
+if __name__ == "__main__":
+    main()
