@@ -1,4 +1,4 @@
-"""Issue 25 lever A/B: cape.fused's oneDNN kernels (bias + GELU in the GEMM; since lever 3 also packed weights) against eager.
+"""Issue 25 lever A/B: cape.fused's oneDNN kernels (GEMM post-ops, packed weights) against eager, one process.
 
 For each preset, dtype and horizon: the same cached-K/V CEM plan (random weights, random encoder features,
 fixed seeds), planned eager and fused in alternation for `--rounds` rounds (so a noisy neighbour slows both
