@@ -11,11 +11,7 @@ alike), the medians of each and the median of the per-round ratios, and the plan
 
 from __future__ import annotations
 
-import argparse
-from pathlib import Path
-
-import torch
-from ab_common import alternate, finish
+from ab_common import run_cells
 
 from cape import fused
 
@@ -27,16 +23,7 @@ def allow_fused(on: bool) -> None:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--cells", nargs="+", default=["paper:projected:bf16:1", "paper:projected:bf16:5"],
-                   help="preset:space:dtype:horizon")
-    p.add_argument("--rounds", type=int, default=9)
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--json", type=Path, default=None)
-    args = p.parse_args()
-    torch.set_num_threads(args.threads)
-    finish(args, [alternate(c, args.rounds, allow_fused, ("eager", "fused")) | {"onednn_bf16": ONEDNN}
-                  for c in args.cells])
+    run_cells(__doc__, allow_fused, ("eager", "fused"), {"onednn_bf16": ONEDNN})
 
 
 if __name__ == "__main__":

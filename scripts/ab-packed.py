@@ -12,12 +12,9 @@ plans the same cached-K/V CEM problem (random weights and features, fixed seeds)
 
 from __future__ import annotations
 
-import argparse
-from pathlib import Path
-
 import torch
 import torch.nn.functional as F
-from ab_common import alternate, finish
+from ab_common import run_cells
 from torch import nn
 
 from cape import fused
@@ -46,16 +43,7 @@ def use(lever3: bool) -> None:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--cells", nargs="+", default=["paper:projected:bf16:1", "paper:projected:bf16:5"],
-                   help="preset:space:dtype:horizon")
-    p.add_argument("--rounds", type=int, default=9)
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--json", type=Path, default=None)
-    args = p.parse_args()
-    torch.set_num_threads(args.threads)
-    finish(args, [alternate(c, args.rounds, use, ("lever2", "lever3")) | {"onednn_bf16": fused.available()}
-                  for c in args.cells])
+    run_cells(__doc__, use, ("lever2", "lever3"), {"onednn_bf16": fused.available()})
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ import json
 import statistics
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -47,6 +48,20 @@ def alternate(spec: str, rounds: int, arm: Callable[[bool], None], names: tuple[
             f"{names[1]}_ms": statistics.median(times[True]), "speedup": statistics.median(ratios), "rounds": rounds,
             "max_action_diff": float((plans[True][0] - plans[False][0]).abs().max()),
             "max_best_cost_diff": float((plans[True][1].costs - plans[False][1].costs).abs().max())}
+
+
+def run_cells(doc: str, arm: Callable[[bool], None], names: tuple[str, str], extra: dict[str, Any]) -> None:
+    """The A/B scripts' command line: --cells (preset:space:dtype:horizon), --rounds, --threads, --json; each
+    cell through `alternate`, its row with `extra` added."""
+    p = argparse.ArgumentParser(description=doc.split("\n\n", maxsplit=1)[0])
+    p.add_argument("--cells", nargs="+", default=["paper:projected:bf16:1", "paper:projected:bf16:5"],
+                   help="preset:space:dtype:horizon")
+    p.add_argument("--rounds", type=int, default=9)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--json", type=Path, default=None)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    finish(args, [alternate(c, args.rounds, arm, names) | extra for c in args.cells])
 
 
 def finish(args: argparse.Namespace, rows: list[dict[str, Any]]) -> None:
