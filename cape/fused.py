@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["GeluMLP", "Linear", "available", "fusable", "linear", "linear_gelu"]
+__all__ = ["GeluMLP", "PackedLinear", "available", "fusable", "linear", "linear_gelu"]
 
 
 def _onednn_bf16() -> bool:
@@ -89,7 +89,7 @@ def linear_gelu(x: torch.Tensor, layer: nn.Linear) -> torch.Tensor:
     return F.gelu(layer(x))
 
 
-class Linear(nn.Linear):
+class PackedLinear(nn.Linear):
     """`nn.Linear` (same parameters and state-dict keys) whose bf16 inference takes the packed oneDNN GEMM."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -101,7 +101,7 @@ class GeluMLP(nn.Sequential):
     whose bf16 inference puts the first layer's bias and GELU inside its GEMM: x (..., d_in) -> (..., d_out)."""
 
     def __init__(self, d_in: int, hidden: int, d_out: int) -> None:
-        super().__init__(nn.Linear(d_in, hidden), nn.GELU(), Linear(hidden, d_out))
+        super().__init__(nn.Linear(d_in, hidden), nn.GELU(), PackedLinear(hidden, d_out))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self[2](linear_gelu(x, self[0]))

@@ -27,12 +27,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from cape import fused
 from cape.config import CapeConfig
 from cape.contract import ActionContract
 from cape.dynamics import MAX_ROLLOUT, StateDynamics
 from cape.encoders import build_encoder
 from cape.errors import CapeInputError
+from cape.fused import GeluMLP, PackedLinear, linear, linear_gelu
 from cape.heads import FrameDecoder, PatchDecoder
 from cape.inverse import InverseDynamics
 from cape.state import state_from_features
@@ -68,19 +68,19 @@ class MLP(nn.Module):
     def __init__(self, d: int, ratio: int, dropout: float) -> None:
         super().__init__()
         self.fc = nn.Linear(d, ratio * d)
-        self.proj = fused.Linear(ratio * d, d)
+        self.proj = PackedLinear(ratio * d, d)
         self.drop = nn.Dropout(dropout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.drop(self.proj(fused.linear_gelu(x, self.fc)))
+        return self.drop(self.proj(linear_gelu(x, self.fc)))
 
 
 class SelfAttention(nn.Module):
     def __init__(self, d: int, heads: int, causal: bool) -> None:
         super().__init__()
         self.heads, self.causal = heads, causal
-        self.qkv = fused.Linear(d, 3 * d)
-        self.proj = fused.Linear(d, d)
+        self.qkv = PackedLinear(d, 3 * d)
+        self.proj = PackedLinear(d, d)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (M, L, d) -> (M, L, d)."""
@@ -135,7 +135,7 @@ class ActionSelfAttention(SelfAttention):
         1 x 1 products that costs ~220 us per call on CPU (docs/benchmarks.md): H = 1 plans, goal encoding.
         """
         d = x.shape[-1]
-        return self.proj(fused.linear(x, self.qkv, rows=slice(2 * d, 3 * d)))  # v: heads side by side
+        return self.proj(linear(x, self.qkv, rows=slice(2 * d, 3 * d)))  # v: heads side by side
 
 
 class CrossAttention(nn.Module):
@@ -144,9 +144,9 @@ class CrossAttention(nn.Module):
     def __init__(self, d: int, heads: int) -> None:
         super().__init__()
         self.heads = heads
-        self.q = fused.Linear(d, d)
+        self.q = PackedLinear(d, d)
         self.kv_proj = nn.Linear(d, 2 * d)
-        self.proj = fused.Linear(d, d)
+        self.proj = PackedLinear(d, d)
 
     def kv(self, tokens: torch.Tensor) -> KV:
         """tokens: (B, T, d) -> keys, values (B, heads, T, head_dim)."""
@@ -234,10 +234,10 @@ class CapeModel(nn.Module):
         self.pos = nn.Parameter(torch.zeros(cfg.horizon + 1, d))  # index 0: the empty query, 1..H: actions
         self.dec_blocks = nn.ModuleList(DecoderBlock(cfg) for _ in range(cfg.n_dec_layers))
         self.dec_ln = nn.LayerNorm(d)
-        self.head = fused.GeluMLP(d, cfg.proj_hidden, cfg.proj_dim)
+        self.head = GeluMLP(d, cfg.proj_hidden, cfg.proj_dim)
         if cfg.state_features:  # auxiliary state head s(z): standardised state features (cape.state)
             nf = len(cfg.state_features)
-            self.state_head = fused.GeluMLP(d, cfg.state_hidden, nf)
+            self.state_head = GeluMLP(d, cfg.state_hidden, nf)
             self.register_buffer("state_mean", torch.zeros(nf))
             self.register_buffer("state_std", torch.ones(nf))
         if cfg.dynamics_frame:  # state dynamics head f(s, a) -> s' (cape.dynamics), fitted by `cape fit-dynamics`

@@ -18,6 +18,7 @@ from ab_common import run_cells
 from torch import nn
 
 from cape import fused
+from cape import model as cape_model
 
 LEVER3 = fused.linear, fused.linear_gelu, fused.GeluMLP.forward
 
@@ -38,8 +39,11 @@ def lever2_head(self: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
 
 
 def use(lever3: bool) -> None:
-    fused.linear, fused.linear_gelu, fused.GeluMLP.forward = LEVER3 if lever3 else (lever2_linear, lever2_gelu,
-                                                                                    lever2_head)
+    """Both the module's functions and the names `cape.model` imported them under."""
+    linear, linear_gelu, head = LEVER3 if lever3 else (lever2_linear, lever2_gelu, lever2_head)
+    fused.linear = cape_model.linear = linear
+    fused.linear_gelu = cape_model.linear_gelu = linear_gelu
+    fused.GeluMLP.forward = head
 
 
 def main() -> None:

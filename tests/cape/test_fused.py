@@ -85,19 +85,19 @@ def test_a_compiled_bf16_mlp_traces_the_eager_form() -> None:
 @needs_onednn
 def test_packed_linear_is_bit_identical_to_eager_linear() -> None:
     torch.manual_seed(0)
-    layer, x = fused.Linear(64, 96).to(torch.bfloat16), torch.randn(7, 3, 64, dtype=torch.bfloat16)
+    layer, x = fused.PackedLinear(64, 96).to(torch.bfloat16), torch.randn(7, 3, 64, dtype=torch.bfloat16)
     with torch.no_grad():
         assert fused.fusable(x, layer)
         assert torch.equal(layer(x), F.linear(x, layer.weight, layer.bias))
         rows = slice(32, 64)
         assert torch.equal(fused.linear(x, layer, rows=rows), F.linear(x, layer.weight[rows], layer.bias[rows]))
-    assert fused.Linear(64, 96).state_dict().keys() == nn.Linear(64, 96).state_dict().keys()
+    assert fused.PackedLinear(64, 96).state_dict().keys() == nn.Linear(64, 96).state_dict().keys()
 
 
 @needs_onednn
 def test_the_packed_weight_follows_the_weight() -> None:
     torch.manual_seed(0)
-    layer, x = fused.Linear(16, 8).to(torch.bfloat16), torch.randn(4, 16, dtype=torch.bfloat16)
+    layer, x = fused.PackedLinear(16, 8).to(torch.bfloat16), torch.randn(4, 16, dtype=torch.bfloat16)
     with torch.no_grad():
         before = layer(x)
         layer.weight.mul_(2)  # in place: a new version
@@ -110,7 +110,7 @@ def test_the_packed_weight_follows_the_weight() -> None:
 
 def test_fp32_linear_takes_the_eager_path_and_trains() -> None:
     torch.manual_seed(0)
-    layer, x = fused.Linear(16, 8), torch.randn(4, 16)
+    layer, x = fused.PackedLinear(16, 8), torch.randn(4, 16)
     with torch.no_grad():
         assert not fused.fusable(x, layer) and torch.equal(layer(x), F.linear(x, layer.weight, layer.bias))
     layer.to(torch.bfloat16)(x.bfloat16()).float().sum().backward()  # bf16 with gradients: eager, differentiable

@@ -129,7 +129,9 @@ def test_refusals_are_paced_and_their_retry_after_is_the_rest_of_the_wait(make_s
     assert all(d.startswith(b"HTTP/1.1 503") for d in refused)
     assert len(refused) <= 5, f"{len(refused)} refusals in 2 s: not paced by refusal_delay_s=0.5"
     retry = int(refused[0].split(b"retry-after: ")[1].split(b"\r\n")[0])
-    assert retry == 2, refused[0][:300]  # ~2 s of work ahead (the running plan and the queued one), less 0.5 s
+    # ~2 s of work ahead (the running plan and the queued one), less what the running plan has done (up to ~1 s
+    # on a slow machine before the first refusal) and the 0.5 s delay: 1 or 2, never 3 (the delay not counted)
+    assert retry in (1, 2), refused[0][:300]
     hold.delay_s = 0
     hold.release()
     for t in threads:
