@@ -18,12 +18,14 @@ graph torch.compile traces (inductor fuses the same pattern on its own).
 from __future__ import annotations
 
 import weakref
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.nn.utils import parametrize
 
-__all__ = ["GeluMLP", "PackedLinear", "available", "fusable", "linear", "linear_gelu"]
+__all__ = ["GeluMLP", "PackedLinear", "available", "forget", "fusable", "linear", "linear_gelu"]
 
 
 def _onednn_bf16() -> bool:
@@ -34,8 +36,14 @@ def _onednn_bf16() -> bool:
 
 _ONEDNN_BF16 = _onednn_bf16()  # a property of this build and CPU: asked once
 
-# module -> {name: ((data_ptr, version, shape), packed weight)}; weak, so a dropped model frees its copies
-_PACKED: weakref.WeakKeyDictionary[nn.Module, dict[str, tuple[tuple, torch.Tensor]]] = weakref.WeakKeyDictionary()
+class _Packed(NamedTuple):
+    source: torch.Tensor  # what it was packed from, held: no other weight can take its address meanwhile
+    version: int
+    weight: torch.Tensor  # oneDNN's layout of it
+
+
+# module -> {name: its packed weights}; weak, so a dropped model frees its copies
+_PACKED: weakref.WeakKeyDictionary[nn.Module, dict[str, _Packed]] = weakref.WeakKeyDictionary()
 
 
 def available() -> bool:
@@ -43,49 +51,73 @@ def available() -> bool:
     return _ONEDNN_BF16
 
 
-def fusable(x: torch.Tensor, linear: nn.Linear) -> bool:
-    """Whether `linear(x, ...)` and `linear_gelu(x, ...)` take the oneDNN kernel: bf16 on a CPU oneDNN
+def fusable(x: torch.Tensor, layer: nn.Linear) -> bool:
+    """Whether `linear(x, layer)` and `linear_gelu(x, layer)` take the oneDNN kernel: bf16 on a CPU oneDNN
     supports, a bias, no gradient, not traced (inductor lowers this op only for frozen weights and fuses the
     eager form itself; ONNX export has no symbolic for it)."""
-    if linear.bias is None or not _ONEDNN_BF16 or x.device.type != "cpu":
+    if layer.bias is None or not _ONEDNN_BF16 or x.device.type != "cpu":
         return False
-    needs_grad = torch.is_grad_enabled() and (x.requires_grad or linear.weight.requires_grad
-                                              or linear.bias.requires_grad)
+    needs_grad = torch.is_grad_enabled() and (x.requires_grad or layer.weight.requires_grad
+                                              or layer.bias.requires_grad)
     traced = torch.compiler.is_compiling() or torch.jit.is_tracing() or torch.jit.is_scripting()
-    return not needs_grad and not traced and x.dtype == linear.weight.dtype == torch.bfloat16
+    return not needs_grad and not traced and x.dtype == layer.weight.dtype == torch.bfloat16
 
 
 def packed(owner: nn.Module, name: str, weight: torch.Tensor) -> torch.Tensor:
     """`weight` (out, in), laid out once for oneDNN's GEMM and kept for `owner` under `name`.
 
-    Repacked when the weight is replaced (`cast`, `load_state_dict` into new tensors: a new data pointer) or
-    written in place (an optimiser step, `copy_`: a new version)."""
-    key = (weight.data_ptr(), weight._version, tuple(weight.shape))
+    Laid out again when the weight is another tensor (`cast`, `load_state_dict(assign=True)`) or was written in
+    place through autograd's view of it (an optimiser step, `copy_`, `load_state_dict`: a new version). Writes
+    through `.data` bump no version and are not seen. Weights that carry no version (made under
+    `torch.inference_mode`) and parametrized ones (a new tensor at each access) are used as they are, unpacked;
+    oneDNN gives the same result either way."""
+    if weight.is_inference() or parametrize.is_parametrized(owner):
+        return weight
     slots = _PACKED.setdefault(owner, {})
     hit = slots.get(name)
-    if hit is None or hit[0] != key:
-        hit = slots[name] = (key, torch.ops.mkldnn._reorder_linear_weight(weight.detach()))
-    return hit[1]
+    if hit is None or not _same(hit.source, weight) or hit.version != weight._version:
+        source = weight.detach()  # the storage itself, even if the parameter's `.data` is swapped later
+        hit = slots[name] = _Packed(source, weight._version, torch.ops.mkldnn._reorder_linear_weight(source))
+    return hit.weight
+
+
+def _same(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """The same elements of the same storage (a slice taken again: `qkv.weight[2 d:]`); `a` is held, so no
+    other tensor can have its address."""
+    return (a.data_ptr(), a.shape, a.stride(), a.dtype) == (b.data_ptr(), b.shape, b.stride(), b.dtype)
+
+
+def forget(module: nn.Module) -> None:
+    """Drop the packed copies of `module` and its submodules (`CapeModel.cast`: the old weights are freed)."""
+    for m in module.modules():
+        _PACKED.pop(m, None)
+
+
+def _onednn(x: torch.Tensor, owner: nn.Module, name: str, weight: torch.Tensor, bias: torch.Tensor,
+            post_op: str) -> torch.Tensor:
+    """oneDNN's linear on the packed `weight`, with `post_op` ("none" or exact-erf "gelu") on its accumulators."""
+    algorithm = "none" if post_op == "gelu" else ""
+    return torch.ops.mkldnn._linear_pointwise(x, packed(owner, name, weight), bias, post_op, [], algorithm)
 
 
 def linear(x: torch.Tensor, layer: nn.Linear, rows: slice | None = None) -> torch.Tensor:
-    """layer(x), or with `rows` the layer's output rows `rows` alone: x (..., d_in) -> (..., d_out).
-
-    Bit-identical to `F.linear` (oneDNN computes both); the packed weight saves the per-call re-layout."""
+    """layer(x): x (..., d_in) -> (..., d_out), or with `rows` (unit step) only those output rows:
+    (..., len(rows)). Bit-identical to `F.linear` (oneDNN computes both); the packed weight saves the
+    per-call re-layout."""
     weight, bias = layer.weight, layer.bias
     if rows is not None:
+        if rows.step not in (None, 1):
+            raise ValueError(f"rows={rows}: only unit steps are packed (the slice names the cached copy)")
         weight, bias = weight[rows], None if bias is None else bias[rows]
     if not fusable(x, layer):
         return F.linear(x, weight, bias)
-    name = "weight" if rows is None else f"rows {rows.start}:{rows.stop}"
-    return torch.ops.mkldnn._linear_pointwise(x, packed(layer, name, weight), bias, "none", [], "")
+    return _onednn(x, layer, "weight" if rows is None else f"rows {rows.start}:{rows.stop}", weight, bias, "none")
 
 
 def linear_gelu(x: torch.Tensor, layer: nn.Linear) -> torch.Tensor:
     """gelu(layer(x)), exact erf: x (..., d_in) -> (..., d_out), fused into one kernel where `fusable`."""
     if fusable(x, layer):
-        return torch.ops.mkldnn._linear_pointwise(x, packed(layer, "weight", layer.weight), layer.bias,
-                                                  "gelu", [], "none")
+        return _onednn(x, layer, "weight", layer.weight, layer.bias, "gelu")
     return F.gelu(layer(x))
 
 

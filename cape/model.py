@@ -32,7 +32,7 @@ from cape.contract import ActionContract
 from cape.dynamics import MAX_ROLLOUT, StateDynamics
 from cape.encoders import build_encoder
 from cape.errors import CapeInputError
-from cape.fused import GeluMLP, PackedLinear, linear, linear_gelu
+from cape.fused import GeluMLP, PackedLinear, forget, linear, linear_gelu
 from cape.heads import FrameDecoder, PatchDecoder
 from cape.inverse import InverseDynamics
 from cape.state import state_from_features
@@ -409,6 +409,7 @@ class CapeModel(nn.Module):
 
         The action statistics stay fp32, so raw <-> normalised conversions and CEM's refit keep full precision.
         """
+        forget(self)  # the packed copies of the old weights (cape.fused) would keep them alive
         self.to(dtype)
         if self.config.dynamics_frame:
             self.dynamics.float()  # a few small matrices: rollouts keep full precision

@@ -6,8 +6,9 @@ Outside CAPE's model, on frames alone (64 px in, the demo encoder's stem: 32-64-
   angle takes when it is the target. `--front` puts a fixed oriented-gradient map before the stem (Sobel
   gradients as doubled-angle channels: a generic image filter, not a detector of any object).
 - `autoencoder`: the stem, flattened, to a 128-number code, and a decoder redraws the 32 px frame with the
-  foreground-weighted MSE of `cape train --recon-foreground 100`: the reconstruction signal alone, with no
-  contrastive objective or transformer between. `--decoder deconv` is `cape.heads.FrameDecoder`'s shape;
+  foreground-weighted MSE of `cape train --recon-foreground` (`--foreground`, default 200; the pixel-only runs
+  used 100): the reconstruction signal alone, with no contrastive objective or transformer between.
+  `--decoder deconv` is `cape.heads.FrameDecoder`'s shape;
   `broadcast` is a spatial broadcast decoder (the code tiled over the grid with x / y channels, Watters et
   al. 2019). At the end a ridge and an MLP probe read the angle and the block's xy from the code.
 
@@ -143,7 +144,9 @@ def supervised(args: argparse.Namespace, x64: torch.Tensor, y: torch.Tensor, spl
 def autoencoder(args: argparse.Namespace, x64: torch.Tensor, x32: torch.Tensor, y: torch.Tensor, split: int) -> None:
     enc = nn.Sequential(stem(False), nn.Linear(128 * 64, 128))
     dec = Broadcast() if args.decoder == "broadcast" else Deconv()
-    weight = 1 + 100 * (x32 - x32[:split].mean(0)).abs().mean(1, keepdim=True)  # --recon-foreground 100
+    # `cape train --recon-foreground W`'s weight, 1 + W x the distance from the average frame in [0, 1] pixels;
+    # these frames are in [-1, 1], twice that distance, hence W / 2
+    weight = 1 + args.foreground / 2 * (x32 - x32[:split].mean(0)).abs().mean(1, keepdim=True)
     opt, t0 = torch.optim.AdamW([*enc.parameters(), *dec.parameters()], args.lr), time.time()
     for step in range(1, args.steps + 1):
         i = torch.randint(0, split, (64,))
@@ -170,6 +173,7 @@ def main() -> None:
     sup.add_argument("--front", action="store_true", help="the fixed oriented-gradient map before the stem")
     ae = sub.add_parser("autoencoder")
     ae.add_argument("--decoder", choices=["deconv", "broadcast"], default="deconv")
+    ae.add_argument("--foreground", type=float, default=200.0, help="as `cape train --recon-foreground`")
     for s in (sup, ae):
         s.add_argument("--steps", type=int, default=400)
         s.add_argument("--lr", type=float, default=1e-3)

@@ -141,3 +141,54 @@ def test_gelu_mlp_is_the_sequential_it_replaces() -> None:
         mlp16, plain16 = mlp.to(torch.bfloat16), plain.to(torch.bfloat16)
         got, want = mlp16(x.bfloat16()), plain16(x.bfloat16())
     assert not torch.equal(got, want) and torch.allclose(got.float(), want.float(), atol=0.05, rtol=0.02)
+
+
+@needs_onednn
+def test_the_packed_weight_follows_a_swapped_data_and_freed_weights() -> None:
+    torch.manual_seed(0)
+    layer, x = fused.PackedLinear(16, 8).to(torch.bfloat16), torch.randn(4, 16, dtype=torch.bfloat16)
+    with torch.no_grad():
+        layer(x)
+        for _ in range(10):  # the same parameter object, new storage each time (what `module.to` does)
+            layer.weight.data = torch.randn(8, 16, dtype=torch.bfloat16)
+            assert torch.equal(layer(x), F.linear(x, layer.weight, layer.bias))
+        for _ in range(10):  # new parameters of the same shape, the old ones freed: their addresses may recur
+            layer.weight = nn.Parameter(torch.randn(8, 16, dtype=torch.bfloat16))
+            assert torch.equal(layer(x), F.linear(x, layer.weight, layer.bias))
+
+
+@needs_onednn
+def test_inference_mode_weights_and_parametrized_layers_are_used_unpacked() -> None:
+    torch.manual_seed(0)
+    with torch.inference_mode():  # a model built and cast here has weights without a version counter
+        model = CapeModel(CapeConfig.preset("tiny")).eval().cast(torch.bfloat16)
+        ctx = model.context(torch.randint(0, 255, (1, 16, 16, 3), dtype=torch.uint8))
+        assert model.predict(ctx, torch.randn(1, 3, 2, 2)).shape == (1, 3, 2, model.config.d_model)
+    layer, x = fused.PackedLinear(16, 8).to(torch.bfloat16), torch.randn(4, 16, dtype=torch.bfloat16)
+
+    class Scale(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.s = nn.Parameter(torch.ones((), dtype=torch.bfloat16))
+
+        def forward(self, w: torch.Tensor) -> torch.Tensor:
+            return w * self.s
+
+    torch.nn.utils.parametrize.register_parametrization(layer, "weight", Scale())
+    with torch.no_grad():
+        for s in (1.0, 2.0, 3.0):
+            layer.parametrizations.weight[0].s.fill_(s)
+            assert torch.equal(layer(x), F.linear(x, layer.weight, layer.bias))
+
+
+@needs_onednn
+def test_cast_drops_the_packed_copies_and_strided_rows_are_refused() -> None:
+    model = CapeModel(CapeConfig.preset("tiny")).eval().cast(torch.bfloat16)
+    with torch.no_grad():
+        model.project(model.encode_state(model.context(torch.zeros(1, 16, 16, 3, dtype=torch.uint8))))
+    assert any(m in fused._PACKED for m in model.modules())
+    model.cast(torch.float32)
+    assert not any(m in fused._PACKED for m in model.modules())
+    layer = fused.PackedLinear(8, 8).to(torch.bfloat16)
+    with torch.no_grad(), pytest.raises(ValueError, match="unit steps"):
+        fused.linear(torch.zeros(2, 8, dtype=torch.bfloat16), layer, rows=slice(0, 8, 2))
