@@ -10,7 +10,8 @@ Outside CAPE's model, on frames alone (64 px in, the demo encoder's stem: 32-64-
   used 100): the reconstruction signal alone, with no contrastive objective or transformer between.
   `--decoder deconv` is `cape.heads.FrameDecoder`'s shape;
   `broadcast` is a spatial broadcast decoder (the code tiled over the grid with x / y channels, Watters et
-  al. 2019). At the end a ridge and an MLP probe read the angle and the block's xy from the code.
+  al. 2019). `--front` as above. At the end a ridge and an MLP probe read the angle and the block's xy from
+  the code.
 
 Trains on the first 80 % of the episodes and scores on the rest. The data needs the full state (`cape data
 pusht` writes it by default):
@@ -142,7 +143,7 @@ def supervised(args: argparse.Namespace, x64: torch.Tensor, y: torch.Tensor, spl
 
 
 def autoencoder(args: argparse.Namespace, x64: torch.Tensor, x32: torch.Tensor, y: torch.Tensor, split: int) -> None:
-    enc = nn.Sequential(stem(False), nn.Linear(128 * 64, 128))
+    enc = nn.Sequential(stem(args.front), nn.Linear(128 * 64, 128))
     dec = Broadcast() if args.decoder == "broadcast" else Deconv()
     # `cape train --recon-foreground W`'s weight, 1 + W x the distance from the average frame in [0, 1] pixels;
     # these frames are in [-1, 1], twice that distance, hence W / 2
@@ -170,11 +171,11 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     sub = p.add_subparsers(dest="mode", required=True)
     sup = sub.add_parser("supervised")
-    sup.add_argument("--front", action="store_true", help="the fixed oriented-gradient map before the stem")
     ae = sub.add_parser("autoencoder")
     ae.add_argument("--decoder", choices=["deconv", "broadcast"], default="deconv")
     ae.add_argument("--foreground", type=float, default=200.0, help="as `cape train --recon-foreground`")
     for s in (sup, ae):
+        s.add_argument("--front", action="store_true", help="the fixed oriented-gradient map before the stem")
         s.add_argument("--steps", type=int, default=400)
         s.add_argument("--lr", type=float, default=1e-3)
     args = p.parse_args()
