@@ -12,6 +12,8 @@ Outside CAPE's model, on frames alone (64 px in, the demo encoder's stem: 32-64-
   `broadcast` is a spatial broadcast decoder (the code tiled over the grid with x / y channels, Watters et
   al. 2019). `--front` as above. At the end a ridge and an MLP probe read the angle and the block's xy from
   the code.
+- `rotation`: no label and no decoder: the codes of a frame and of the same frame turned by a random angle
+  predict that angle (a RotNet-style pretext on pairs); then the same probes.
 
 Trains on the first 80 % of the episodes and scores on the rest. The data needs the full state (`cape data
 pusht` writes it by default):
@@ -157,6 +159,36 @@ def autoencoder(args: argparse.Namespace, x64: torch.Tensor, x32: torch.Tensor, 
         opt.step()
         if step % 100 == 0:
             print(f"step {step}: reconstruction loss {loss.item():.4f} ({time.time() - t0:.0f} s)", flush=True)
+    probe(enc, x64, y, split)
+
+
+def rotated(x: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+    """x: (B, 3, S, S) in [-1, 1] turned by theta (B,) radians about the centre; what leaves the frame is white."""
+    c, s = theta.cos(), theta.sin()
+    affine = torch.stack([torch.stack([c, -s, torch.zeros_like(c)], 1), torch.stack([s, c, torch.zeros_like(c)], 1)], 1)
+    grid = F.affine_grid(affine, list(x.shape), align_corners=False)
+    return F.grid_sample(x - 1, grid, align_corners=False) + 1  # zero padding of x - 1: white
+
+
+def rotation(args: argparse.Namespace, x64: torch.Tensor, y: torch.Tensor, split: int) -> None:
+    """A pretext with no label (RotNet's, Gidaris et al. 2018, on pairs): the codes of a frame and of the same
+    frame turned by a random angle tell that angle; then the probes read the block from the code."""
+    enc = nn.Sequential(stem(args.front), nn.Linear(128 * 64, 128))
+    head = nn.Sequential(nn.Linear(256, 256), nn.GELU(), nn.Linear(256, 2))
+    opt, t0 = torch.optim.AdamW([*enc.parameters(), *head.parameters()], args.lr), time.time()
+    for step in range(1, args.steps + 1):
+        i, theta = torch.randint(0, split, (64,)), (torch.rand(64) * 2 - 1) * torch.pi
+        pred = head(torch.cat([enc(x64[i]), enc(rotated(x64[i], theta))], 1))
+        loss = F.mse_loss(pred, torch.stack([theta.sin(), theta.cos()], 1))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step % 100 == 0:
+            print(f"step {step}: rotation loss {loss.item():.4f} ({time.time() - t0:.0f} s)", flush=True)
+    probe(enc, x64, y, split)
+
+
+def probe(enc: nn.Module, x64: torch.Tensor, y: torch.Tensor, split: int) -> None:
     with torch.no_grad():
         z = torch.cat([enc(x64[j:j + 512]) for j in range(0, len(x64), 512)])
     for name, fit in (("ridge", ridge_r2), ("MLP", mlp_r2)):
@@ -174,7 +206,8 @@ def main() -> None:
     ae = sub.add_parser("autoencoder")
     ae.add_argument("--decoder", choices=["deconv", "broadcast"], default="deconv")
     ae.add_argument("--foreground", type=float, default=200.0, help="as `cape train --recon-foreground`")
-    for s in (sup, ae):
+    rot = sub.add_parser("rotation")
+    for s in (sup, ae, rot):
         s.add_argument("--front", action="store_true", help="the fixed oriented-gradient map before the stem")
         s.add_argument("--steps", type=int, default=400)
         s.add_argument("--lr", type=float, default=1e-3)
@@ -184,6 +217,8 @@ def main() -> None:
     x64, x32, y, split = frames_and_targets(args.data)
     if args.mode == "supervised":
         supervised(args, x64, y, split)
+    elif args.mode == "rotation":
+        rotation(args, x64, y, split)
     else:
         autoencoder(args, x64, x32, y, split)
 
