@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
@@ -117,31 +118,47 @@ def mlp_r2(z: torch.Tensor, y: torch.Tensor, split: int, steps: int = 3000) -> l
     zn = (z - z[:split].mean(0)) / (z[:split].std(0) + 1e-6)
     ym, ys = y[:split].mean(0), y[:split].std(0)
     mlp = nn.Sequential(nn.Linear(z.shape[1], 256), nn.GELU(), nn.Linear(256, 256), nn.GELU(), nn.Linear(256, 4))
-    opt = torch.optim.AdamW(mlp.parameters(), 1e-3, weight_decay=1e-2)
-    for _ in range(steps):
+    def batch_loss() -> torch.Tensor:
         i = torch.randint(0, split, (256,))
-        loss = F.mse_loss(mlp(zn[i]), (y[i] - ym) / ys)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+        return F.mse_loss(mlp(zn[i]), (y[i] - ym) / ys)
+
+    fit(torch.optim.AdamW(mlp.parameters(), 1e-3, weight_decay=1e-2), batch_loss, steps)
     with torch.no_grad():
         return r2(mlp(zn[split:]) * ys + ym, y[split:])
 
 
-def supervised(args: argparse.Namespace, x64: torch.Tensor, y: torch.Tensor, split: int) -> None:
-    net = nn.Sequential(stem(args.front), nn.Linear(128 * 64, 256), nn.GELU(), nn.Linear(256, 2))
-    opt, t0 = torch.optim.AdamW(net.parameters(), args.lr), time.time()
-    for step in range(1, args.steps + 1):
-        i = torch.randint(0, split, (64,))
-        loss = F.mse_loss(net(x64[i]), y[i, 2:])
+def fit(opt: torch.optim.Optimizer, batch_loss: Callable[[], torch.Tensor], steps: int,
+        report: Callable[[int, torch.Tensor], None] | None = None, every: int = 100) -> None:
+    """`steps` optimiser steps on `batch_loss()` (it draws its own batch), `report(step, loss)` every `every`."""
+    for step in range(1, steps + 1):
+        loss = batch_loss()
         opt.zero_grad()
         loss.backward()
         opt.step()
-        if step % 50 == 0:
-            with torch.no_grad():
-                s, c = r2(net(x64[split:]), y[split:, 2:])
-            print(f"step {step}: train MSE {loss.item():.3f}, test R² sin / cos {s:.2f} / {c:.2f} "
-                  f"({time.time() - t0:.0f} s)", flush=True)
+        if report is not None and step % every == 0:
+            report(step, loss)
+
+
+def logged(what: str) -> Callable[[int, torch.Tensor], None]:
+    t0 = time.time()
+    return lambda step, loss: print(f"step {step}: {what} {loss.item():.4f} ({time.time() - t0:.0f} s)", flush=True)
+
+
+def supervised(args: argparse.Namespace, x64: torch.Tensor, y: torch.Tensor, split: int) -> None:
+    net = nn.Sequential(stem(args.front), nn.Linear(128 * 64, 256), nn.GELU(), nn.Linear(256, 2))
+    t0 = time.time()
+
+    def batch_loss() -> torch.Tensor:
+        i = torch.randint(0, split, (64,))
+        return F.mse_loss(net(x64[i]), y[i, 2:])
+
+    def report(step: int, loss: torch.Tensor) -> None:
+        with torch.no_grad():
+            s, c = r2(net(x64[split:]), y[split:, 2:])
+        print(f"step {step}: train MSE {loss.item():.3f}, test R² sin / cos {s:.2f} / {c:.2f} "
+              f"({time.time() - t0:.0f} s)", flush=True)
+
+    fit(torch.optim.AdamW(net.parameters(), args.lr), batch_loss, args.steps, report, every=50)
 
 
 def autoencoder(args: argparse.Namespace, x64: torch.Tensor, x32: torch.Tensor, y: torch.Tensor, split: int) -> None:
@@ -150,15 +167,12 @@ def autoencoder(args: argparse.Namespace, x64: torch.Tensor, x32: torch.Tensor, 
     # `cape train --recon-foreground W`'s weight, 1 + W x the distance from the average frame in [0, 1] pixels;
     # these frames are in [-1, 1], twice that distance, hence W / 2
     weight = 1 + args.foreground / 2 * (x32 - x32[:split].mean(0)).abs().mean(1, keepdim=True)
-    opt, t0 = torch.optim.AdamW([*enc.parameters(), *dec.parameters()], args.lr), time.time()
-    for step in range(1, args.steps + 1):
+    def batch_loss() -> torch.Tensor:
         i = torch.randint(0, split, (64,))
-        loss = ((dec(enc(x64[i])) - x32[i]) ** 2 * weight[i]).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        if step % 100 == 0:
-            print(f"step {step}: reconstruction loss {loss.item():.4f} ({time.time() - t0:.0f} s)", flush=True)
+        return ((dec(enc(x64[i])) - x32[i]) ** 2 * weight[i]).mean()
+
+    fit(torch.optim.AdamW([*enc.parameters(), *dec.parameters()], args.lr), batch_loss, args.steps,
+        logged("reconstruction loss"))
     probe(enc, x64, y, split)
 
 
@@ -175,16 +189,13 @@ def rotation(args: argparse.Namespace, x64: torch.Tensor, y: torch.Tensor, split
     frame turned by a random angle tell that angle; then the probes read the block from the code."""
     enc = nn.Sequential(stem(args.front), nn.Linear(128 * 64, 128))
     head = nn.Sequential(nn.Linear(256, 256), nn.GELU(), nn.Linear(256, 2))
-    opt, t0 = torch.optim.AdamW([*enc.parameters(), *head.parameters()], args.lr), time.time()
-    for step in range(1, args.steps + 1):
+    def batch_loss() -> torch.Tensor:
         i, theta = torch.randint(0, split, (64,)), (torch.rand(64) * 2 - 1) * torch.pi
         pred = head(torch.cat([enc(x64[i]), enc(rotated(x64[i], theta))], 1))
-        loss = F.mse_loss(pred, torch.stack([theta.sin(), theta.cos()], 1))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        if step % 100 == 0:
-            print(f"step {step}: rotation loss {loss.item():.4f} ({time.time() - t0:.0f} s)", flush=True)
+        return F.mse_loss(pred, torch.stack([theta.sin(), theta.cos()], 1))
+
+    fit(torch.optim.AdamW([*enc.parameters(), *head.parameters()], args.lr), batch_loss, args.steps,
+        logged("rotation loss"))
     probe(enc, x64, y, split)
 
 
