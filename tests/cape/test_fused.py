@@ -8,8 +8,18 @@ import torch.nn.functional as F
 from torch import nn
 
 from cape import CapeConfig, CapeModel, fused
+from cape.model import Context
 
 needs_onednn = pytest.mark.skipif(not fused._ONEDNN_BF16, reason="this CPU/build has no oneDNN bf16 linear")
+
+
+def tiny_bf16() -> CapeModel:
+    torch.manual_seed(0)
+    return CapeModel(CapeConfig.preset("tiny")).eval().cast(torch.bfloat16)
+
+
+def random_context(model: CapeModel, batch: int) -> Context:
+    return model.context(torch.randint(0, 255, (batch, 16, 16, 3), dtype=torch.uint8))
 
 
 def layer(dtype: torch.dtype) -> tuple[nn.Linear, torch.Tensor]:
@@ -58,10 +68,9 @@ def test_no_bias_takes_the_eager_path() -> None:
 
 @needs_onednn
 def test_bf16_model_predicts_as_with_eager_mlp(monkeypatch: pytest.MonkeyPatch) -> None:
-    torch.manual_seed(0)
-    model = CapeModel(CapeConfig.preset("tiny")).eval().cast(torch.bfloat16)
+    model = tiny_bf16()
     with torch.no_grad():
-        ctx = model.context(torch.randint(0, 255, (2, 16, 16, 3), dtype=torch.uint8))
+        ctx = random_context(model, 2)
         actions = torch.randn(2, 6, 3, 2)
         got = model.predict(ctx, actions)
         monkeypatch.setattr(fused, "_ONEDNN_BF16", False)
@@ -119,10 +128,9 @@ def test_fp32_linear_takes_the_eager_path_and_trains() -> None:
 
 @needs_onednn
 def test_bf16_model_predicts_bit_identically_with_packed_weights(monkeypatch: pytest.MonkeyPatch) -> None:
-    torch.manual_seed(0)
-    model = CapeModel(CapeConfig.preset("tiny")).eval().cast(torch.bfloat16)
+    model = tiny_bf16()
     with torch.no_grad():
-        ctx = model.context(torch.randint(0, 255, (2, 16, 16, 3), dtype=torch.uint8))
+        ctx = random_context(model, 2)
         actions = torch.randn(2, 6, 1, 2)  # H = 1 also takes the value rows of qkv alone
         got = model.predict(ctx, actions), model.project(model.encode_state(ctx))
         monkeypatch.setattr(fused, "packed", lambda owner, name, weight: weight)  # oneDNN on the plain weight
@@ -159,10 +167,9 @@ def test_the_packed_weight_follows_a_swapped_data_and_freed_weights() -> None:
 
 @needs_onednn
 def test_inference_mode_weights_and_parametrized_layers_are_used_unpacked() -> None:
-    torch.manual_seed(0)
     with torch.inference_mode():  # a model built and cast here has weights without a version counter
-        model = CapeModel(CapeConfig.preset("tiny")).eval().cast(torch.bfloat16)
-        ctx = model.context(torch.randint(0, 255, (1, 16, 16, 3), dtype=torch.uint8))
+        model = tiny_bf16()
+        ctx = random_context(model, 1)
         assert model.predict(ctx, torch.randn(1, 3, 2, 2)).shape == (1, 3, 2, model.config.d_model)
     layer, x = fused.PackedLinear(16, 8).to(torch.bfloat16), torch.randn(4, 16, dtype=torch.bfloat16)
 
@@ -183,9 +190,9 @@ def test_inference_mode_weights_and_parametrized_layers_are_used_unpacked() -> N
 
 @needs_onednn
 def test_cast_drops_the_packed_copies_and_strided_rows_are_refused() -> None:
-    model = CapeModel(CapeConfig.preset("tiny")).eval().cast(torch.bfloat16)
+    model = tiny_bf16()
     with torch.no_grad():
-        model.project(model.encode_state(model.context(torch.zeros(1, 16, 16, 3, dtype=torch.uint8))))
+        model.project(model.encode_state(random_context(model, 1)))
     assert any(m in fused._PACKED for m in model.modules())
     model.cast(torch.float32)
     assert not any(m in fused._PACKED for m in model.modules())
