@@ -62,6 +62,9 @@ class CapeConfig:
     # Patch decoder (cape.heads.PatchDecoder): each context token redraws its own patch of the recon_size
     # frame, so the encoder keeps local shape (a T's bars) where the single state token cannot yet.
     recon_patches: bool = False
+    # The frame decoder also redraws the frame's oriented-gradient map (cape.train.frame_targets.oriented_gradients:
+    # 3 more channels), where a blob at an object's place scores nothing unless its edges point the right way.
+    recon_orient: bool = False
     # Inverse dynamics head (cape.inverse): hidden width of its MLP over (z_t, z_goal, steps), fitted by
     # `cape fit-inverse` on frames and actions alone; 0 = no head (the paper's model).
     inverse_hidden: int = 0
@@ -89,8 +92,8 @@ class CapeConfig:
             self._check_dynamics()
         if self.recon_size:
             self._check_recon()
-        elif self.recon_patches:
-            raise ValueError("recon_patches needs a frame decoder: set recon_size (e.g. 32)")
+        elif self.recon_patches or self.recon_orient:
+            raise ValueError("recon_patches and recon_orient need a frame decoder: set recon_size (e.g. 32)")
         if self.encoder == "conv":
             self._check_conv()
         elif self.image_size % 14:
@@ -121,6 +124,11 @@ class CapeConfig:
         if size > 128 or self.recon_width < 2 ** stages:
             raise ValueError(f"recon_size={size} must be <= 128 and recon_width={self.recon_width} >= {2 ** stages} "
                              "(halved at each of its doublings)")
+
+    @property
+    def recon_channels(self) -> int:
+        """Channels the frame decoder draws: the colour frame, then its oriented-gradient map with `recon_orient`."""
+        return 6 if self.recon_orient else 3
 
     @property
     def recon_stages(self) -> int:

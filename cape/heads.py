@@ -19,10 +19,11 @@ __all__ = ["FrameDecoder", "PatchDecoder"]
 
 
 class FrameDecoder(nn.Module):
-    """z (..., d) -> (..., 3, S, S), S = `recon_size`: the frame in the encoder's normalised pixels.
+    """z (..., d) -> (..., C, S, S), S = `recon_size`: the frame in the encoder's normalised pixels (C = 3), then
+    with `recon_orient` its oriented-gradient map (C = 6; cape.train.frame_targets.oriented_gradients).
 
     A linear map to a 4 x 4 grid of `recon_width` channels, then one transposed conv per doubling, the
-    channels halved each time; the last doubling draws the 3 colour channels.
+    channels halved each time; the last doubling draws the C channels.
     """
 
     def __init__(self, cfg: CapeConfig) -> None:
@@ -32,7 +33,7 @@ class FrameDecoder(nn.Module):
         self.grid = nn.Linear(cfg.d_model, width * 16)
         layers: list[nn.Module] = []
         for i in range(stages):
-            c_in, c_out = width >> i, (3 if i == stages - 1 else width >> (i + 1))
+            c_in, c_out = width >> i, (cfg.recon_channels if i == stages - 1 else width >> (i + 1))
             layers += [nn.GELU(), nn.ConvTranspose2d(c_in, c_out, kernel_size=4, stride=2, padding=1)]
         self.up = nn.Sequential(*layers)
 

@@ -93,7 +93,7 @@ def inverse_loss(pred: torch.Tensor, target: torch.Tensor, steps: torch.Tensor) 
 
 def recon_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None,
                weight: torch.Tensor | None = None) -> torch.Tensor:
-    """Frame reconstruction: pred, target (M, 3, S, S) normalised pixels; mask (M,) bool rows kept; weight
+    """Frame reconstruction: pred, target (M, C, S, S) normalised pixels (and maps); mask (M,) bool rows kept; weight
     (M, 1, S, S) per-pixel weights -> scalar: each frame's (weighted) mean squared error, averaged."""
     err = ((pred.float() - target.float()) ** 2).mean(1, keepdim=True)  # (M, 1, S, S)
     w = torch.ones_like(err) if weight is None else weight.float()

@@ -328,7 +328,8 @@ class CapeModel(nn.Module):
         return self.state_head(z)
 
     def reconstruct(self, z: torch.Tensor) -> torch.Tensor:
-        """z: (..., d) state or predicted tokens -> (..., 3, S, S) the frame in the encoder's normalised pixels."""
+        """z: (..., d) state or predicted tokens -> (..., C, S, S) the frame in the encoder's normalised pixels
+        (channels 0-2), then with `recon_orient` its oriented-gradient map (3-5)."""
         if not self.config.recon_size:
             raise CapeInputError("this model has no frame decoder (config.recon_size is 0); train one with "
                                  "`cape train --recon-weight W`", "recon")

@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from cape.data.format import open_dataset
+from cape.train.frame_targets import oriented_gradients
 
 
 def frames_and_targets(path: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
@@ -51,17 +52,12 @@ def frames_and_targets(path: str) -> tuple[torch.Tensor, torch.Tensor, torch.Ten
 
 
 class Orient(nn.Module):
-    """(B, 3, S, S) -> (B, 6, S, S): the frame and its grey gradients as (cos 2θ, sin 2θ, magnitude) maps."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        k = torch.tensor([[-1.0, 0, 1], [-2, 0, 2], [-1, 0, 1]]) / 8
-        self.register_buffer("k", torch.stack([k, k.t()])[:, None])
+    """(B, 3, S, S) in [-1, 1] -> (B, 6, S, S): the frame and its oriented-gradient map (`cape train
+    --recon-orient`'s target; the logs before 2026-12-21's session 18 padded the gradient with zeros, not the
+    border's own pixels: a fixed frame of edges at the border, the same in every image)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        gx, gy = F.conv2d(x.mean(1, keepdim=True), self.k, padding=1).unbind(1)
-        mag = (gx * gx + gy * gy).clamp_min(1e-8).sqrt()
-        return torch.cat([x, 8 * torch.stack([(gx * gx - gy * gy) / mag, 2 * gx * gy / mag, mag], 1)], 1)
+        return torch.cat([x, oriented_gradients((x + 1) / 2)], 1)
 
 
 def stem(front: bool) -> nn.Sequential:
@@ -75,14 +71,16 @@ def stem(front: bool) -> nn.Sequential:
 
 
 class Deconv(nn.Module):
-    """code (B, 128) -> (B, 3, 32, 32): a 4 x 4 grid and three transposed convs (FrameDecoder's shape)."""
+    """code (B, 128) -> (B, C, S, S): a 4 x 4 grid and log2(S / 4) transposed convs (FrameDecoder's shape at 32)."""
 
-    def __init__(self, width: int = 128) -> None:
+    def __init__(self, width: int = 128, channels: int = 3, size: int = 32) -> None:
         super().__init__()
         self.width, self.grid = width, nn.Linear(128, width * 16)
         layers: list[nn.Module] = []
-        for i in range(3):
-            layers += [nn.GELU(), nn.ConvTranspose2d(width >> i, 3 if i == 2 else width >> (i + 1), 4, 2, 1)]
+        ups = (size // 4).bit_length() - 1
+        for i in range(ups):
+            last = i == ups - 1
+            layers += [nn.GELU(), nn.ConvTranspose2d(width >> i, channels if last else width >> (i + 1), 4, 2, 1)]
         self.up = nn.Sequential(*layers)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
@@ -90,14 +88,15 @@ class Deconv(nn.Module):
 
 
 class Broadcast(nn.Module):
-    """code (B, 128) -> (B, 3, 32, 32): the code at every pixel beside its x / y, then stride-1 convs."""
+    """code (B, 128) -> (B, C, S, S): the code at every pixel beside its x / y, then stride-1 convs."""
 
-    def __init__(self, size: int = 32, hidden: int = 64) -> None:
+    def __init__(self, size: int = 32, hidden: int = 64, channels: int = 3) -> None:
         super().__init__()
         c = torch.linspace(-1, 1, size)
         self.register_buffer("xy", torch.stack(torch.meshgrid(c, c, indexing="xy"))[None])
         self.net = nn.Sequential(nn.Conv2d(130, hidden, 1), nn.GELU(), nn.Conv2d(hidden, hidden, 3, padding=1),
-                                 nn.GELU(), nn.Conv2d(hidden, hidden, 3, padding=1), nn.GELU(), nn.Conv2d(hidden, 3, 1))
+                                 nn.GELU(), nn.Conv2d(hidden, hidden, 3, padding=1), nn.GELU(),
+                                 nn.Conv2d(hidden, channels, 1))
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         B, S = z.shape[0], self.xy.shape[-1]
@@ -163,16 +162,30 @@ def supervised(args: argparse.Namespace, x64: torch.Tensor, y: torch.Tensor, spl
 
 def autoencoder(args: argparse.Namespace, x64: torch.Tensor, x32: torch.Tensor, y: torch.Tensor, split: int) -> None:
     enc = nn.Sequential(stem(args.front), nn.Linear(128 * 64, 128))
-    dec = Broadcast() if args.decoder == "broadcast" else Deconv()
+    small = x32 if args.size == 32 else x64
+    # `--target orient` redraws the frame's oriented-gradient map beside it (a HOG-like target, as MaskFeat's):
+    # a blob at the block's place matches its pixels closely but not the directions of its edges
+    with torch.no_grad():
+        target = torch.cat([Orient()(small[j:j + 512]) for j in range(0, len(small), 512)]) \
+            if args.target == "orient" else small
+    channels = target.shape[1]
+    dec = Broadcast(args.size, channels=channels) if args.decoder == "broadcast" else \
+        Deconv(channels=channels, size=args.size)
     # `cape train --recon-foreground W`'s weight, 1 + W x the distance from the average frame in [0, 1] pixels;
     # these frames are in [-1, 1], twice that distance, hence W / 2
-    weight = 1 + args.foreground / 2 * (x32 - x32[:split].mean(0)).abs().mean(1, keepdim=True)
+    weight = 1 + args.foreground / 2 * (small - small[:split].mean(0)).abs().mean(1, keepdim=True)
     def batch_loss() -> torch.Tensor:
         i = torch.randint(0, split, (64,))
-        return ((dec(enc(x64[i])) - x32[i]) ** 2 * weight[i]).mean()
+        return ((dec(enc(x64[i])) - target[i]) ** 2 * weight[i]).mean()
 
-    fit(torch.optim.AdamW([*enc.parameters(), *dec.parameters()], args.lr), batch_loss, args.steps,
-        logged("reconstruction loss"))
+    log = logged("reconstruction loss")
+
+    def report(step: int, loss: torch.Tensor) -> None:
+        log(step, loss)
+        if args.probe_every and step % args.probe_every == 0 and step < args.steps:
+            probe(enc, x64, y, split)
+
+    fit(torch.optim.AdamW([*enc.parameters(), *dec.parameters()], args.lr), batch_loss, args.steps, report)
     probe(enc, x64, y, split)
 
 
@@ -199,9 +212,13 @@ def rotation(args: argparse.Namespace, x64: torch.Tensor, y: torch.Tensor, split
     probe(enc, x64, y, split)
 
 
-def probe(enc: nn.Module, x64: torch.Tensor, y: torch.Tensor, split: int) -> None:
+def codes(enc: nn.Module, x64: torch.Tensor) -> torch.Tensor:
     with torch.no_grad():
-        z = torch.cat([enc(x64[j:j + 512]) for j in range(0, len(x64), 512)])
+        return torch.cat([enc(x64[j:j + 512]) for j in range(0, len(x64), 512)])
+
+
+def probe(enc: nn.Module, x64: torch.Tensor, y: torch.Tensor, split: int) -> None:
+    z = codes(enc, x64)
     for name, fit in (("ridge", ridge_r2), ("MLP", mlp_r2)):
         bx, by, s, c = fit(z, y, split)
         print(f"{name} probe of the code, test R²: block x / y {bx:.2f} / {by:.2f}, sin / cos(angle) {s:.2f} / {c:.2f}")
@@ -217,6 +234,10 @@ def main() -> None:
     ae = sub.add_parser("autoencoder")
     ae.add_argument("--decoder", choices=["deconv", "broadcast"], default="deconv")
     ae.add_argument("--foreground", type=float, default=200.0, help="as `cape train --recon-foreground`")
+    ae.add_argument("--target", choices=["pixels", "orient"], default="pixels",
+                    help="orient: the frame and its oriented-gradient map (Orient's 6 channels)")
+    ae.add_argument("--probe-every", type=int, default=0, help="the probes of the code every N steps")
+    ae.add_argument("--size", type=int, choices=[32, 64], default=32, help="side of the redrawn frame")
     rot = sub.add_parser("rotation")
     for s in (sup, ae, rot):
         s.add_argument("--front", action="store_true", help="the fixed oriented-gradient map before the stem")

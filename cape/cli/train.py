@@ -36,6 +36,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--recon-patches", action="store_true",
                    help="with --recon-weight: also each context token redraws its own patch of the frame, so the "
                         "encoder keeps local shape (the state token then gathers it)")
+    p.add_argument("--recon-orient", action="store_true",
+                   help="with --recon-weight: the decoder also redraws each frame's oriented-gradient map (a "
+                        "HOG-like target), so a token must know which way an object's edges point, not only where "
+                        "it is")
     p.add_argument("--recon-foreground", type=float, default=0.0, metavar="W",
                    help="with --recon-weight: a pixel weighs 1 + W x its distance from the data's average frame, "
                         "so the robot and the objects count more than the still background (0 = all alike)")
@@ -102,8 +106,8 @@ def _train(args: argparse.Namespace) -> int:
                       hard_negatives=args.hard_negatives, mined_negatives=args.mined_negatives,
                       state_motion_weight=args.state_motion_weight,
                       recon_weight=args.recon_weight, recon_foreground=args.recon_foreground,
-                      recon_patches=args.recon_patches, predict_weight=args.predict_weight,
-                      sigreg_weight=args.sigreg_weight, inverse_weight=args.inverse_weight,
+                      recon_patches=args.recon_patches, recon_orient=args.recon_orient,
+                      predict_weight=args.predict_weight, sigreg_weight=args.sigreg_weight, inverse_weight=args.inverse_weight,
                       **({} if args.recon_size is None else {"recon_size": args.recon_size}))
     trainer = Trainer(model_cfg, args.data, args.out, cfg, resume=args.resume, pretrained=not args.no_pretrained,
                       metadata={"init": args.init,

@@ -57,7 +57,7 @@ def robot_state_note(ds: Dataset, names: tuple[str, ...]) -> str | None:
 
 def fit_config_to_data(model_cfg: CapeConfig, ds: Dataset, state_names: tuple[str, ...] | None,
                        recon_size: int = 0, recon_patches: bool = False,
-                       inverse_hidden: int = 0) -> tuple[CapeConfig, list[str]]:
+                       inverse_hidden: int = 0, recon_orient: bool = False) -> tuple[CapeConfig, list[str]]:
     """A model's config with the data's action space (and the heads the objective trains: the state head's
     features, the frame decoder's size): the preset's are placeholders. Returns the config and one note per
     field changed, for the log."""
@@ -66,14 +66,15 @@ def fit_config_to_data(model_cfg: CapeConfig, ds: Dataset, state_names: tuple[st
         notes.append(f"preset {model_cfg.name}: actions {list(model_cfg.action_names)} -> the data's "
                      f"{list(ds.meta.action_names)}")
         fields.update(action_dim=ds.action_dim, action_names=ds.meta.action_names)
-    heads, head_notes = head_changes(model_cfg, state_names, recon_size, recon_patches, inverse_hidden)
+    heads, head_notes = head_changes(model_cfg, state_names, recon_size, recon_patches, inverse_hidden, recon_orient)
     fields.update(heads)
     notes += head_notes
     return (model_cfg.replace(**fields) if fields else model_cfg), notes
 
 
 def head_changes(model_cfg: CapeConfig, state_names: tuple[str, ...] | None, recon_size: int = 0,
-                 recon_patches: bool = False, inverse_hidden: int = 0) -> tuple[dict[str, object], list[str]]:
+                 recon_patches: bool = False, inverse_hidden: int = 0,
+                 recon_orient: bool = False) -> tuple[dict[str, object], list[str]]:
     """The config fields a run's objective needs of its heads that `model_cfg` lacks, and a note for each."""
     notes, fields = [], {}
     if state_names is not None and tuple(model_cfg.state_features) != tuple(state_names):
@@ -85,6 +86,9 @@ def head_changes(model_cfg: CapeConfig, state_names: tuple[str, ...] | None, rec
     if recon_size and recon_patches and not model_cfg.recon_patches:
         notes.append("patch decoder: each context token redraws its patch (--recon-patches)")
         fields["recon_patches"] = True
+    if recon_size and recon_orient and not model_cfg.recon_orient:
+        notes.append("frame decoder also redraws the frames' oriented-gradient maps (--recon-orient)")
+        fields["recon_orient"] = True
     if inverse_hidden and not model_cfg.inverse_hidden:
         notes.append(f"inverse dynamics head, {inverse_hidden} wide (--inverse-weight)")
         fields["inverse_hidden"] = inverse_hidden

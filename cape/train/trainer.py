@@ -81,6 +81,7 @@ class TrainConfig:
     recon_weight: float = 0.0
     recon_size: int = 32  # side of the redrawn frames when a decoder is added
     recon_patches: bool = False  # also a patch decoder: each context token redraws its patch (cape.heads)
+    recon_orient: bool = False  # the frame decoder also redraws the frames' oriented-gradient maps (frame_targets)
     # a pixel weighs 1 + w x its distance from the data's average frame: what moves counts more (frame_targets)
     recon_foreground: float = 0.0
     # predicted-state rows weigh 1 + w * (how far the non-pusher features move, over its mean): the rare pushes
@@ -206,7 +207,8 @@ class Trainer:
         size = self.model.config.recon_size
         frames = torch.from_numpy(self.ds.all_frames())
         small = torch.cat([resize_frames(frames[i:i + 1024], size) for i in range(0, len(frames), 1024)])
-        return FrameTargets(small, self.model.encoder.mean, self.model.encoder.std, self.cfg.recon_foreground)
+        return FrameTargets(small, self.model.encoder.mean, self.model.encoder.std, self.cfg.recon_foreground,
+                            self.model.config.recon_orient)
 
     def _prepare_resume(self) -> None:
         """Rank 0 finishes or drops an interrupted save (and trims the log to it) before any rank reads the pair."""
@@ -235,7 +237,8 @@ class Trainer:
         if self.start.source == "init":
             return self._fine_tune_from(self.start.path, pretrained)
         model_cfg, notes = fit_config_to_data(model_cfg, self.ds, self.targets.names if self.targets else None,
-                                              self.recon_size, self.cfg.recon_patches, self.inverse_hidden)
+                                              self.recon_size, self.cfg.recon_patches, self.inverse_hidden,
+                                              self.cfg.recon_orient)
         self.notes += [f"config: {line}" for line in notes]
         model = CapeModel(model_cfg, pretrained=pretrained)
         mean, std = action_stats(self.ds, self.split.train)
@@ -262,7 +265,8 @@ class Trainer:
 
     def _add_heads(self, model: CapeModel, names: tuple[str, ...] | None) -> CapeModel:
         """The --init model with the heads this run's objective trains and it lacks (a state head, a decoder)."""
-        changes, _ = head_changes(model.config, names, self.recon_size, self.cfg.recon_patches, self.inverse_hidden)
+        changes, _ = head_changes(model.config, names, self.recon_size, self.cfg.recon_patches, self.inverse_hidden,
+                                  self.cfg.recon_orient)
         if not changes:
             return model
         self.notes.append(f"config: --init gains {', '.join(changes)} (new heads, every other weight kept)")

@@ -84,7 +84,7 @@ def test_patch_decoder_tiles_the_frame_and_trains(dot_data: Path, tmp_path: Path
     assert out.shape == (2, 3, 16, 16)
     diff = (out[1] - out[0]).abs().sum(0) > 0
     assert diff[4:8, 4:8].all() and diff.sum() == 16
-    with pytest.raises(ValueError, match="recon_patches needs a frame decoder"):
+    with pytest.raises(ValueError, match="recon_patches and recon_orient need a frame decoder"):
         TINY.replace(recon_patches=True)
     trainer = Trainer(TINY, dot_data, tmp_path, TrainConfig(
         steps=60, n_group=4, group_size=8, lr=3e-3, warmup=10, log_every=1, val_every=10_000, ckpt_every=10_000,
@@ -92,3 +92,40 @@ def test_patch_decoder_tiles_the_frame_and_trains(dot_data: Path, tmp_path: Path
     loss = np.array([r["recon_patch_loss"] for r in trainer.run(progress=False)])
     assert loss[-10:].mean() < 0.5 * loss[:10].mean()
     assert load_checkpoint(tmp_path / "model.safetensors").config.recon_patches
+
+
+def test_oriented_gradients_read_an_edges_direction_not_its_sign() -> None:
+    from cape.train.frame_targets import EDGE_SCALE, oriented_gradients
+    x = torch.zeros(4, 3, 8, 8)
+    x[0, :, :, 4:] = 1.0  # a vertical edge: dark to light along x
+    x[1, :, :, :4] = 1.0  # the same edge reversed
+    x[2, :, 4:, :] = 1.0  # a horizontal edge
+    out = oriented_gradients(x)
+    assert out.shape == (4, 3, 8, 8)
+    cos2, sin2, mag = out[:, :, 3:5, 3:5].flatten(2).mean(2).unbind(1)  # beside the edges
+    assert torch.allclose(out[0], out[1])  # an edge and its reverse agree
+    assert cos2[0] > 0.4 * EDGE_SCALE and cos2[2] < -0.4 * EDGE_SCALE and sin2[:3].abs().max() < 1e-4
+    assert torch.allclose(mag[:3], cos2[:3].abs()) and out[3].abs().max() < 1e-3  # a flat frame: nothing
+
+
+def test_orient_decoder_draws_six_channels_and_init_keeps_the_rest(dot_data: Path, tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="need a frame decoder"):
+        TINY.replace(recon_orient=True)
+    assert CapeModel(TINY.replace(recon_size=16, recon_orient=True)).reconstruct(
+        torch.zeros(2, TINY.d_model)).shape == (2, 6, 16, 16)
+    torch.manual_seed(0)
+    source = CapeModel(TINY.replace(recon_size=16))  # a 3-channel decoder, as pusht-pixels has
+    source.set_action_stats(torch.zeros(2), torch.full((2,), 2.0))
+    path = save_checkpoint(source, tmp_path / "src.safetensors")
+    cfg = TrainConfig(steps=60, n_group=4, group_size=8, lr=3e-3, warmup=10, log_every=1, val_every=10_000,
+                      ckpt_every=10_000, recon_weight=1.0, recon_size=16, recon_orient=True)
+    trainer = Trainer(TINY, dot_data, tmp_path / "run", cfg, pretrained=False, init=path)
+    assert any("gains recon_orient" in n for n in trainer.notes)
+    new, last = trainer.model.state_dict(), f"recon.up.{2 * TINY.replace(recon_size=16).recon_stages - 1}.weight"
+    assert new[last].shape[1] == 6 and source.state_dict()[last].shape[1] == 3
+    for name, value in source.state_dict().items():  # every weight but the decoder's last layer, bit for bit
+        if not name.startswith(last.rsplit(".", 1)[0]):
+            assert torch.equal(new[name], value), name
+    loss = np.array([r["recon_loss"] for r in trainer.run(progress=False)])
+    assert loss[-10:].mean() < 0.7 * loss[:10].mean()  # the edges' maps are slower to draw than the colours
+    assert load_checkpoint(tmp_path / "run" / "model.safetensors").config.recon_orient
