@@ -107,7 +107,8 @@ def _train(args: argparse.Namespace) -> int:
                       state_motion_weight=args.state_motion_weight,
                       recon_weight=args.recon_weight, recon_foreground=args.recon_foreground,
                       recon_patches=args.recon_patches, recon_orient=args.recon_orient,
-                      predict_weight=args.predict_weight, sigreg_weight=args.sigreg_weight, inverse_weight=args.inverse_weight,
+                      predict_weight=args.predict_weight, sigreg_weight=args.sigreg_weight,
+                      inverse_weight=args.inverse_weight,
                       **({} if args.recon_size is None else {"recon_size": args.recon_size}))
     trainer = Trainer(model_cfg, args.data, args.out, cfg, resume=args.resume, pretrained=not args.no_pretrained,
                       metadata={"init": args.init,
