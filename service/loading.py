@@ -1,5 +1,6 @@
-"""Loading a served model into an engine, in the worker thread: its dtype, its warm-up, and the timing of the
-short plans that tell admission what each of its cost spaces costs before the first request."""
+"""Loading a served model into an engine, in the worker thread: its dtype, its compiled predictor (CAPE_COMPILE),
+its warm-up, and the timing of the short plans that tell admission what each of its cost spaces costs before
+the first request."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import torch
 from cape_client.images import image_b64
 from cape_client.wire import PlanRequest
 
+from cape.compiled import compile_predictor
 from cape.model import CapeModel
 from cape.plan.costs import model_spaces, space_horizon
 from service.engine import Engine, warmup_jobs
@@ -33,8 +35,26 @@ def load_engine(name: str, settings: Settings, loader: Loader, bf16: bool) -> En
     with torch.inference_mode():
         for job in warmup_jobs(model, settings.space_for(model.config)):
             engine.run([job])
+        if settings.compile:
+            compile_default_plan(engine, settings)
     log.info("model ready", extra={"model": name, "checkpoint": str(settings.for_model(name).checkpoint)})
     return engine
+
+
+def compile_default_plan(engine: Engine, settings: Settings) -> None:
+    """Compile the predictor for one request's default plan in the latent space (the shapes every final-step
+    cost shares; cape/compiled.py) by running one iteration of it, so no request waits for inductor. Other
+    shapes (batches of several requests, other samples or horizons) stay eager."""
+    cfg, s = engine.model.config, settings
+    horizon = min(s.default_horizon, cfg.horizon, space_horizon(cfg, "latent"))
+    step = compile_predictor(engine.model)
+    step.allow(batch=1, samples=s.default_samples, horizon=horizon)
+    frame = image_b64(np.zeros((8, 8, 3), dtype=np.uint8))
+    request = PlanRequest(image=frame, goal=frame, seed=0, space="latent", horizon=horizon,
+                          samples=s.default_samples, iterations=1)
+    engine.run([PlanJob.build(request, cfg, s)])
+    engine.clear_cache()
+    log.info("predictor compiled", extra={"model": engine.name, "compile_s": step.seconds})
 
 
 def time_default_plans(engine: Engine, settings: Settings) -> Iterator[tuple[Hashable, float, float]]:

@@ -17,6 +17,7 @@ from cape_client.gif import save_gif
 from cape.atomic import write_json
 from cape.checkpoint import load_model
 from cape.cli.common import add_common_args
+from cape.compiled import compile_predictor
 from cape.envs import Env, get_env
 from cape.envs.base import EnvSpec, GoalEpisode
 from cape.eval.episodes import make_episodes, moving_episodes, step_budget
@@ -65,6 +66,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--iterations", type=int, default=d.iterations)
     p.add_argument("--init-std", type=float, default=d.init_std, help="CEM's sigma^0 (normalised units)")
     p.add_argument("--bf16", action="store_true", help="plan with the weights cast to bf16")
+    p.add_argument("--compile", action="store_true",
+                   help="the predictor through inductor for the plan's N x H shape (cape/compiled.py): faster "
+                        "latent / projected plans after a one-time compile; other shapes (a shrinking H) eager")
     p.add_argument("--no-warm-start", action="store_true")
     p.add_argument("--goal-steps", type=int, default=None,
                    help="goal this many model steps ahead (default: the env's; PushT 5, DINO-WM's 25 env steps; "
@@ -128,6 +132,8 @@ def run(args: argparse.Namespace) -> int:
     args.max_steps = args.max_steps or step_budget(args.goal_steps)
     args.space = args.space or model_default_space(model.config)
     opts = options_from(args)
+    if args.compile:
+        compile_predictor(model.eval()).allow(batch=1, samples=opts.samples, horizon=opts.horizon)
     episodes = (moving_episodes if args.moving_only else make_episodes)(env, args.seed, args.episodes,
                                                                          args.goal_steps)
     gif_frames: list[np.ndarray] = []

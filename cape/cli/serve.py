@@ -29,6 +29,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint", default=None, help="default: CAPE_CHECKPOINT or the bundled demo checkpoint")
     p.add_argument("--dtype", choices=DTYPE_REQUESTS, default=None,
                    help="default: CAPE_DTYPE or auto (bf16 on CUDA and on CPUs with native bf16 matmul, else fp32)")
+    p.add_argument("--compile", action="store_true", default=None,
+                   help="compile the predictor for each model's default plan at start (CAPE_COMPILE=1; "
+                        "docs/service.md): faster latent plans at H = 5, a slower first start")
     p.set_defaults(func=_serve)
 
 
@@ -36,7 +39,8 @@ def _serve(args: argparse.Namespace) -> int:
     from cape.checkpoint import check_checkpoint_path
     from service.app import serve  # lazy: fastapi and uvicorn are the `serve` extra
 
-    overrides = {k: v for k in ("host", "port", "checkpoint", "dtype") if (v := getattr(args, k)) is not None}
+    names = ("host", "port", "checkpoint", "dtype", "compile")
+    overrides = {k: v for k in names if (v := getattr(args, k)) is not None}
     settings = _settings(overrides)
     # Fail before binding the port: a server that can never become ready helps nobody.
     fix = ("pass --checkpoint PATH or set CAPE_CHECKPOINT; the bundled demo checkpoint ships with trained releases"

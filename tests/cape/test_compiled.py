@@ -1,0 +1,59 @@
+"""cape.compiled: the predictor through inductor for the shapes allowed, eager for every other call."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from cape import CapeConfig, CapeModel
+from cape.compiled import CACHE_ENV, cache_dir, compile_predictor
+from cape.plan.cem import CEMConfig, plan
+
+TINY = CapeConfig.preset("tiny")
+
+
+def _problem(model: CapeModel) -> tuple:
+    frames = torch.zeros(2, TINY.image_size, TINY.image_size, 3, dtype=torch.uint8)
+    frames[1] += 80
+    with torch.no_grad():
+        return model.context(frames[:1]), model.project(model.encode_state(model.context(frames[1:])))
+
+
+def test_allowed_shapes_compile_once_and_plan_as_eager(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(CACHE_ENV, str(tmp_path / "inductor"))  # cold: nothing from an earlier run
+    torch.manual_seed(0)
+    model = CapeModel(TINY).eval()
+    ctx, goal = _problem(model)
+    cfg, other = (CEMConfig(horizon=3, samples=n, elites=4, iterations=3, space="projected") for n in (16, 8))
+    with torch.inference_mode():
+        eager, eager_info = plan(model, ctx, goal, cfg, seeds=[0])
+        eager_other, _ = plan(model, ctx, goal, other, seeds=[0])
+        step = compile_predictor(model)
+        step.allow(batch=1, samples=16, horizon=3)
+        actions, info = plan(model, ctx, goal, cfg, seeds=[0])
+        first = dict(step.seconds)
+        plan(model, ctx, goal, cfg, seeds=[0])
+        unlisted, _ = plan(model, ctx, goal, other, seeds=[0])
+    assert set(first) == {"predict_final 1x16x3", "predict_final 1x1x3"} and step.seconds == first
+    assert torch.allclose(actions, eager, atol=1e-5) and torch.allclose(info.costs, eager_info.costs, atol=1e-5)
+    assert torch.equal(unlisted, eager_other)  # a shape not allowed runs the eager method itself
+    assert any((tmp_path / "inductor").iterdir())  # the graphs persist for the next start
+    z = model.predict_final(ctx, torch.zeros(1, 16, 3, 2, requires_grad=True))
+    assert z.requires_grad and step.seconds == first  # a gradient: eager
+
+
+def test_bad_use_is_refused_with_the_fix() -> None:
+    with pytest.raises(ValueError, match=r"model\.eval"):
+        compile_predictor(CapeModel(TINY))
+    with pytest.raises(ValueError, match="samples=0"):
+        compile_predictor(CapeModel(TINY).eval()).allow(batch=1, samples=0, horizon=3)
+
+
+def test_cache_dir_outlives_a_reboot_unless_set(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.delenv(CACHE_ENV, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert cache_dir() == tmp_path / "cape" / "inductor"
+    monkeypatch.setenv(CACHE_ENV, "/somewhere")
+    assert cache_dir() == Path("/somewhere")

@@ -1,0 +1,41 @@
+"""CAPE_COMPILE: the worker compiles each model's default plan before it is ready; those plans match eager's."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cape.compiled import CACHE_ENV
+from service.settings import Settings
+from tests.service.conftest import server_settings
+from tests.support.live import LiveServer
+
+
+def test_compile_is_off_unless_asked(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("CAPE_COMPILE", raising=False)
+    assert Settings().compile is False
+    monkeypatch.setenv("CAPE_COMPILE", "1")
+    assert Settings().compile is True
+
+
+def test_a_compiled_server_plans_as_the_eager_one(tiny_checkpoint, server, b64, caplog, tmp_path: Path,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(CACHE_ENV, str(tmp_path / "inductor"))
+    caplog.set_level(logging.INFO, logger="cape.service")
+    live = LiveServer(server_settings(tiny_checkpoint, compile=True, default_horizon=3))
+    try:
+        live.start(timeout=600)  # a cold compile: ~30 s on two idle cores, minutes on busy ones
+        _plans_as(live, server, b64, caplog)
+    finally:
+        live.stop()
+
+
+def _plans_as(live: LiveServer, server: LiveServer, b64: list[str], caplog: pytest.LogCaptureFixture) -> None:
+    compiled = [r for r in caplog.records if r.getMessage() == "predictor compiled"]
+    assert compiled and set(compiled[0].compile_s) == {"predict_final 1x32x3", "predict_final 1x1x3"}  # type: ignore[attr-defined]
+    req = {"image": b64[0], "goal": b64[3], "seed": 3, "horizon": 3}  # the default samples: the compiled shape
+    fast, eager = (s.client.post("/v1/plan", json=req).json() for s in (live, server))
+    assert np.allclose(fast["plan"], eager["plan"], atol=1e-3) and abs(fast["cost"] - eager["cost"]) < 1e-4
