@@ -81,10 +81,16 @@ class CompiledPredictor:
         if model.training:
             raise ValueError("compile_predictor: call model.eval() first; training runs eager")
         os.environ.setdefault(CACHE_ENV, str(cache_dir()))
+        self.model = model
         self.forwards = {name: _Shapes(getattr(model, name), torch.compile(getattr(model, name), dynamic=False))
                          for name in ("predict_final",)}
         for name, forward in self.forwards.items():
             setattr(model, name, forward)  # an instance attribute: the class's method is what it calls eagerly
+
+    def remove(self) -> None:
+        """Back to the eager methods (a compile that failed: no C++ compiler, an inductor error)."""
+        for name in self.forwards:
+            self.model.__dict__.pop(name, None)
 
     def allow(self, batch: int, samples: int, horizon: int) -> None:
         """Compile (on first use) the shapes of a plan of `batch` problems, `samples` candidates, `horizon` steps:

@@ -52,8 +52,15 @@ def compile_default_plan(engine: Engine, settings: Settings) -> None:
     frame = image_b64(np.zeros((8, 8, 3), dtype=np.uint8))
     request = PlanRequest(image=frame, goal=frame, seed=0, space="latent", horizon=horizon,
                           samples=s.default_samples, iterations=1)
-    engine.run([PlanJob.build(request, cfg, s)])
-    engine.clear_cache()
+    try:
+        engine.run([PlanJob.build(request, cfg, s)])
+    except Exception:  # inductor needs a C++ compiler and can fail inside: serve eagerly rather than not at all
+        step.remove()
+        log.warning("compiling the predictor failed; planning eagerly (inductor needs a C++ compiler, e.g. g++: "
+                    "install one or unset CAPE_COMPILE)", exc_info=True, extra={"model": engine.name})
+        return
+    finally:
+        engine.clear_cache()
     log.info("predictor compiled", extra={"model": engine.name, "compile_s": step.seconds})
 
 

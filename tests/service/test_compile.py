@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cape import compiled as compiled_module
 from cape.compiled import CACHE_ENV
 from service.settings import Settings
 from tests.service.conftest import server_settings
@@ -39,3 +40,19 @@ def _plans_as(live: LiveServer, server: LiveServer, b64: list[str], caplog: pyte
     req = {"image": b64[0], "goal": b64[3], "seed": 3, "horizon": 3}  # the default samples: the compiled shape
     fast, eager = (s.client.post("/v1/plan", json=req).json() for s in (live, server))
     assert np.allclose(fast["plan"], eager["plan"], atol=1e-3) and abs(fast["cost"] - eager["cost"]) < 1e-4
+
+
+def test_a_failed_compile_serves_eagerly_and_says_why(make_server, b64, caplog,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    def no_compiler(fn, **_):
+        def fail(*args, **kwargs):
+            raise RuntimeError("InvalidCxxCompiler: No working C++ compiler found")
+        return fail
+
+    monkeypatch.setattr(compiled_module.torch, "compile", no_compiler)
+    caplog.set_level(logging.INFO, logger="cape.service")
+    live = make_server(compile=True, default_horizon=3)
+    assert any("planning eagerly" in r.getMessage() and "g++" in r.getMessage() for r in caplog.records)
+    assert "predict_final" not in vars(live.worker.engine.model)  # the class's own method again
+    r = live.client.post("/v1/plan", json={"image": b64[0], "goal": b64[3], "seed": 3, "horizon": 3})
+    assert r.status_code == 200, r.text
