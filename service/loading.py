@@ -50,7 +50,7 @@ def compile_default_plan(engine: Engine, settings: Settings) -> None:
     step = compile_predictor(engine.model)
     step.allow(batch=1, samples=s.default_samples, horizon=horizon)
     frame = image_b64(np.zeros((8, 8, 3), dtype=np.uint8))
-    request = PlanRequest(image=frame, goal=frame, seed=0, space="latent", horizon=horizon,
+    request = PlanRequest(image=frame, goal=frame, seed=0, planner="cem", space="latent", horizon=horizon,
                           samples=s.default_samples, iterations=1)
     try:
         engine.run([PlanJob.build(request, cfg, s)])

@@ -12,7 +12,7 @@ from cape import compiled as compiled_module
 from cape.compiled import CACHE_ENV
 from service.settings import Settings
 from tests.service.conftest import server_settings
-from tests.support.live import LiveServer
+from tests.support.live import LiveServer, tiny_checkpoint_at
 
 
 def test_compile_is_off_unless_asked(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -42,16 +42,28 @@ def _plans_as(live: LiveServer, server: LiveServer, b64: list[str], caplog: pyte
     assert np.allclose(fast["plan"], eager["plan"], atol=1e-3) and abs(fast["cost"] - eager["cost"]) < 1e-4
 
 
-def test_a_failed_compile_serves_eagerly_and_says_why(make_server, b64, caplog,
+def test_a_failed_compile_serves_eagerly_and_says_why(b64, caplog, tmp_path: Path,
                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """Also: the warm-up compiles CEM's shapes where the model's default planner is the inverse head."""
     def no_compiler(fn, **_):
-        def fail(*args, **kwargs):
+        def fail(ctx, actions):
+            if actions.shape[1] == 1:  # the final mean, which the inverse planner's cost also runs: eager
+                return fn(ctx, actions)
             raise RuntimeError("InvalidCxxCompiler: No working C++ compiler found")
         return fail
 
     monkeypatch.setattr(compiled_module.torch, "compile", no_compiler)
     caplog.set_level(logging.INFO, logger="cape.service")
-    live = make_server(compile=True, default_horizon=3)
+    ckpt = tiny_checkpoint_at(tmp_path / "inverse.safetensors", inverse_hidden=16)
+    live = LiveServer(server_settings(ckpt, compile=True, default_horizon=3)).start()
+    try:
+        _serves_eagerly(live, b64, caplog)
+    finally:
+        live.stop()
+
+
+def _serves_eagerly(live: LiveServer, b64: list[str], caplog: pytest.LogCaptureFixture) -> None:
+    assert live.client.get("/v1/info").json()["default_planner"] == "inverse"
     assert any("planning eagerly" in r.getMessage() and "g++" in r.getMessage() for r in caplog.records)
     assert "predict_final" not in vars(live.worker.engine.model)  # the class's own method again
     r = live.client.post("/v1/plan", json={"image": b64[0], "goal": b64[3], "seed": 3, "horizon": 3})
