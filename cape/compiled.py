@@ -54,7 +54,7 @@ class _Shapes:
 
     def __call__(self, ctx: Context, actions: torch.Tensor) -> torch.Tensor:
         key = _key(ctx, actions)
-        if key not in self.allowed or torch.is_grad_enabled():
+        if key not in self.allowed or ctx.kv is None or torch.is_grad_enabled():  # no K/V: the naive path
             return self.eager(ctx, actions)
         if key in self.seconds:
             return self.compiled(ctx, actions)
@@ -99,6 +99,11 @@ class CompiledPredictor:
             raise ValueError(f"allow(batch={batch}, samples={samples}, horizon={horizon}): each must be >= 1")
         for forward in self.forwards.values():
             forward.allowed |= {(batch, samples, horizon), (batch, 1, horizon)}
+
+    def plan_seconds(self, batch: int, samples: int, horizon: int) -> float:
+        """What the first calls of one plan's shapes (`allow`'s) took, compiling them; 0 before any."""
+        shapes = {(batch, samples, horizon), (batch, 1, horizon)}
+        return sum(s for f in self.forwards.values() for key, s in f.seconds.items() if key in shapes)
 
     @property
     def seconds(self) -> dict[str, float]:

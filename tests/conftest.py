@@ -17,3 +17,17 @@ import cape_sims.metaworld  # noqa: F401
 _ROOT = str(Path(__file__).resolve().parents[1])
 if _ROOT not in sys.path:
     sys.path.insert(0, _ROOT)
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture
+def inductor_cache(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """One inductor cache for this test session (cape.compiled): never the user's, and a graph compiled by one
+    test (the tiny preset at 1 x 16 x 3) loads in the next in seconds instead of compiling again."""
+    from cape.compiled import CACHE_ENV
+
+    path = tmp_path_factory.getbasetemp() / "inductor"
+    monkeypatch.setenv(CACHE_ENV, str(path))
+    return path

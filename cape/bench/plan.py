@@ -45,6 +45,7 @@ from cape.bench.predict import (
     random_context,
     setup,
 )
+from cape.compiled import CompiledPredictor, compile_predictor
 from cape.config import PRESETS
 from cape.dtype import TORCH_DTYPES, CpuInfoError, read_cpu_info
 from cape.model import CapeModel, Context
@@ -81,6 +82,7 @@ class PlanBench(BenchOptions):
     space: str = "projected"  # the paper's cost space; latent skips the projection head
     quick: bool = False  # see `measured`
     neighbours: int = 0  # busy-spinning processes beside the benchmark, as a noisy neighbour
+    compile: bool = False  # the cached plans through cape.compiled (CAPE_COMPILE); naive ones stay eager
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -234,15 +236,19 @@ def _conditions(opts: PlanBench) -> dict[str, int | str]:
 # --- tables ----------------------------------------------------------------------------------------------
 
 
-def plan_row(opts: PlanBench, model: CapeModel, horizon: int, dtype: str) -> dict[str, Any]:
-    """One cell: cached vs naive ms per plan, FLOPs, achieved vs matmul GFLOP/s."""
+def plan_row(opts: PlanBench, model: CapeModel, horizon: int, dtype: str,
+             compiled: CompiledPredictor | None = None) -> dict[str, Any]:
+    """One cell: cached vs naive ms per plan, FLOPs, achieved vs matmul GFLOP/s; with `compiled`, the cached
+    plans run the compiled predictor (its compile in the untimed warm-up plan, recorded as compile_s)."""
     ctx, goal = problems(model, 1, opts.seed, opts.space)
     cfg = cem_config(opts, horizon)
+    flops = opts.iterations * iteration_flops(model, ctx, goal, cfg)  # before compiling: counted eagerly
+    if compiled is not None:
+        compiled.allow(batch=1, samples=opts.samples, horizon=horizon)
     cached = time_plan(model, ctx, goal, cfg, opts.repeats)
     naive_cfg = cem_config(opts, horizon, opts.naive_iterations)
     scale = opts.iterations / opts.naive_iterations
     naive = scale * time_plan(model, ctx.uncached(), goal, naive_cfg, opts.naive_repeats, warmup=opts.naive_warmup)
-    flops = opts.iterations * iteration_flops(model, ctx, goal, cfg)
     rate = matmul_gflops(model, opts.samples * horizon, opts.repeats)
     square = square_matmul_gflops(model.dtype, model.action_mean.device, opts.repeats)
     achieved = flops / (cached * 1e6)
@@ -250,7 +256,8 @@ def plan_row(opts: PlanBench, model: CapeModel, horizon: int, dtype: str) -> dic
             "naive_ms": naive, "naive_over_cached": naive / cached, "gflop_per_plan": flops / 1e9,
             "gflops_achieved": achieved, "gflops_matmul": rate, "x_floor": rate / achieved,
             "gflops_square": square, "x_square_floor": square / achieved,
-            "x_paper_gpu": paper_ratio(opts, model.config.name, horizon, cached), **_conditions(opts)}
+            "x_paper_gpu": paper_ratio(opts, model.config.name, horizon, cached), **_conditions(opts),
+            **({} if compiled is None else {"compile_s": compiled.plan_seconds(1, opts.samples, horizon)})}
 
 
 def paper_ratio(opts: PlanBench, preset: str, horizon: int, ms: float) -> float | None:
@@ -319,7 +326,9 @@ def _measure(opts: PlanBench) -> tuple[list[dict[str, Any]], list[dict[str, Any]
     for preset in opts.preset:
         for dtype in opts.dtypes:
             model = bench_model(preset, opts.device).cast(TORCH_DTYPES[dtype])
-            plan_rows += [plan_row(opts, model, h, dtype) for h in opts.horizons if h <= model.config.horizon]
+            compiled = compile_predictor(model.eval()) if opts.compile else None
+            plan_rows += [plan_row(opts, model, h, dtype, compiled) for h in opts.horizons
+                          if h <= model.config.horizon]
             if preset == opts.lockstep_preset:
                 lock_rows += [lockstep_row(opts, model, h, dtype) for h in opts.lockstep_horizons
                               if h <= model.config.horizon]

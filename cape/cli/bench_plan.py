@@ -32,5 +32,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quick", action="store_true", help="5 cached repeats, 1 naive run, H = 1 and 5 only")
     p.add_argument("--neighbours", type=non_negative, default=D.neighbours, metavar="K",
                    help="K busy-spinning processes beside the benchmark, as a noisy neighbour (default 0)")
+    p.add_argument("--compile", action="store_true",
+                   help="cached plans with the predictor compiled by inductor (CAPE_COMPILE; cape/compiled.py): "
+                        "each cell's compile is untimed and recorded as compile_s")
     add_common(p)
     p.set_defaults(func=command(PlanBench, run))

@@ -21,8 +21,7 @@ def _problem(model: CapeModel) -> tuple:
         return model.context(frames[:1]), model.project(model.encode_state(model.context(frames[1:])))
 
 
-def test_allowed_shapes_compile_once_and_plan_as_eager(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv(CACHE_ENV, str(tmp_path / "inductor"))  # cold: nothing from an earlier run
+def test_allowed_shapes_compile_once_and_plan_as_eager(inductor_cache: Path) -> None:
     torch.manual_seed(0)
     model = CapeModel(TINY).eval()
     ctx, goal = _problem(model)
@@ -39,7 +38,7 @@ def test_allowed_shapes_compile_once_and_plan_as_eager(tmp_path: Path, monkeypat
     assert set(first) == {"predict_final 1x16x3", "predict_final 1x1x3"} and step.seconds == first
     assert torch.allclose(actions, eager, atol=1e-5) and torch.allclose(info.costs, eager_info.costs, atol=1e-5)
     assert torch.equal(unlisted, eager_other)  # a shape not allowed runs the eager method itself
-    assert any((tmp_path / "inductor").iterdir())  # the graphs persist for the next start
+    assert any(inductor_cache.iterdir())  # the graphs persist for the next start
     z = model.predict_final(ctx, torch.zeros(1, 16, 3, 2, requires_grad=True))
     assert z.requires_grad and step.seconds == first  # a gradient: eager
 

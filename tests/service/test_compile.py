@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from cape import compiled as compiled_module
-from cape.compiled import CACHE_ENV
 from service.settings import Settings
 from tests.service.conftest import server_settings
 from tests.support.live import LiveServer, tiny_checkpoint_at
@@ -22,11 +21,9 @@ def test_compile_is_off_unless_asked(monkeypatch: pytest.MonkeyPatch) -> None:
     assert Settings().compile is True
 
 
-def test_a_compiled_server_plans_as_the_eager_one(tiny_checkpoint, server, b64, caplog, tmp_path: Path,
-                                                  monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv(CACHE_ENV, str(tmp_path / "inductor"))
+def test_a_compiled_server_plans_as_the_eager_one(tiny_checkpoint, server, b64, caplog, inductor_cache) -> None:
     caplog.set_level(logging.INFO, logger="cape.service")
-    live = LiveServer(server_settings(tiny_checkpoint, compile=True, default_horizon=3))
+    live = LiveServer(server_settings(tiny_checkpoint, compile=True, default_horizon=3, default_samples=16))
     try:
         live.start(timeout=600)  # a cold compile: ~30 s on two idle cores, minutes on busy ones
         _plans_as(live, server, b64, caplog)
@@ -36,8 +33,8 @@ def test_a_compiled_server_plans_as_the_eager_one(tiny_checkpoint, server, b64, 
 
 def _plans_as(live: LiveServer, server: LiveServer, b64: list[str], caplog: pytest.LogCaptureFixture) -> None:
     compiled = [r for r in caplog.records if r.getMessage() == "predictor compiled"]
-    assert compiled and set(compiled[0].compile_s) == {"predict_final 1x32x3", "predict_final 1x1x3"}  # type: ignore[attr-defined]
-    req = {"image": b64[0], "goal": b64[3], "seed": 3, "horizon": 3}  # the default samples: the compiled shape
+    assert compiled and set(compiled[0].compile_s) == {"predict_final 1x16x3", "predict_final 1x1x3"}  # type: ignore[attr-defined]
+    req = {"image": b64[0], "goal": b64[3], "seed": 3, "horizon": 3, "samples": 16}  # the compiled shape
     fast, eager = (s.client.post("/v1/plan", json=req).json() for s in (live, server))
     assert np.allclose(fast["plan"], eager["plan"], atol=1e-3) and abs(fast["cost"] - eager["cost"]) < 1e-4
 

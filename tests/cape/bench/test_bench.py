@@ -50,6 +50,17 @@ def test_bench_plan(tmp_path: Path, capsys) -> None:
     assert data["paper_rtx4090_ms"]["ms_by_horizon"] == {"1": 335.0, "3": 340.0, "5": 356.0}
 
 
+def test_bench_plan_compiled_records_the_compile(tmp_path: Path, capsys, inductor_cache: Path) -> None:
+    out = tmp_path / "c.json"
+    argv = ["bench", "plan", "--preset", "tiny", "--horizons", "3", "--dtypes", "fp32", "--samples", "16",
+            "--elites", "2", "--iterations", "2", "--repeats", "1", "--naive-repeats", "1", "--lockstep-preset",
+            "tiny", "--lockstep-batch", "2", "--lockstep-horizons", "3", "--compile", "--json", str(out)]
+    assert main(argv) == 0
+    row, = json.loads(out.read_text())["plan"]
+    assert row["compile_s"] > 0 and row["cached_ms"] > 0 and row["gflop_per_plan"] > 0  # FLOPs counted eagerly
+    assert json.loads(out.read_text())["options"]["compile"] is True
+
+
 def test_paper_ratio_only_for_the_papers_plan() -> None:
     opts = PlanBench(samples=300, iterations=15)
     assert bench_plan.paper_ratio(opts, "paper", 5, 178.0) == 0.5
