@@ -89,7 +89,7 @@ LAYERS = (
     {"data", "contract", "state"},
     {"dynamics"},
     {"model"},
-    {"checkpoint", "cape"},  # "cape": the package's own __init__ (the bundled models, the public names)
+    {"checkpoint", "cape", "compiled"},  # "cape": the package's own __init__ (the bundled models, the public names)
     {"plan"},
     {"envs"},
     {"eval"},

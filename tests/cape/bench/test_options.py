@@ -68,8 +68,8 @@ def test_quick_makes_new_options_and_leaves_the_callers() -> None:
 
 
 def test_the_plan_json_records_the_same_options_as_before() -> None:
-    """The keys `cape bench plan --json` wrote when its options were an argparse Namespace."""
+    """The keys `cape bench plan --json` wrote when its options were an argparse Namespace (and `compile`, since)."""
     assert list(PlanBench().recorded()) == [
         "preset", "horizons", "dtypes", "samples", "elites", "iterations", "repeats", "naive_repeats",
         "naive_iterations", "lockstep_preset", "lockstep_batch", "lockstep_horizons", "space", "quick",
-        "neighbours", "device", "threads", "seed", "naive_warmup"]
+        "neighbours", "compile", "device", "threads", "seed", "naive_warmup"]
