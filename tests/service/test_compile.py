@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from cape import compiled as compiled_module
+from cape.cli import build_parser
 from service.settings import Settings
 from tests.service.conftest import server_settings
 from tests.support.live import LiveServer, tiny_checkpoint_at
@@ -19,6 +20,8 @@ def test_compile_is_off_unless_asked(monkeypatch: pytest.MonkeyPatch) -> None:
     assert Settings().compile is False
     monkeypatch.setenv("CAPE_COMPILE", "1")
     assert Settings().compile is True
+    assert build_parser().parse_args(["serve", "--compile"]).compile is True
+    assert build_parser().parse_args(["serve"]).compile is None  # CAPE_COMPILE decides
 
 
 def test_a_compiled_server_plans_as_the_eager_one(tiny_checkpoint, server, b64, caplog, inductor_cache) -> None:
