@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
+import torch._dynamo.config
+import torch._inductor.config
 
 from cape.model import CapeModel, Context
 
@@ -49,8 +51,8 @@ class _Shapes:
 
     eager: Step
     compiled: Step
-    allowed: set[tuple[int, int, int]] = field(default_factory=set)
-    seconds: dict[tuple[int, int, int], float] = field(default_factory=dict)  # the first (compiling) call's
+    allowed: set[tuple[int, ...]] = field(default_factory=set)
+    seconds: dict[tuple[int, ...], float] = field(default_factory=dict)  # the first (compiling) call's
 
     def __call__(self, ctx: Context, actions: torch.Tensor) -> torch.Tensor:
         key = _key(ctx, actions)
@@ -64,9 +66,19 @@ class _Shapes:
         return out
 
 
-def _key(ctx: Context, actions: torch.Tensor) -> tuple[int, int, int]:
-    """(B, N, H) of `actions`: (B, H, A) counts as N = 1."""
-    return (ctx.batch, 1, actions.shape[1]) if actions.dim() == 3 else tuple(actions.shape[:3])  # type: ignore[return-value]
+_GRAPHS = [0]  # the shapes allowed in this process: every model's `predict_final` is one code object to dynamo
+
+
+def _make_room(graphs: int) -> None:
+    """Raise dynamo's per-code-object graph limit (8) past every allowed shape: above it dynamo would run the
+    method eagerly without a word, and a bench over presets, dtypes and horizons allows more."""
+    _GRAPHS[0] += graphs
+    torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, _GRAPHS[0] + 8)
+
+
+def _key(ctx: Context, actions: torch.Tensor) -> tuple[int, ...] | None:
+    """(B, N, H) of candidates (B, N, H, A), as CEM passes them; None for (B, H, A), another graph: eager."""
+    return tuple(actions.shape[:3]) if actions.dim() == 4 else None
 
 
 class CompiledPredictor:
@@ -80,7 +92,11 @@ class CompiledPredictor:
     def __init__(self, model: CapeModel) -> None:
         if model.training:
             raise ValueError("compile_predictor: call model.eval() first; training runs eager")
-        os.environ.setdefault(CACHE_ENV, str(cache_dir()))
+        if "predict_final" in vars(model):
+            raise ValueError("compile_predictor: this model's predictor is compiled already (use its allow())")
+        os.environ.setdefault(CACHE_ENV, str(cache_dir()))  # before inductor's first use, which fixes its own
+        # the kernels follow torch.set_num_threads (CAPE_THREADS=auto changes it) instead of the count at compile
+        torch._inductor.config.cpp.dynamic_threads = True
         self.model = model
         self.forwards = {name: _Shapes(getattr(model, name), torch.compile(getattr(model, name), dynamic=False))
                          for name in ("predict_final",)}
@@ -98,7 +114,20 @@ class CompiledPredictor:
         if min(batch, samples, horizon) < 1:
             raise ValueError(f"allow(batch={batch}, samples={samples}, horizon={horizon}): each must be >= 1")
         for forward in self.forwards.values():
-            forward.allowed |= {(batch, samples, horizon), (batch, 1, horizon)}
+            new = {(batch, samples, horizon), (batch, 1, horizon)} - forward.allowed
+            forward.allowed |= new
+            _make_room(len(new))
+
+    def warm(self, ctx: Context) -> float:
+        """Compile now, on zero actions, every allowed shape of `ctx`'s batch size, so that no timed plan pays for
+        it; returns the seconds it took."""
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            for forward in self.forwards.values():
+                for b, n, h in sorted(forward.allowed):
+                    if b == ctx.batch:
+                        forward(ctx, torch.zeros(b, n, h, self.model.config.action_dim, device=ctx.tokens.device))
+        return time.perf_counter() - t0
 
     def plan_seconds(self, batch: int, samples: int, horizon: int) -> float:
         """What the first calls of one plan's shapes (`allow`'s) took, compiling them; 0 before any."""

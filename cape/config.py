@@ -17,6 +17,11 @@ from typing import Any, Literal
 EncoderKind = Literal["dinov2", "conv"]
 
 
+# What the frame decoder draws: the colour frame, then with `recon_orient` its oriented-gradient map (cos 2θ,
+# sin 2θ and the magnitude; cape.train.frame_targets.oriented_gradients).
+COLOUR_CHANNELS = 3
+ORIENT_CHANNELS = 3
+
 @dataclass(frozen=True)
 class CapeConfig:
     """Every size and switch of a CAPE model (paper Section 3.2, Appendix A)."""
@@ -128,7 +133,7 @@ class CapeConfig:
     @property
     def recon_channels(self) -> int:
         """Channels the frame decoder draws: the colour frame, then its oriented-gradient map with `recon_orient`."""
-        return 6 if self.recon_orient else 3
+        return COLOUR_CHANNELS + (ORIENT_CHANNELS if self.recon_orient else 0)
 
     @property
     def recon_stages(self) -> int:

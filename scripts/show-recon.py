@@ -16,6 +16,7 @@ import torch
 from PIL import Image
 
 from cape.checkpoint import load_checkpoint
+from cape.config import COLOUR_CHANNELS
 from cape.envs import get_env
 from cape.eval.episodes import moving_episodes
 from cape.eval.sources import data_image_size
@@ -37,7 +38,7 @@ def rows(path: str, env_name: str, seed: int, episodes: int) -> np.ndarray:
         ahead = model.reconstruct(model.predict(model.context(torch.from_numpy(np.stack(starts))), actions)[:, -1])
     size = own.shape[-1]
     mean, std = (torch.tensor(v).view(1, 3, 1, 1) for v in (model.encoder.mean, model.encoder.std))
-    drawn = [((x[:, :3] * std + mean).clamp(0, 1) * 255).round().byte().permute(0, 2, 3, 1).numpy()
+    drawn = [((x[:, :COLOUR_CHANNELS] * std + mean).clamp(0, 1) * 255).round().byte().permute(0, 2, 3, 1).numpy()
              for x in (own, ahead)]  # the colour channels (a `recon_orient` decoder draws 3 more)
     shown = np.stack([np.asarray(Image.fromarray(g).resize((size, size), Image.BILINEAR)) for g in goals.numpy()])
     return np.concatenate([np.concatenate(list(r), axis=1) for r in (shown, *drawn)], axis=0)

@@ -47,17 +47,19 @@ def compile_default_plan(engine: Engine, settings: Settings) -> None:
     shapes (batches of several requests, other samples or horizons) stay eager."""
     cfg, s = engine.model.config, settings
     horizon = min(s.default_horizon, cfg.horizon, space_horizon(cfg, "latent"))
-    step = compile_predictor(engine.model)
-    step.allow(batch=1, samples=s.default_samples, horizon=horizon)
+    samples = min(s.default_samples, s.max_samples)  # as time_default_plans: what a request naming none gets
     frame = image_b64(np.zeros((8, 8, 3), dtype=np.uint8))
-    request = PlanRequest(image=frame, goal=frame, seed=0, planner="cem", space="latent", horizon=horizon,
-                          samples=s.default_samples, iterations=1)
+    job = PlanJob.build(PlanRequest(image=frame, goal=frame, seed=0, planner="cem", space="latent",
+                                    horizon=horizon, samples=samples, iterations=1), cfg, s)
+    step = compile_predictor(engine.model)
     try:
-        engine.run([PlanJob.build(request, cfg, s)])
-    except Exception:  # inductor needs a C++ compiler and can fail inside: serve eagerly rather than not at all
+        step.allow(batch=1, samples=samples, horizon=horizon)
+        engine.run([job])
+    except Exception as exc:  # inductor needs a C++ compiler and can fail inside: serve eagerly, not at all
         step.remove()
-        log.warning("compiling the predictor failed; planning eagerly (inductor needs a C++ compiler, e.g. g++: "
-                    "install one or unset CAPE_COMPILE)", exc_info=True, extra={"model": engine.name})
+        log.warning(f"compiling the predictor failed ({type(exc).__name__}: {exc}); planning eagerly (inductor "
+                    "needs a C++ compiler, e.g. g++: install one, or unset CAPE_COMPILE)", exc_info=True,
+                    extra={"model": engine.name})
         return
     finally:
         engine.clear_cache()

@@ -52,8 +52,8 @@ class Settings(BaseSettings):
     threads: ThreadSetting | None = DEFAULT_THREADS
     # The predictor's forward through inductor for each model's default plan shapes (cape/compiled.py): latent and
     # projected plans 1.4-1.6x faster at H = 5 once compiled; the first start compiles for 20-45 s a model on two
-    # cores, later ones load its graphs in ~6 s (~/.cache/cape/inductor). Off: the bundled models' default
-    # spaces (dynamics, inverse) do not run the predictor, and a fresh container would pay the compile.
+    # cores, later ones load its graphs in ~6 s (~/.cache/cape/inductor). Off: the bundled models' default plans
+    # (the dynamics space, the inverse planner) do not run the predictor, and a fresh container pays the compile.
     compile: bool = False
     # Loopback by default: exposing the server is a deliberate choice (--host 0.0.0.0).
     host: str = "127.0.0.1"

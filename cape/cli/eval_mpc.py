@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from cape_client.gif import save_gif
 
 from cape.atomic import write_json
@@ -34,6 +35,7 @@ from cape.eval.mpc import (
 from cape.eval.policies import PLANNERS, LocalPolicy, MPCOptions, OracleMPC, make_policy, spec_bounds
 from cape.eval.ranking import rank_costs
 from cape.eval.sources import env_for
+from cape.model import CapeModel
 from cape.plan.cem import COST_MODES, COST_SPACES, model_default_space, model_spaces
 from cape.plan.inverse import model_default_planner
 
@@ -124,6 +126,16 @@ def oracle(env: Env, episodes: list[GoalEpisode], opts: MPCOptions, args: argpar
     return evaluate(env, episodes[: args.oracle_episodes], policy, "oracle", args.max_steps)
 
 
+def compile_untimed(model: CapeModel, opts: MPCOptions) -> None:
+    """The predictor compiled for the plan's N x H shape now, on a black frame, so no episode's plan time has it."""
+    step = compile_predictor(model.eval())
+    step.allow(batch=1, samples=opts.samples, horizon=opts.horizon)
+    size = model.config.image_size
+    with torch.no_grad():
+        seconds = step.warm(model.context(torch.zeros(1, size, size, 3, dtype=torch.uint8)))
+    print(f"compiled the predictor for N = {opts.samples}, H = {opts.horizon} in {seconds:.1f} s (untimed)")
+
+
 def run(args: argparse.Namespace) -> int:
     model = load_model(args.checkpoint, args.threads, args.bf16)
     env = env_for(model, args.env, args.image_size)
@@ -133,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
     args.space = args.space or model_default_space(model.config)
     opts = options_from(args)
     if args.compile:
-        compile_predictor(model.eval()).allow(batch=1, samples=opts.samples, horizon=opts.horizon)
+        compile_untimed(model, opts)
     episodes = (moving_episodes if args.moving_only else make_episodes)(env, args.seed, args.episodes,
                                                                          args.goal_steps)
     gif_frames: list[np.ndarray] = []

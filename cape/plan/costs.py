@@ -25,7 +25,7 @@ from typing import Protocol
 
 import torch
 
-from cape.config import CapeConfig
+from cape.config import COLOUR_CHANNELS, CapeConfig
 from cape.dynamics import MAX_ROLLOUT
 from cape.errors import CapeInputError
 from cape.model import CapeModel, Context
@@ -128,9 +128,10 @@ register_space("dynamics", CostMetric(lambda m, z: m.read_pose(z), lambda m, s, 
                                       predict=lambda m, ctx, cand: m.predict_pose(ctx, cand),
                                       max_horizon=lambda c: MAX_ROLLOUT))
 
-register_space("pixels", CostMetric(lambda m, z: m.reconstruct(z).flatten(-3),
+# the colour channels alone: a decoder that also draws the oriented-gradient map (`recon_orient`) plans the same way
+register_space("pixels", CostMetric(lambda m, z: m.reconstruct(z)[..., :COLOUR_CHANNELS, :, :].flatten(-3),
                                     lambda m, x, g: ((x - g) ** 2).mean(-1),
-                                    lambda c: (3 * c.recon_size ** 2, "3 x recon_size^2 pixels"),
+                                    lambda c: (COLOUR_CHANNELS * c.recon_size ** 2, "3 x recon_size^2 pixels"),
                                     available=lambda c: bool(c.recon_size)))
 
 

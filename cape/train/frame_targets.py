@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from cape.config import COLOUR_CHANNELS
 from cape.loss import recon_loss
 
 # Sobel kernels for d/dx and d/dy, scaled so a step of 1 across one pixel reads about 1
@@ -89,5 +90,5 @@ class FrameBatch:
 
     def patch_loss(self, draw: torch.nn.Module, tokens: torch.Tensor) -> tuple[torch.Tensor, dict]:
         """tokens: (2B, T, d) the contexts' tokens -> the patch decoder's loss and its log (colour only)."""
-        loss = recon_loss(draw(tokens), self.seen[0][:, :3], None, self.seen[1])
+        loss = recon_loss(draw(tokens), self.seen[0][:, :COLOUR_CHANNELS], None, self.seen[1])
         return loss, {"recon_patch_loss": loss.item()}

@@ -269,7 +269,8 @@ class Trainer:
                                   self.cfg.recon_orient)
         if not changes:
             return model
-        self.notes.append(f"config: --init gains {', '.join(changes)} (new heads, every other weight kept)")
+        fresh = "; the frame decoder's last layer starts fresh (6 channels)" if "recon_orient" in changes else ""
+        self.notes.append(f"config: --init gains {', '.join(changes)} (new heads, every other weight kept{fresh})")
         model = with_heads(model, model.config.replace(**changes))
         if "state_features" in changes:
             model.set_state_stats(torch.from_numpy(self.targets.mean), torch.from_numpy(self.targets.std))

@@ -39,15 +39,41 @@ def test_allowed_shapes_compile_once_and_plan_as_eager(inductor_cache: Path) -> 
     assert torch.allclose(actions, eager, atol=1e-5) and torch.allclose(info.costs, eager_info.costs, atol=1e-5)
     assert torch.equal(unlisted, eager_other)  # a shape not allowed runs the eager method itself
     assert any(inductor_cache.iterdir())  # the graphs persist for the next start
-    z = model.predict_final(ctx, torch.zeros(1, 16, 3, 2, requires_grad=True))
-    assert z.requires_grad and step.seconds == first  # a gradient: eager
 
 
-def test_bad_use_is_refused_with_the_fix() -> None:
+def test_what_is_not_allowed_never_reaches_the_compiled_graph() -> None:
+    model = CapeModel(TINY).eval()
+    ctx, _ = _problem(model)
+    step = compile_predictor(model)
+    step.allow(batch=1, samples=16, horizon=3)
+    assert torch._dynamo.config.recompile_limit >= 10  # room for every allowed shape beside dynamo's own 8
+
+    def never(*args: object) -> torch.Tensor:
+        raise AssertionError("the compiled graph ran")
+
+    step.forwards["predict_final"].compiled = never
+    step.forwards["predict_final"].seconds[(1, 16, 3)] = 1.0  # as if compiled: the next call would use it
+    grad = torch.zeros(1, 16, 3, TINY.action_dim, requires_grad=True)
+    assert model.predict_final(ctx, grad).requires_grad  # a gradient: eager
+    with torch.no_grad():
+        model.predict_final(ctx, torch.zeros(1, 8, 3, TINY.action_dim))  # a shape not allowed
+        model.predict_final(ctx, torch.zeros(1, 3, TINY.action_dim))  # (B, H, A): another graph
+        model.predict_final(ctx.uncached(), torch.zeros(1, 16, 3, TINY.action_dim))  # no K/V: the naive path
+        with pytest.raises(AssertionError, match="compiled graph ran"):
+            model.predict_final(ctx, torch.zeros(1, 16, 3, TINY.action_dim))
+
+
+def test_bad_use_is_refused_with_the_fix(inductor_cache: Path) -> None:
     with pytest.raises(ValueError, match=r"model\.eval"):
         compile_predictor(CapeModel(TINY))
+    model = CapeModel(TINY).eval()
     with pytest.raises(ValueError, match="samples=0"):
-        compile_predictor(CapeModel(TINY).eval()).allow(batch=1, samples=0, horizon=3)
+        compile_predictor(model).allow(batch=1, samples=0, horizon=3)
+    with pytest.raises(ValueError, match="compiled already"):
+        compile_predictor(model).remove()  # the first call's wrapper stays; this one never exists
+    vars(model).pop("predict_final")
+    compile_predictor(model).remove()
+    assert "predict_final" not in vars(model)  # back to the class's method
 
 
 def test_cache_dir_outlives_a_reboot_unless_set(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import torch._dynamo.utils
 import torch.nn.functional as F
 
 from cape import dtype as dtype_module
@@ -55,7 +56,9 @@ def test_bench_plan_compiled_records_the_compile(tmp_path: Path, capsys, inducto
     argv = ["bench", "plan", "--preset", "tiny", "--horizons", "3", "--dtypes", "fp32", "--samples", "16",
             "--elites", "2", "--iterations", "2", "--repeats", "1", "--naive-repeats", "1", "--lockstep-preset",
             "tiny", "--lockstep-batch", "2", "--lockstep-horizons", "3", "--compile", "--json", str(out)]
+    graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
     assert main(argv) == 0
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] > graphs  # compiled, not run eagerly
     row, = json.loads(out.read_text())["plan"]
     assert row["compile_s"] > 0 and row["cached_ms"] > 0 and row["gflop_per_plan"] > 0  # FLOPs counted eagerly
     assert json.loads(out.read_text())["options"]["compile"] is True

@@ -75,6 +75,19 @@ def test_plan_in_pixel_space() -> None:
     assert (info.costs[:, -1] <= info.costs[:, 0] + 1e-6).all()  # CEM keeps its best
 
 
+def test_an_orient_decoder_plans_in_pixels_on_its_colour_channels() -> None:
+    torch.manual_seed(0)
+    model = CapeModel(TINY.replace(recon_size=16, recon_orient=True)).eval()
+    frames = torch.zeros(2, 16, 16, 3, dtype=torch.uint8)
+    with torch.no_grad():
+        ctx = model.context(frames)
+        goal = goal_tokens(model, model.context(frames + 100), "pixels")
+        assert goal.shape == (2, 3 * 16 * 16)
+        actions, info = plan(model, ctx, goal, CEMConfig(horizon=3, samples=16, elites=4, iterations=2,
+                                                         space="pixels"), seeds=[0, 1])
+    assert actions.shape == (2, 3, 2) and torch.isfinite(info.costs).all()
+
+
 def test_patch_decoder_tiles_the_frame_and_trains(dot_data: Path, tmp_path: Path) -> None:
     cfg = TINY.replace(recon_size=16, recon_patches=True)  # tiny: 4 x 4 tokens, each a 4 x 4 patch
     model = CapeModel(cfg)
