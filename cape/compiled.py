@@ -43,11 +43,17 @@ def cache_dir() -> Path:
 
 
 Step = Callable[[Context, torch.Tensor], torch.Tensor]
+NAME = "predict_final"  # the one forward compiled (`predict`, which a cost over every step calls, stays eager)
+
+
+def _plan_shapes(batch: int, samples: int, horizon: int) -> set[tuple[int, int, int]]:
+    """(B, N, H) of one CEM plan's predictor calls: the N candidates of each iteration and the final mean."""
+    return {(batch, samples, horizon), (batch, 1, horizon)}
 
 
 @dataclass
 class _Shapes:
-    """One forward's compiled callable and the candidate shapes it may take (B, N, H)."""
+    """The forward's compiled callable and the candidate shapes it may take (B, N, H)."""
 
     eager: Step
     compiled: Step
@@ -92,55 +98,50 @@ class CompiledPredictor:
     def __init__(self, model: CapeModel) -> None:
         if model.training:
             raise ValueError("compile_predictor: call model.eval() first; training runs eager")
-        if "predict_final" in vars(model):
+        if NAME in vars(model):
             raise ValueError("compile_predictor: this model's predictor is compiled already (use its allow())")
         os.environ.setdefault(CACHE_ENV, str(cache_dir()))  # before inductor's first use, which fixes its own
         # the kernels follow torch.set_num_threads (CAPE_THREADS=auto changes it) instead of the count at compile
         torch._inductor.config.cpp.dynamic_threads = True
         self.model = model
-        self.forwards = {name: _Shapes(getattr(model, name), torch.compile(getattr(model, name), dynamic=False))
-                         for name in ("predict_final",)}
-        for name, forward in self.forwards.items():
-            setattr(model, name, forward)  # an instance attribute: the class's method is what it calls eagerly
+        self.forward = _Shapes(model.predict_final, torch.compile(model.predict_final, dynamic=False))
+        setattr(model, NAME, self.forward)  # an instance attribute: the class's method is what it calls eagerly
 
     def remove(self) -> None:
-        """Back to the eager methods (a compile that failed: no C++ compiler, an inductor error)."""
-        for name in self.forwards:
-            self.model.__dict__.pop(name, None)
+        """Back to the eager method (a compile that failed: no C++ compiler, an inductor error)."""
+        vars(self.model).pop(NAME, None)
 
     def allow(self, batch: int, samples: int, horizon: int) -> None:
         """Compile (on first use) the shapes of a plan of `batch` problems, `samples` candidates, `horizon` steps:
         the N candidates of each iteration and the final mean."""
         if min(batch, samples, horizon) < 1:
             raise ValueError(f"allow(batch={batch}, samples={samples}, horizon={horizon}): each must be >= 1")
-        for forward in self.forwards.values():
-            new = {(batch, samples, horizon), (batch, 1, horizon)} - forward.allowed
-            forward.allowed |= new
-            _make_room(len(new))
+        new = _plan_shapes(batch, samples, horizon) - self.forward.allowed
+        self.forward.allowed |= new
+        _make_room(len(new))
 
-    def warm(self, ctx: Context) -> float:
-        """Compile now, on zero actions, every allowed shape of `ctx`'s batch size, so that no timed plan pays for
-        it; returns the seconds it took."""
+    def warm(self) -> float:
+        """Compile now every allowed shape, on zero actions against a black frame's context, so that no request
+        or timed plan pays for it; returns the seconds it took."""
         t0 = time.perf_counter()
+        cfg, device = self.model.config, self.model.action_mean.device
         with torch.no_grad():
-            for forward in self.forwards.values():
-                for b, n, h in sorted(forward.allowed):
-                    if b == ctx.batch:
-                        forward(ctx, torch.zeros(b, n, h, self.model.config.action_dim, device=ctx.tokens.device))
+            for b, n, h in sorted(self.forward.allowed):
+                frames = torch.zeros(b, cfg.image_size, cfg.image_size, 3, dtype=torch.uint8, device=device)
+                self.forward(self.model.context(frames), torch.zeros(b, n, h, cfg.action_dim, device=device))
         return time.perf_counter() - t0
 
     def plan_seconds(self, batch: int, samples: int, horizon: int) -> float:
         """What the first calls of one plan's shapes (`allow`'s) took, compiling them; 0 before any."""
-        shapes = {(batch, samples, horizon), (batch, 1, horizon)}
-        return sum(s for f in self.forwards.values() for key, s in f.seconds.items() if key in shapes)
+        shapes = _plan_shapes(batch, samples, horizon)
+        return sum(s for key, s in self.forward.seconds.items() if key in shapes)
 
     @property
     def seconds(self) -> dict[str, float]:
-        """'forward B x N x H' -> seconds its first call took (compiling it, or loading it from `cache_dir`)."""
-        return {f"{name} {'x'.join(map(str, key))}": s for name, f in self.forwards.items()
-                for key, s in f.seconds.items()}
+        """'predict_final B x N x H' -> seconds its first call took (compiling it, or loading it from `cache_dir`)."""
+        return {f"{NAME} {'x'.join(map(str, key))}": s for key, s in self.forward.seconds.items()}
 
 
 def compile_predictor(model: CapeModel) -> CompiledPredictor:
-    """Route `model`'s predictor forwards through inductor for the shapes later allowed (see the module)."""
+    """Route `model.predict_final` through inductor for the shapes later allowed (see the module)."""
     return CompiledPredictor(model)

@@ -42,27 +42,22 @@ def load_engine(name: str, settings: Settings, loader: Loader, bf16: bool) -> En
 
 
 def compile_default_plan(engine: Engine, settings: Settings) -> None:
-    """Compile the predictor for one request's default plan in the latent space (the shapes every final-step
-    cost shares; cape/compiled.py) by running one iteration of it, so no request waits for inductor. Other
-    shapes (batches of several requests, other samples or horizons) stay eager."""
+    """Compile the predictor for one request's default CEM plan (the shapes every final-step cost shares, the
+    latent space's horizon; cape/compiled.py) now, so no request waits for inductor. Other shapes (batches of
+    several requests, other samples or horizons) stay eager."""
     cfg, s = engine.model.config, settings
     horizon = min(s.default_horizon, cfg.horizon, space_horizon(cfg, "latent"))
     samples = min(s.default_samples, s.max_samples)  # as time_default_plans: what a request naming none gets
-    frame = image_b64(np.zeros((8, 8, 3), dtype=np.uint8))
-    job = PlanJob.build(PlanRequest(image=frame, goal=frame, seed=0, planner="cem", space="latent",
-                                    horizon=horizon, samples=samples, iterations=1), cfg, s)
     step = compile_predictor(engine.model)
     try:
         step.allow(batch=1, samples=samples, horizon=horizon)
-        engine.run([job])
+        step.warm()
     except Exception as exc:  # inductor needs a C++ compiler and can fail inside: serve eagerly, not at all
         step.remove()
         log.warning(f"compiling the predictor failed ({type(exc).__name__}: {exc}); planning eagerly (inductor "
                     "needs a C++ compiler, e.g. g++: install one, or unset CAPE_COMPILE)", exc_info=True,
                     extra={"model": engine.name})
         return
-    finally:
-        engine.clear_cache()
     log.info("predictor compiled", extra={"model": engine.name, "compile_s": step.seconds})
 
 

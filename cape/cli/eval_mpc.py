@@ -12,7 +12,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from cape_client.gif import save_gif
 
 from cape.atomic import write_json
@@ -130,9 +129,7 @@ def compile_untimed(model: CapeModel, opts: MPCOptions) -> None:
     """The predictor compiled for the plan's N x H shape now, on a black frame, so no episode's plan time has it."""
     step = compile_predictor(model.eval())
     step.allow(batch=1, samples=opts.samples, horizon=opts.horizon)
-    size = model.config.image_size
-    with torch.no_grad():
-        seconds = step.warm(model.context(torch.zeros(1, size, size, 3, dtype=torch.uint8)))
+    seconds = step.warm()
     print(f"compiled the predictor for N = {opts.samples}, H = {opts.horizon} in {seconds:.1f} s (untimed)")
 
 

@@ -269,9 +269,11 @@ class Trainer:
                                   self.cfg.recon_orient)
         if not changes:
             return model
-        fresh = "; the frame decoder's last layer starts fresh (6 channels)" if "recon_orient" in changes else ""
+        config = model.config.replace(**changes)
+        fresh = (f"; the frame decoder's last layer starts fresh ({config.recon_channels} channels)"
+                 if "recon_orient" in changes else "")
         self.notes.append(f"config: --init gains {', '.join(changes)} (new heads, every other weight kept{fresh})")
-        model = with_heads(model, model.config.replace(**changes))
+        model = with_heads(model, config)
         if "state_features" in changes:
             model.set_state_stats(torch.from_numpy(self.targets.mean), torch.from_numpy(self.targets.std))
         return model

@@ -51,8 +51,8 @@ def test_what_is_not_allowed_never_reaches_the_compiled_graph() -> None:
     def never(*args: object) -> torch.Tensor:
         raise AssertionError("the compiled graph ran")
 
-    step.forwards["predict_final"].compiled = never
-    step.forwards["predict_final"].seconds[(1, 16, 3)] = 1.0  # as if compiled: the next call would use it
+    step.forward.compiled = never
+    step.forward.seconds[(1, 16, 3)] = 1.0  # as if compiled: the next call would use it
     grad = torch.zeros(1, 16, 3, TINY.action_dim, requires_grad=True)
     assert model.predict_final(ctx, grad).requires_grad  # a gradient: eager
     with torch.no_grad():
