@@ -21,6 +21,7 @@ EncoderKind = Literal["dinov2", "conv"]
 # sin 2θ and the magnitude; cape.train.frame_targets.oriented_gradients).
 COLOUR_CHANNELS = 3
 ORIENT_CHANNELS = 3
+MAX_KEYPOINTS = 64
 
 @dataclass(frozen=True)
 class CapeConfig:
@@ -74,6 +75,10 @@ class CapeConfig:
     # `cape fit-inverse` on frames and actions alone; 0 = no head (the paper's model).
     inverse_hidden: int = 0
     inverse_layers: int = 3
+    # Keypoint net (cape.keypoints): K image points that follow what moves, fitted by `cape fit-keypoints` on
+    # frames alone; the inverse head reads them beside the state token (`plan_state_dim`). 0 = no net.
+    keypoints: int = 0
+    keypoint_width: int = 64  # channels of the net's convs
 
     def __post_init__(self) -> None:
         _positive(self, "image_size", "encoder_dim", "d_model", "n_heads", "n_dec_layers",
@@ -81,6 +86,7 @@ class CapeConfig:
                   "dynamics_hidden", "dynamics_layers", "inverse_layers")
         if self.inverse_hidden < 0:
             raise ValueError(f"inverse_hidden={self.inverse_hidden}: must be >= 0 (0 = no inverse head)")
+        self._check_keypoints()
         if self.encoder not in ("dinov2", "conv"):
             raise ValueError(f"encoder={self.encoder!r}: expected 'dinov2' or 'conv'")
         if self.n_ctx_layers < 0:
@@ -113,6 +119,13 @@ class CapeConfig:
         if self.conv_channels[-1] != self.encoder_dim:
             raise ValueError(f"conv_channels[-1]={self.conv_channels[-1]} must equal encoder_dim={self.encoder_dim}")
 
+    def _check_keypoints(self) -> None:
+        if not 0 <= self.keypoints <= MAX_KEYPOINTS:
+            raise ValueError(f"keypoints={self.keypoints}: must be in [0, {MAX_KEYPOINTS}] (0 = no keypoint net)")
+        if self.keypoints and (self.keypoint_width < 8 or self.keypoint_width % 8 or self.image_size % 4):
+            raise ValueError(f"keypoint_width={self.keypoint_width} must be a multiple of 8 and image_size="
+                             f"{self.image_size} of 4 (the keypoint net's heatmaps are a quarter of its side)")
+
     def _check_dynamics(self) -> None:
         if not self.state_features or not self.dynamics_state:
             raise ValueError(f"dynamics_frame={self.dynamics_frame!r} needs a state head (state_features) and the "
@@ -129,6 +142,11 @@ class CapeConfig:
         if size > 128 or self.recon_width < 2 ** stages:
             raise ValueError(f"recon_size={size} must be <= 128 and recon_width={self.recon_width} >= {2 ** stages} "
                              "(halved at each of its doublings)")
+
+    @property
+    def plan_state_dim(self) -> int:
+        """Width of what the inverse head reads of a frame: the state token, then the (x, y) of each keypoint."""
+        return self.d_model + 2 * self.keypoints
 
     @property
     def recon_channels(self) -> int:

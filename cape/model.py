@@ -35,6 +35,7 @@ from cape.errors import CapeInputError
 from cape.fused import GeluMLP, PackedLinear, forget, linear, linear_gelu
 from cape.heads import FrameDecoder, PatchDecoder
 from cape.inverse import InverseDynamics
+from cape.keypoints import KeypointNet
 from cape.state import state_from_features
 
 KV = tuple[torch.Tensor, torch.Tensor]
@@ -49,6 +50,8 @@ class Context:
     kv: list[KV] | None = None
     # (B, S) the state the dynamics head starts from, read from the state token on the first `predict_pose`
     pose: torch.Tensor | None = None
+    # (B, K, 2) the keypoint net's points of the images (cape.keypoints), where the model has one
+    keypoints: torch.Tensor | None = None
 
     @property
     def batch(self) -> int:
@@ -61,7 +64,8 @@ class Context:
     def select(self, index: torch.Tensor | slice) -> Context:
         """Rows `index` of the batch, K/V included."""
         kv = None if self.kv is None else [(k[index], v[index]) for k, v in self.kv]
-        return Context(self.tokens[index], kv)
+        points = None if self.keypoints is None else self.keypoints[index]
+        return Context(self.tokens[index], kv, keypoints=points)
 
 
 class MLP(nn.Module):
@@ -247,8 +251,11 @@ class CapeModel(nn.Module):
             self.recon = FrameDecoder(cfg)
         if cfg.recon_patches:  # and each context token its own patch of it
             self.recon_patches = PatchDecoder(cfg)
-        if cfg.inverse_hidden:  # inverse dynamics (z_t, z_goal, h) -> actions (cape.inverse), `cape fit-inverse`
-            self.inverse = InverseDynamics(d, cfg.horizon, cfg.action_dim, cfg.inverse_hidden, cfg.inverse_layers)
+        if cfg.keypoints:  # K points that follow what moves (cape.keypoints), `cape fit-keypoints`
+            self.keypoints = KeypointNet(cfg.keypoints, cfg.keypoint_width)
+        if cfg.inverse_hidden:  # inverse dynamics (s_t, s_goal, h) -> actions (cape.inverse), `cape fit-inverse`
+            self.inverse = InverseDynamics(cfg.plan_state_dim, cfg.horizon, cfg.action_dim, cfg.inverse_hidden,
+                                           cfg.inverse_layers)
         self.register_buffer("action_mean", torch.zeros(cfg.action_dim))
         self.register_buffer("action_std", torch.ones(cfg.action_dim))
         self.register_buffer("pixel_mean", torch.tensor(self.encoder.mean).view(1, 3, 1, 1), persistent=False)
@@ -273,8 +280,13 @@ class CapeModel(nn.Module):
         return self.encoder(self.preprocess(images).to(self.dtype))
 
     def context(self, images: torch.Tensor) -> Context:
-        """images: (B, h, w, 3) uint8 -> Context with c_t (B, T, d) and every decoder layer's K/V."""
-        return self.context_from_features(self.features(images))
+        """images: (B, h, w, 3) uint8 -> Context with c_t (B, T, d), every decoder layer's K/V and, with a
+        keypoint net, the images' keypoints (B, K, 2)."""
+        x = self.preprocess(images).to(self.dtype)
+        ctx = self.context_from_features(self.encoder(x))
+        if self.config.keypoints:
+            ctx.keypoints = self.keypoints(x)
+        return ctx
 
     def context_from_features(self, feats: torch.Tensor) -> Context:
         """feats: (B, T, encoder_dim) encoder tokens -> Context."""
@@ -316,6 +328,17 @@ class CapeModel(nn.Module):
         q = (self.empty_query + self.pos[0]).expand(ctx.batch, 1, -1)  # (B, 1, d)
         return self._decode(q, ctx)[:, 0]
 
+    def plan_state(self, ctx: Context) -> torch.Tensor:
+        """What the inverse head reads of a frame: the state token, then its keypoints' (x, y) where the model has
+        a keypoint net -> (B, plan_state_dim)."""
+        z = self.encode_state(ctx)
+        if not self.config.keypoints:
+            return z
+        if ctx.keypoints is None:
+            raise CapeInputError("this model reads keypoints beside the state token, and the context has none: "
+                                 "build it from images with `model.context(images)`", "context")
+        return torch.cat([z, ctx.keypoints.flatten(1).to(z.dtype)], -1)
+
     def project(self, z: torch.Tensor) -> torch.Tensor:
         """z: (..., d) -> u = g(z) / |g(z)|, unit vectors (..., proj_dim)."""
         return F.normalize(self.head(z), dim=-1)
@@ -336,8 +359,9 @@ class CapeModel(nn.Module):
         return self.recon(z)
 
     def propose(self, z: torch.Tensor, goal: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
-        """State tokens z, goal (B, d) and step counts (B,) in 1..H -> the inverse head's normalised actions
-        (B, H, A) from z to the goal in that many steps (rows past a count: not trained)."""
+        """Plan states z, goal (B, plan_state_dim) (`plan_state`) and step counts (B,) in 1..H -> the inverse
+        head's normalised actions (B, H, A) from z to the goal in that many steps (rows past a count: not
+        trained)."""
         if not self.config.inverse_hidden:
             raise CapeInputError("this model has no inverse dynamics head (config.inverse_hidden is 0); fit one "
                                  "with `cape fit-inverse`", "planner")

@@ -37,7 +37,7 @@ from cape.data.format import open_dataset
 from cape.train.frame_targets import oriented_gradients
 
 
-def frames_and_targets(path: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
+def frames_and_targets(path: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int, torch.Tensor]:
     """64 px and 32 px frames in [-1, 1], targets (block x, block y, sin, cos) and the train/test split row."""
     ds = open_dataset(path)
     names = ds.meta.info.get("state_names", [])
@@ -48,7 +48,7 @@ def frames_and_targets(path: str) -> tuple[torch.Tensor, torch.Tensor, torch.Ten
     st = torch.from_numpy(ds.state)
     ang = st[:, names.index("block_angle")]
     y = torch.stack([st[:, names.index("block_x")], st[:, names.index("block_y")], ang.sin(), ang.cos()], 1)
-    return x64, x32, y, int(ds.episode_ends[int(0.8 * ds.num_episodes) - 1])
+    return x64, x32, y, int(ds.episode_ends[int(0.8 * ds.num_episodes) - 1]), torch.as_tensor(ds.episode_ends)
 
 
 class Orient(nn.Module):
@@ -212,6 +212,90 @@ def rotation(args: argparse.Namespace, x64: torch.Tensor, y: torch.Tensor, split
     probe(enc, x64, y, split)
 
 
+def spatial_softmax(maps: torch.Tensor) -> torch.Tensor:
+    """maps (B, K, S, S) -> the expected (x, y) in [-1, 1] of each softmax-normalised map, (B, K, 2)."""
+    B, K, S, _ = maps.shape
+    p = maps.flatten(2).softmax(-1).view(B, K, S, S)
+    c = torch.linspace(-1, 1, S)
+    return torch.stack([(p.sum(2) * c).sum(-1), (p.sum(3) * c).sum(-1)], -1)
+
+
+def gaussians(kp: torch.Tensor, size: int, sigma: float = 0.1) -> torch.Tensor:
+    """kp (B, K, 2) in [-1, 1] -> (B, K, S, S) Gaussian maps centred on them."""
+    c = torch.linspace(-1, 1, size)
+    gx = (-(c[None, None] - kp[..., :1]) ** 2 / (2 * sigma ** 2)).exp()  # (B, K, S)
+    gy = (-(c[None, None] - kp[..., 1:]) ** 2 / (2 * sigma ** 2)).exp()
+    return gy[..., :, None] * gx[..., None, :]
+
+
+def conv_block(c_in: int, c_out: int, stride: int) -> list[nn.Module]:
+    return [nn.Conv2d(c_in, c_out, 3, stride, 1), nn.GroupNorm(8, c_out), nn.GELU()]
+
+
+class Keypoints(nn.Module):
+    """(B, 3, 64, 64) -> (B, K, 2): a stem to a 16 x 16 map, K heatmaps and their spatial softmax (Finn et al.
+    2016; Jakab et al. 2018)."""
+
+    def __init__(self, k: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(*conv_block(3, 32, 2), *conv_block(32, 64, 2), *conv_block(64, 64, 1),
+                                 nn.Conv2d(64, k, 1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return spatial_softmax(self.net(x))
+
+
+class Redraw(nn.Module):
+    """(source frame (B, 3, 64, 64), its keypoints, the target's keypoints (B, K, 2)) -> the target (B, C, 32, 32):
+    the source's appearance at 16 x 16 beside both sets of keypoints drawn as Gaussians."""
+
+    def __init__(self, k: int, channels: int) -> None:
+        super().__init__()
+        self.appearance = nn.Sequential(*conv_block(3, 32, 2), *conv_block(32, 64, 2))
+        self.net = nn.Sequential(*conv_block(64 + 2 * k, 128, 1), *conv_block(128, 128, 1),
+                                 nn.ConvTranspose2d(128, 64, 4, 2, 1), nn.GELU(), nn.Conv2d(64, channels, 3, 1, 1))
+
+    def forward(self, src: torch.Tensor, kp_src: torch.Tensor, kp_tgt: torch.Tensor) -> torch.Tensor:
+        maps = torch.cat([gaussians(kp_src, 16), gaussians(kp_tgt, 16)], 1)
+        return self.net(torch.cat([self.appearance(src), maps], 1))
+
+
+def pairs(ends: torch.Tensor, split: int, n: int, gap: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """n (source, target) rows of the same training episode, the target 1..gap frames from the source."""
+    t = torch.randint(0, split, (n,))
+    e = torch.searchsorted(ends, t, right=True)
+    start = torch.where(e > 0, ends[(e - 1).clamp(min=0)], torch.zeros_like(t))
+    d = torch.randint(1, gap + 1, (n,)) * torch.where(torch.rand(n) < 0.5, 1, -1)
+    return t, torch.minimum(torch.maximum(t + d, start), ends[e] - 1)
+
+
+def keypoints(args: argparse.Namespace, x64: torch.Tensor, x32: torch.Tensor, y: torch.Tensor, split: int,
+              ends: torch.Tensor) -> None:
+    """Conditional redrawing (KeyNet, Jakab et al. 2018): frame t' from frame t's appearance and the K keypoints
+    of both; only the keypoints carry what moved, so they must follow the block and the pusher."""
+    kp, dec = Keypoints(args.k), None
+    with torch.no_grad():
+        target = torch.cat([Orient()(x32[j:j + 512]) for j in range(0, len(x32), 512)]) \
+            if args.target == "orient" else x32
+    dec = Redraw(args.k, target.shape[1])
+    weight = 1 + args.foreground / 2 * (x32 - x32[:split].mean(0)).abs().mean(1, keepdim=True)
+
+    def batch_loss() -> torch.Tensor:
+        s, t = pairs(ends, split, 64, args.gap)
+        return ((dec(x64[s], kp(x64[s]), kp(x64[t])) - target[t]) ** 2 * weight[t]).mean()
+
+    enc = nn.Sequential(kp, nn.Flatten())
+    log = logged("redraw loss")
+
+    def report(step: int, loss: torch.Tensor) -> None:
+        log(step, loss)
+        if args.probe_every and step % args.probe_every == 0 and step < args.steps:
+            probe(enc, x64, y, split)
+
+    fit(torch.optim.AdamW([*kp.parameters(), *dec.parameters()], args.lr), batch_loss, args.steps, report)
+    probe(enc, x64, y, split)
+
+
 def codes(enc: nn.Module, x64: torch.Tensor) -> torch.Tensor:
     with torch.no_grad():
         return torch.cat([enc(x64[j:j + 512]) for j in range(0, len(x64), 512)])
@@ -238,17 +322,25 @@ def main() -> None:
                     help="orient: the frame and its oriented-gradient map (Orient's 6 channels)")
     ae.add_argument("--probe-every", type=int, default=0, help="the probes of the code every N steps")
     ae.add_argument("--size", type=int, choices=[32, 64], default=32, help="side of the redrawn frame")
+    kpt = sub.add_parser("keypoints")
+    kpt.add_argument("-k", type=int, default=8, help="keypoints")
+    kpt.add_argument("--gap", type=int, default=10, help="the target is 1..gap frames from the source")
+    kpt.add_argument("--foreground", type=float, default=200.0, help="as `cape train --recon-foreground`")
+    kpt.add_argument("--target", choices=["pixels", "orient"], default="pixels")
+    kpt.add_argument("--probe-every", type=int, default=0)
     rot = sub.add_parser("rotation")
-    for s in (sup, ae, rot):
+    for s in (sup, ae, rot, kpt):
         s.add_argument("--front", action="store_true", help="the fixed oriented-gradient map before the stem")
         s.add_argument("--steps", type=int, default=400)
         s.add_argument("--lr", type=float, default=1e-3)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
-    x64, x32, y, split = frames_and_targets(args.data)
+    x64, x32, y, split, ends = frames_and_targets(args.data)
     if args.mode == "supervised":
         supervised(args, x64, y, split)
+    elif args.mode == "keypoints":
+        keypoints(args, x64, x32, y, split, ends.long())
     elif args.mode == "rotation":
         rotation(args, x64, y, split)
     else:

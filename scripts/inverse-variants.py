@@ -50,13 +50,13 @@ class SeededCEM(LocalPolicy):
     def reset(self, ep: object, goal: np.ndarray) -> None:
         super().reset(ep, goal)  # type: ignore[arg-type]
         with torch.no_grad():
-            self.goal_state = self.model.encode_state(self.model.context(torch.from_numpy(goal[None])))
+            self.goal_state = self.model.plan_state(self.model.context(torch.from_numpy(goal[None])))
 
     def plan(self, frame, cfg, seed, warm, prefix=None):
         with torch.no_grad():
             ctx = self.model.context(torch.from_numpy(frame[None]))
             h = torch.full((1,), cfg.horizon, dtype=torch.long)
-            mu = self.model.propose(self.model.encode_state(ctx), self.goal_state, h)[:, :cfg.horizon]
+            mu = self.model.propose(self.model.plan_state(ctx), self.goal_state, h)[:, :cfg.horizon]
         actions, info = plan(self.model, ctx, self.goal, cfg, bounds=self.bounds, seeds=[seed], warm_start=mu)
         return actions[0].numpy(), info.mean[0]
 

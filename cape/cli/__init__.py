@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from cape.allocator import keep_freed_memory
-from cape.cli import bench, data, dynamics, evaluate, inverse, plan, serve, train
+from cape.cli import bench, data, dynamics, evaluate, inverse, keypoints, plan, serve, train
 from cape.cli.common import default_checkpoint
 from cape.envs import registered
 from cape.errors import CapeError
@@ -25,7 +25,7 @@ GENERATES_UNLESS_DATA = {("eval", "retrieval"), ("eval", "actions"), ("eval", "p
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cape", description="CAPE world-model planning: train, evaluate, serve.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for module in (serve, plan, train, dynamics, inverse, data, evaluate, bench):
+    for module in (serve, plan, train, dynamics, inverse, keypoints, data, evaluate, bench):
         module.register(sub)
     return parser
 

@@ -1,5 +1,5 @@
-"""What `cape fit-dynamics` and `cape fit-inverse` share: a head fitted on a frozen checkpoint, written to a new one
-with the fit in its metadata."""
+"""What `cape fit-dynamics`, `cape fit-inverse` and `cape fit-keypoints` share: a head fitted on a frozen
+checkpoint, written to a new one with the fit in its metadata."""
 
 from __future__ import annotations
 
@@ -17,15 +17,17 @@ if TYPE_CHECKING:  # the commands import torch only when they run
 Fit = Callable[["CapeModel", Sequence["Dataset"], Any], tuple["CapeModel", list[dict]]]
 
 
-def add_fit_args(p: argparse.ArgumentParser, defaults: Any, checkpoint: str, data: str) -> None:
-    """--checkpoint, --data, --out, --threads, and the loop's knobs every fit has (`defaults`: its config)."""
+def add_fit_args(p: argparse.ArgumentParser, defaults: Any, checkpoint: str, data: str, mlp: bool = True) -> None:
+    """--checkpoint, --data, --out, --threads, and the loop's knobs every fit has (`defaults`: its config); with
+    `mlp`, the head's --hidden and --layers."""
     p.add_argument("--checkpoint", required=True, help=checkpoint)
     p.add_argument("--data", required=True, nargs="+", help=data)
     p.add_argument("--out", required=True, type=Path, help="the new checkpoint (.safetensors)")
     p.add_argument("--steps", type=int, default=defaults.steps)
     p.add_argument("--lr", type=float, default=defaults.lr)
-    p.add_argument("--hidden", type=int, default=defaults.hidden)
-    p.add_argument("--layers", type=int, default=defaults.layers)
+    if mlp:
+        p.add_argument("--hidden", type=int, default=defaults.hidden)
+        p.add_argument("--layers", type=int, default=defaults.layers)
     p.add_argument("--val-every", type=int, default=defaults.val_every)
     p.add_argument("--seed", type=int, default=defaults.seed)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")

@@ -176,7 +176,7 @@ class InversePolicy:
     def reset(self, ep: GoalEpisode, goal: np.ndarray) -> None:
         self.plans, self.ms = 0, 0.0
         with torch.no_grad():
-            self.goal = self.model.encode_state(self.model.context(torch.from_numpy(goal[None])))
+            self.goal = self.model.context(torch.from_numpy(goal[None]))
 
     def act(self, frame: np.ndarray, t: int, prefix: np.ndarray | None = None) -> np.ndarray:
         if prefix is not None:

@@ -1,10 +1,10 @@
 """A linear probe of what the model's tokens hold: ridge R² per state feature, split by episode.
 
-Four places are probed on the same frames: the encoder's tokens (before the context layers), the context
-tokens c_t, the empty-action state token z_t, and the prediction ẑ_{t+h} after the recorded actions
-a_{t:t+h-1} (scored against the true state at t + h). Each feature of the dataset's `state` (angles as
-sin/cos, `cape.state`) gets R² = 1 - SSE / SST on the test episodes; the ridge strength is chosen on a
-part of the training episodes. A low R² where the frames clearly show a quantity says the model does not
+Up to five places are probed on the same frames: the encoder's tokens (before the context layers), the context
+tokens c_t, the empty-action state token z_t, with a keypoint net its K points, and the prediction ẑ_{t+h}
+after the recorded actions a_{t:t+h-1} (scored against the true state at t + h). Each feature of the dataset's
+`state` (angles as sin/cos, `cape.state`) gets R² = 1 - SSE / SST on the test episodes; the ridge strength is
+chosen on a part of the training episodes. A low R² where the frames clearly show a quantity says the model does not
 represent it — what `cape eval mpc` then cannot plan for. Beside the predicted tokens, the "copy" column
 scores the true state at t as the prediction of t + h (a model that moves nothing), and the "*" columns
 both on the half of the rows where the non-pusher state moves most: a predictor that has learned how
@@ -23,7 +23,7 @@ from cape.data.format import Episode
 from cape.model import CapeModel
 from cape.state import pusher_mask, state_feature_names, state_features
 
-SITES = ("encoder", "context", "state", "predicted")
+SITES = ("encoder", "context", "state", "keypoints", "predicted")
 ALPHAS = (1e-2, 1e-1, 1.0, 10.0, 100.0, 1000.0)
 
 
@@ -95,12 +95,14 @@ def site_inputs(model: CapeModel, ep: Episode, horizon: int) -> dict[str, tuple[
     """One episode -> per site (inputs (n, D), the row of the episode's state each input is scored on (n,))."""
     frames = torch.from_numpy(np.ascontiguousarray(ep.frames))
     feats = model.features(frames)  # (T + 1, tokens, e)
-    ctx = model.context_from_features(feats)
+    ctx = model.context(frames)
     n = len(frames)
     frames_idx = np.arange(n)
     out = {"encoder": (feats.flatten(1).float().numpy(), frames_idx),
            "context": (ctx.tokens.flatten(1).float().numpy(), frames_idx),
            "state": (model.encode_state(ctx).float().numpy(), frames_idx)}
+    if ctx.keypoints is not None:
+        out["keypoints"] = (ctx.keypoints.flatten(1).float().numpy(), frames_idx)
     starts = np.arange(n - horizon)
     if len(starts):
         acts = torch.from_numpy(np.stack([ep.actions[t:t + horizon] for t in starts])).float()

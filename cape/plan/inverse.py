@@ -1,10 +1,11 @@
 """The inverse planner: the inverse dynamics head's proposal (cape.inverse) from the current frame to the goal.
 
-No search: one pass of the head over (z_t, z_goal, h) gives the h actions it learnt lead there (a
-goal-conditioned policy read from the world model's own state tokens). The model's latent cost of the
+No search: one pass of the head over (s_t, s_goal, h) gives the h actions it learnt lead there (a
+goal-conditioned policy read from the world model's own state tokens, and its keypoints where it has them:
+`CapeModel.plan_state`). The model's latent cost of the
 proposal comes back in the `PlanInfo`, so an answer says how far the decoder expects it to get.
 
-    >>> actions, info = plan_inverse(model, ctx, model.encode_state(goal_ctx), steps=5)  # doctest: +SKIP
+    >>> actions, info = plan_inverse(model, ctx, goal_ctx, steps=5)                     # doctest: +SKIP
     >>> actions, info = plan_inverse_images(model, frames, goal_frames, steps=5)         # doctest: +SKIP
 """
 
@@ -36,28 +37,28 @@ def model_default_planner(config: CapeConfig) -> str:
 
 
 @torch.no_grad()
-def plan_inverse(model: CapeModel, ctx: Context, goal: torch.Tensor, steps: int, *,
+def plan_inverse(model: CapeModel, ctx: Context, goal: Context, steps: int, *,
                  bounds: Bounds | None = None) -> tuple[torch.Tensor, PlanInfo]:
-    """ctx: Context of B current images; goal: (B, d) the goal frames' state tokens (`model.encode_state`);
-    steps: h, the actions to reach the goal in (1..the model's horizon). bounds: raw-unit limits; None = the
-    model's recorded action range. Returns actions (B, h, A) raw, and a PlanInfo (std 0: nothing sampled)."""
+    """ctx, goal: Contexts of B current and B goal images (`model.context`); steps: h, the actions to reach the
+    goal in (1..the model's horizon). bounds: raw-unit limits; None = the model's recorded action range. Returns
+    actions (B, h, A) raw, and a PlanInfo (std 0: nothing sampled)."""
     t0, H = time.perf_counter(), model.config.horizon
     if not 1 <= steps <= H:
         raise CapeInputError(f"steps={steps}: the inverse head plans 1 to {H} steps (its horizon)", "horizon")
-    if goal.dim() != 2 or goal.shape != (ctx.batch, model.config.d_model):
-        raise CapeInputError(f"goal must be (B, d) = {(ctx.batch, model.config.d_model)} state tokens, got "
-                             f"{tuple(goal.shape)}", "goal")
-    if not torch.isfinite(goal).all():
-        raise CapeInputError("goal state tokens contain NaN or Inf", "goal")
-    z = model.encode_state(ctx)
+    if goal.batch != ctx.batch:
+        raise CapeInputError(f"{goal.batch} goal images for {ctx.batch} current images: give one goal each", "goal")
+    z, target = model.plan_state(ctx), model.plan_state(goal)
+    if not torch.isfinite(target).all():
+        raise CapeInputError("the goal's state tokens contain NaN or Inf", "goal")
     h = torch.full((ctx.batch,), steps, dtype=torch.long, device=z.device)
-    raw = model.denormalize_actions(model.propose(z, goal, h)[:, :steps].float())
+    raw = model.denormalize_actions(model.propose(z, target, h)[:, :steps].float())
     bounds = bounds if bounds is not None else default_bounds(model)
     if bounds is not None:
         raw = torch.clamp(raw, bounds.low.to(raw.device), bounds.high.to(raw.device))
     mean = model.normalize_actions(raw)
     cfg = CEMConfig(horizon=steps, space=DEFAULTS.space)
-    cost = candidate_costs(model, ctx, state_tokens(model, goal, cfg.space), mean[:, None], cfg)[:, 0]
+    goal_tokens = state_tokens(model, model.encode_state(goal), cfg.space)
+    cost = candidate_costs(model, ctx, goal_tokens, mean[:, None], cfg)[:, 0]
     info = PlanInfo(plan=raw, mean=mean, std=torch.zeros_like(mean), cost=cost, costs=cost[:, None],
                     timing_ms={"plan": 1000 * (time.perf_counter() - t0)})
     return raw, info
@@ -69,8 +70,7 @@ def plan_inverse_images(model: CapeModel, images: torch.Tensor, goals: torch.Ten
     """images, goals: (B, h, w, 3) uint8 camera frames -> `plan_inverse` (encoding time in info.timing_ms), as
     `cape.plan.cem.plan_images` is to `plan`."""
     t0 = time.perf_counter()
-    ctx = model.context(images)
-    goal = model.encode_state(model.context(goals))
+    ctx, goal = model.context(images), model.context(goals)
     encode_ms = 1000 * (time.perf_counter() - t0)
     actions, info = plan_inverse(model, ctx, goal, steps, bounds=bounds)
     info.timing_ms["encode"] = encode_ms

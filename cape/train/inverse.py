@@ -60,14 +60,14 @@ class InverseFitConfig:
 class Tokens:
     """The state tokens of one or more datasets' frames, end to end, with their actions."""
 
-    z: torch.Tensor  # (M, d) fp32
+    z: torch.Tensor  # (M, plan_state_dim) fp32: the state token, then the keypoints (`CapeModel.plan_state`)
     actions: torch.Tensor  # (M, A) normalised: row t leads from frame t to t + 1 (an episode's last: padding)
     episode_ends: np.ndarray  # (E,)
 
 
 @torch.no_grad()
 def encode_tokens(model: CapeModel, datasets: Sequence[Dataset], batch: int = 500) -> Tokens:
-    """Every frame's state token (the frozen model's), and the normalised actions."""
+    """Every frame's plan state (the frozen model's state token and keypoints), and the normalised actions."""
     if not datasets:
         raise CapeInputError("no dataset given", "data")
     for ds in datasets:
@@ -81,7 +81,7 @@ def encode_tokens(model: CapeModel, datasets: Sequence[Dataset], batch: int = 50
         for ds in datasets:
             for i in range(0, ds.num_frames, batch):
                 frames = torch.from_numpy(ds.frame_rows(i, i + batch))
-                zs.append(model.encode_state(model.context(frames)).float())
+                zs.append(model.plan_state(model.context(frames)).float())
                 bar.update(len(frames))
     actions = torch.tensor(np.concatenate([ds.actions for ds in datasets]), dtype=torch.float32)
     offsets = np.cumsum([0] + [d.num_frames for d in datasets[:-1]])

@@ -256,6 +256,9 @@ class Trainer:
         if names is not None and model.config.state_features not in ((), names):
             raise CapeInputError(f"--init {path} has state head {list(model.config.state_features)}, the data's "
                                  f"state features are {list(names)}: train from scratch", "init")
+        if model.config.keypoints and self.cfg.inverse_weight > 0:
+            raise CapeInputError(f"--init {path} has a keypoint net, and --inverse-weight trains its head on the state "
+                                 "token alone: train without --inverse-weight, then `cape fit-inverse`", "init")
         if model.config.action_dim != self.ds.action_dim:
             raise CapeInputError(f"--init {path} takes {model.config.action_dim}-dim actions, the dataset has "
                                  f"{self.ds.action_dim}: fine-tune on data with the same action space", "init")

@@ -88,17 +88,18 @@ def test_plan_inverse_returns_h_bounded_actions(fitted, dot_data: Path) -> None:
     _, model, _ = fitted
     frames = torch.from_numpy(open_dataset(dot_data).episode(0).frames[:3])
     with torch.no_grad():
-        ctx = model.context(frames[:2])
-        goal = model.encode_state(model.context(frames[1:3]))
+        ctx, goal = model.context(frames[:2]), model.context(frames[1:3])
     actions, info = plan_inverse(model, ctx, goal, 2, bounds=Bounds([-0.5, -0.5], [0.5, 0.5]))
     assert actions.shape == (2, 2, 2) and info.plan.shape == (2, 2, 2) and info.cost.shape == (2,)
     assert float(actions.abs().max()) <= 0.5 and torch.all(info.std == 0)
     with pytest.raises(CapeInputError, match="steps=0"):
         plan_inverse(model, ctx, goal, 0)
-    with pytest.raises(CapeInputError, match="goal must be"):
-        plan_inverse(model, ctx, goal[:1], 2)
+    with pytest.raises(CapeInputError, match="1 goal images for 2 current"):
+        plan_inverse(model, ctx, goal.select(slice(0, 1)), 2)
+    goal.tokens = torch.full_like(goal.tokens, float("nan"))
+    goal.kv = None
     with pytest.raises(CapeInputError, match="NaN"):
-        plan_inverse(model, ctx, torch.full_like(goal, float("nan")), 2)
+        plan_inverse(model, ctx, goal, 2)
 
 
 def test_a_model_without_the_head_says_how_to_fit_one() -> None:

@@ -1,0 +1,159 @@
+"""Fitting the keypoint net (cape.keypoints) on a dataset's frames: no label, no state column, no simulator.
+
+Each step draws pairs of frames (t, t') of one training episode, |t' - t| in 1..gap, and a decoder (`Redraw`)
+redraws frame t' at half the encoder's side from frame t's appearance and the keypoints of both frames
+(Jakab et al. 2018's conditional image generation). The loss is `cape train --recon-foreground`'s weighted
+squared error, so the pixels that differ from the average frame (the objects, not the floor) count most.
+What moved between t and t' can reach the decoder only through the K points, so they come to sit on the
+moving objects' parts. The rest of the model stays frozen and the decoder is dropped after the fit; the
+inverse head that reads the points is fitted after (`cape fit-inverse`).
+
+    model, log = fit_keypoints(load_checkpoint("model.safetensors"), [open_dataset("pusht.safetensors")])
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from cape.config import MAX_KEYPOINTS
+from cape.data.format import Dataset
+from cape.data.split import split_episodes
+from cape.errors import CapeInputError
+from cape.keypoints import conv_block, gaussian_maps
+from cape.model import CapeModel
+from cape.train.fine_tune import with_heads
+from cape.train.head_fit import optimise_head
+
+__all__ = ["KeypointFitConfig", "Redraw", "fit_keypoints", "frame_pairs", "with_keypoint_net"]
+
+
+@dataclass(frozen=True)
+class KeypointFitConfig:
+    steps: int = 2000
+    batch: int = 64  # (source, target) frame pairs per step
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    keypoints: int = 8
+    width: int = 64  # the keypoint net's channels
+    gap: int = 10  # the target frame is 1..gap frames from the source, either way
+    foreground: float = 200.0  # as `cape train --recon-foreground`
+    sigma: float = 0.1  # width of the Gaussian each keypoint is drawn as, in [-1, 1] image units
+    val_fraction: float = 0.1  # held-out episodes, split as `cape train` splits them
+    val_every: int = 250
+    val_pairs: int = 256  # fixed validation pairs, drawn once
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch", "width", "gap", "val_every", "val_pairs"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)!r}: must be a positive integer")
+        if not 1 <= self.keypoints <= MAX_KEYPOINTS:
+            raise ValueError(f"keypoints={self.keypoints}: must be in [1, {MAX_KEYPOINTS}]")
+        if not (self.lr > 0 and self.sigma > 0 and self.foreground >= 0):
+            raise ValueError(f"lr={self.lr} and sigma={self.sigma} must be > 0, foreground={self.foreground} >= 0")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction={self.val_fraction}: must be in (0, 1)")
+
+
+class Redraw(nn.Module):
+    """(source (B, 3, S, S) normalised, its keypoints, the target's (B, K, 2)) -> the target (B, 3, S/2, S/2):
+    the source's appearance at S/4 beside both sets of points drawn as Gaussians, then one doubling."""
+
+    def __init__(self, keypoints: int, sigma: float) -> None:
+        super().__init__()
+        self.sigma = sigma
+        self.appearance = nn.Sequential(*conv_block(3, 32, 2), *conv_block(32, 64, 2))
+        self.draw = nn.Sequential(*conv_block(64 + 2 * keypoints, 128, 1), *conv_block(128, 128, 1),
+                                  nn.ConvTranspose2d(128, 64, 4, 2, 1), nn.GELU(), nn.Conv2d(64, 3, 3, 1, 1))
+
+    def forward(self, src: torch.Tensor, points_src: torch.Tensor, points_tgt: torch.Tensor) -> torch.Tensor:
+        looks = self.appearance(src)  # (B, 64, S/4, S/4)
+        side = looks.shape[-1]
+        maps = torch.cat([gaussian_maps(points_src, side, self.sigma), gaussian_maps(points_tgt, side, self.sigma)], 1)
+        return self.draw(torch.cat([looks, maps], 1))
+
+
+def frame_pairs(episode_ends: np.ndarray, episodes: tuple[int, ...], rng: np.random.Generator, n: int,
+                gap: int) -> tuple[np.ndarray, np.ndarray]:
+    """n (source, target) frame rows of `episodes`, the target 1..gap frames before or after the source."""
+    ends = np.asarray(episode_ends)
+    begins = np.concatenate([[0], ends[:-1]])
+    pick = np.asarray(episodes)[rng.integers(0, len(episodes), n)]
+    lo, hi = begins[pick], ends[pick]
+    src = lo + (rng.random(n) * (hi - lo)).astype(np.int64)
+    step = rng.integers(1, gap + 1, n) * rng.choice([-1, 1], n)
+    return src, np.clip(src + step, lo, hi - 1)
+
+
+def with_keypoint_net(model: CapeModel, cfg: KeypointFitConfig) -> CapeModel:
+    """A copy of `model` with a new keypoint net and no inverse head (its input widens: refit it after)."""
+    config = model.config.replace(keypoints=cfg.keypoints, keypoint_width=cfg.width, inverse_hidden=0)
+    return with_heads(model, config, fresh=("keypoints.",)).eval()
+
+
+def fit_keypoints(model: CapeModel, datasets: Sequence[Dataset],
+                  cfg: KeypointFitConfig | None = None) -> tuple[CapeModel, list[dict]]:
+    """-> (`model` with a keypoint net fitted on the datasets' frames, the log)."""
+    cfg = cfg or KeypointFitConfig()
+    frames = _Frames(model, datasets)
+    torch.manual_seed(cfg.seed)  # the net's and the decoder's initial weights
+    model = with_keypoint_net(model, cfg)
+    split = split_episodes(len(frames.episode_ends), cfg.val_fraction, seed=cfg.seed)
+    weight = _foreground(frames, split.train, cfg)
+    parts = nn.ModuleDict({"net": model.keypoints, "redraw": Redraw(cfg.keypoints, cfg.sigma)})
+    val = frame_pairs(frames.episode_ends, split.val, np.random.default_rng(cfg.seed + 1), cfg.val_pairs, cfg.gap)
+
+    def loss(pair: tuple[np.ndarray, np.ndarray]) -> torch.Tensor:
+        src, tgt = frames.rows(pair[0]), frames.rows(pair[1])
+        target = F.avg_pool2d(tgt, 2)
+        drawn = parts["redraw"](src, parts["net"](src), parts["net"](tgt))
+        return ((drawn - target) ** 2 * weight(target)).mean()
+
+    @torch.no_grad()
+    def validate() -> dict[str, float]:
+        parts.eval()
+        out = {"val_loss": loss(val).item()}
+        parts.train()
+        return out
+
+    log = optimise_head(parts, lambda rng: loss(frame_pairs(frames.episode_ends, split.train, rng, cfg.batch,
+                                                            cfg.gap)), validate, cfg)
+    return model.eval(), log
+
+
+class _Frames:
+    """The datasets' frames end to end, read lazily and preprocessed by the model as it sees them."""
+
+    def __init__(self, model: CapeModel, datasets: Sequence[Dataset]) -> None:
+        if not datasets:
+            raise CapeInputError("no dataset given", "data")
+        self.model, self.datasets = model, list(datasets)
+        self.offsets = np.cumsum([0] + [d.num_frames for d in datasets])
+        self.episode_ends = np.concatenate([d.episode_ends + o for d, o in zip(datasets, self.offsets, strict=False)])
+
+    @torch.no_grad()
+    def rows(self, index: np.ndarray) -> torch.Tensor:
+        """Frame rows (n,) -> (n, 3, S, S) in the encoder's normalised pixels, fp32."""
+        which = np.searchsorted(self.offsets, index, side="right") - 1
+        raw = [self.datasets[d].frame_rows(r - self.offsets[d], r - self.offsets[d] + 1)
+               for d, r in zip(which, index, strict=True)]
+        return self.model.preprocess(torch.from_numpy(np.concatenate(raw))).float()
+
+
+def _foreground(frames: _Frames, episodes: tuple[int, ...], cfg: KeypointFitConfig):
+    """The loss's pixel weight for a target (n, 3, s, s): 1 + foreground x its distance from the average
+    training frame (in [0, 1] pixels), as `cape train --recon-foreground`."""
+    sample = frame_pairs(frames.episode_ends, episodes, np.random.default_rng(cfg.seed + 2), 1024, 1)[0]
+    mean = torch.cat([F.avg_pool2d(frames.rows(sample[i:i + 256]), 2) for i in range(0, len(sample), 256)]).mean(0)
+    scale = float(frames.model.pixel_std.mean())  # normalised pixels -> [0, 1] ones
+
+    def weight(target: torch.Tensor) -> torch.Tensor:
+        return 1 + cfg.foreground * scale * (target - mean).abs().mean(1, keepdim=True)
+
+    return weight

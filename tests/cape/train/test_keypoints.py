@@ -1,0 +1,150 @@
+"""Fitting the keypoint net (`cape fit-keypoints`): from frames alone its points come to follow the moving dot, only
+the net is new, the checkpoint keeps it, and the inverse head fitted after reads the points and plans."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors import safe_open
+
+from cape import load_checkpoint
+from cape.checkpoint import save_checkpoint
+from cape.cli import main
+from cape.config import CapeConfig
+from cape.data import open_dataset
+from cape.errors import CapeInputError
+from cape.eval.probe import run_probe
+from cape.model import CapeModel
+from cape.plan.inverse import plan_inverse
+from cape.train.inverse import InverseFitConfig, encode_tokens, fit_inverse
+from cape.train.keypoints import KeypointFitConfig, fit_keypoints, frame_pairs
+from cape.train.trainer import TrainConfig, Trainer
+
+FIT = KeypointFitConfig(steps=300, batch=32, keypoints=2, width=16, val_every=50, lr=3e-3, sigma=0.2)
+
+
+def _tiny(**changes: object) -> CapeModel:
+    torch.manual_seed(0)
+    return CapeModel(CapeConfig.preset("tiny").replace(**changes)).eval()
+
+
+@pytest.fixture(scope="module")
+def fitted(dot_state_data: Path) -> tuple[CapeModel, CapeModel, list[dict]]:
+    source = _tiny()
+    model, log = fit_keypoints(source, [open_dataset(dot_state_data)], FIT)
+    return source, model, log
+
+
+def test_pairs_stay_in_their_episode_within_the_gap() -> None:
+    ends = np.array([5, 12, 30])
+    src, tgt = frame_pairs(ends, (0, 2), np.random.default_rng(0), 2000, 3)
+    episode = np.searchsorted(ends, src, side="right")
+    assert set(episode.tolist()) == {0, 2} and np.array_equal(episode, np.searchsorted(ends, tgt, side="right"))
+    gap = np.abs(tgt - src)
+    assert gap.max() <= 3 and (gap > 0).mean() > 0.8  # only the episodes' ends clip a pair to one frame
+
+
+def test_the_points_follow_the_dot(fitted, dot_state_data: Path) -> None:
+    """No label is read, yet a linear probe reads the dot's position from the 2 points far better than from the
+    untrained model's state token."""
+    source, model, log = fitted
+    assert log[-1]["val_loss"] < 0.5 * log[0]["val_loss"], log
+    ds = open_dataset(dot_state_data)
+    names = ("dot_x", "dot_y", "polar_angle")
+    after = run_probe(model, ds.episode, list(range(ds.num_episodes)), names, sites=("state", "keypoints"))
+    before = run_probe(source, ds.episode, list(range(ds.num_episodes)), names, sites=("state", "keypoints"))
+    assert "keypoints" not in before.r2
+    xy_after, xy_before = after.r2["keypoints"][:2], before.r2["state"][:2]
+    assert min(xy_after) > 0.8 and min(xy_after) > max(xy_before) + 0.2, (after.r2, before.r2)
+
+
+def test_only_the_net_is_new_and_the_inverse_head_is_dropped(fitted) -> None:
+    source, model, _ = fitted
+    old = source.state_dict()
+    for name, value in model.state_dict().items():
+        if not name.startswith("keypoints."):
+            assert torch.equal(value, old[name]), name
+    assert model.config.keypoints == 2 and model.config.keypoint_width == 16
+    assert model.config.plan_state_dim == model.config.d_model + 4
+
+
+def test_a_model_with_an_inverse_head_loses_it(dot_data: Path) -> None:
+    cfg = KeypointFitConfig(steps=2, batch=4, keypoints=2, width=8, val_every=1, val_pairs=4)
+    model, _ = fit_keypoints(_tiny(inverse_hidden=16), [open_dataset(dot_data)], cfg)
+    assert model.config.inverse_hidden == 0 and not hasattr(model, "inverse")
+
+
+def test_checkpoint_keeps_the_net(fitted, dot_data: Path, tmp_path: Path) -> None:
+    _, model, _ = fitted
+    back = load_checkpoint(save_checkpoint(model, tmp_path / "kp.safetensors"))
+    frames = torch.from_numpy(open_dataset(dot_data).episode(0).frames[:4])
+    with torch.no_grad():
+        points = model.context(frames).keypoints
+        assert points.shape == (4, 2, 2) and float(points.abs().max()) <= 1.0
+        assert torch.equal(back.context(frames).keypoints, points)
+
+
+def test_the_plan_state_needs_the_images(fitted, dot_data: Path) -> None:
+    _, model, _ = fitted
+    frames = torch.from_numpy(open_dataset(dot_data).episode(0).frames[:3])
+    with torch.no_grad():
+        ctx = model.context(frames)
+        state = model.plan_state(ctx)
+        assert state.shape == (3, model.config.plan_state_dim)
+        assert torch.equal(state[:, model.config.d_model:], ctx.keypoints.flatten(1))
+        assert torch.equal(model.plan_state(ctx.select(slice(1, 3))), state[1:])
+        with pytest.raises(CapeInputError, match=r"model\.context"):
+            model.plan_state(model.context_from_features(model.features(frames)))
+
+
+def test_the_inverse_head_reads_the_points_and_plans(fitted, dot_data: Path) -> None:
+    _, model, _ = fitted
+    ds = open_dataset(dot_data)
+    inv, _ = fit_inverse(model, [ds], InverseFitConfig(steps=40, batch=64, hidden=32, layers=1, val_every=20,
+                                                         val_pairs=128))
+    assert inv.config.keypoints == 2 and torch.equal(inv.keypoints.net[0].weight, model.keypoints.net[0].weight)
+    assert encode_tokens(inv, [ds]).z.shape[1] == model.config.plan_state_dim
+    frames = torch.from_numpy(ds.episode(0).frames[:3])
+    with torch.no_grad():
+        actions, info = plan_inverse(inv, inv.context(frames[:2]), inv.context(frames[1:3]), 2)
+    assert actions.shape == (2, 2, 2) and torch.isfinite(info.cost).all()
+
+
+def test_training_refuses_the_end_to_end_inverse_loss_on_a_keypoint_model(fitted, dot_data: Path,
+                                                                          tmp_path: Path) -> None:
+    _, model, _ = fitted
+    init = save_checkpoint(model, tmp_path / "kp.safetensors")
+    cfg = TrainConfig(steps=2, n_group=2, group_size=4, inverse_weight=1.0, inverse_hidden=16)
+    with pytest.raises(CapeInputError, match="fit-inverse"):
+        Trainer(CapeConfig.preset("tiny"), dot_data, tmp_path / "run", cfg, pretrained=False, init=init)
+
+
+@pytest.mark.parametrize(("field", "value", "match"), [
+    ("keypoints", 0, "keypoints=0"), ("gap", 0, "gap=0"), ("sigma", 0.0, "sigma=0.0"),
+    ("val_fraction", 1.0, "val_fraction")])
+def test_the_fit_config_says_what_is_wrong(field: str, value: object, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        KeypointFitConfig(**{field: value})
+
+
+def test_the_model_config_bounds_the_net() -> None:
+    with pytest.raises(ValueError, match="keypoints=65"):
+        CapeConfig.preset("tiny").replace(keypoints=65)
+    with pytest.raises(ValueError, match="keypoint_width=12"):
+        CapeConfig.preset("tiny").replace(keypoints=2, keypoint_width=12)
+
+
+def test_cli_fits_and_records_the_fit(dot_data: Path, tmp_path: Path) -> None:
+    src = save_checkpoint(_tiny(), tmp_path / "src.safetensors")
+    out = tmp_path / "kp.safetensors"
+    assert main(["fit-keypoints", "--checkpoint", str(src), "--data", str(dot_data), "--out", str(out), "--steps",
+                 "6", "--batch", "8", "--keypoints", "3", "--width", "8", "--val-every", "3", "--val-pairs",
+                 "16"]) == 0
+    with safe_open(str(out), framework="pt") as f:
+        meta = json.loads(f.metadata()["metadata"])
+    assert meta["keypoint_fit"]["config"]["keypoints"] == 3 and meta["keypoint_fit"]["final"]["step"] == 6
+    assert load_checkpoint(out).config.keypoints == 3
