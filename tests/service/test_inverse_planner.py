@@ -51,7 +51,7 @@ def test_the_default_planner_proposes_as_in_process(both, b64, inverse_checkpoin
     model = load_checkpoint(inverse_checkpoint)
     with torch.no_grad():
         ctx = model.context(torch.from_numpy(pusht_frames[0][None]))
-        goal = model.encode_state(model.context(torch.from_numpy(pusht_frames[4][None])))
+        goal = model.context(torch.from_numpy(pusht_frames[4][None]))
         expected, _ = plan_inverse(model, ctx, goal, 3, bounds=Bounds([-0.5, -0.5], [0.5, 0.5]))
     assert np.allclose(out.plan, expected[0].numpy(), atol=1e-5)
     again = both.client.post("/v1/plan", json={**body, "planner": "inverse", "samples": 5}).json()

@@ -64,7 +64,7 @@ def test_probe_command_on_generated_episodes(tiny_checkpoint: Path, tmp_path: Pa
     data = json.loads(out.read_text())
     assert data["features"] == list(state_feature_names(STATE_NAMES, GENERATOR))
     assert {"sin(block_angle)", "stem_tip_x"} <= set(data["features"])
-    assert set(data["r2"]) == {*SITES, "copy", "predicted*", "copy*"}
+    assert set(data["r2"]) == {*SITES, "copy", "predicted*", "copy*"} - {"keypoints"}  # it has no keypoint net
     assert data["train_episodes"] == data["test_episodes"] == 2
     assert data["r2"]["copy"]["agent_x"] < 0.99  # the pusher moves in 5 steps: copying it is not perfect
     assert all(v is None or v <= 1.0 for site in data["r2"].values() for v in site.values())
