@@ -26,8 +26,15 @@ def inverse_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def both(inverse_checkpoint: Path, tiny_checkpoint: Path):
-    live = LiveServer(models_settings({"inv": inverse_checkpoint, "plain": tiny_checkpoint})).start()
+def keypoint_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tiny_checkpoint_at(tmp_path_factory.mktemp("kp") / "kp.safetensors", inverse_hidden=16, keypoints=3,
+                              keypoint_width=8)
+
+
+@pytest.fixture(scope="module")
+def both(inverse_checkpoint: Path, keypoint_checkpoint: Path, tiny_checkpoint: Path):
+    live = LiveServer(models_settings({"inv": inverse_checkpoint, "kp": keypoint_checkpoint,
+                                       "plain": tiny_checkpoint})).start()
     yield live
     live.stop()
 
@@ -56,6 +63,23 @@ def test_the_default_planner_proposes_as_in_process(both, b64, inverse_checkpoin
     assert np.allclose(out.plan, expected[0].numpy(), atol=1e-5)
     again = both.client.post("/v1/plan", json={**body, "planner": "inverse", "samples": 5}).json()
     assert again["plan"] == r.json()["plan"]  # named or not, no search: the CEM knobs change nothing
+
+
+def test_a_keypoint_model_reads_the_points_of_the_posted_images(both, b64, keypoint_checkpoint: Path,
+                                                                pusht_frames: list[np.ndarray]) -> None:
+    """The head of a model with a keypoint net reads the state token and the points of each image: the server's
+    plan is the in-process one, and another goal image changes it."""
+    body = {"image": b64[0], "goal": b64[4], "horizon": 3, "steps": 2, "model": "kp"}
+    r = both.client.post("/v1/plan", json=body)
+    assert r.status_code == 200, r.text
+    model = load_checkpoint(keypoint_checkpoint)
+    with torch.no_grad():
+        ctx, goal = (model.context(torch.from_numpy(pusht_frames[i][None])) for i in (0, 4))
+        assert ctx.keypoints is not None and ctx.keypoints.shape == (1, 3, 2)
+        expected, _ = plan_inverse(model, ctx, goal, 3)
+    assert np.allclose(r.json()["plan"], expected[0].numpy(), atol=1e-5)
+    other = both.client.post("/v1/plan", json={**body, "goal": b64[1]}).json()
+    assert other["plan"] != r.json()["plan"]
 
 
 def test_a_model_without_the_head_refuses_it_with_a_fix(both, b64) -> None:
