@@ -79,6 +79,11 @@ class CapeConfig:
     # frames alone; the inverse head reads them beside the state token (`plan_state_dim`). 0 = no net.
     keypoints: int = 0
     keypoint_width: int = 64  # channels of the net's convs
+    # Keypoint dynamics head (cape.dynamics, the residual frame over the points): how the K points move under an
+    # action, fitted by `cape fit-dynamics --keypoints` on the net's points of the frames; the "keypoints" cost
+    # space plans with it. 0 = no head.
+    keypoint_dynamics_hidden: int = 0
+    keypoint_dynamics_layers: int = 3
 
     def __post_init__(self) -> None:
         _positive(self, "image_size", "encoder_dim", "d_model", "n_heads", "n_dec_layers",
@@ -122,6 +127,11 @@ class CapeConfig:
     def _check_keypoints(self) -> None:
         if not 0 <= self.keypoints <= MAX_KEYPOINTS:
             raise ValueError(f"keypoints={self.keypoints}: must be in [0, {MAX_KEYPOINTS}] (0 = no keypoint net)")
+        if self.keypoint_dynamics_hidden < 0 or self.keypoint_dynamics_layers < 1:
+            raise ValueError(f"keypoint_dynamics_hidden={self.keypoint_dynamics_hidden} must be >= 0 and "
+                             f"keypoint_dynamics_layers={self.keypoint_dynamics_layers} >= 1")
+        if self.keypoint_dynamics_hidden and not self.keypoints:
+            raise ValueError("keypoint_dynamics_hidden needs a keypoint net: set keypoints (`cape fit-keypoints`)")
         if self.keypoints and (self.keypoint_width < 8 or self.keypoint_width % 8 or self.image_size % 4):
             raise ValueError(f"keypoint_width={self.keypoint_width} must be a multiple of 8 and image_size="
                              f"{self.image_size} of 4 (the keypoint net's heatmaps are a quarter of its side)")

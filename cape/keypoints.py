@@ -7,7 +7,8 @@ episode from the appearance of another frame t and the keypoints of both (Jakab 
 and the fixed parts of the scene come from frame t; only the keypoints say what moved, so they come to sit on
 the moving objects' parts. Two points on a rigid object give its heading, which the single state token of
 the pixel-only models had not learnt (docs/evaluation.md, issue 24). The inverse head reads the keypoints
-beside the state token (`CapeModel.plan_state`).
+beside the state token (`CapeModel.plan_state`), and a dynamics head over them (`cape fit-dynamics --keypoints`)
+lets CEM plan in the "keypoints" cost space.
 
     >>> import torch
     >>> net = KeypointNet(keypoints=4, width=8)
@@ -20,7 +21,12 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["KeypointNet", "conv_block", "gaussian_maps", "spatial_softmax"]
+__all__ = ["KeypointNet", "conv_block", "gaussian_maps", "keypoint_names", "spatial_softmax"]
+
+
+def keypoint_names(keypoints: int) -> tuple[str, ...]:
+    """The names of the 2K numbers `plan_state` and the keypoint dynamics head hold: kp0_x, kp0_y, kp1_x, ..."""
+    return tuple(f"kp{i}_{axis}" for i in range(keypoints) for axis in "xy")
 
 
 def conv_block(c_in: int, c_out: int, stride: int) -> list[nn.Module]:

@@ -35,7 +35,7 @@ from cape.errors import CapeInputError
 from cape.fused import GeluMLP, PackedLinear, forget, linear, linear_gelu
 from cape.heads import FrameDecoder, PatchDecoder
 from cape.inverse import InverseDynamics
-from cape.keypoints import KeypointNet
+from cape.keypoints import KeypointNet, keypoint_names
 from cape.state import state_from_features
 
 KV = tuple[torch.Tensor, torch.Tensor]
@@ -253,6 +253,9 @@ class CapeModel(nn.Module):
             self.recon_patches = PatchDecoder(cfg)
         if cfg.keypoints:  # K points that follow what moves (cape.keypoints), `cape fit-keypoints`
             self.keypoints = KeypointNet(cfg.keypoints, cfg.keypoint_width)
+        if cfg.keypoint_dynamics_hidden:  # how the points move (cape.dynamics), `cape fit-dynamics --keypoints`
+            self.keypoint_dynamics = StateDynamics("residual", keypoint_names(cfg.keypoints), cfg.action_dim,
+                                                   cfg.keypoint_dynamics_hidden, cfg.keypoint_dynamics_layers)
         if cfg.inverse_hidden:  # inverse dynamics (s_t, s_goal, h) -> actions (cape.inverse), `cape fit-inverse`
             self.inverse = InverseDynamics(cfg.plan_state_dim, cfg.horizon, cfg.action_dim, cfg.inverse_hidden,
                                            cfg.inverse_layers)
@@ -332,12 +335,7 @@ class CapeModel(nn.Module):
         """What the inverse head reads of a frame: the state token, then its keypoints' (x, y) where the model has
         a keypoint net -> (B, plan_state_dim)."""
         z = self.encode_state(ctx)
-        if not self.config.keypoints:
-            return z
-        if ctx.keypoints is None:
-            raise CapeInputError("this model reads keypoints beside the state token, and the context has none: "
-                                 "build it from images with `model.context(images)`", "context")
-        return torch.cat([z, ctx.keypoints.flatten(1).to(z.dtype)], -1)
+        return torch.cat([z, self.context_keypoints(ctx).to(z.dtype)], -1) if self.config.keypoints else z
 
     def project(self, z: torch.Tensor) -> torch.Tensor:
         """z: (..., d) -> u = g(z) / |g(z)|, unit vectors (..., proj_dim)."""
@@ -383,6 +381,22 @@ class CapeModel(nn.Module):
         if ctx.pose is None:  # once per context, not once per CEM iteration
             ctx.pose = self.read_pose(self.encode_state(ctx))
         return self.dynamics.rollout(ctx.pose, self.denormalize_actions(acts.float()))
+
+    def predict_keypoints(self, ctx: Context, actions: torch.Tensor) -> torch.Tensor:
+        """Normalised actions (B, N, H, A) -> the keypoints after each (B, N, H, 2K): the context's points rolled
+        out by the keypoint dynamics head."""
+        acts = self._check_actions(ctx, actions, MAX_ROLLOUT)
+        if not self.config.keypoint_dynamics_hidden:
+            raise CapeInputError("this model has no keypoint dynamics head (config.keypoint_dynamics_hidden is 0); "
+                                 "fit one with `cape fit-dynamics --keypoints`", "space")
+        return self.keypoint_dynamics.rollout(self.context_keypoints(ctx), self.denormalize_actions(acts.float()))
+
+    def context_keypoints(self, ctx: Context) -> torch.Tensor:
+        """The context's keypoints as (B, 2K) fp32 (`keypoint_names` order), or a CapeInputError with the fix."""
+        if not self.config.keypoints or ctx.keypoints is None:
+            raise CapeInputError("no keypoints in this context: the model needs a keypoint net (`cape "
+                                 "fit-keypoints`) and the context its images (`model.context(images)`)", "context")
+        return ctx.keypoints.flatten(1).float()
 
     def set_state_stats(self, mean: torch.Tensor, std: torch.Tensor) -> None:
         """mean, std: (F,) of the raw state features; the head predicts (features - mean) / std."""
@@ -436,8 +450,9 @@ class CapeModel(nn.Module):
         """
         forget(self)  # the packed copies of the old weights (cape.fused) would keep them alive
         self.to(dtype)
-        if self.config.dynamics_frame:
-            self.dynamics.float()  # a few small matrices: rollouts keep full precision
+        for head in ("dynamics", "keypoint_dynamics"):  # a few small matrices: rollouts keep full precision
+            if hasattr(self, head):
+                getattr(self, head).float()
         stats = ("action_mean", "action_std") + (("state_mean", "state_std") if self.config.state_features else ())
         for name in stats:
             setattr(self, name, getattr(self, name).float())  # a registered buffer stays registered

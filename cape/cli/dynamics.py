@@ -1,4 +1,5 @@
-"""`cape fit-dynamics`: give a checkpoint a state dynamics head fitted on a dataset's state column."""
+"""`cape fit-dynamics`: give a checkpoint a state dynamics head fitted on a dataset's state column, or with
+`--keypoints` a keypoint dynamics head fitted on its keypoint net's points of the frames."""
 
 from __future__ import annotations
 
@@ -19,6 +20,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--horizon", type=int, default=d.horizon, help="steps of each training rollout")
     p.add_argument("--frame", default=None, help="how the head sees the state (cape.dynamics; default: the one "
                                                  "registered for the data's generator, else residual)")
+    p.add_argument("--keypoints", action="store_true",
+                   help="fit how the model's keypoints (`cape fit-keypoints`) move, from the frames and actions (no "
+                        "state column read); plan with --space keypoints")
     p.add_argument("--allow-robot-state", action="store_true",
                    help="fit even when the state is the robot's own (no object in it): such a head plans the "
                         "straight line, and the model's default space becomes it")
@@ -27,10 +31,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _fit(args: argparse.Namespace) -> int:
     from cape.train.dynamics import DynamicsFitConfig, fit_dynamics
+    from cape.train.keypoints import fit_keypoint_dynamics
 
     cfg = DynamicsFitConfig(steps=args.steps, batch=args.batch, horizon=args.horizon, lr=args.lr, hidden=args.hidden,
                             layers=args.layers, frame=args.frame, val_every=args.val_every, seed=args.seed,
                             allow_robot_state=args.allow_robot_state)
+    if args.keypoints:
+        run_fit(args, "fit-dynamics", "keypoint_dynamics_fit", fit_keypoint_dynamics, cfg)
+        print(f"model: {args.out} (plan with --space keypoints, its default space now)")
+        return 0
     model = run_fit(args, "fit-dynamics", "dynamics_fit", fit_dynamics, cfg)
     print(f"model: {args.out} (frame {model.config.dynamics_frame}; plan with --space dynamics)")
     return 0

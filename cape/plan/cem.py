@@ -89,9 +89,12 @@ _SLACK: Final = 1e-5  # normalised units: a prefix action exactly at a bound may
 
 
 def model_default_space(config: CapeConfig) -> str:
-    """The cost space a plan of this model uses when none is named: "dynamics" for a model with a dynamics head
-    (fitted to plan there; it plans best there, docs/evaluation.md), else `DEFAULTS.space`."""
-    return "dynamics" if config.dynamics_frame else DEFAULTS.space
+    """The cost space a plan of this model uses when none is named: "dynamics" for a model with a dynamics head,
+    "keypoints" for one with a keypoint dynamics head (each fitted to plan there, and it plans best there:
+    docs/evaluation.md), else `DEFAULTS.space`."""
+    if config.dynamics_frame:
+        return "dynamics"
+    return "keypoints" if config.keypoint_dynamics_hidden else DEFAULTS.space
 
 
 def default_elites(samples: int, elites: int = DEFAULTS.elites) -> int:

@@ -8,8 +8,11 @@ reduced over them by a cost MODE:
   1 - cos of the decoder's outputs z before g; "state", the weighted squared distance of the state head's
   standardised features (models trained with --state-weight); "dynamics", the state read from the current
   frame rolled out by the dynamics head (cape.dynamics; models fitted with `cape fit-dynamics`), against the
-  goal frame's state, by the head's frame's distance; "pixels", the mean squared error of the frames the frame
-  decoder redraws from the predictions and from the goal's token (models trained with --recon-weight).
+  goal frame's state, by the head's frame's distance; "keypoints", the keypoint net's points of the current
+  frame rolled out by the keypoint dynamics head against the goal frame's points, their mean squared distance
+  (models fitted with `cape fit-keypoints` and `cape fit-dynamics --keypoints`); "pixels", the mean squared
+  error of the frames the frame decoder redraws from the predictions and from the goal's token (models trained
+  with --recon-weight).
 
 Every consumer takes its choices from these registries: `CEMConfig`'s checks, the CLI choices, the
 evaluations and the server (whose wire names, `cape_client.wire.CostMode`/`CostSpace`, are checked against
@@ -70,6 +73,9 @@ class CostMetric:
     predict: Callable[[CapeModel, Context, torch.Tensor], torch.Tensor] | None = None
     # the longest plan it can score: the decoder's horizon, unless `predict` rolls out further
     max_horizon: Callable[[CapeConfig], int] = lambda cfg: cfg.horizon
+    # (model, goal contexts) -> goal points (B, D), for a space whose points are not read from the state token;
+    # None: `points` of the goal's state token
+    goal: Callable[[CapeModel, Context], torch.Tensor] | None = None
 
 
 COST_MODES: dict[str, CostReduction] = {}  # in registration order, which the CLI choices keep
@@ -128,6 +134,21 @@ register_space("dynamics", CostMetric(lambda m, z: m.read_pose(z), lambda m, s, 
                                       predict=lambda m, ctx, cand: m.predict_pose(ctx, cand),
                                       max_horizon=lambda c: MAX_ROLLOUT))
 
+def _token_free(model: CapeModel, z: torch.Tensor) -> torch.Tensor:
+    raise CapeInputError("the keypoints space reads its points from images, not from tokens: plan from a context "
+                         "(`model.context(images)`)", "space")
+
+
+# the keypoint net's points (image units) of the current frame, rolled out by the keypoint dynamics head, against
+# the goal frame's points: the mean squared distance, so the points that do not move (on the fixed scene) cost
+# nothing and every point that moves counts alike
+register_space("keypoints", CostMetric(_token_free, lambda m, s, g: ((s - g) ** 2).mean(-1),
+                                       lambda c: (2 * c.keypoints, "2 x keypoints"),
+                                       available=lambda c: bool(c.keypoint_dynamics_hidden),
+                                       predict=lambda m, ctx, cand: m.predict_keypoints(ctx, cand),
+                                       max_horizon=lambda c: MAX_ROLLOUT,
+                                       goal=lambda m, goal_ctx: m.context_keypoints(goal_ctx)))
+
 # the colour channels alone: a decoder that also draws the oriented-gradient map (`recon_orient`) plans the same way
 register_space("pixels", CostMetric(lambda m, z: m.reconstruct(z)[..., :COLOUR_CHANNELS, :, :].flatten(-3),
                                     lambda m, x, g: ((x - g) ** 2).mean(-1),
@@ -155,7 +176,9 @@ def goal_tokens(model: CapeModel, goal_ctx: Context, space: str) -> torch.Tensor
     `space` is required, and must be the plan's `CEMConfig.space`: where proj_dim == d (the demo and paper
     presets) a goal from the other space has the right shape and cannot be caught by `plan`.
     """
-    return state_tokens(model, model.encode_state(goal_ctx), space)
+    check_name("space", space, COST_SPACES)
+    metric = COST_SPACES[space]
+    return metric.goal(model, goal_ctx) if metric.goal else state_tokens(model, model.encode_state(goal_ctx), space)
 
 
 def state_tokens(model: CapeModel, z: torch.Tensor, space: str) -> torch.Tensor:

@@ -31,9 +31,10 @@ def model_planners(config: CapeConfig) -> tuple[str, ...]:
 
 def model_default_planner(config: CapeConfig) -> str:
     """The planner a plan of this model uses when none is named: "inverse" for a model with an inverse head and
-    no dynamics head (from pixels alone it plans better than CEM in the latent space; with a dynamics head, CEM
-    there plans as well: docs/evaluation.md), else "cem"."""
-    return "inverse" if config.inverse_hidden and not config.dynamics_frame else "cem"
+    no dynamics head of either kind (from pixels alone it plans better than CEM in the latent space; with a
+    dynamics head, CEM in its space plans as well or better: docs/evaluation.md), else "cem"."""
+    searched = config.dynamics_frame or config.keypoint_dynamics_hidden
+    return "inverse" if config.inverse_hidden and not searched else "cem"
 
 
 @torch.no_grad()

@@ -19,7 +19,7 @@ import torch
 from cape.data.format import Dataset
 from cape.data.robot_state import action_explained
 from cape.data.split import split_episodes
-from cape.dynamics import frame_for
+from cape.dynamics import StateDynamics, frame_for
 from cape.errors import CapeInputError
 from cape.loss import dynamics_loss
 from cape.model import CapeModel
@@ -27,7 +27,7 @@ from cape.state import dataset_state_names, state_from_features
 from cape.train.fine_tune import with_heads
 from cape.train.head_fit import fit_summary, optimise_head
 
-__all__ = ["DynamicsFitConfig", "Transitions", "check_sees_objects", "fit_dynamics", "fit_summary",
+__all__ = ["DynamicsFitConfig", "Transitions", "check_sees_objects", "fit_dynamics", "fit_rollouts", "fit_summary",
            "rollout_windows", "transitions", "with_dynamics_head"]
 
 
@@ -128,14 +128,19 @@ def fit_dynamics(model: CapeModel, datasets: Sequence[Dataset],
         check_sees_objects(data)
     torch.manual_seed(cfg.seed)  # the new head's initial weights: the same fit gives the same head
     model = with_dynamics_head(model, data.names, cfg, data.generator)
+    return model, fit_rollouts(model.dynamics, data, cfg)
+
+
+def fit_rollouts(head: StateDynamics, data: Transitions, cfg: DynamicsFitConfig) -> list[dict]:
+    """Fit `head` in place on `cfg.horizon`-step rollouts of the training episodes' transitions -> the log."""
     split = split_episodes(len(data.episode_ends), cfg.val_fraction, seed=cfg.seed)
     train = rollout_windows(data.episode_ends, split.train, cfg.horizon)
     val = rollout_windows(data.episode_ends, split.val, cfg.horizon)
     if not len(train) or not len(val):
         raise CapeInputError(f"episodes too short for {cfg.horizon}-step windows (--horizon)", "data")
-    head, one = model.dynamics, rollout_windows(data.episode_ends, split.train, 1)
+    one = rollout_windows(data.episode_ends, split.train, 1)
     head.set_stats(data.state[one], data.actions[one], data.state[one + 1])
-    return model, _optimise(head, data.state, data.actions, train, val, cfg)
+    return _optimise(head, data.state, data.actions, train, val, cfg)
 
 
 def _optimise(head: torch.nn.Module, state: torch.Tensor, actions: torch.Tensor, train: np.ndarray,

@@ -25,12 +25,14 @@ from cape.config import MAX_KEYPOINTS
 from cape.data.format import Dataset
 from cape.data.split import split_episodes
 from cape.errors import CapeInputError
-from cape.keypoints import conv_block, gaussian_maps
+from cape.keypoints import conv_block, gaussian_maps, keypoint_names
 from cape.model import CapeModel
+from cape.train.dynamics import DynamicsFitConfig, Transitions, check_sees_objects, fit_rollouts
 from cape.train.fine_tune import with_heads
 from cape.train.head_fit import optimise_head
 
-__all__ = ["KeypointFitConfig", "Redraw", "fit_keypoints", "frame_pairs", "with_keypoint_net"]
+__all__ = ["KeypointFitConfig", "Redraw", "fit_keypoint_dynamics", "fit_keypoints", "frame_pairs",
+           "keypoint_transitions", "with_keypoint_net"]
 
 
 @dataclass(frozen=True)
@@ -127,6 +129,35 @@ def fit_keypoints(model: CapeModel, datasets: Sequence[Dataset],
     return model.eval(), log
 
 
+def fit_keypoint_dynamics(model: CapeModel, datasets: Sequence[Dataset],
+                          cfg: DynamicsFitConfig | None = None) -> tuple[CapeModel, list[dict]]:
+    """-> (`model` with a keypoint dynamics head fitted on its keypoint net's points of the datasets' frames and
+    their actions, the log): how the points move under an action, for the "keypoints" cost space."""
+    cfg = cfg or DynamicsFitConfig()
+    if cfg.frame not in (None, "residual"):
+        raise CapeInputError(f"--frame {cfg.frame}: the keypoints are no named state, so their head sees them in "
+                             "the residual frame", "frame")
+    data = keypoint_transitions(model, datasets)
+    if not cfg.allow_robot_state:
+        check_sees_objects(data)  # points on the robot alone would plan the straight line
+    torch.manual_seed(cfg.seed)
+    config = model.config.replace(keypoint_dynamics_hidden=cfg.hidden, keypoint_dynamics_layers=cfg.layers)
+    model = with_heads(model, config, fresh=("keypoint_dynamics.",)).eval()
+    return model, fit_rollouts(model.keypoint_dynamics, data, cfg)
+
+
+@torch.no_grad()
+def keypoint_transitions(model: CapeModel, datasets: Sequence[Dataset], batch: int = 1000) -> Transitions:
+    """The model's keypoints of every frame (M, 2K), as the state of `cape.train.dynamics`' transitions."""
+    if not model.config.keypoints:
+        raise CapeInputError("this model has no keypoint net: fit one with `cape fit-keypoints`", "checkpoint")
+    frames, model = _Frames(model, datasets), model.eval()
+    points = [model.keypoints(frames.rows(np.arange(i, min(i + batch, frames.total)))).flatten(1).float()
+              for i in range(0, frames.total, batch)]
+    actions = torch.tensor(np.concatenate([d.actions for d in datasets]), dtype=torch.float32)
+    return Transitions(torch.cat(points), actions, frames.episode_ends, keypoint_names(model.config.keypoints), None)
+
+
 class _Frames:
     """The datasets' frames end to end, read lazily and preprocessed by the model as it sees them."""
 
@@ -136,6 +167,7 @@ class _Frames:
         self.model, self.datasets = model, list(datasets)
         self.offsets = np.cumsum([0] + [d.num_frames for d in datasets])
         self.episode_ends = np.concatenate([d.episode_ends + o for d, o in zip(datasets, self.offsets, strict=False)])
+        self.total = int(self.offsets[-1])
 
     @torch.no_grad()
     def rows(self, index: np.ndarray) -> torch.Tensor:

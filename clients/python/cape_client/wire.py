@@ -39,7 +39,7 @@ ModelName = Annotated[str, Field(pattern=MODEL_NAME_PATTERN, description="which 
 # The cost modes and spaces /v1/plan serves: the names of cape.plan.costs' registries (the service checks at
 # import that the two agree; this package cannot import cape). "state": models with a state head only.
 CostMode = Literal["final", "all"]
-CostSpace = Literal["latent", "projected", "state", "dynamics", "pixels"]
+CostSpace = Literal["latent", "projected", "state", "dynamics", "keypoints", "pixels"]
 COST_MODE_NAMES: tuple[str, ...] = get_args(CostMode)
 COST_SPACE_NAMES: tuple[str, ...] = get_args(CostSpace)
 # "cem": CEM over the decoder's predictions in a cost space; "inverse": the inverse dynamics head's proposal
@@ -98,6 +98,7 @@ class PlanRequest(_Request):
         None, description="cosine of the decoder's outputs ('latent'), in the projection head's space "
                           "('projected', the paper's), distance of the state head's features ('state', models "
                           "trained with a state head), of the state rolled out by the dynamics head ('dynamics'), "
+                          "of the keypoint net's points rolled out by the keypoint dynamics head ('keypoints'), "
                           "or of the frames the frame decoder redraws ('pixels'); default: the server's "
                           "CAPE_DEFAULT_SPACE, else the model's (/v1/info `default_space`)")
     planner: PlannerName | None = Field(

@@ -3,6 +3,7 @@ the net is new, the checkpoint keeps it, and the inverse head fitted after reads
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -19,9 +20,19 @@ from cape.data import open_dataset
 from cape.errors import CapeInputError
 from cape.eval.probe import run_probe
 from cape.model import CapeModel
-from cape.plan.inverse import plan_inverse
+from cape.plan.cem import CEMConfig, goal_tokens, model_default_space, model_spaces, plan
+from cape.plan.costs import state_tokens
+from cape.plan.inverse import model_default_planner, plan_inverse
+from cape.train import keypoints as keypoints_fit
+from cape.train.dynamics import DynamicsFitConfig, rollout_windows
 from cape.train.inverse import InverseFitConfig, encode_tokens, fit_inverse
-from cape.train.keypoints import KeypointFitConfig, fit_keypoints, frame_pairs
+from cape.train.keypoints import (
+    KeypointFitConfig,
+    fit_keypoint_dynamics,
+    fit_keypoints,
+    frame_pairs,
+    keypoint_transitions,
+)
 from cape.train.trainer import TrainConfig, Trainer
 
 FIT = KeypointFitConfig(steps=300, batch=32, keypoints=2, width=16, val_every=50, lr=3e-3, sigma=0.2)
@@ -148,3 +159,90 @@ def test_cli_fits_and_records_the_fit(dot_data: Path, tmp_path: Path) -> None:
         meta = json.loads(f.metadata()["metadata"])
     assert meta["keypoint_fit"]["config"]["keypoints"] == 3 and meta["keypoint_fit"]["final"]["step"] == 6
     assert load_checkpoint(out).config.keypoints == 3
+
+
+DYN = DynamicsFitConfig(steps=1200, batch=64, horizon=1, hidden=64, layers=2, val_every=300, allow_robot_state=True)
+
+
+@pytest.fixture(scope="module")
+def with_dynamics(fitted, dot_data: Path) -> tuple[CapeModel, list[dict]]:
+    return fit_keypoint_dynamics(fitted[1], [open_dataset(dot_data)], DYN)
+
+
+def test_points_that_only_follow_the_robot_are_refused(fitted, dot_data: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """Points that each action moves by itself, as a robot's own state: a head over them would plan the straight
+    line, so the fit refuses them unless told."""
+    real = keypoint_transitions(fitted[1], [open_dataset(dot_data)])
+    moves = 0.01 * real.actions.repeat(1, 2)  # (M, 2K): row t's action moves both points from t to t + 1
+    robot = moves.cumsum(0) - moves
+    monkeypatch.setattr(keypoints_fit, "keypoint_transitions",
+                        lambda model, datasets: dataclasses.replace(real, state=robot))
+    with pytest.raises(CapeInputError, match="robot's own"):
+        fit_keypoint_dynamics(fitted[1], [open_dataset(dot_data)], dataclasses.replace(DYN, allow_robot_state=False))
+
+
+def test_the_keypoint_dynamics_head_predicts_the_next_points(with_dynamics, dot_data: Path) -> None:
+    model, log = with_dynamics
+    assert log[-1]["val_loss"] < log[0]["val_loss"], log
+    data = keypoint_transitions(model, [open_dataset(dot_data)])
+    starts = rollout_windows(data.episode_ends, tuple(range(len(data.episode_ends))), 1)
+    with torch.no_grad():
+        pred = model.keypoint_dynamics(data.state[starts], data.actions[starts])
+    after = data.state[starts + 1]
+    err, still = (pred - after).abs().mean(), (data.state[starts] - after).abs().mean()
+    assert err < 0.8 * still, (float(err), float(still))  # the tiny net's points are noisy: a floor under err
+
+
+def test_a_keypoint_dynamics_model_plans_in_the_keypoints_space_by_default(with_dynamics, dot_data: Path) -> None:
+    """The default space and planner; a plan one step ahead moves the dot the way its recorded action did."""
+    model, _ = with_dynamics
+    assert model_default_space(model.config) == "keypoints" and "keypoints" in model_spaces(model)
+    assert model_default_planner(model.config.replace(inverse_hidden=16)) == "cem"
+    ds = open_dataset(dot_data)
+    agree = []
+    for e in range(6):
+        ep = ds.episode(e)
+        frames = torch.from_numpy(ep.frames)
+        with torch.no_grad():
+            goal = goal_tokens(model, model.context(frames[2:3]), "keypoints")
+            actions, info = plan(model, model.context(frames[:1]), goal, CEMConfig(horizon=2, space="keypoints"),
+                                 seeds=[e])
+        agree.append(float(torch.nn.functional.cosine_similarity(actions[0].sum(0), torch.from_numpy(
+            ep.actions[:2].sum(0)), dim=0)))
+        assert info.cost.shape == (1,) and torch.isfinite(info.cost).all()
+    assert np.median(agree) > 0.5, agree
+
+
+def test_the_keypoints_space_needs_points_from_images(with_dynamics, fitted, dot_data: Path) -> None:
+    model, _ = with_dynamics
+    frames = torch.from_numpy(open_dataset(dot_data).episode(0).frames[:2])
+    with torch.no_grad():
+        bare = model.context_from_features(model.features(frames))
+        with pytest.raises(CapeInputError, match="no keypoints in this context"):
+            goal_tokens(model, bare, "keypoints")
+        with pytest.raises(CapeInputError, match="from images, not from tokens"):
+            state_tokens(model, model.encode_state(model.context(frames)), "keypoints")
+        with pytest.raises(CapeInputError, match="fit-dynamics --keypoints"):
+            fitted[1].predict_keypoints(fitted[1].context(frames), torch.zeros(2, 1, 2, 2))
+    assert "keypoints" not in model_spaces(fitted[1])
+
+
+def test_keypoint_dynamics_refuses_a_model_without_points_and_a_named_frame(fitted, dot_data: Path) -> None:
+    with pytest.raises(CapeInputError, match="cape fit-keypoints"):
+        fit_keypoint_dynamics(_tiny(), [open_dataset(dot_data)], DYN)
+    with pytest.raises(CapeInputError, match="residual frame"):
+        fit_keypoint_dynamics(fitted[1], [open_dataset(dot_data)], dataclasses.replace(DYN, frame="pusht"))
+
+
+def test_cli_fits_keypoint_dynamics(fitted, dot_data: Path, tmp_path: Path) -> None:
+    src = save_checkpoint(fitted[1], tmp_path / "kp.safetensors")
+    out = tmp_path / "kpdyn.safetensors"
+    assert main(["fit-dynamics", "--keypoints", "--allow-robot-state", "--checkpoint", str(src), "--data",
+                 str(dot_data), "--out", str(out), "--steps", "4", "--batch", "8", "--hidden", "16", "--layers", "1",
+                 "--val-every", "2", "--horizon", "2"]) == 0
+    with safe_open(str(out), framework="pt") as f:
+        meta = json.loads(f.metadata()["metadata"])
+    assert meta["keypoint_dynamics_fit"]["config"]["steps"] == 4
+    back = load_checkpoint(out)
+    assert back.config.keypoint_dynamics_hidden == 16 and back.config.keypoints == fitted[1].config.keypoints
