@@ -18,7 +18,7 @@ from PIL import Image
 from cape.checkpoint import load_checkpoint
 from cape.config import COLOUR_CHANNELS
 from cape.envs import get_env
-from cape.eval.episodes import moving_episodes
+from cape.eval.episodes import moving_episodes, start_frames
 from cape.eval.sources import data_image_size
 
 
@@ -27,15 +27,12 @@ def rows(path: str, env_name: str, seed: int, episodes: int) -> np.ndarray:
     model = load_checkpoint(path)
     env = get_env(env_name)(data_image_size(model, None))
     eps = moving_episodes(env, seed, episodes)
-    starts = []
-    for e in eps:
-        env.set_state(e.start)
-        starts.append(env.render())
+    starts = start_frames(env, eps)
     goals = torch.from_numpy(np.stack([e.goal_frame for e in eps]))
     actions = model.normalize_actions(torch.from_numpy(np.stack([e.recorded for e in eps])).float())
     with torch.no_grad():
         own = model.reconstruct(model.encode_state(model.context(goals)))
-        ahead = model.reconstruct(model.predict(model.context(torch.from_numpy(np.stack(starts))), actions)[:, -1])
+        ahead = model.reconstruct(model.predict(model.context(torch.from_numpy(starts)), actions)[:, -1])
     size = own.shape[-1]
     mean, std = (torch.tensor(v).view(1, 3, 1, 1) for v in (model.encoder.mean, model.encoder.std))
     drawn = [((x[:, :COLOUR_CHANNELS] * std + mean).clamp(0, 1) * 255).round().byte().permute(0, 2, 3, 1).numpy()

@@ -33,6 +33,14 @@ def add_fit_args(p: argparse.ArgumentParser, defaults: Any, checkpoint: str, dat
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
 
 
+def add_validation_args(p: argparse.ArgumentParser, defaults: Any) -> None:
+    """--weight-decay, --val-fraction and --val-pairs, for a fit whose config (`defaults`) has them."""
+    p.add_argument("--weight-decay", type=float, default=defaults.weight_decay)
+    p.add_argument("--val-fraction", type=float, default=defaults.val_fraction,
+                   help="held-out episodes (the trainer's split)")
+    p.add_argument("--val-pairs", type=int, default=defaults.val_pairs, help="validation pairs, drawn once")
+
+
 def run_fit(args: argparse.Namespace, command: str, key: str, fit: Fit, cfg: Any) -> CapeModel:
     """Fit on --checkpoint's model and --data, write --out with the fit recorded under `key`; the fitted model."""
     import torch

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from cape.cli.head_fit import add_fit_args, run_fit
+from cape.cli.head_fit import add_fit_args, add_validation_args, run_fit
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -17,9 +17,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_fit_args(p, d, checkpoint="the model whose state tokens the head reads",
                  data="native datasets (frames and actions; no state needed)")
     p.add_argument("--batch", type=int, default=d.batch, help="(start, goal) pairs per step")
-    p.add_argument("--weight-decay", type=float, default=d.weight_decay)
-    p.add_argument("--val-fraction", type=float, default=d.val_fraction, help="held-out episodes (the trainer's split)")
-    p.add_argument("--val-pairs", type=int, default=d.val_pairs, help="validation pairs, drawn once")
+    add_validation_args(p, d)
     p.add_argument("--encode-batch", type=int, default=d.encode_batch, help="frames per encoder forward")
     p.set_defaults(func=_fit)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from cape.cli.head_fit import add_fit_args, run_fit
+from cape.cli.head_fit import add_fit_args, add_validation_args, run_fit
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -24,9 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--foreground", type=float, default=d.foreground,
                    help="weight of the pixels that differ from the average frame, as `cape train --recon-foreground`")
     p.add_argument("--sigma", type=float, default=d.sigma, help="width of each drawn point, in [-1, 1] image units")
-    p.add_argument("--weight-decay", type=float, default=d.weight_decay)
-    p.add_argument("--val-fraction", type=float, default=d.val_fraction, help="held-out episodes (the trainer's split)")
-    p.add_argument("--val-pairs", type=int, default=d.val_pairs, help="validation pairs, drawn once")
+    add_validation_args(p, d)
     p.set_defaults(func=_fit)
 
 

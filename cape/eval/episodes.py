@@ -19,8 +19,17 @@ from cape.envs import Env, RunnerExport, get_env
 from cape.envs.base import GOAL_STEPS, EnvSpec, GoalEpisode, episode_seeds
 from cape.errors import CapeInputError
 
-__all__ = ["GOAL_STEPS", "PLANNER_SEED", "GoalEpisode", "export", "goal_episode", "make_episodes", "moving_episodes",
-           "planning_defaults"]
+__all__ = [
+    "GOAL_STEPS",
+    "PLANNER_SEED",
+    "GoalEpisode",
+    "export",
+    "goal_episode",
+    "make_episodes",
+    "moving_episodes",
+    "planning_defaults",
+    "start_frames",
+]
 
 MOVING_DRAWS = 20  # `moving_episodes` draws at most this many episodes per one it keeps
 
@@ -52,6 +61,15 @@ def moving_episodes(env: Env, seed: int, episodes: int, goal_steps: int = GOAL_S
             return out
     raise ValueError(f"only {len(out)} of {limit} episodes of seed {seed} move the task's objects "
                      f"(--goal-steps {goal_steps}): ask for fewer or use longer goals")
+
+
+def start_frames(env: Env, episodes: list[GoalEpisode]) -> np.ndarray:
+    """The frames the simulator renders at each episode's start -> (E, h, w, 3) uint8 (the env is left at the last)."""
+    frames = []
+    for ep in episodes:
+        env.set_state(ep.start)
+        frames.append(env.render())
+    return np.stack(frames)
 
 
 def goal_episode(env: Env, seed: np.random.SeedSequence, goal_steps: int) -> GoalEpisode:
