@@ -67,6 +67,18 @@ class Context:
         points = None if self.keypoints is None else self.keypoints[index]
         return Context(self.tokens[index], kv, keypoints=points)
 
+    @staticmethod
+    def concat(parts: list[Context]) -> Context:
+        """Contexts concatenated along the batch: tokens, K/V where every part has them, keypoints likewise."""
+        if len(parts) == 1:
+            return parts[0]
+        kv = None
+        if all(c.kv is not None for c in parts):
+            kv = [(torch.cat([c.kv[i][0] for c in parts]), torch.cat([c.kv[i][1] for c in parts]))  # type: ignore[index]
+                  for i in range(len(parts[0].kv or []))]
+        points = torch.cat([c.keypoints for c in parts]) if all(c.keypoints is not None for c in parts) else None
+        return Context(torch.cat([c.tokens for c in parts]), kv, keypoints=points)
+
 
 class MLP(nn.Module):
     def __init__(self, d: int, ratio: int, dropout: float) -> None:

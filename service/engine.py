@@ -85,7 +85,7 @@ class Engine:
         goals = [self.goal_token(j.goal, cfg.space) for j in jobs]
         encode_ms = 1000 * (time.perf_counter() - t0)
         prefix = self._prefix(jobs)
-        _, info = plan(self.model, cat_contexts(ctxs), torch.cat(goals), cfg, bounds=_bounds(jobs[0]),
+        _, info = plan(self.model, Context.concat(ctxs), torch.cat(goals), cfg, bounds=_bounds(jobs[0]),
                        warm_start=self._warm(jobs), seeds=[j.seed for j in jobs], prefix=prefix)
         predicted = info.mean if prefix is None else torch.cat([prefix, info.mean], 1)  # what the cost scored
         costs = self._final_costs(ctxs, goals, predicted, cfg) if len(jobs) > 1 else info.cost.tolist()
@@ -203,7 +203,7 @@ class Engine:
             for chunk in _chunks(idx, _CHUNK):
                 parts.append(self.model.context(_batch([frames[i] for i in chunk])))
                 order += chunk
-        ctx = cat_contexts(parts)
+        ctx = Context.concat(parts)
         return ctx if order == sorted(order) else ctx.select(torch.as_tensor(np.argsort(order)))
 
     def _normalised(self, raw: np.ndarray) -> torch.Tensor:
@@ -215,19 +215,6 @@ def _non_finite(job: Job[Any, Any], where: str) -> CapeInputError:
     return CapeInputError(f"the answer's {where} would not be finite: the values in {', '.join(fields)} are too "
                           "large for the model's arithmetic (fix: send values within the action contract's "
                           "low/high, GET /v1/info)", fields[0])
-
-
-def cat_contexts(parts: list[Context]) -> Context:
-    """Concatenate contexts along the batch, K/V included."""
-    if len(parts) == 1:
-        return parts[0]
-    tokens = torch.cat([c.tokens for c in parts])
-    if any(c.kv is None for c in parts):
-        return Context(tokens)
-    layers = len(parts[0].kv or [])
-    kv = [(torch.cat([c.kv[i][0] for c in parts]), torch.cat([c.kv[i][1] for c in parts]))  # type: ignore[index]
-          for i in range(layers)]
-    return Context(tokens, kv)
 
 
 def warmup_jobs(model: CapeModel, space: str) -> tuple[PlanJob, EncodeJob]:

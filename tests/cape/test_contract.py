@@ -107,14 +107,21 @@ def test_the_arm_checkpoint_carries_meta_worlds_contract_and_state_head() -> Non
 
 def test_the_pixel_only_checkpoint_learned_from_no_object_pose() -> None:
     """`pusht-pixels`: its state head and its training data know the pusher's xy alone (what lerobot/pusht
-    records), it plans with its inverse head by default, and it fits the bound on a bundled model."""
-    from cape.plan.inverse import model_default_planner
+    records), its keypoints and their dynamics were fitted on the frames, it plans with CEM over the points by
+    default (its inverse head on request), and it fits the bound on a bundled model."""
+    from cape.plan.cem import model_default_space
+    from cape.plan.inverse import model_default_planner, model_planners
 
     model = load_checkpoint(PIXELS_CHECKPOINT)
-    info = model.checkpoint_info.metadata["data_info"]
+    meta = model.checkpoint_info.metadata
+    info = meta["data_info"]
     assert model.config.state_features == ("agent_x", "agent_y") and not model.config.dynamics_frame
     assert info["state_view"] == "agent" and info["state_names"] == ["agent_x", "agent_y"]
-    assert model.config.inverse_hidden > 0 and model_default_planner(model.config) == "inverse"
+    assert model.config.keypoints == 16 and model.config.keypoint_dynamics_hidden > 0
+    for fit in ("keypoint_fit", "keypoint_dynamics_fit", "inverse_fit"):  # each on the same agent-state data
+        assert meta[fit]["data"] == ["data/pusht_agent.safetensors"], (fit, meta[fit]["data"])
+    assert model_default_space(model.config) == "keypoints" and model_default_planner(model.config) == "cem"
+    assert model_planners(model.config) == ("cem", "inverse")
     c = model.action_contract
     assert c is not None and (c.relative, c.hold_steps, c.low, c.high) == (True, 5, (-80.0, -80.0), (80.0, 80.0))
     assert PIXELS_CHECKPOINT.stat().st_size < 20e6
