@@ -151,6 +151,10 @@ def keypoint_transitions(model: CapeModel, datasets: Sequence[Dataset], batch: i
     """The model's keypoints of every frame (M, 2K), as the state of `cape.train.dynamics`' transitions."""
     if not model.config.keypoints:
         raise CapeInputError("this model has no keypoint net: fit one with `cape fit-keypoints`", "checkpoint")
+    for ds in datasets:
+        if ds.action_dim != model.config.action_dim:
+            raise CapeInputError(f"{ds.path} has {ds.action_dim}-D actions, the model {model.config.action_dim}-D",
+                                 "data")
     frames, model = _Frames(model, datasets), model.eval()
     points = [model.keypoints(frames.rows(np.arange(i, min(i + batch, frames.total)))).flatten(1).float()
               for i in range(0, frames.total, batch)]

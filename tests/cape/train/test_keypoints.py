@@ -233,6 +233,9 @@ def test_keypoint_dynamics_refuses_a_model_without_points_and_a_named_frame(fitt
         fit_keypoint_dynamics(_tiny(), [open_dataset(dot_data)], DYN)
     with pytest.raises(CapeInputError, match="residual frame"):
         fit_keypoint_dynamics(fitted[1], [open_dataset(dot_data)], dataclasses.replace(DYN, frame="pusht"))
+    wide = fitted[1].config.replace(action_dim=3, action_names=("a", "b", "c"))
+    with pytest.raises(CapeInputError, match="2-D actions, the model 3-D"):
+        keypoint_transitions(CapeModel(wide), [open_dataset(dot_data)])
 
 
 def test_cli_fits_keypoint_dynamics(fitted, dot_data: Path, tmp_path: Path) -> None:
