@@ -178,7 +178,14 @@ def autoencoder(args: argparse.Namespace, x64: torch.Tensor, x32: torch.Tensor, 
         i = torch.randint(0, split, (64,))
         return ((dec(enc(x64[i])) - target[i]) ** 2 * weight[i]).mean()
 
-    log = logged("reconstruction loss")
+    fit_and_probe(args, enc, dec, batch_loss, "reconstruction loss", x64, y, split)
+
+
+def fit_and_probe(args: argparse.Namespace, enc: nn.Module, dec: nn.Module, batch_loss: Callable[[], torch.Tensor],
+                  what: str, x64: torch.Tensor, y: torch.Tensor, split: int) -> None:
+    """`args.steps` of `batch_loss` over the encoder and decoder, probes of the code every `--probe-every` steps
+    and at the end."""
+    log = logged(what)
 
     def report(step: int, loss: torch.Tensor) -> None:
         log(step, loss)
@@ -284,16 +291,7 @@ def keypoints(args: argparse.Namespace, x64: torch.Tensor, x32: torch.Tensor, y:
         s, t = pairs(ends, split, 64, args.gap)
         return ((dec(x64[s], kp(x64[s]), kp(x64[t])) - target[t]) ** 2 * weight[t]).mean()
 
-    enc = nn.Sequential(kp, nn.Flatten())
-    log = logged("redraw loss")
-
-    def report(step: int, loss: torch.Tensor) -> None:
-        log(step, loss)
-        if args.probe_every and step % args.probe_every == 0 and step < args.steps:
-            probe(enc, x64, y, split)
-
-    fit(torch.optim.AdamW([*kp.parameters(), *dec.parameters()], args.lr), batch_loss, args.steps, report)
-    probe(enc, x64, y, split)
+    fit_and_probe(args, nn.Sequential(kp, nn.Flatten()), dec, batch_loss, "redraw loss", x64, y, split)
 
 
 def codes(enc: nn.Module, x64: torch.Tensor) -> torch.Tensor:
