@@ -114,7 +114,7 @@ def test_plan_form_has_every_plan_request_field_with_the_images_as_files(schema)
     assert set(form["properties"]) == set(PlanRequest.model_fields)
     assert form["required"] == ["image", "goal"]
     assert form["properties"]["image"]["format"] == form["properties"]["goal"]["format"] == "binary"
-    assert form["properties"]["space"]["enum"] == ["latent", "projected", "state", "dynamics", "pixels"]
+    assert form["properties"]["space"]["enum"] == ["latent", "projected", "state", "dynamics", "keypoints", "pixels"]
     assert "anyOf" not in str(form["properties"])  # an unset part is absent, never null
 
 

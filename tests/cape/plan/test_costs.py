@@ -31,7 +31,7 @@ def _images(b: int, seed: int) -> torch.Tensor:
 def test_the_wire_serves_exactly_the_registered_names() -> None:
     assert set(get_args(wire.CostMode)) == set(costs.COST_MODES) == {"final", "all"}
     assert set(get_args(wire.CostSpace)) == set(costs.COST_SPACES) == {"projected", "latent", "state", "dynamics",
-                                                                       "pixels"}
+                                                                       "keypoints", "pixels"}
 
 
 def test_a_boundary_naming_other_costs_is_refused() -> None:
