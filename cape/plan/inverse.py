@@ -58,8 +58,8 @@ def plan_inverse(model: CapeModel, ctx: Context, goal: Context, steps: int, *,
         raw = torch.clamp(raw, bounds.low.to(raw.device), bounds.high.to(raw.device))
     mean = model.normalize_actions(raw)
     cfg = CEMConfig(horizon=steps, space=DEFAULTS.space)
-    goal_tokens = state_tokens(model, model.encode_state(goal), cfg.space)
-    cost = candidate_costs(model, ctx, goal_tokens, mean[:, None], cfg)[:, 0]
+    goal_points = state_tokens(model, model.encode_state(goal), cfg.space)
+    cost = candidate_costs(model, ctx, goal_points, mean[:, None], cfg)[:, 0]
     info = PlanInfo(plan=raw, mean=mean, std=torch.zeros_like(mean), cost=cost, costs=cost[:, None],
                     timing_ms={"plan": 1000 * (time.perf_counter() - t0)})
     return raw, info
