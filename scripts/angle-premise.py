@@ -34,7 +34,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from cape.data.format import open_dataset
+from cape.keypoints import KeypointNet
 from cape.train.frame_targets import oriented_gradients
+from cape.train.keypoints import Redraw
 
 
 def frames_and_targets(path: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int, torch.Tensor]:
@@ -219,54 +221,6 @@ def rotation(args: argparse.Namespace, x64: torch.Tensor, y: torch.Tensor, split
     probe(enc, x64, y, split)
 
 
-def spatial_softmax(maps: torch.Tensor) -> torch.Tensor:
-    """maps (B, K, S, S) -> the expected (x, y) in [-1, 1] of each softmax-normalised map, (B, K, 2)."""
-    B, K, S, _ = maps.shape
-    p = maps.flatten(2).softmax(-1).view(B, K, S, S)
-    c = torch.linspace(-1, 1, S)
-    return torch.stack([(p.sum(2) * c).sum(-1), (p.sum(3) * c).sum(-1)], -1)
-
-
-def gaussians(kp: torch.Tensor, size: int, sigma: float = 0.1) -> torch.Tensor:
-    """kp (B, K, 2) in [-1, 1] -> (B, K, S, S) Gaussian maps centred on them."""
-    c = torch.linspace(-1, 1, size)
-    gx = (-(c[None, None] - kp[..., :1]) ** 2 / (2 * sigma ** 2)).exp()  # (B, K, S)
-    gy = (-(c[None, None] - kp[..., 1:]) ** 2 / (2 * sigma ** 2)).exp()
-    return gy[..., :, None] * gx[..., None, :]
-
-
-def conv_block(c_in: int, c_out: int, stride: int) -> list[nn.Module]:
-    return [nn.Conv2d(c_in, c_out, 3, stride, 1), nn.GroupNorm(8, c_out), nn.GELU()]
-
-
-class Keypoints(nn.Module):
-    """(B, 3, 64, 64) -> (B, K, 2): a stem to a 16 x 16 map, K heatmaps and their spatial softmax (Finn et al.
-    2016; Jakab et al. 2018)."""
-
-    def __init__(self, k: int) -> None:
-        super().__init__()
-        self.net = nn.Sequential(*conv_block(3, 32, 2), *conv_block(32, 64, 2), *conv_block(64, 64, 1),
-                                 nn.Conv2d(64, k, 1))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return spatial_softmax(self.net(x))
-
-
-class Redraw(nn.Module):
-    """(source frame (B, 3, 64, 64), its keypoints, the target's keypoints (B, K, 2)) -> the target (B, C, 32, 32):
-    the source's appearance at 16 x 16 beside both sets of keypoints drawn as Gaussians."""
-
-    def __init__(self, k: int, channels: int) -> None:
-        super().__init__()
-        self.appearance = nn.Sequential(*conv_block(3, 32, 2), *conv_block(32, 64, 2))
-        self.net = nn.Sequential(*conv_block(64 + 2 * k, 128, 1), *conv_block(128, 128, 1),
-                                 nn.ConvTranspose2d(128, 64, 4, 2, 1), nn.GELU(), nn.Conv2d(64, channels, 3, 1, 1))
-
-    def forward(self, src: torch.Tensor, kp_src: torch.Tensor, kp_tgt: torch.Tensor) -> torch.Tensor:
-        maps = torch.cat([gaussians(kp_src, 16), gaussians(kp_tgt, 16)], 1)
-        return self.net(torch.cat([self.appearance(src), maps], 1))
-
-
 def pairs(ends: torch.Tensor, split: int, n: int, gap: int) -> tuple[torch.Tensor, torch.Tensor]:
     """n (source, target) rows of the same training episode, the target 1..gap frames from the source."""
     t = torch.randint(0, split, (n,))
@@ -280,11 +234,11 @@ def keypoints(args: argparse.Namespace, x64: torch.Tensor, x32: torch.Tensor, y:
               ends: torch.Tensor) -> None:
     """Conditional redrawing (KeyNet, Jakab et al. 2018): frame t' from frame t's appearance and the K keypoints
     of both; only the keypoints carry what moved, so they must follow the block and the pusher."""
-    kp, dec = Keypoints(args.k), None
+    kp = KeypointNet(args.k)  # `cape fit-keypoints`' net and decoder
     with torch.no_grad():
         target = torch.cat([Orient()(x32[j:j + 512]) for j in range(0, len(x32), 512)]) \
             if args.target == "orient" else x32
-    dec = Redraw(args.k, target.shape[1])
+    dec = Redraw(args.k, sigma=0.1, channels=target.shape[1])
     weight = 1 + args.foreground / 2 * (x32 - x32[:split].mean(0)).abs().mean(1, keepdim=True)
 
     def batch_loss() -> torch.Tensor:

@@ -135,6 +135,12 @@ class Dataset:
         return self._file.get_tensor("frames")
 
 
+def joined_episode_ends(datasets: list[Dataset]) -> np.ndarray:
+    """The episode ends (E,) of `datasets` read end to end, as one frame axis (each one's rows after the last's)."""
+    offsets = np.cumsum([0] + [d.num_frames for d in datasets[:-1]])
+    return np.concatenate([d.episode_ends + o for d, o in zip(datasets, offsets, strict=True)])
+
+
 def transition_rows(num_frames: int, episode_ends: np.ndarray) -> np.ndarray:
     """(N,) bool: the rows whose action leads to a next frame (an episode's last row is padding)."""
     used = np.ones(num_frames, dtype=bool)

@@ -178,7 +178,7 @@ def goal_tokens(model: CapeModel, goal_ctx: Context, space: str) -> torch.Tensor
     """
     check_name("space", space, COST_SPACES)
     metric = COST_SPACES[space]
-    return metric.goal(model, goal_ctx) if metric.goal else state_tokens(model, model.encode_state(goal_ctx), space)
+    return metric.goal(model, goal_ctx) if metric.goal else metric.points(model, model.encode_state(goal_ctx))
 
 
 def state_tokens(model: CapeModel, z: torch.Tensor, space: str) -> torch.Tensor:

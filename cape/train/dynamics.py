@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from cape.data.format import Dataset
+from cape.data.format import Dataset, joined_episode_ends
 from cape.data.robot_state import action_explained
 from cape.data.split import split_episodes
 from cape.dynamics import StateDynamics, frame_for
@@ -100,11 +100,9 @@ def transitions(datasets: Sequence[Dataset]) -> Transitions:
         parts.append(ds)
     if not parts:
         raise CapeInputError("no dataset given", "data")
-    offsets = np.cumsum([0] + [d.num_frames for d in parts[:-1]])
     return Transitions(torch.tensor(np.concatenate([d.state for d in parts]), dtype=torch.float32),
                        torch.tensor(np.concatenate([d.actions for d in parts]), dtype=torch.float32),
-                       np.concatenate([d.episode_ends + o for d, o in zip(parts, offsets, strict=True)]),
-                       names, parts[0].meta.info.get("generator"))
+                       joined_episode_ends(parts), names, parts[0].meta.info.get("generator"))
 
 
 def check_sees_objects(data: Transitions) -> None:

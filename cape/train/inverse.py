@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from cape.config import CapeConfig
-from cape.data.format import Dataset
+from cape.data.format import Dataset, joined_episode_ends
 from cape.data.split import split_episodes
 from cape.errors import CapeInputError
 from cape.loss import inverse_loss
@@ -84,9 +84,7 @@ def encode_tokens(model: CapeModel, datasets: Sequence[Dataset], batch: int = 50
                 zs.append(model.plan_state(model.context(frames)).float())
                 bar.update(len(frames))
     actions = torch.tensor(np.concatenate([ds.actions for ds in datasets]), dtype=torch.float32)
-    offsets = np.cumsum([0] + [d.num_frames for d in datasets[:-1]])
-    ends = np.concatenate([d.episode_ends + o for d, o in zip(datasets, offsets, strict=True)])
-    return Tokens(torch.cat(zs), model.normalize_actions(actions).float(), ends)
+    return Tokens(torch.cat(zs), model.normalize_actions(actions).float(), joined_episode_ends(list(datasets)))
 
 
 def goal_windows(episode_ends: np.ndarray, episodes: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:

@@ -21,8 +21,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from cape.config import MAX_KEYPOINTS
-from cape.data.format import Dataset
+from cape.config import COLOUR_CHANNELS, MAX_KEYPOINTS
+from cape.data.format import Dataset, joined_episode_ends
 from cape.data.split import split_episodes
 from cape.errors import CapeInputError
 from cape.keypoints import conv_block, gaussian_maps, keypoint_names
@@ -64,15 +64,15 @@ class KeypointFitConfig:
 
 
 class Redraw(nn.Module):
-    """(source (B, 3, S, S) normalised, its keypoints, the target's (B, K, 2)) -> the target (B, 3, S/2, S/2):
+    """(source (B, 3, S, S) normalised, its keypoints, the target's (B, K, 2)) -> the target (B, C, S/2, S/2):
     the source's appearance at S/4 beside both sets of points drawn as Gaussians, then one doubling."""
 
-    def __init__(self, keypoints: int, sigma: float) -> None:
+    def __init__(self, keypoints: int, sigma: float, channels: int = COLOUR_CHANNELS) -> None:
         super().__init__()
         self.sigma = sigma
         self.appearance = nn.Sequential(*conv_block(3, 32, 2), *conv_block(32, 64, 2))
         self.draw = nn.Sequential(*conv_block(64 + 2 * keypoints, 128, 1), *conv_block(128, 128, 1),
-                                  nn.ConvTranspose2d(128, 64, 4, 2, 1), nn.GELU(), nn.Conv2d(64, 3, 3, 1, 1))
+                                  nn.ConvTranspose2d(128, 64, 4, 2, 1), nn.GELU(), nn.Conv2d(64, channels, 3, 1, 1))
 
     def forward(self, src: torch.Tensor, points_src: torch.Tensor, points_tgt: torch.Tensor) -> torch.Tensor:
         looks = self.appearance(src)  # (B, 64, S/4, S/4)
@@ -151,15 +151,18 @@ def keypoint_transitions(model: CapeModel, datasets: Sequence[Dataset], batch: i
     """The model's keypoints of every frame (M, 2K), as the state of `cape.train.dynamics`' transitions."""
     if not model.config.keypoints:
         raise CapeInputError("this model has no keypoint net: fit one with `cape fit-keypoints`", "checkpoint")
+    if not datasets:
+        raise CapeInputError("no dataset given", "data")
     for ds in datasets:
         if ds.action_dim != model.config.action_dim:
             raise CapeInputError(f"{ds.path} has {ds.action_dim}-D actions, the model {model.config.action_dim}-D",
                                  "data")
-    frames, model = _Frames(model, datasets), model.eval()
-    points = [model.keypoints(frames.rows(np.arange(i, min(i + batch, frames.total)))).flatten(1).float()
-              for i in range(0, frames.total, batch)]
+    model.eval()
+    points = [model.keypoints(model.preprocess(torch.from_numpy(ds.frame_rows(i, i + batch)))).flatten(1).float()
+              for ds in datasets for i in range(0, ds.num_frames, batch)]
     actions = torch.tensor(np.concatenate([d.actions for d in datasets]), dtype=torch.float32)
-    return Transitions(torch.cat(points), actions, frames.episode_ends, keypoint_names(model.config.keypoints), None)
+    return Transitions(torch.cat(points), actions, joined_episode_ends(list(datasets)),
+                       keypoint_names(model.config.keypoints), None)
 
 
 class _Frames:
@@ -170,8 +173,7 @@ class _Frames:
             raise CapeInputError("no dataset given", "data")
         self.model, self.datasets = model, list(datasets)
         self.offsets = np.cumsum([0] + [d.num_frames for d in datasets])
-        self.episode_ends = np.concatenate([d.episode_ends + o for d, o in zip(datasets, self.offsets, strict=False)])
-        self.total = int(self.offsets[-1])
+        self.episode_ends = joined_episode_ends(self.datasets)
 
     @torch.no_grad()
     def rows(self, index: np.ndarray) -> torch.Tensor:
