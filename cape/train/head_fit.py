@@ -13,7 +13,11 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-__all__ = ["HeadFit", "best_row", "fit_schedule", "fit_summary", "optimise_head"]
+from cape.data.format import Dataset
+from cape.errors import CapeInputError
+from cape.model import CapeModel
+
+__all__ = ["HeadFit", "best_row", "check_datasets", "fit_schedule", "fit_summary", "optimise_head"]
 
 
 class HeadFit(Protocol):
@@ -24,6 +28,16 @@ class HeadFit(Protocol):
     weight_decay: float
     val_every: int
     seed: int
+
+
+def check_datasets(model: CapeModel, datasets: Sequence[Dataset]) -> None:
+    """CapeInputError unless there is a dataset and every one has the model's action width."""
+    if not datasets:
+        raise CapeInputError("no dataset given", "data")
+    for ds in datasets:
+        if ds.action_dim != model.config.action_dim:
+            raise CapeInputError(f"{ds.path} has {ds.action_dim}-D actions, the model {model.config.action_dim}-D",
+                                 "data")
 
 
 def optimise_head(head: torch.nn.Module, batch_loss: Callable[[np.random.Generator], torch.Tensor],

@@ -26,7 +26,7 @@ from cape.model import CapeModel
 from cape.progress import progress_bar
 from cape.train.dynamics import rollout_windows
 from cape.train.fine_tune import with_heads
-from cape.train.head_fit import fit_summary, optimise_head
+from cape.train.head_fit import check_datasets, fit_summary, optimise_head
 
 __all__ = ["InverseFitConfig", "Tokens", "branch_pairs", "encode_tokens", "fit_inverse", "fit_summary",
            "goal_windows", "with_inverse_head"]
@@ -68,12 +68,7 @@ class Tokens:
 @torch.no_grad()
 def encode_tokens(model: CapeModel, datasets: Sequence[Dataset], batch: int = 500) -> Tokens:
     """Every frame's plan state (the frozen model's state token and keypoints), and the normalised actions."""
-    if not datasets:
-        raise CapeInputError("no dataset given", "data")
-    for ds in datasets:
-        if ds.action_dim != model.config.action_dim:
-            raise CapeInputError(f"{ds.path} has {ds.action_dim}-D actions, the model {model.config.action_dim}-D",
-                                 "data")
+    check_datasets(model, datasets)
     model.eval()
     zs: list[torch.Tensor] = []
     total = sum(ds.num_frames for ds in datasets)

@@ -29,7 +29,7 @@ from cape.keypoints import conv_block, gaussian_maps, keypoint_names
 from cape.model import CapeModel
 from cape.train.dynamics import DynamicsFitConfig, Transitions, check_sees_objects, fit_rollouts
 from cape.train.fine_tune import with_heads
-from cape.train.head_fit import optimise_head
+from cape.train.head_fit import check_datasets, optimise_head
 
 __all__ = ["KeypointFitConfig", "Redraw", "fit_keypoint_dynamics", "fit_keypoints", "frame_pairs",
            "keypoint_transitions", "with_keypoint_net"]
@@ -151,12 +151,7 @@ def keypoint_transitions(model: CapeModel, datasets: Sequence[Dataset], batch: i
     """The model's keypoints of every frame (M, 2K), as the state of `cape.train.dynamics`' transitions."""
     if not model.config.keypoints:
         raise CapeInputError("this model has no keypoint net: fit one with `cape fit-keypoints`", "checkpoint")
-    if not datasets:
-        raise CapeInputError("no dataset given", "data")
-    for ds in datasets:
-        if ds.action_dim != model.config.action_dim:
-            raise CapeInputError(f"{ds.path} has {ds.action_dim}-D actions, the model {model.config.action_dim}-D",
-                                 "data")
+    check_datasets(model, datasets)
     model.eval()
     points = [model.keypoints(model.preprocess(torch.from_numpy(ds.frame_rows(i, i + batch)))).flatten(1).float()
               for ds in datasets for i in range(0, ds.num_frames, batch)]
