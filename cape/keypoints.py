@@ -21,7 +21,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["KeypointNet", "conv_block", "gaussian_maps", "keypoint_names", "spatial_softmax"]
+__all__ = ["KeypointNet", "conv_block", "gaussian_maps", "keypoint_names", "spatial_moments", "spatial_softmax"]
 
 
 def keypoint_names(keypoints: int) -> tuple[str, ...]:
@@ -45,13 +45,26 @@ class KeypointNet(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return spatial_softmax(self.net(x))
 
+    def moments(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, 3, S, S) -> (keypoints (B, K, 2), each heatmap's spread (B, K)): see `spatial_moments`."""
+        return spatial_moments(self.net(x))
 
-def spatial_softmax(maps: torch.Tensor) -> torch.Tensor:
-    """maps (B, K, h, w) -> the expected (x, y) in [-1, 1] of each map's softmax over its pixels, (B, K, 2)."""
+
+def spatial_moments(maps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """maps (B, K, h, w) -> (the expected (x, y) in [-1, 1] of each map's softmax over its pixels (B, K, 2), the
+    expected squared distance from it (B, K), fp32): a map with two modes far apart has a wide spread."""
     B, K, h, w = maps.shape
     p = maps.float().flatten(2).softmax(-1).view(B, K, h, w)
     xs, ys = (torch.linspace(-1, 1, n, device=maps.device) for n in (w, h))
-    return torch.stack([(p.sum(2) * xs).sum(-1), (p.sum(3) * ys).sum(-1)], -1).to(maps.dtype)
+    px, py = p.sum(2), p.sum(3)  # (B, K, w), (B, K, h): the marginals
+    mx, my = (px * xs).sum(-1), (py * ys).sum(-1)
+    spread = (px * xs**2).sum(-1) - mx**2 + (py * ys**2).sum(-1) - my**2
+    return torch.stack([mx, my], -1), spread
+
+
+def spatial_softmax(maps: torch.Tensor) -> torch.Tensor:
+    """maps (B, K, h, w) -> the expected (x, y) in [-1, 1] of each map's softmax over its pixels, (B, K, 2)."""
+    return spatial_moments(maps)[0].to(maps.dtype)
 
 
 def gaussian_maps(points: torch.Tensor, size: int, sigma: float = 0.1) -> torch.Tensor:

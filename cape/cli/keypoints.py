@@ -24,6 +24,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--foreground", type=float, default=d.foreground,
                    help="weight of the pixels that differ from the average frame, as `cape train --recon-foreground`")
     p.add_argument("--sigma", type=float, default=d.sigma, help="width of each drawn point, in [-1, 1] image units")
+    p.add_argument("--concentration", type=float, default=d.concentration,
+                   help="weight of each heatmap's spread (its mean squared distance from its point): one mode each")
+    p.add_argument("--separation", type=float, default=d.separation,
+                   help="weight of the points' pairwise overlap (their drawn Gaussians): points spread over the parts")
+    p.add_argument("--prior-ramp", type=float, default=d.prior_ramp,
+                   help="the two priors' weights rise from 0 over this fraction of the steps (a map sharpened early "
+                        "stays where it is)")
     add_validation_args(p, d)
     p.set_defaults(func=_fit)
 

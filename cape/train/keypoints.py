@@ -32,7 +32,7 @@ from cape.train.fine_tune import with_heads
 from cape.train.head_fit import check_datasets, optimise_head
 
 __all__ = ["KeypointFitConfig", "Redraw", "fit_keypoint_dynamics", "fit_keypoints", "frame_pairs",
-           "keypoint_transitions", "with_keypoint_net"]
+           "keypoint_transitions", "overlap", "with_keypoint_net"]
 
 
 @dataclass(frozen=True)
@@ -46,6 +46,11 @@ class KeypointFitConfig:
     gap: int = 10  # the target frame is 1..gap frames from the source, either way
     foreground: float = 200.0  # as `cape train --recon-foreground`
     sigma: float = 0.1  # width of the Gaussian each keypoint is drawn as, in [-1, 1] image units
+    # priors on the points (Zhang et al. 2018), 0 = off: a heatmap's spread (one mode, so the point does not
+    # jump between two parts), and the overlap of two points' drawn Gaussians (so they spread over the parts)
+    concentration: float = 0.0
+    separation: float = 0.0
+    prior_ramp: float = 0.5  # the priors' weights rise linearly from 0 over this fraction of the steps
     val_fraction: float = 0.1  # held-out episodes, split as `cape train` splits them
     val_every: int = 250
     val_pairs: int = 256  # fixed validation pairs, drawn once
@@ -57,8 +62,13 @@ class KeypointFitConfig:
                 raise ValueError(f"{name}={getattr(self, name)!r}: must be a positive integer")
         if not 1 <= self.keypoints <= MAX_KEYPOINTS:
             raise ValueError(f"keypoints={self.keypoints}: must be in [1, {MAX_KEYPOINTS}]")
-        if not (self.lr > 0 and self.sigma > 0 and self.foreground >= 0):
-            raise ValueError(f"lr={self.lr} and sigma={self.sigma} must be > 0, foreground={self.foreground} >= 0")
+        if not (self.lr > 0 and self.sigma > 0):
+            raise ValueError(f"lr={self.lr} and sigma={self.sigma}: must be > 0")
+        for name in ("foreground", "concentration", "separation"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name}={getattr(self, name)!r}: must be >= 0")
+        if not 0.0 <= self.prior_ramp <= 1.0:
+            raise ValueError(f"prior_ramp={self.prior_ramp}: must be in [0, 1]")
         if not 0.0 < self.val_fraction < 1.0:
             raise ValueError(f"val_fraction={self.val_fraction}: must be in (0, 1)")
 
@@ -111,22 +121,43 @@ def fit_keypoints(model: CapeModel, datasets: Sequence[Dataset],
     parts = nn.ModuleDict({"net": model.keypoints, "redraw": Redraw(cfg.keypoints, cfg.sigma)})
     val = frame_pairs(frames.episode_ends, split.val, np.random.default_rng(cfg.seed + 1), cfg.val_pairs, cfg.gap)
 
-    def loss(pair: tuple[np.ndarray, np.ndarray]) -> torch.Tensor:
+    def terms(pair: tuple[np.ndarray, np.ndarray]) -> dict[str, torch.Tensor]:
         src, tgt = frames.rows(pair[0]), frames.rows(pair[1])
+        (p_src, s_src), (p_tgt, s_tgt) = parts["net"].moments(src), parts["net"].moments(tgt)
         target = F.avg_pool2d(tgt, 2)
-        drawn = parts["redraw"](src, parts["net"](src), parts["net"](tgt))
-        return ((drawn - target) ** 2 * weight(target)).mean()
+        drawn = parts["redraw"](src, p_src, p_tgt)
+        return {"redraw": ((drawn - target) ** 2 * weight(target)).mean(),
+                "spread": (s_src.mean() + s_tgt.mean()) / 2,
+                "overlap": (overlap(p_src, cfg.sigma) + overlap(p_tgt, cfg.sigma)) / 2}
+
+    steps = iter(range(1, cfg.steps + 1))
+
+    def loss(pair: tuple[np.ndarray, np.ndarray]) -> torch.Tensor:
+        # a map made sharp before its point has found a part has no gradient left to move it: ramp the priors
+        t, ramp = terms(pair), min(1.0, next(steps) / max(1.0, cfg.prior_ramp * cfg.steps))
+        return t["redraw"] + ramp * (cfg.concentration * t["spread"] + cfg.separation * t["overlap"])
 
     @torch.no_grad()
     def validate() -> dict[str, float]:
         parts.eval()
-        out = {"val_loss": loss(val).item()}
+        t = terms(val)  # the redraw error alone picks the kept weights, whatever the priors' weights
         parts.train()
-        return out
+        return {"val_loss": t["redraw"].item(), "val_spread": t["spread"].item(), "val_overlap": t["overlap"].item()}
 
     log = optimise_head(parts, lambda rng: loss(frame_pairs(frames.episode_ends, split.train, rng, cfg.batch,
                                                             cfg.gap)), validate, cfg)
     return model.eval(), log
+
+
+def overlap(points: torch.Tensor, sigma: float) -> torch.Tensor:
+    """points (B, K, 2) -> the mean over pairs i != j of exp(-|p_i - p_j|^2 / (4 sigma^2)), the overlap of their
+    drawn Gaussians of width sigma: 1 where two points coincide, ~0 once they are a few sigma apart."""
+    K = points.shape[1]
+    if K < 2:
+        return points.new_zeros(())
+    d2 = torch.cdist(points.float(), points.float()) ** 2  # (B, K, K)
+    off = ~torch.eye(K, dtype=torch.bool, device=points.device)
+    return torch.exp(-d2 / (4 * sigma**2))[:, off].mean()
 
 
 def fit_keypoint_dynamics(model: CapeModel, datasets: Sequence[Dataset],

@@ -19,6 +19,7 @@ from cape.config import CapeConfig
 from cape.data import open_dataset
 from cape.errors import CapeInputError
 from cape.eval.probe import run_probe
+from cape.keypoints import spatial_moments, spatial_softmax
 from cape.model import CapeModel
 from cape.plan.cem import CEMConfig, goal_tokens, model_default_space, model_spaces, plan
 from cape.plan.costs import state_tokens
@@ -32,6 +33,7 @@ from cape.train.keypoints import (
     fit_keypoints,
     frame_pairs,
     keypoint_transitions,
+    overlap,
 )
 from cape.train.trainer import TrainConfig, Trainer
 
@@ -134,9 +136,38 @@ def test_training_refuses_the_end_to_end_inverse_loss_on_a_keypoint_model(fitted
         Trainer(CapeConfig.preset("tiny"), dot_data, tmp_path / "run", cfg, pretrained=False, init=init)
 
 
+def test_the_moments_give_a_sharp_map_no_spread_and_two_modes_a_wide_one() -> None:
+    maps = torch.full((1, 3, 5, 5), -1e4)
+    maps[0, 0, 1, 3] = 0.0  # one mode: x = 0.5, y = -0.5
+    maps[0, 1, 0, 0] = maps[0, 1, 4, 4] = 0.0  # two modes at opposite corners: the centre, far from both
+    maps[0, 2] = 0.0  # flat
+    points, spread = spatial_moments(maps)
+    assert torch.allclose(points[0, 0], torch.tensor([0.5, -0.5])) and float(spread[0, 0]) < 1e-6
+    assert torch.allclose(points[0, 1], torch.zeros(2), atol=1e-6) and float(spread[0, 1]) == pytest.approx(2.0)
+    assert float(spread[0, 2]) == pytest.approx(2 * 0.5, rel=1e-5)  # (1 + .25 + 0 + .25 + 1) / 5 per axis
+    assert torch.equal(spatial_softmax(maps), points)
+
+
+def test_the_overlap_is_one_for_coinciding_points_and_vanishes_apart() -> None:
+    together, apart = torch.zeros(2, 3, 2), torch.tensor([[[-0.9, 0.0], [0.0, 0.0], [0.9, 0.0]]])
+    assert float(overlap(together, 0.1)) == pytest.approx(1.0)
+    assert float(overlap(apart, 0.1)) < 1e-8 and float(overlap(apart[:, :1], 0.1)) == 0.0
+
+
+def test_the_priors_sharpen_the_heatmaps(fitted, dot_state_data: Path) -> None:
+    """The concentration prior brings the heatmaps' spread below the plain fit's, and the points still
+    follow the dot (the redraw loss falls as much)."""
+    log = fitted[2]
+    cfg = dataclasses.replace(FIT, concentration=0.1, separation=0.1)
+    _, prior_log = fit_keypoints(_tiny(), [open_dataset(dot_state_data)], cfg)
+    assert prior_log[-1]["val_spread"] < 0.7 * log[-1]["val_spread"], (prior_log[-1], log[-1])
+    assert prior_log[-1]["val_loss"] < 0.5 * prior_log[0]["val_loss"], prior_log
+
+
 @pytest.mark.parametrize(("field", "value", "match"), [
     ("keypoints", 0, "keypoints=0"), ("gap", 0, "gap=0"), ("sigma", 0.0, "sigma=0.0"),
-    ("val_fraction", 1.0, "val_fraction")])
+    ("val_fraction", 1.0, "val_fraction"), ("concentration", -1.0, "concentration=-1.0"),
+    ("separation", float("nan"), "separation=nan")])
 def test_the_fit_config_says_what_is_wrong(field: str, value: object, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         KeypointFitConfig(**{field: value})
