@@ -84,6 +84,9 @@ class CapeConfig:
     # space plans with it. 0 = no head.
     keypoint_dynamics_hidden: int = 0
     keypoint_dynamics_layers: int = 3
+    # the keypoint dynamics head also rolls the state head's features out beside the points, and the "keypoints"
+    # space counts them: the robot's own state, which a dataset records and a point may miss (a small pusher)
+    keypoint_with_state: bool = False
 
     def __post_init__(self) -> None:
         _positive(self, "image_size", "encoder_dim", "d_model", "n_heads", "n_dec_layers",
@@ -132,6 +135,8 @@ class CapeConfig:
                              f"keypoint_dynamics_layers={self.keypoint_dynamics_layers} >= 1")
         if self.keypoint_dynamics_hidden and not self.keypoints:
             raise ValueError("keypoint_dynamics_hidden needs a keypoint net: set keypoints (`cape fit-keypoints`)")
+        if self.keypoint_with_state and not (self.keypoint_dynamics_hidden and self.state_features):
+            raise ValueError("keypoint_with_state needs a keypoint dynamics head and a state head (state_features)")
         if self.keypoints and (self.keypoint_width < 8 or self.keypoint_width % 8 or self.image_size % 4):
             raise ValueError(f"keypoint_width={self.keypoint_width} must be a multiple of 8 and image_size="
                              f"{self.image_size} of 4 (the keypoint net's heatmaps are a quarter of its side)")

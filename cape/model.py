@@ -266,7 +266,7 @@ class CapeModel(nn.Module):
         if cfg.keypoints:  # K points that follow what moves (cape.keypoints), `cape fit-keypoints`
             self.keypoints = KeypointNet(cfg.keypoints, cfg.keypoint_width)
         if cfg.keypoint_dynamics_hidden:  # how the points move (cape.dynamics), `cape fit-dynamics --keypoints`
-            self.keypoint_dynamics = StateDynamics("residual", keypoint_names(cfg.keypoints), cfg.action_dim,
+            self.keypoint_dynamics = StateDynamics("residual", keypoint_state_names(cfg), cfg.action_dim,
                                                    cfg.keypoint_dynamics_hidden, cfg.keypoint_dynamics_layers)
         if cfg.inverse_hidden:  # inverse dynamics (s_t, s_goal, h) -> actions (cape.inverse), `cape fit-inverse`
             self.inverse = InverseDynamics(cfg.plan_state_dim, cfg.horizon, cfg.action_dim, cfg.inverse_hidden,
@@ -401,7 +401,15 @@ class CapeModel(nn.Module):
         if not self.config.keypoint_dynamics_hidden:
             raise CapeInputError("this model has no keypoint dynamics head (config.keypoint_dynamics_hidden is 0); "
                                  "fit one with `cape fit-dynamics --keypoints`", "space")
-        return self.keypoint_dynamics.rollout(self.context_keypoints(ctx), self.denormalize_actions(acts.float()))
+        return self.keypoint_dynamics.rollout(self.keypoint_state(ctx), self.denormalize_actions(acts.float()))
+
+    def keypoint_state(self, ctx: Context) -> torch.Tensor:
+        """What the keypoint dynamics head rolls out from a context, (B, S) fp32 in `keypoint_state_names` order:
+        its keypoints, then with `keypoint_with_state` the state head's standardised features of its state token."""
+        points = self.context_keypoints(ctx)
+        if not self.config.keypoint_with_state:
+            return points
+        return torch.cat([points, self.read_state(self.encode_state(ctx)).float()], -1)
 
     def context_keypoints(self, ctx: Context) -> torch.Tensor:
         """The context's keypoints as (B, 2K) fp32 (`keypoint_names` order), or a CapeInputError with the fix."""
@@ -506,3 +514,8 @@ def _check_images(images: torch.Tensor) -> None:
         raise CapeInputError(f"images must be (B, H, W, 3), got shape {tuple(images.shape)}", "images")
     if images.shape[0] == 0 or min(images.shape[1:3]) < 1:
         raise CapeInputError(f"images must be non-empty, got shape {tuple(images.shape)}", "images")
+
+
+def keypoint_state_names(config: CapeConfig) -> tuple[str, ...]:
+    """The names of `CapeModel.keypoint_state`'s columns: the keypoints' (x, y), then the state features it carries."""
+    return keypoint_names(config.keypoints) + (config.state_features if config.keypoint_with_state else ())

@@ -23,6 +23,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--keypoints", action="store_true",
                    help="fit how the model's keypoints (`cape fit-keypoints`) move, from the frames and actions (no "
                         "state column read); plan with --space keypoints")
+    p.add_argument("--with-state", action="store_true",
+                   help="with --keypoints: the head also rolls out the state head's features (the robot's own state, "
+                        "read from the data's state column to fit, from the frame to plan), and the space counts them")
     p.add_argument("--allow-robot-state", action="store_true",
                    help="fit even when the state is the robot's own (no object in it): such a head plans the "
                         "straight line, and the model's default space becomes it")
@@ -35,7 +38,7 @@ def _fit(args: argparse.Namespace) -> int:
 
     cfg = DynamicsFitConfig(steps=args.steps, batch=args.batch, horizon=args.horizon, lr=args.lr, hidden=args.hidden,
                             layers=args.layers, frame=args.frame, val_every=args.val_every, seed=args.seed,
-                            allow_robot_state=args.allow_robot_state)
+                            allow_robot_state=args.allow_robot_state, with_state=args.with_state)
     if args.keypoints:
         run_fit(args, "fit-dynamics", "keypoint_dynamics_fit", fit_keypoint_dynamics, cfg)
         print(f"model: {args.out} (plan with --space keypoints, its default space now)")

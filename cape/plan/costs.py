@@ -31,7 +31,7 @@ import torch
 from cape.config import COLOUR_CHANNELS, CapeConfig
 from cape.dynamics import MAX_ROLLOUT
 from cape.errors import CapeInputError
-from cape.model import CapeModel, Context
+from cape.model import CapeModel, Context, keypoint_state_names
 from cape.state import cost_weights
 
 
@@ -141,13 +141,13 @@ def _token_free(model: CapeModel, z: torch.Tensor) -> torch.Tensor:
 
 # the keypoint net's points (image units) of the current frame, rolled out by the keypoint dynamics head, against
 # the goal frame's points: the mean squared distance, so the points that do not move (on the fixed scene) cost
-# nothing and every point that moves counts alike
+# nothing and every point that moves counts alike; with `keypoint_with_state`, the robot's standardised state too
 register_space("keypoints", CostMetric(_token_free, lambda m, s, g: ((s - g) ** 2).mean(-1),
-                                       lambda c: (2 * c.keypoints, "2 x keypoints"),
+                                       lambda c: (len(keypoint_state_names(c)), "keypoint state"),
                                        available=lambda c: bool(c.keypoint_dynamics_hidden),
                                        predict=lambda m, ctx, cand: m.predict_keypoints(ctx, cand),
                                        max_horizon=lambda c: MAX_ROLLOUT,
-                                       goal=lambda m, goal_ctx: m.context_keypoints(goal_ctx)))
+                                       goal=lambda m, goal_ctx: m.keypoint_state(goal_ctx)))
 
 # the colour channels alone: a decoder that also draws the oriented-gradient map (`recon_orient`) plans the same way
 register_space("pixels", CostMetric(lambda m, z: m.reconstruct(z)[..., :COLOUR_CHANNELS, :, :].flatten(-3),

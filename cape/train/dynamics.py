@@ -46,6 +46,8 @@ class DynamicsFitConfig:
     seed: int = 0
     # fit over a state that is the robot's own (cape.data.robot_state) all the same: it plans the straight line
     allow_robot_state: bool = False
+    # keypoint heads only (`fit_keypoint_dynamics`): roll the state head's features out beside the points
+    with_state: bool = False
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch", "horizon", "hidden", "layers", "val_every"):
@@ -121,6 +123,9 @@ def fit_dynamics(model: CapeModel, datasets: Sequence[Dataset],
                  cfg: DynamicsFitConfig | None = None) -> tuple[CapeModel, list[dict]]:
     """-> (`model` with a dynamics head fitted on the datasets' states, the log: one row per validation)."""
     cfg = cfg or DynamicsFitConfig()
+    if cfg.with_state:
+        raise CapeInputError("--with-state adds the state head's features to a keypoint dynamics head: pass it "
+                             "with --keypoints", "with_state")
     data = transitions(datasets)
     if not cfg.allow_robot_state:
         check_sees_objects(data)

@@ -27,12 +27,13 @@ from cape.data.split import split_episodes
 from cape.errors import CapeInputError
 from cape.keypoints import conv_block, gaussian_maps, keypoint_names
 from cape.model import CapeModel
+from cape.state import dataset_state_names, state_feature_names, state_features
 from cape.train.dynamics import DynamicsFitConfig, Transitions, check_sees_objects, fit_rollouts
 from cape.train.fine_tune import with_heads
 from cape.train.head_fit import check_datasets, optimise_head
 
 __all__ = ["KeypointFitConfig", "Redraw", "fit_keypoint_dynamics", "fit_keypoints", "frame_pairs",
-           "keypoint_transitions", "overlap", "with_keypoint_net"]
+           "head_targets", "keypoint_transitions", "overlap", "with_keypoint_net"]
 
 
 @dataclass(frozen=True)
@@ -168,27 +169,51 @@ def fit_keypoint_dynamics(model: CapeModel, datasets: Sequence[Dataset],
     if cfg.frame not in (None, "residual"):
         raise CapeInputError(f"--frame {cfg.frame}: the keypoints are no named state, so their head sees them in "
                              "the residual frame", "frame")
-    data = keypoint_transitions(model, datasets)
+    data = keypoint_transitions(model, datasets, with_state=cfg.with_state)
     if not cfg.allow_robot_state:
         check_sees_objects(data)  # points on the robot alone would plan the straight line
     torch.manual_seed(cfg.seed)
-    config = model.config.replace(keypoint_dynamics_hidden=cfg.hidden, keypoint_dynamics_layers=cfg.layers)
+    config = model.config.replace(keypoint_dynamics_hidden=cfg.hidden, keypoint_dynamics_layers=cfg.layers,
+                                  keypoint_with_state=cfg.with_state)
     model = with_heads(model, config, fresh=("keypoint_dynamics.",)).eval()
     return model, fit_rollouts(model.keypoint_dynamics, data, cfg)
 
 
 @torch.no_grad()
-def keypoint_transitions(model: CapeModel, datasets: Sequence[Dataset], batch: int = 1000) -> Transitions:
-    """The model's keypoints of every frame (M, 2K), as the state of `cape.train.dynamics`' transitions."""
+def keypoint_transitions(model: CapeModel, datasets: Sequence[Dataset], batch: int = 1000,
+                         with_state: bool = False) -> Transitions:
+    """The model's keypoints of every frame (M, 2K), as the state of `cape.train.dynamics`' transitions; with
+    `with_state`, then the datasets' state as the model's state head predicts it (standardised features)."""
     if not model.config.keypoints:
         raise CapeInputError("this model has no keypoint net: fit one with `cape fit-keypoints`", "checkpoint")
     check_datasets(model, datasets)
     model.eval()
     points = [model.keypoints(model.preprocess(torch.from_numpy(ds.frame_rows(i, i + batch)))).flatten(1).float()
               for ds in datasets for i in range(0, ds.num_frames, batch)]
+    state, names = torch.cat(points), keypoint_names(model.config.keypoints)
+    if with_state:
+        state, names = torch.cat([state, head_targets(model, datasets)], 1), names + model.config.state_features
     actions = torch.tensor(np.concatenate([d.actions for d in datasets]), dtype=torch.float32)
-    return Transitions(torch.cat(points), actions, joined_episode_ends(list(datasets)),
-                       keypoint_names(model.config.keypoints), None)
+    return Transitions(state, actions, joined_episode_ends(list(datasets)), names, None)
+
+
+def head_targets(model: CapeModel, datasets: Sequence[Dataset]) -> torch.Tensor:
+    """The datasets' state as the model's state head is trained to read it: standardised features (M, F)."""
+    if not model.config.state_features:
+        raise CapeInputError("--with-state needs a model with a state head: train it with `cape train "
+                             "--state-weight W` on data with a state column", "with_state")
+    rows = []
+    for ds in datasets:
+        if ds.state is None:
+            raise CapeInputError(f"{ds.path} has no state column for --with-state", "data")
+        names = dataset_state_names(ds.meta.info, ds.state.shape[1])
+        generator = ds.meta.info.get("generator")
+        if state_feature_names(names, generator) != model.config.state_features:
+            raise CapeInputError(f"{ds.path}'s state {list(names)} gives other features than the model's state "
+                                 f"head reads ({list(model.config.state_features)})", "data")
+        rows.append(state_features(ds.state, names, generator))
+    raw = torch.from_numpy(np.concatenate(rows))
+    return (raw - model.state_mean.float()) / model.state_std.float()
 
 
 class _Frames:

@@ -19,13 +19,15 @@ from cape.config import CapeConfig
 from cape.data import open_dataset
 from cape.errors import CapeInputError
 from cape.eval.probe import run_probe
-from cape.keypoints import spatial_moments, spatial_softmax
+from cape.keypoints import keypoint_names, spatial_moments, spatial_softmax
 from cape.model import CapeModel
 from cape.plan.cem import CEMConfig, goal_tokens, model_default_space, model_spaces, plan
 from cape.plan.costs import state_tokens
 from cape.plan.inverse import model_default_planner, plan_inverse
+from cape.state import state_features
 from cape.train import keypoints as keypoints_fit
-from cape.train.dynamics import DynamicsFitConfig, rollout_windows
+from cape.train.dynamics import DynamicsFitConfig, fit_dynamics, rollout_windows
+from cape.train.fine_tune import with_heads
 from cape.train.inverse import InverseFitConfig, encode_tokens, fit_inverse
 from cape.train.keypoints import (
     KeypointFitConfig,
@@ -208,7 +210,7 @@ def test_points_that_only_follow_the_robot_are_refused(fitted, dot_data: Path,
     moves = 0.01 * real.actions.repeat(1, 2)  # (M, 2K): row t's action moves both points from t to t + 1
     robot = moves.cumsum(0) - moves
     monkeypatch.setattr(keypoints_fit, "keypoint_transitions",
-                        lambda model, datasets: dataclasses.replace(real, state=robot))
+                        lambda model, datasets, **_: dataclasses.replace(real, state=robot))
     with pytest.raises(CapeInputError, match="robot's own"):
         fit_keypoint_dynamics(fitted[1], [open_dataset(dot_data)], dataclasses.replace(DYN, allow_robot_state=False))
 
@@ -280,3 +282,61 @@ def test_cli_fits_keypoint_dynamics(fitted, dot_data: Path, tmp_path: Path) -> N
     assert meta["keypoint_dynamics_fit"]["config"]["steps"] == 4
     back = load_checkpoint(out)
     assert back.config.keypoint_dynamics_hidden == 16 and back.config.keypoints == fitted[1].config.keypoints
+
+
+DOT_FEATURES = ("dot_x", "dot_y", "sin(polar_angle)", "cos(polar_angle)")
+
+
+@pytest.fixture(scope="module")
+def with_state(fitted, dot_state_data: Path) -> tuple[CapeModel, CapeModel]:
+    """(the keypoint model given a state head over the dot's state, the same with a keypoint dynamics head that
+    rolls that state out beside the points)."""
+    ds = open_dataset(dot_state_data)
+    model = with_heads(fitted[1], fitted[1].config.replace(state_features=DOT_FEATURES)).eval()
+    feats = torch.from_numpy(state_features(ds.state, ("dot_x", "dot_y", "polar_angle")))
+    model.set_state_stats(feats.mean(0), feats.std(0))
+    return model, fit_keypoint_dynamics(model, [ds], dataclasses.replace(DYN, with_state=True))[0]
+
+
+def test_with_state_the_transitions_carry_the_standardised_state(with_state, dot_state_data: Path) -> None:
+    model, _ = with_state
+    ds = open_dataset(dot_state_data)
+    data = keypoint_transitions(model, [ds], with_state=True)
+    assert data.names == (*keypoint_names(2), *DOT_FEATURES) and data.state.shape == (ds.num_frames, 8)
+    feats = torch.from_numpy(state_features(ds.state, ("dot_x", "dot_y", "polar_angle")))
+    assert torch.allclose(data.state[:, 4:], (feats - model.state_mean) / model.state_std)
+    assert torch.equal(data.state[:, :4], keypoint_transitions(model, [ds]).state)
+
+
+def test_with_state_the_head_predicts_the_state_and_plans_over_it(with_state, dot_state_data: Path,
+                                                                  tmp_path: Path) -> None:
+    _, model = with_state
+    ds = open_dataset(dot_state_data)
+    data = keypoint_transitions(model, [ds], with_state=True)
+    starts = rollout_windows(data.episode_ends, tuple(range(len(data.episode_ends))), 1)
+    with torch.no_grad():
+        pred = model.keypoint_dynamics(data.state[starts], data.actions[starts])[:, 4:6]  # dot_x, dot_y
+    after, now = data.state[starts + 1, 4:6], data.state[starts, 4:6]
+    assert (pred - after).abs().mean() < 0.5 * (now - after).abs().mean()
+    frames = torch.from_numpy(ds.episode(0).frames[:3])
+    with torch.no_grad():
+        ctx = model.context(frames[:1])
+        assert model.keypoint_state(ctx).shape == (1, 8)
+        assert torch.equal(model.keypoint_state(ctx)[:, :4], model.context_keypoints(ctx))
+        goal = goal_tokens(model, model.context(frames[2:3]), "keypoints")
+        actions, info = plan(model, ctx, goal, CEMConfig(horizon=2, space="keypoints"), seeds=[0])
+    assert goal.shape == (1, 8) and actions.shape == (1, 2, 2) and torch.isfinite(info.cost).all()
+    back = load_checkpoint(save_checkpoint(model, tmp_path / "ws.safetensors"))
+    assert back.config.keypoint_with_state
+    with torch.no_grad():
+        assert torch.equal(back.keypoint_state(back.context(frames[:1])), model.keypoint_state(ctx))
+
+
+def test_with_state_needs_a_state_head_and_the_keypoints(fitted, dot_state_data: Path) -> None:
+    ds = open_dataset(dot_state_data)
+    with pytest.raises(CapeInputError, match="state head"):
+        fit_keypoint_dynamics(fitted[1], [ds], dataclasses.replace(DYN, with_state=True))
+    with pytest.raises(CapeInputError, match="--keypoints"):
+        fit_dynamics(_tiny(state_features=DOT_FEATURES), [ds], DynamicsFitConfig(steps=2, with_state=True))
+    with pytest.raises(ValueError, match="keypoint_with_state needs"):
+        CapeConfig.preset("tiny").replace(keypoints=2, keypoint_dynamics_hidden=8, keypoint_with_state=True)
