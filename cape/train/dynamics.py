@@ -10,7 +10,7 @@ steps takes ~5 min on one CPU core.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -134,8 +134,11 @@ def fit_dynamics(model: CapeModel, datasets: Sequence[Dataset],
     return model, fit_rollouts(model.dynamics, data, cfg)
 
 
-def fit_rollouts(head: StateDynamics, data: Transitions, cfg: DynamicsFitConfig) -> list[dict]:
-    """Fit `head` in place on `cfg.horizon`-step rollouts of the training episodes' transitions -> the log."""
+def fit_rollouts(head: StateDynamics, data: Transitions, cfg: DynamicsFitConfig,
+                 scale: Callable[[torch.Tensor], torch.Tensor] | None = None) -> list[dict]:
+    """Fit `head` in place on `cfg.horizon`-step rollouts of the training episodes' transitions -> the log.
+    `scale`: the training states (M, S) -> the (S,) units the loss counts each dimension's error in (default:
+    its std)."""
     split = split_episodes(len(data.episode_ends), cfg.val_fraction, seed=cfg.seed)
     train = rollout_windows(data.episode_ends, split.train, cfg.horizon)
     val = rollout_windows(data.episode_ends, split.val, cfg.horizon)
@@ -143,6 +146,8 @@ def fit_rollouts(head: StateDynamics, data: Transitions, cfg: DynamicsFitConfig)
         raise CapeInputError(f"episodes too short for {cfg.horizon}-step windows (--horizon)", "data")
     one = rollout_windows(data.episode_ends, split.train, 1)
     head.set_stats(data.state[one], data.actions[one], data.state[one + 1])
+    if scale is not None:
+        head.scale.copy_(scale(data.state[one]))
     return _optimise(head, data.state, data.actions, train, val, cfg)
 
 

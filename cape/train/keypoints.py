@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 import torch
@@ -33,7 +34,7 @@ from cape.train.fine_tune import with_heads
 from cape.train.head_fit import check_datasets, optimise_head
 
 __all__ = ["KeypointFitConfig", "Redraw", "fit_keypoint_dynamics", "fit_keypoints", "frame_pairs",
-           "head_targets", "keypoint_transitions", "overlap", "with_keypoint_net"]
+           "head_targets", "keypoint_transitions", "overlap", "point_scale", "with_keypoint_net"]
 
 
 @dataclass(frozen=True)
@@ -176,7 +177,16 @@ def fit_keypoint_dynamics(model: CapeModel, datasets: Sequence[Dataset],
     config = model.config.replace(keypoint_dynamics_hidden=cfg.hidden, keypoint_dynamics_layers=cfg.layers,
                                   keypoint_with_state=cfg.with_state)
     model = with_heads(model, config, fresh=("keypoint_dynamics.",)).eval()
-    return model, fit_rollouts(model.keypoint_dynamics, data, cfg)
+    return model, fit_rollouts(model.keypoint_dynamics, data, cfg, partial(point_scale, points=2 * config.keypoints))
+
+
+def point_scale(state: torch.Tensor, points: int) -> torch.Tensor:
+    """The units of the keypoint dynamics loss, (S,) from the training states (M, S): one for every point
+    coordinate, the RMS of their stds, as the keypoints space counts them alike (each its own std would make
+    the jitter of a point that sits still on the fixed scene, std ~0.01, weigh 70x a moving one's error); the
+    state columns after them (`with_state`) in their own std."""
+    std = state.std(0).clamp(min=1e-6)
+    return torch.cat([std[:points].pow(2).mean().sqrt().expand(points), std[points:]])
 
 
 @torch.no_grad()

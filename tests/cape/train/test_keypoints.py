@@ -36,6 +36,7 @@ from cape.train.keypoints import (
     frame_pairs,
     keypoint_transitions,
     overlap,
+    point_scale,
 )
 from cape.train.trainer import TrainConfig, Trainer
 
@@ -340,3 +341,18 @@ def test_with_state_needs_a_state_head_and_the_keypoints(fitted, dot_state_data:
         fit_dynamics(_tiny(state_features=DOT_FEATURES), [ds], DynamicsFitConfig(steps=2, with_state=True))
     with pytest.raises(ValueError, match="keypoint_with_state needs"):
         CapeConfig.preset("tiny").replace(keypoints=2, keypoint_dynamics_hidden=8, keypoint_with_state=True)
+
+
+def test_the_dynamics_loss_counts_every_point_in_one_unit() -> None:
+    """A point that sits still (std 0.01) is not blown up to weigh as a moving one (std 0.7); state columns after
+    the points keep their own std."""
+    torch.manual_seed(0)
+    state = torch.cat([0.7 * torch.randn(4000, 2), 0.01 * torch.randn(4000, 2), 3.0 * torch.randn(4000, 1)], 1)
+    scale = point_scale(state, points=4)
+    assert torch.allclose(scale[:4], torch.full((4,), ((0.7**2 + 0.01**2) / 2) ** 0.5), rtol=0.05)
+    assert float(scale[4]) == pytest.approx(3.0, rel=0.05)
+
+
+def test_the_fitted_keypoint_head_uses_the_shared_point_unit(with_dynamics) -> None:
+    scale = with_dynamics[0].keypoint_dynamics.scale
+    assert torch.equal(scale, scale[:1].expand_as(scale))
