@@ -50,6 +50,9 @@ class Context:
     kv: list[KV] | None = None
     # (B, S) the state the dynamics head starts from, read from the state token on the first `predict_pose`
     pose: torch.Tensor | None = None
+    # (B, S) what the keypoint dynamics head starts from (`CapeModel.keypoint_state`), on the first
+    # `predict_keypoints`: with `keypoint_with_state` it decodes the state token, once per context
+    keypoint_start: torch.Tensor | None = None
     # (B, K, 2) the keypoint net's points of the images (cape.keypoints), where the model has one
     keypoints: torch.Tensor | None = None
 
@@ -401,7 +404,9 @@ class CapeModel(nn.Module):
         if not self.config.keypoint_dynamics_hidden:
             raise CapeInputError("this model has no keypoint dynamics head (config.keypoint_dynamics_hidden is 0); "
                                  "fit one with `cape fit-dynamics --keypoints`", "space")
-        return self.keypoint_dynamics.rollout(self.keypoint_state(ctx), self.denormalize_actions(acts.float()))
+        if ctx.keypoint_start is None:  # once per context, not once per CEM iteration
+            ctx.keypoint_start = self.keypoint_state(ctx)
+        return self.keypoint_dynamics.rollout(ctx.keypoint_start, self.denormalize_actions(acts.float()))
 
     def keypoint_state(self, ctx: Context) -> torch.Tensor:
         """What the keypoint dynamics head rolls out from a context, (B, S) fp32 in `keypoint_state_names` order:

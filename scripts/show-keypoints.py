@@ -9,17 +9,12 @@ nothing else of it is read).
 
 from __future__ import annotations
 
-import argparse
 import colorsys
 
 import numpy as np
 import torch
+from picture_common import held_out, picture_parser
 from PIL import Image, ImageDraw
-
-from cape.checkpoint import load_checkpoint
-from cape.envs import get_env
-from cape.eval.episodes import moving_episodes, start_frames
-from cape.eval.sources import data_image_size
 
 SIDE = 192  # px per frame in the picture
 
@@ -37,17 +32,8 @@ def drawn(frame: np.ndarray, points: np.ndarray) -> Image.Image:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("checkpoint")
-    p.add_argument("--out", required=True)
-    p.add_argument("--env", default="pusht")
-    p.add_argument("--seed", type=int, default=2)
-    p.add_argument("--episodes", type=int, default=8)
-    args = p.parse_args()
-    model = load_checkpoint(args.checkpoint)
-    env = get_env(args.env)(data_image_size(model, None))
-    eps = moving_episodes(env, args.seed, args.episodes)
-    starts = start_frames(env, eps)
+    args = picture_parser(__doc__).parse_args()
+    model, eps, starts = held_out(args.checkpoint, args.env, args.seed, args.episodes)
     sheet = Image.new("RGB", (SIDE * len(eps), 2 * SIDE))
     for row, frames in enumerate((starts, np.stack([e.goal_frame for e in eps]))):
         with torch.no_grad():

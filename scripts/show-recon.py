@@ -9,25 +9,17 @@ is read).
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 import torch
+from picture_common import held_out, picture_parser
 from PIL import Image
 
-from cape.checkpoint import load_checkpoint
 from cape.config import COLOUR_CHANNELS
-from cape.envs import get_env
-from cape.eval.episodes import moving_episodes, start_frames
-from cape.eval.sources import data_image_size
 
 
 def rows(path: str, env_name: str, seed: int, episodes: int) -> np.ndarray:
     """(3 x S, episodes x S, 3) uint8: goal frames, redrawn from the goal's token, redrawn from the prediction."""
-    model = load_checkpoint(path)
-    env = get_env(env_name)(data_image_size(model, None))
-    eps = moving_episodes(env, seed, episodes)
-    starts = start_frames(env, eps)
+    model, eps, starts = held_out(path, env_name, seed, episodes)
     goals = torch.from_numpy(np.stack([e.goal_frame for e in eps]))
     actions = model.normalize_actions(torch.from_numpy(np.stack([e.recorded for e in eps])).float())
     with torch.no_grad():
@@ -42,12 +34,7 @@ def rows(path: str, env_name: str, seed: int, episodes: int) -> np.ndarray:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("checkpoint")
-    p.add_argument("--out", required=True)
-    p.add_argument("--env", default="pusht")
-    p.add_argument("--seed", type=int, default=2)
-    p.add_argument("--episodes", type=int, default=8)
+    p = picture_parser(__doc__)
     p.add_argument("--scale", type=int, default=4)
     args = p.parse_args()
     grid = rows(args.checkpoint, args.env, args.seed, args.episodes)

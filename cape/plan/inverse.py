@@ -19,7 +19,7 @@ from cape.bounds import Bounds
 from cape.config import CapeConfig
 from cape.errors import CapeInputError
 from cape.model import CapeModel, Context
-from cape.plan.cem import DEFAULTS, CEMConfig, PlanInfo, candidate_costs, default_bounds, state_tokens
+from cape.plan.cem import DEFAULTS, CEMConfig, PlanInfo, candidate_costs, default_bounds, goal_tokens
 
 __all__ = ["model_default_planner", "model_planners", "plan_inverse", "plan_inverse_images"]
 
@@ -58,8 +58,7 @@ def plan_inverse(model: CapeModel, ctx: Context, goal: Context, steps: int, *,
         raw = torch.clamp(raw, bounds.low.to(raw.device), bounds.high.to(raw.device))
     mean = model.normalize_actions(raw)
     cfg = CEMConfig(horizon=steps, space=DEFAULTS.space)
-    goal_points = state_tokens(model, model.encode_state(goal), cfg.space)
-    cost = candidate_costs(model, ctx, goal_points, mean[:, None], cfg)[:, 0]
+    cost = candidate_costs(model, ctx, goal_tokens(model, goal, cfg.space), mean[:, None], cfg)[:, 0]
     info = PlanInfo(plan=raw, mean=mean, std=torch.zeros_like(mean), cost=cost, costs=cost[:, None],
                     timing_ms={"plan": 1000 * (time.perf_counter() - t0)})
     return raw, info
