@@ -7,22 +7,20 @@ from cape.checkpoint import ASSETS, load_checkpoint, save_checkpoint
 from cape.config import CapeConfig
 from cape.model import CapeModel, Context
 
-# The bundled demo checkpoint (trained on generated PushT data; see docs/training.md).
-DEMO_CHECKPOINT = ASSETS / "demo.safetensors"
+# The bundled PushT model, served as `pusht`: learned from frames, actions and the pusher's xy alone (no object
+# pose); plans with CEM over 16 keypoints learnt from the frames (docs/training.md, docs/evaluation.md "Session 20").
+# The model that learned from the block's pose is a reference under checkpoints/ (not packaged).
+PUSHT_CHECKPOINT = ASSETS / "pusht_pixels.safetensors"
 # The bundled arm model (Meta-World reach/push, 4-D end-effector actions; docs/arm.md, docs/training.md).
-ARM_CHECKPOINT = DEMO_CHECKPOINT.with_name("arm_demo.safetensors")
-# The bundled pixel-only PushT model: frames, actions and the pusher's xy, no object pose; plans with its inverse
-# dynamics head (docs/evaluation.md "Session 15", docs/training.md run 9).
-PIXELS_CHECKPOINT = DEMO_CHECKPOINT.with_name("pusht_pixels.safetensors")
+ARM_CHECKPOINT = ASSETS / "arm_demo.safetensors"
 # The models a server serves when neither CAPE_CHECKPOINT nor CAPE_CHECKPOINTS is set (scripts/serve, the
 # docker image), by name; the first is the default (docs/service.md, "Several models").
-BUNDLED_MODELS: dict[str, Path] = {"pusht": DEMO_CHECKPOINT, "arm": ARM_CHECKPOINT, "pusht-pixels": PIXELS_CHECKPOINT}
+BUNDLED_MODELS: dict[str, Path] = {"pusht": PUSHT_CHECKPOINT, "arm": ARM_CHECKPOINT}
 
 __all__ = [
     "ARM_CHECKPOINT",
     "BUNDLED_MODELS",
-    "DEMO_CHECKPOINT",
-    "PIXELS_CHECKPOINT",
+    "PUSHT_CHECKPOINT",
     "CapeConfig",
     "CapeModel",
     "Context",

@@ -234,7 +234,7 @@ class CapeModel(nn.Module):
     """CAPE: `context(images)` once, then `predict(ctx, actions)` for any number of candidates.
 
         model = CapeModel(CapeConfig.preset("demo"))          # random weights
-        model = load_checkpoint("demo.safetensors")            # trained weights and action statistics
+        model = load_checkpoint(PUSHT_CHECKPOINT)              # the bundled PushT model: weights, action statistics
         ctx = model.context(frames)                            # frames: (B, h, w, 3) uint8, any size
         z = model.predict(ctx, model.normalize_actions(raw))   # raw: (B, N, H, A) -> (B, N, H, d)
         cost = 1 - (model.project(z[:, :, -1]) * model.project(model.encode_state(goal_ctx))[:, None]).sum(-1)

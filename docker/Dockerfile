@@ -33,8 +33,8 @@ RUN pip install ".[serve]" \
 
 # Mount another checkpoint at /models and select it with CAPE_CHECKPOINT=/models/<file>.safetensors, or
 # serve several by name: CAPE_CHECKPOINTS=pusht=/models/a.safetensors,arm=/models/b.safetensors (the first is
-# the default); unset, the server runs the bundled models (cape.BUNDLED_MODELS: the PushT demo as "pusht", the
-# default, and the Meta-World arm model as "arm").
+# the default); unset, the server runs the bundled models (cape.BUNDLED_MODELS: the PushT model, learned from
+# pixels and the pusher's xy, as "pusht", the default, and the Meta-World arm model as "arm").
 VOLUME ["/models"]
 USER 10001
 EXPOSE 8000

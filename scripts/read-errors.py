@@ -3,7 +3,7 @@
 (`Env.goal_errors`: PushT's pusher/block px and angle; the arm's hand/puck cm) of the state it reads
 (`CapeModel.read_pose`, the state the `dynamics` cost space starts from) on held-out goal frames.
 
-    python scripts/read-errors.py cape/assets/demo.safetensors --seed 2 --episodes 100
+    python scripts/read-errors.py checkpoints/pusht_block_pose.safetensors --seed 2 --episodes 100
     python scripts/read-errors.py cape/assets/arm_demo.safetensors --env metaworld-push --goal-steps 20
 """
 

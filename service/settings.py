@@ -18,7 +18,7 @@ from cape_client.wire import COST_MODE_NAMES, COST_SPACE_NAMES, MODEL_NAME_PATTE
 from pydantic import Field, PrivateAttr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from cape import BUNDLED_MODELS, DEMO_CHECKPOINT
+from cape import BUNDLED_MODELS, PUSHT_CHECKPOINT
 from cape.allocator import DEFAULT_KERNEL_CACHE
 from cape.config import CapeConfig
 from cape.device import DeviceError, check_device
@@ -39,7 +39,7 @@ _CHECKPOINTS_EXAMPLE = "CAPE_CHECKPOINTS=pusht=/models/pusht.safetensors,arm=/mo
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="CAPE_", extra="ignore")
 
-    checkpoint: Path = DEMO_CHECKPOINT
+    checkpoint: Path = PUSHT_CHECKPOINT
     # Several models: "name=path,name=path", in the order /v1/models lists them; the first is the default.
     # Exclusive with CAPE_CHECKPOINT (one model, named "default").
     checkpoints: Annotated[dict[str, Path], NoDecode] = Field(default_factory=dict)

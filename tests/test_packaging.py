@@ -55,7 +55,7 @@ def test_the_wheel_holds_the_server_and_the_client_package(tmp_path: Path):
     [wheel] = (tmp_path / "dist").glob("cape-*.whl")
     files = set(zipfile.ZipFile(wheel).namelist())
     for path in ("cape_client/wire.py", "cape_client/client.py", "service/app.py", "service/routers/plan.py",
-                 "cape/assets/demo.safetensors", "cape_sims/pusht.py", "cape_sims/metaworld.py",
+                 "cape/assets/pusht_pixels.safetensors", "cape_sims/pusht.py", "cape_sims/metaworld.py",
                  "cape/envs/pusht/env.py"):
         assert path in files, path
-    assert not any(f.startswith(("tests/", "clients/", "sims/")) for f in files)
+    assert not any(f.startswith(("tests/", "clients/", "sims/", "checkpoints/")) for f in files)

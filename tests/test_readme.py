@@ -53,3 +53,35 @@ def test_the_shipped_frames_are_the_documented_pusht_episode() -> None:
         path = ROOT / "clients" / "examples" / f"{name}.png"
         assert path.stat().st_size < 8_000
         assert np.array_equal(np.asarray(Image.open(path).convert("RGB")), expected), name
+
+
+def _cape_commands(text: str) -> list[list[str]]:
+    """Every `cape ...` command of the ```bash blocks of `text`, continuation lines joined, comments dropped."""
+    import shlex
+
+    commands = []
+    for block in re.findall(r"```bash\n(.*?)```", text, flags=re.S):
+        for line in block.replace("\\\n", " ").splitlines():
+            words = shlex.split(line, comments=True)
+            if words[:1] == ["cape"]:
+                commands.append(words[1:])
+    return commands
+
+
+def test_readme_cape_commands_parse_and_name_shipped_checkpoints() -> None:
+    """Each `cape` command of README.md is one the CLI takes as written, and a checkpoint it names in the
+    repository's own folders (cape/assets, checkpoints/) is there: a renamed file breaks no example silently.
+    (docs/ abbreviate their commands with `...` and placeholders, so only the README is held to this.)"""
+    from cape.cli import build_parser
+
+    doc = "README.md"
+    commands = _cape_commands((ROOT / doc).read_text())
+    assert commands
+    for argv in commands:
+        try:
+            args = build_parser().parse_args(argv)
+        except SystemExit:
+            pytest.fail(f"{doc}: `cape {' '.join(argv)}` does not parse")
+        path = getattr(args, "checkpoint", None) or getattr(args, "init", None)
+        if path is not None and str(path).startswith(("cape/assets/", "checkpoints/")):
+            assert (ROOT / path).is_file(), f"{doc}: `cape {' '.join(argv)}` names {path}, which is not shipped"

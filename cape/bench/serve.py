@@ -107,15 +107,15 @@ def _bench(opts: ServeBench) -> dict[str, Any]:
 
 
 def _checkpoint(opts: ServeBench, tmp: Path) -> Path:
-    """A checkpoint file for the server: the given one, the demo, or random weights of a preset."""
-    from cape import DEMO_CHECKPOINT, CapeConfig, CapeModel, save_checkpoint
+    """A checkpoint file for the server: the given one, the bundled PushT model, or random weights of a preset."""
+    from cape import PUSHT_CHECKPOINT, CapeConfig, CapeModel, save_checkpoint
 
     if opts.preset:
         import torch
 
         torch.manual_seed(0)
         return save_checkpoint(CapeModel(CapeConfig.preset(opts.preset)), tmp / f"{opts.preset}.safetensors")
-    path = Path(opts.checkpoint) if opts.checkpoint else DEMO_CHECKPOINT
+    path = Path(opts.checkpoint) if opts.checkpoint else PUSHT_CHECKPOINT
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist (fix: --checkpoint PATH, or --preset demo "
                                 "for random weights)")

@@ -8,7 +8,7 @@ from dataclasses import fields
 from pathlib import Path
 from typing import Any, TypeVar
 
-from cape import BUNDLED_MODELS, DEMO_CHECKPOINT
+from cape import BUNDLED_MODELS, PUSHT_CHECKPOINT
 from cape.data.format import Dataset, open_dataset
 from cape.envs import env_names, registered
 from cape.eval.sources import EpisodeList, check_fits, data_image_size, generate_episodes
@@ -30,9 +30,9 @@ def options(cls: type[T], args: argparse.Namespace) -> T:
 def default_checkpoint(args: argparse.Namespace) -> None:
     """An unset --checkpoint becomes the bundled model of --env (`register_env(bundled_model=...)`), else the
     demo: a newcomer's `cape eval mpc --env metaworld-reach` plans with the arm model, not PushT's."""
-    if getattr(args, "checkpoint", DEMO_CHECKPOINT) is None:
+    if getattr(args, "checkpoint", PUSHT_CHECKPOINT) is None:
         name = registered(args.env).bundled_model if getattr(args, "env", None) else ""
-        args.checkpoint = BUNDLED_MODELS.get(name, DEMO_CHECKPOINT)
+        args.checkpoint = BUNDLED_MODELS.get(name, PUSHT_CHECKPOINT)
 
 
 def add_common_args(p: argparse.ArgumentParser, episodes: int, data: bool = True) -> None:

@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 from cape_client.wire import PLANNER_NAMES, PlanResponse
 
-from cape import DEMO_CHECKPOINT
+from cape import PUSHT_CHECKPOINT
 from cape.atomic import write_json
 from cape.checkpoint import load_model
 from cape.dtype import DEFAULT_DTYPE, DTYPE_REQUESTS, DtypeChoice, choose_dtype
@@ -45,7 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("plan", help="plan actions from a camera frame and a goal image (no server)")
     p.add_argument("image", type=Path, help="the current camera frame (PNG, JPEG, ...)")
     p.add_argument("goal", type=Path, help="the goal image")
-    p.add_argument("--checkpoint", type=Path, default=DEMO_CHECKPOINT, help="model (default: the bundled demo)")
+    p.add_argument("--checkpoint", type=Path, default=PUSHT_CHECKPOINT, help="model (default: the bundled PushT model)")
     p.add_argument("--horizon", type=int, default=None, help="H: planned actions (default: the model's horizon)")
     p.add_argument("--samples", type=int, default=DEFAULTS.samples,
                    help=f"N candidates per CEM iteration (default {DEFAULTS.samples})")

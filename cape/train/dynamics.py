@@ -5,7 +5,8 @@ The head learns s_{t+1} = f(s_t, a_t) from every transition of the training epis
 is taught to keep small), and validated on held-out episodes (the trainer's split). A PushT fit of 6,000
 steps takes ~5 min on one CPU core.
 
-    model, log = fit_dynamics(load_checkpoint("demo.safetensors"), [open_dataset("pusht.safetensors")])
+    model = load_checkpoint("checkpoints/pusht_block_pose.safetensors")      # a model with a state head
+    model, log = fit_dynamics(model, [open_dataset("pusht.safetensors")])    # data with its state column
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ Copy this file and replace the two fakes (`FakeCamera`, `FakeRobot`) with your c
 command interface; everything else is what a real loop needs. Only `cape-client` is required
 (pip install ./clients/python); `--camera pusht` renders real PushT frames instead and needs `cape[sim]`.
 
-    cape serve &                                   # the bundled demo model, http://127.0.0.1:8000
+    cape serve &                                   # the bundled models (pusht, the default, and arm), http://127.0.0.1:8000
     python clients/examples/robot_loop.py --steps 20 --hz 5
 
 Each step prints where the control period went: reading the camera, waiting for the plan (client round

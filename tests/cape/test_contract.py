@@ -11,8 +11,8 @@ import torch
 
 from cape import (
     ARM_CHECKPOINT,
-    DEMO_CHECKPOINT,
-    PIXELS_CHECKPOINT,
+    BUNDLED_MODELS,
+    PUSHT_CHECKPOINT,
     CapeConfig,
     CapeModel,
     load_checkpoint,
@@ -89,8 +89,8 @@ def test_a_corrupt_stored_contract_is_a_checkpoint_error(tmp_path: Path) -> None
         load_checkpoint(path)
 
 
-def test_the_demo_checkpoint_carries_pushts_contract() -> None:
-    c = load_checkpoint(DEMO_CHECKPOINT).action_contract
+def test_the_bundled_pusht_checkpoint_carries_pushts_contract() -> None:
+    c = load_checkpoint(PUSHT_CHECKPOINT).action_contract
     assert c is not None and (c.relative, c.hold_steps, c.low, c.high, c.frame_size) == (
         True, 5, (-80.0, -80.0), (80.0, 80.0), (96, 96))
 
@@ -106,13 +106,13 @@ def test_the_arm_checkpoint_carries_meta_worlds_contract_and_state_head() -> Non
 
 
 def test_the_pixel_only_checkpoint_learned_from_no_object_pose() -> None:
-    """`pusht-pixels`: its state head and its training data know the pusher's xy alone (what lerobot/pusht
+    """The bundled `pusht`: its state head and its training data know the pusher's xy alone (what lerobot/pusht
     records), its keypoints and their dynamics were fitted on the frames, it plans with CEM over the points by
     default (its inverse head on request), and it fits the bound on a bundled model."""
     from cape.plan.cem import model_default_space
     from cape.plan.inverse import model_default_planner, model_planners
 
-    model = load_checkpoint(PIXELS_CHECKPOINT)
+    model = load_checkpoint(PUSHT_CHECKPOINT)
     meta = model.checkpoint_info.metadata
     info = meta["data_info"]
     assert model.config.state_features == ("agent_x", "agent_y") and not model.config.dynamics_frame
@@ -124,7 +124,7 @@ def test_the_pixel_only_checkpoint_learned_from_no_object_pose() -> None:
     assert model_planners(model.config) == ("cem", "inverse")
     c = model.action_contract
     assert c is not None and (c.relative, c.hold_steps, c.low, c.high) == (True, 5, (-80.0, -80.0), (80.0, 80.0))
-    assert PIXELS_CHECKPOINT.stat().st_size < 20e6
+    assert PUSHT_CHECKPOINT.stat().st_size < 20e6
 
 
 def test_the_planner_stays_within_the_recorded_bounds_by_default() -> None:
@@ -149,3 +149,15 @@ def test_training_records_the_datas_contract(tmp_path: Path) -> None:
     Trainer(TINY.replace(horizon=2), data, tmp_path / "run", cfg, pretrained=False).run(progress=False)
     c = load_checkpoint(tmp_path / "run" / "model.safetensors").action_contract
     assert c == ActionContract("px", True, 3, 4.0, (-5.0, -5.0), (5.0, 5.0), (16, 24))
+
+
+def test_the_block_pose_reference_learned_from_the_simulators_block_pose() -> None:
+    """checkpoints/pusht_block_pose.safetensors, the bundled `pusht` before the pixel-only model: kept in the
+    repository as the reference that README.md and docs/evaluation.md compare against, in the `dynamics` space."""
+    from cape.plan.cem import model_default_space
+    from tests.support import BLOCK_POSE_CHECKPOINT
+
+    model = load_checkpoint(BLOCK_POSE_CHECKPOINT)
+    assert {"block_x", "block_y"} <= set(model.config.state_features) and model.config.dynamics_frame
+    assert model_default_space(model.config) == "dynamics" and model.config.keypoints == 0
+    assert BLOCK_POSE_CHECKPOINT.resolve() not in {p.resolve() for p in BUNDLED_MODELS.values()}

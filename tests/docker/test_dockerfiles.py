@@ -128,7 +128,7 @@ def free_port() -> int:
 def container_env(tiny_checkpoint: Path, tmp_path: Path) -> dict[str, str]:
     """The image's environment and nothing of ours, except:
     - CAPE_PORT: a free port (the image's 8000 may be taken on a shared machine);
-    - CAPE_CHECKPOINT: the tiny checkpoint. The image serves the bundled demo (cape/assets/demo.safetensors),
+    - CAPE_CHECKPOINT: the tiny checkpoint. The image serves the bundled models (cape/assets),
       a trained release artifact that a fresh tree may not hold yet and that takes longer to warm up;
     - PATH: this checkout's virtualenv first, standing in for the image's /usr/local/bin;
     - HOME and OMP_NUM_THREADS=1 (the CPU is shared with a training job)."""

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from cape_client import CapeClient
 
-from cape import DEMO_CHECKPOINT, CapeConfig
+from cape import PUSHT_CHECKPOINT, CapeConfig
 from tests.service.conftest import server_settings
 from tests.support.live import LiveServer
 
@@ -48,7 +48,7 @@ def _plan(url: str, png: str, **extra: object) -> dict:
     return r.json()
 
 
-@pytest.mark.parametrize("live", [DEMO_CHECKPOINT], indirect=True)
+@pytest.mark.parametrize("live", [PUSHT_CHECKPOINT], indirect=True)
 def test_demo_info_has_pushts_contract_and_recent_plan_times(live: LiveServer, b64: list[str]) -> None:
     info = httpx.get(f"{live.url}/v1/info").json()
     assert info["action_contract"] == {

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 from pydantic import ValidationError
 
-from cape import ARM_CHECKPOINT, BUNDLED_MODELS, DEMO_CHECKPOINT, PIXELS_CHECKPOINT
+from cape import ARM_CHECKPOINT, BUNDLED_MODELS, PUSHT_CHECKPOINT
 from service import Settings
 from service.settings import DEFAULT_MODEL_NAME
 
@@ -23,8 +23,7 @@ def test_one_checkpoint_is_the_model_default_and_nothing_set_is_the_bundled_list
     assert Settings().model_paths == {DEFAULT_MODEL_NAME: Path("/m/mine.safetensors")}
     monkeypatch.delenv("CAPE_CHECKPOINT")
     assert Settings().model_paths == BUNDLED_MODELS
-    assert BUNDLED_MODELS == {"pusht": DEMO_CHECKPOINT, "arm": ARM_CHECKPOINT,  # PushT's stays the default
-                              "pusht-pixels": PIXELS_CHECKPOINT}
+    assert BUNDLED_MODELS == {"pusht": PUSHT_CHECKPOINT, "arm": ARM_CHECKPOINT}  # PushT's is the default
     assert all(path.is_file() for path in BUNDLED_MODELS.values())  # no default names a missing file
 
 
@@ -64,7 +63,7 @@ def test_both_variables_set_is_refused(monkeypatch):
 def test_cape_serve_names_the_missing_file_of_a_list(monkeypatch, capsys, tmp_path):
     from cape.cli import main
 
-    monkeypatch.setenv("CAPE_CHECKPOINTS", f"pusht={DEMO_CHECKPOINT},arm={tmp_path / 'arm.safetensors'}")
+    monkeypatch.setenv("CAPE_CHECKPOINTS", f"pusht={PUSHT_CHECKPOINT},arm={tmp_path / 'arm.safetensors'}")
     assert main(["serve"]) == 2
     err = capsys.readouterr().err
     assert "arm.safetensors does not exist" in err and "CAPE_CHECKPOINTS entry for 'arm'" in err

@@ -83,14 +83,14 @@ def test_a_prefix_plans_after_it_as_the_server_does(files):
     assert np.allclose(result["plan"], info.plan[0].tolist())
 
 
-def test_the_bundled_demo_checkpoint_is_the_default(tmp_path, capsys):
+def test_the_bundled_pusht_checkpoint_is_the_default(tmp_path, capsys):
     frame = np.full((96, 96, 3), 255, dtype=np.uint8)
     frame[40:56, 40:56] = (120, 120, 200)
     Image.fromarray(frame).save(tmp_path / "frame.png")
     Image.fromarray(np.roll(frame, 8, axis=1)).save(tmp_path / "goal.png")
     assert main(["plan", str(tmp_path / "frame.png"), str(tmp_path / "goal.png"), *FAST, "--seed", "0"]) == 0
     out = capsys.readouterr().out
-    assert "(demo.safetensors): H = 5" in out and "dx" in out and "dy" in out
+    assert "(pusht_pixels.safetensors): H = 5" in out and "dx" in out and "dy" in out
 
 
 @pytest.mark.parametrize(("extra", "needle"), [

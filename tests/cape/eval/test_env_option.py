@@ -81,10 +81,10 @@ def test_a_checkpoint_of_another_action_space_is_refused_naming_the_model_to_use
 
 
 def test_a_model_names_the_environment_it_was_trained_on() -> None:
-    from cape import ARM_CHECKPOINT, DEMO_CHECKPOINT
+    from cape import ARM_CHECKPOINT, PUSHT_CHECKPOINT
     from cape.checkpoint import load_model
     from cape.envs import env_of_model
 
     # the bundled models predate the contract's `env`: their data's generator names it
-    assert (env_of_model(load_model(DEMO_CHECKPOINT)), env_of_model(load_model(ARM_CHECKPOINT))) == (
+    assert (env_of_model(load_model(PUSHT_CHECKPOINT)), env_of_model(load_model(ARM_CHECKPOINT))) == (
         "pusht", "metaworld-push")

@@ -127,7 +127,7 @@ def test_orient_decoder_draws_six_channels_and_init_keeps_the_rest(dot_data: Pat
     assert CapeModel(TINY.replace(recon_size=16, recon_orient=True)).reconstruct(
         torch.zeros(2, TINY.d_model)).shape == (2, 6, 16, 16)
     torch.manual_seed(0)
-    source = CapeModel(TINY.replace(recon_size=16))  # a 3-channel decoder, as pusht-pixels has
+    source = CapeModel(TINY.replace(recon_size=16))  # a 3-channel decoder, as the bundled pusht has
     source.set_action_stats(torch.zeros(2), torch.full((2,), 2.0))
     path = save_checkpoint(source, tmp_path / "src.safetensors")
     cfg = TrainConfig(steps=60, n_group=4, group_size=8, lr=3e-3, warmup=10, log_every=1, val_every=10_000,
