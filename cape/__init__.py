@@ -8,7 +8,7 @@ from cape.config import CapeConfig
 from cape.model import CapeModel, Context
 
 # The bundled PushT model, served as `pusht`: learned from frames, actions and the pusher's xy alone (no object
-# pose); plans with CEM over 16 keypoints learnt from the frames (docs/training.md, docs/evaluation.md "Session 20").
+# pose); plans with CEM over 8 keypoints learnt from the frames (docs/training.md, docs/evaluation.md "Session 21").
 # The model that learned from the block's pose is a reference under checkpoints/ (not packaged).
 PUSHT_CHECKPOINT = ASSETS / "pusht_pixels.safetensors"
 # The bundled arm model (Meta-World reach/push, 4-D end-effector actions; docs/arm.md, docs/training.md).

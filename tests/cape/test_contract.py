@@ -117,7 +117,7 @@ def test_the_pixel_only_checkpoint_learned_from_no_object_pose() -> None:
     info = meta["data_info"]
     assert model.config.state_features == ("agent_x", "agent_y") and not model.config.dynamics_frame
     assert info["state_view"] == "agent" and info["state_names"] == ["agent_x", "agent_y"]
-    assert model.config.keypoints == 16 and model.config.keypoint_dynamics_hidden > 0
+    assert model.config.keypoints == 8 and model.config.keypoint_dynamics_hidden > 0
     for fit in ("keypoint_fit", "keypoint_dynamics_fit", "inverse_fit"):  # each on the same agent-state data
         assert meta[fit]["data"] == ["data/pusht_agent.safetensors"], (fit, meta[fit]["data"])
     assert model_default_space(model.config) == "keypoints" and model_default_planner(model.config) == "cem"
