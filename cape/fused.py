@@ -1,17 +1,16 @@
-"""Fused CPU kernels for bf16 inference (issue 25): oneDNN's linear, its weights packed once, with its bias and
-GELU inside the GEMM.
+"""Fused CPU kernels for inference (issue 25): oneDNN's linear, its weights packed once, with its bias and GELU
+inside the GEMM.
 
 PyTorch's eager `F.gelu(linear(x))` on CPU makes three passes over the (rows, 4 d) output: addmm copies the
 broadcast bias into it, the GEMM accumulates onto it, and GELU reads and writes it again, in bf16 through a
 slow elementwise kernel. oneDNN's linear with a post-op (`torch.ops.mkldnn._linear_pointwise`, the kernel
 inductor emits for the same pattern) applies bias and exact-erf GELU to the fp32 accumulators before the one
-bf16 store. Eager bf16 GEMMs also re-lay the weight out for AMX on every call; `packed` does that once per
-weight (`torch.ops.mkldnn._reorder_linear_weight`, what inductor's freezing does) and keeps it beside the
-module until the weight changes. In bf16 on AMX that halves the decoder MLP's time (docs/benchmarks.md,
-"Lever 2" and "Lever 3"); in fp32 the GEMM is the cost and fusing gains nothing, so fp32 keeps the eager path
-and its bit-exact results.
+store. Eager GEMMs also re-lay the weight out on every call; `packed` does that once per weight
+(`torch.ops.mkldnn._reorder_linear_weight`, what inductor's freezing does) and keeps it beside the module until
+the weight changes. In bf16 on AMX that halves the decoder MLP's time (docs/benchmarks.md, "Lever 2" and
+"Lever 3"). In fp32 the results match eager's to float reassociation (~1e-6), not bit for bit.
 
-The kernel has no autograd formula, so anything that needs a gradient takes the eager path too, and so does a
+The kernel has no autograd formula, so anything that needs a gradient takes the eager path, and so does a
 graph torch.compile traces (inductor fuses the same pattern on its own).
 """
 
@@ -25,16 +24,25 @@ import torch.nn.functional as F
 from torch import nn
 from torch.nn.utils import parametrize
 
-__all__ = ["GeluMLP", "PackedLinear", "available", "forget", "fusable", "linear", "linear_gelu"]
+__all__ = ["FUSED_DTYPES", "GeluMLP", "PackedLinear", "available", "forget", "fusable", "linear", "linear_gelu"]
 
 
-def _onednn_bf16() -> bool:
+def _onednn_dtypes() -> tuple[torch.dtype, ...]:
+    """The dtypes whose CPU linears take oneDNN's packed GEMM in this build and on this CPU: fp32 wherever the
+    kernel exists, bf16 where oneDNN also has bf16 (AMX-BF16 or AVX512-BF16)."""
     ops = torch.ops.mkldnn
-    return (torch.backends.mkldnn.is_available() and hasattr(ops, "_linear_pointwise")
-            and hasattr(ops, "_reorder_linear_weight") and bool(ops._is_mkldnn_bf16_supported()))
+    if not (torch.backends.mkldnn.is_available() and hasattr(ops, "_linear_pointwise")
+            and hasattr(ops, "_reorder_linear_weight")):
+        return ()
+    return (torch.float32, torch.bfloat16) if ops._is_mkldnn_bf16_supported() else (torch.float32,)
 
 
-_ONEDNN_BF16 = _onednn_bf16()  # a property of this build and CPU: asked once
+# A property of this build and CPU, asked once. fp32 joined bf16 in session 21: on a 2-core AMD EPYC without AMX,
+# eager fp32 GEMMs ran the paper's MLP shapes 1.5-2x slower than oneDNN's packed ones (docs/benchmarks.md,
+# "Session 21"). Benchmarks and tests set it to () to time or check the eager path.
+FUSED_DTYPES: tuple[torch.dtype, ...] = _onednn_dtypes()
+_BF16 = torch.bfloat16 in FUSED_DTYPES
+
 
 class _Packed(NamedTuple):
     source: torch.Tensor  # what it was packed from, held: no other weight can take its address meanwhile
@@ -48,19 +56,19 @@ _PACKED: weakref.WeakKeyDictionary[nn.Module, dict[str, _Packed]] = weakref.Weak
 
 def available() -> bool:
     """Whether this build and CPU have the fused bf16 kernel at all (benchmarks record it)."""
-    return _ONEDNN_BF16
+    return _BF16
 
 
 def fusable(x: torch.Tensor, layer: nn.Linear) -> bool:
-    """Whether `linear(x, layer)` and `linear_gelu(x, layer)` take the oneDNN kernel: bf16 on a CPU oneDNN
-    supports, a bias, no gradient, not traced (inductor lowers this op only for frozen weights and fuses the
-    eager form itself; ONNX export has no symbolic for it)."""
-    if layer.bias is None or not _ONEDNN_BF16 or x.device.type != "cpu":
+    """Whether `linear(x, layer)` and `linear_gelu(x, layer)` take the oneDNN kernel: a CPU tensor of a dtype of
+    `FUSED_DTYPES`, a bias, no gradient, not traced (inductor lowers this op only for frozen weights and fuses
+    the eager form itself; ONNX export has no symbolic for it)."""
+    if layer.bias is None or x.device.type != "cpu":
         return False
     needs_grad = torch.is_grad_enabled() and (x.requires_grad or layer.weight.requires_grad
                                               or layer.bias.requires_grad)
     traced = torch.compiler.is_compiling() or torch.jit.is_tracing() or torch.jit.is_scripting()
-    return not needs_grad and not traced and x.dtype == layer.weight.dtype == torch.bfloat16
+    return not needs_grad and not traced and x.dtype == layer.weight.dtype and x.dtype in FUSED_DTYPES
 
 
 def packed(owner: nn.Module, name: str, weight: torch.Tensor) -> torch.Tensor:

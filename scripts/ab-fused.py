@@ -7,6 +7,7 @@ alike), the medians of each and the median of the per-round ratios, and the plan
 
     python scripts/ab-fused.py --cells paper:projected:bf16:1 paper:projected:bf16:5 demo:latent:bf16:5 \
         --rounds 9 --threads 2
+    python scripts/ab-fused.py --cells paper:projected:fp32:1 paper:projected:fp32:5 --rounds 5   # fp32 too
 """
 
 from __future__ import annotations
@@ -15,15 +16,15 @@ from ab_common import run_cells
 
 from cape import fused
 
-ONEDNN = fused._ONEDNN_BF16
+DEFAULT = fused.FUSED_DTYPES  # what this build and CPU fuse
 
 
 def allow_fused(on: bool) -> None:
-    fused._ONEDNN_BF16 = ONEDNN and on
+    fused.FUSED_DTYPES = DEFAULT if on else ()
 
 
 def main() -> None:
-    run_cells(__doc__, allow_fused, ("eager", "fused"), {"onednn_bf16": ONEDNN})
+    run_cells(__doc__, allow_fused, ("eager", "fused"), {"fused_dtypes": [str(d) for d in DEFAULT]})
 
 
 if __name__ == "__main__":

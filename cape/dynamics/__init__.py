@@ -30,6 +30,7 @@ import torch
 from torch import nn
 
 from cape.errors import CapeInputError
+from cape.fused import linear, linear_gelu
 from cape.plugins import discover_environments
 from cape.state import is_angle
 
@@ -164,7 +165,15 @@ class StateDynamics(nn.Module):
     def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """state (..., S), action (..., A) raw -> the next state (..., S)."""
         x = (self.frame.inputs(state, action) - self.in_mean) / self.in_std
-        return self.frame.apply(state, action, self.net(x) * self.out_std)
+        return self.frame.apply(state, action, self._mlp(x) * self.out_std)
+
+    def _mlp(self, x: torch.Tensor) -> torch.Tensor:
+        """`self.net(x)`, each hidden layer's bias and GELU inside its GEMM where `cape.fused` may (inference on
+        a CPU: a CEM rollout is this MLP on N candidates, H times per iteration)."""
+        *hidden, last = self.net[::2]  # the Linears; the GELUs between them are in `linear_gelu`
+        for layer in hidden:
+            x = linear_gelu(x, layer)
+        return linear(x, last)
 
     def rollout(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """state (B, S), actions (B, N, H, A) raw -> the states after each action (B, N, H, S)."""

@@ -11,10 +11,13 @@ import pytest
 
 from cape.allocator import MAX_MMAP_THRESHOLD, _mallopt, keep_freed_memory
 
-# Five demo-preset forwards of 300 candidates in a fresh process; print the minor page faults they caused.
+# Five demo-preset forwards of 300 candidates in a fresh process; print the minor page faults they caused. On
+# the eager path (cape.fused off): its temporaries (addmm's bias copy, GELU's output) are what the allocator
+# setting keeps; oneDNN's fused fp32 kernels leave fewer, so the default's count there is low and noisy (700-6,000).
 _FAULTS = """
 import resource, sys, torch
-from cape import CapeConfig, CapeModel, keep_freed_memory
+from cape import CapeConfig, CapeModel, fused, keep_freed_memory
+fused.FUSED_DTYPES = ()
 applied = keep_freed_memory() if sys.argv[1] == "tuned" else False
 torch.set_grad_enabled(False)
 model = CapeModel(CapeConfig.preset("demo")).eval()

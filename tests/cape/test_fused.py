@@ -1,4 +1,4 @@
-"""cape.fused: the oneDNN linear + GELU matches eager, and only runs where it may (bf16, CPU, no gradient)."""
+"""cape.fused: the oneDNN linear + GELU matches eager, and only runs where it may (bf16 or fp32, CPU, no gradient)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,8 @@ from torch import nn
 from cape import CapeConfig, CapeModel, fused
 from cape.model import Context
 
-needs_onednn = pytest.mark.skipif(not fused._ONEDNN_BF16, reason="this CPU/build has no oneDNN bf16 linear")
+needs_onednn = pytest.mark.skipif(not fused.available(), reason="this CPU/build has no oneDNN bf16 linear")
+needs_fp32 = pytest.mark.skipif(torch.float32 not in fused.FUSED_DTYPES, reason="this build has no oneDNN linear")
 
 
 def tiny_bf16() -> CapeModel:
@@ -40,11 +41,19 @@ def test_fused_bf16_matches_eager_within_rounding() -> None:
     assert torch.allclose(got.float(), want.float(), atol=0.05, rtol=0.02)
 
 
-def test_fp32_and_gradients_take_the_eager_path() -> None:
+@needs_fp32
+def test_fp32_takes_the_kernel_and_matches_eager_to_float_rounding(monkeypatch: pytest.MonkeyPatch) -> None:
     linear, x = layer(torch.float32)
     with torch.no_grad():
+        assert fused.fusable(x, linear)
+        got, want = fused.linear_gelu(x, linear), F.gelu(linear(x))
+        assert torch.allclose(got, want, atol=1e-5, rtol=1e-5)
+        monkeypatch.setattr(fused, "FUSED_DTYPES", (torch.bfloat16,))  # fp32 left out: the eager path
         assert not fused.fusable(x, linear)
-        assert torch.equal(fused.linear_gelu(x, linear), F.gelu(linear(x)))  # bit for bit
+        assert torch.equal(fused.linear_gelu(x, linear), want)  # bit for bit
+
+
+def test_gradients_take_the_eager_path() -> None:
     linear16, x16 = layer(torch.bfloat16)
     assert not fused.fusable(x16, linear16)  # the weights need a gradient: no autograd formula for the kernel
     fused.linear_gelu(x16, linear16).float().sum().backward()
@@ -73,7 +82,7 @@ def test_bf16_model_predicts_as_with_eager_mlp(monkeypatch: pytest.MonkeyPatch) 
         ctx = random_context(model, 2)
         actions = torch.randn(2, 6, 3, 2)
         got = model.predict(ctx, actions)
-        monkeypatch.setattr(fused, "_ONEDNN_BF16", False)
+        monkeypatch.setattr(fused, "FUSED_DTYPES", ())
         want = model.predict(ctx, actions)
     assert not torch.equal(got, want)  # the fused kernel ran
     assert torch.allclose(got.float(), want.float(), atol=0.1, rtol=0.05)
@@ -117,11 +126,12 @@ def test_the_packed_weight_follows_the_weight() -> None:
         assert torch.equal(layer(x), torch.zeros(4, 8, dtype=torch.bfloat16))
 
 
-def test_fp32_linear_takes_the_eager_path_and_trains() -> None:
+def test_a_packed_linear_trains_through_the_eager_path() -> None:
     torch.manual_seed(0)
     layer, x = fused.PackedLinear(16, 8), torch.randn(4, 16)
     with torch.no_grad():
-        assert not fused.fusable(x, layer) and torch.equal(layer(x), F.linear(x, layer.weight, layer.bias))
+        assert fused.fusable(x, layer) == (torch.float32 in fused.FUSED_DTYPES)
+        assert torch.allclose(layer(x), F.linear(x, layer.weight, layer.bias), atol=1e-6, rtol=1e-5)
     layer.to(torch.bfloat16)(x.bfloat16()).float().sum().backward()  # bf16 with gradients: eager, differentiable
     assert layer.weight.grad is not None and layer.weight.grad.abs().sum() > 0
 
@@ -145,7 +155,7 @@ def test_gelu_mlp_is_the_sequential_it_replaces() -> None:
     plain = nn.Sequential(nn.Linear(16, 32), nn.GELU(), nn.Linear(32, 8))
     plain.load_state_dict(mlp.state_dict())  # the same keys and shapes
     with torch.no_grad():
-        assert torch.equal(mlp(x), plain(x))  # fp32: the eager path, bit for bit
+        assert torch.allclose(mlp(x), plain(x), atol=1e-6, rtol=1e-5)  # fp32: to float rounding
         mlp16, plain16 = mlp.to(torch.bfloat16), plain.to(torch.bfloat16)
         got, want = mlp16(x.bfloat16()), plain16(x.bfloat16())
     assert not torch.equal(got, want) and torch.allclose(got.float(), want.float(), atol=0.05, rtol=0.02)

@@ -173,5 +173,5 @@ def test_the_fused_bf16_mlp_counts_the_flops_eager_would(monkeypatch: pytest.Mon
     ctx, goal = problems(model, 1, 0, "projected")
     cfg = CEMConfig(horizon=3, samples=8, elites=2, space="projected")
     fused_flops = iteration_flops(model, ctx, goal, cfg)
-    monkeypatch.setattr(fused, "_ONEDNN_BF16", False)
+    monkeypatch.setattr(fused, "FUSED_DTYPES", ())
     assert fused_flops == iteration_flops(model, ctx, goal, cfg) > 0
