@@ -28,13 +28,18 @@ def one_plan(model: Any, ctx: Any, goal: torch.Tensor, cfg: cem.CEMConfig) -> tu
 
 
 def alternate(spec: str, rounds: int, arm: Callable[[bool], None], names: tuple[str, str]) -> dict[str, Any]:
-    """Cell `preset:space:dtype:horizon` (random weights and features): one plan with `arm(False)`, one with
-    `arm(True)`, `rounds` times, so a noisy neighbour slows both alike. Medians of each, the median per-round
-    ratio (False over True) and the plans' agreement."""
+    """Cell `preset:space:dtype:horizon` (random weights and features) through `compare`, its name added."""
     preset, space, dtype, horizon = spec.split(":")
     model = bench_model(preset, "cpu").cast(TORCH_DTYPES[dtype])
     cfg = cem.CEMConfig(horizon=int(horizon), space=space)
     ctx, goal = problems(model, 1, 0, space)
+    return {"cell": spec, **compare(model, ctx, goal, cfg, rounds, arm, names)}
+
+
+def compare(model: Any, ctx: Any, goal: torch.Tensor, cfg: cem.CEMConfig, rounds: int,
+            arm: Callable[[bool], None], names: tuple[str, str]) -> dict[str, Any]:
+    """One plan with `arm(False)`, one with `arm(True)`, `rounds` times, so a noisy neighbour slows both alike.
+    Medians of each, the median per-round ratio (False over True) and the plans' agreement."""
     plans, times = {}, {False: [], True: []}
     for on in (False, True):  # warm-up, and the plans compared
         arm(on)
@@ -44,8 +49,8 @@ def alternate(spec: str, rounds: int, arm: Callable[[bool], None], names: tuple[
             arm(on)
             times[on].append(one_plan(model, ctx, goal, cfg)[1])
     ratios = [a / b for a, b in zip(times[False], times[True], strict=True)]
-    return {"cell": spec, f"{names[0]}_ms": statistics.median(times[False]),
-            f"{names[1]}_ms": statistics.median(times[True]), "speedup": statistics.median(ratios), "rounds": rounds,
+    return {f"{names[0]}_ms": statistics.median(times[False]), f"{names[1]}_ms": statistics.median(times[True]),
+            "speedup": statistics.median(ratios), "rounds": rounds,
             "max_action_diff": float((plans[True][0] - plans[False][0]).abs().max()),
             "max_best_cost_diff": float((plans[True][1].costs - plans[False][1].costs).abs().max())}
 

@@ -170,10 +170,10 @@ class StateDynamics(nn.Module):
     def _mlp(self, x: torch.Tensor) -> torch.Tensor:
         """`self.net(x)`, each hidden layer's bias and GELU inside its GEMM where `cape.fused` may (inference on
         a CPU: a CEM rollout is this MLP on N candidates, H times per iteration)."""
-        *hidden, last = self.net[::2]  # the Linears; the GELUs between them are in `linear_gelu`
-        for layer in hidden:
-            x = linear_gelu(x, layer)
-        return linear(x, last)
+        last = len(self.net) - 1  # Linear, GELU, ..., Linear: the GELUs are in `linear_gelu`
+        for i in range(0, last, 2):  # integer indexing: a slice would build a new Sequential on every step
+            x = linear_gelu(x, self.net[i])
+        return linear(x, self.net[last])
 
     def rollout(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """state (B, S), actions (B, N, H, A) raw -> the states after each action (B, N, H, S)."""
