@@ -23,6 +23,7 @@ The JSON's environment names the CPU model and the flags that decide bf16's spee
 from __future__ import annotations
 
 import math
+import statistics
 import subprocess
 import sys
 from collections.abc import Callable, Iterator, Sequence
@@ -174,18 +175,45 @@ def matmul_gflops(model: CapeModel, rows: int, repeats: int) -> float:
 def square_matmul_gflops(dtype: torch.dtype, device: torch.device, repeats: int) -> float:
     """Rate of a plain square `a @ b` in GFLOP/s, the faster of `SQUARE_SIZES`: a floor that owes nothing to
     the model's shapes (the `x floor` column's matmul is the model's own MLP shape)."""
-    return max(_product_gflops((n, n, n), dtype, device, max(repeats, 3), warmup=2) for n in SQUARE_SIZES)
+    return fastest_square(dtype, device, repeats)[1]
+
+
+def fastest_square(dtype: torch.dtype, device: torch.device, repeats: int) -> tuple[int, float]:
+    """(side, GFLOP/s) of the faster of `SQUARE_SIZES`' square products."""
+    rates = {n: _product_gflops((n, n, n), dtype, device, max(repeats, 3), warmup=2) for n in SQUARE_SIZES}
+    side = max(rates, key=rates.__getitem__)
+    return side, rates[side]
+
+
+def _operands(shape: tuple[int, int, int], dtype: torch.dtype,
+              device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Random (m, k) and (k, n) operands for shape (m, k, n), the same on every call."""
+    m, k, n = shape
+    g = torch.Generator().manual_seed(0)
+    return torch.randn(m, k, generator=g).to(device, dtype), torch.randn(k, n, generator=g).to(device, dtype)
 
 
 def _product_gflops(shape: tuple[int, int, int], dtype: torch.dtype, device: torch.device, repeats: int,
                     warmup: int) -> float:
     """GFLOP/s of (m, k) @ (k, n) for shape (m, k, n), random operands, the median of `repeats` runs."""
-    m, k, n = shape
-    g = torch.Generator().manual_seed(0)
-    a = torch.randn(m, k, generator=g).to(device, dtype)
-    b = torch.randn(k, n, generator=g).to(device, dtype)
+    a, b = _operands(shape, dtype, device)
     ms = median_ms(lambda: a @ b, repeats, warmup=warmup)
-    return 2 * m * k * n / (ms * 1e6)
+    return 2 * math.prod(shape) / (ms * 1e6)
+
+
+def paired_plan_ms(plan_fn: Callable[[], object], side: int, dtype: torch.dtype, device: torch.device,
+                   repeats: int) -> tuple[list[float], list[float]]:
+    """`repeats` rounds of one plan, then one square product of `side` right after it: (plan ms, square GFLOP/s)
+    by round. A shared VM's speed drifts by 2x within minutes (docs/benchmarks.md), so a ratio taken round by
+    round holds where one between medians timed seconds apart does not."""
+    a, b = _operands((side, side, side), dtype, device)
+    plan_fn()
+    a @ b  # warm-ups: the plan's first call packs weights, the product's first call allocates
+    plans, rates = [], []
+    for _ in range(repeats):
+        plans.append(median_ms(plan_fn, 1, warmup=0))
+        rates.append(2 * side**3 / (median_ms(lambda: a @ b, 1, warmup=0) * 1e6))
+    return plans, rates
 
 
 # --- a noisy neighbour ---------------------------------------------------------------------------------
@@ -245,19 +273,29 @@ def plan_row(opts: PlanBench, model: CapeModel, horizon: int, dtype: str,
     flops = opts.iterations * iteration_flops(model, ctx, goal, cfg)  # before compiling: counted eagerly
     if compiled is not None:
         compiled.allow(batch=1, samples=opts.samples, horizon=horizon)
-    cached = time_plan(model, ctx, goal, cfg, opts.repeats)
+    cached = cached_timing(opts, model, lambda: plan(model, ctx, goal, cfg, seeds=[0]), flops)
     naive_cfg = cem_config(opts, horizon, opts.naive_iterations)
     scale = opts.iterations / opts.naive_iterations
     naive = scale * time_plan(model, ctx.uncached(), goal, naive_cfg, opts.naive_repeats, warmup=opts.naive_warmup)
     rate = matmul_gflops(model, opts.samples * horizon, opts.repeats)
-    square = square_matmul_gflops(model.dtype, model.action_mean.device, opts.repeats)
-    achieved = flops / (cached * 1e6)
-    return {"preset": model.config.name, "dtype": dtype, "horizon": horizon, "cached_ms": cached,
-            "naive_ms": naive, "naive_over_cached": naive / cached, "gflop_per_plan": flops / 1e9,
+    achieved = flops / (cached["cached_ms"] * 1e6)
+    return {"preset": model.config.name, "dtype": dtype, "horizon": horizon, **cached,
+            "naive_ms": naive, "naive_over_cached": naive / cached["cached_ms"], "gflop_per_plan": flops / 1e9,
             "gflops_achieved": achieved, "gflops_matmul": rate, "x_floor": rate / achieved,
-            "gflops_square": square, "x_square_floor": square / achieved,
-            "x_paper_gpu": paper_ratio(opts, model.config.name, horizon, cached), **_conditions(opts),
+            "x_square_floor": cached["gflops_square"] / achieved,
+            "x_paper_gpu": paper_ratio(opts, model.config.name, horizon, cached["cached_ms"]), **_conditions(opts),
             **({} if compiled is None else {"compile_s": compiled.plan_seconds(1, opts.samples, horizon)})}
+
+
+def cached_timing(opts: PlanBench, model: CapeModel, plan_fn: Callable[[], object], flops: int) -> dict[str, Any]:
+    """The cached plan's median ms, the square product's side and rate before it, and the plan's time over its
+    floor taken round by round (`paired_plan_ms`): the median of those ratios."""
+    device = model.action_mean.device
+    side, square = fastest_square(model.dtype, device, opts.repeats)
+    plans, rates = paired_plan_ms(plan_fn, side, model.dtype, device, opts.repeats)
+    paired = statistics.median(ms * rate * 1e6 / flops for ms, rate in zip(plans, rates, strict=True))
+    return {"cached_ms": statistics.median(plans), "gflops_square": square, "square_side": side,
+            "x_square_floor_paired": paired}
 
 
 def paper_ratio(opts: PlanBench, preset: str, horizon: int, ms: float) -> float | None:
@@ -283,12 +321,13 @@ def _print_plan_table(rows: Sequence[dict[str, Any]], opts: PlanBench) -> None:
     print_table(f"plan: N = {opts.samples}, K = {opts.elites}, J = {opts.iterations}; ms per plan, median of "
                 f"{opts.repeats} (naive: {opts.naive_repeats} runs of {opts.naive_iterations} iteration(s) x J)",
                 ["preset", "dtype", "H", "neighbours", "threads", "cached ms", "naive ms", "naive/cached", "GFLOP",
-                 "GFLOP/s", "matmul GFLOP/s", "x floor", "square GFLOP/s", "x square floor", "x paper GPU"],
+                 "GFLOP/s", "matmul GFLOP/s", "x floor", "square GFLOP/s", "x square floor", "x sq. floor paired",
+                 "x paper GPU"],
                 [[r["preset"], r["dtype"], r["horizon"], r["neighbours"], r["threads"], r["cached_ms"], r["naive_ms"],
                   r["naive_over_cached"], r["gflop_per_plan"], r["gflops_achieved"], r["gflops_matmul"],
-                  r["x_floor"], r["gflops_square"], r["x_square_floor"],
+                  r["x_floor"], r["gflops_square"], r["x_square_floor"], r["x_square_floor_paired"],
                   "" if r["x_paper_gpu"] is None else r["x_paper_gpu"]] for r in rows]
-                + [["paper (RTX 4090)", "", h, "", "", ms, "", "", "", "", "", "", "", "", 1.0]
+                + [["paper (RTX 4090)", "", h, "", "", ms, "", "", "", "", "", "", "", "", "", 1.0]
                    for h, ms in PAPER_RTX4090_MS.items() if _compared(rows, h)])
 
 

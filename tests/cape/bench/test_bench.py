@@ -46,7 +46,8 @@ def test_bench_plan(tmp_path: Path, capsys) -> None:
     for row in data["plan"]:
         assert row["cached_ms"] > 0 and row["naive_ms"] > 0 and row["gflop_per_plan"] > 0
         assert row["gflops_matmul"] > 0 and row["x_floor"] > 0
-        assert row["gflops_square"] > 0 and row["x_square_floor"] > 0
+        assert row["gflops_square"] > 0 and row["x_square_floor"] > 0 and row["x_square_floor_paired"] > 0
+        assert row["square_side"] in bench_plan.SQUARE_SIZES
         assert row["x_paper_gpu"] is None  # only the paper preset at the paper's N 300, J 15 is set against it
     assert data["paper_rtx4090_ms"]["ms_by_horizon"] == {"1": 335.0, "3": 340.0, "5": 356.0}
 
@@ -62,6 +63,23 @@ def test_bench_plan_compiled_records_the_compile(tmp_path: Path, capsys, inducto
     row, = json.loads(out.read_text())["plan"]
     assert row["compile_s"] > 0 and row["cached_ms"] > 0 and row["gflop_per_plan"] > 0  # FLOPs counted eagerly
     assert json.loads(out.read_text())["options"]["compile"] is True
+
+
+def test_the_paired_floor_is_the_median_of_each_rounds_ratio(monkeypatch: pytest.MonkeyPatch) -> None:
+    # 1 GFLOP a plan; rounds of 100, 200, 300 ms beside square rates of 40, 10, 10 GFLOP/s: floors of 25, 100 and
+    # 100 ms, ratios of 4, 2 and 3. The medians' ratio would be 200 ms over 100 ms, 2.
+    monkeypatch.setattr(bench_plan, "fastest_square", lambda *args: (2048, 12.0))
+    monkeypatch.setattr(bench_plan, "paired_plan_ms", lambda *args: ([100.0, 200.0, 300.0], [40.0, 10.0, 10.0]))
+    timing = bench_plan.cached_timing(PlanBench(repeats=3), bench_model("tiny", "cpu"), lambda: None, 10**9)
+    assert timing == {"cached_ms": 200.0, "gflops_square": 12.0, "square_side": 2048, "x_square_floor_paired": 3.0}
+
+
+def test_paired_rounds_time_one_plan_then_one_product() -> None:
+    calls: list[str] = []
+    plans, rates = bench_plan.paired_plan_ms(lambda: calls.append("plan"), 64, torch.float32,
+                                             torch.device("cpu"), repeats=3)
+    assert calls == ["plan"] * 4  # one warm-up, then one a round
+    assert len(plans) == len(rates) == 3 and all(r > 0 for r in rates)
 
 
 def test_paper_ratio_only_for_the_papers_plan() -> None:
