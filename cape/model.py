@@ -471,17 +471,21 @@ class CapeModel(nn.Module):
     def cast(self, dtype: torch.dtype) -> CapeModel:
         """Weights to `dtype` in place (e.g. bf16 for inference: no per-call autocast casts); returns self.
 
-        The action statistics stay fp32, so raw <-> normalised conversions and CEM's refit keep full precision.
+        The action statistics stay fp32, so raw <-> normalised conversions and CEM's refit keep full precision;
+        so do the dynamics heads' statistics, and the states they roll out (only their MLPs take `dtype`).
         """
         forget(self)  # the packed copies of the old weights (cape.fused) would keep them alive
         self.to(dtype)
-        for head in ("dynamics", "keypoint_dynamics"):  # a few small matrices: rollouts keep full precision
-            if hasattr(self, head):
-                getattr(self, head).float()
+        for head in self.dynamics_heads():
+            head.cast(dtype)
         stats = ("action_mean", "action_std") + (("state_mean", "state_std") if self.config.state_features else ())
         for name in stats:
             setattr(self, name, getattr(self, name).float())  # a registered buffer stays registered
         return self
+
+    def dynamics_heads(self) -> list[StateDynamics]:
+        """The state dynamics heads this model has: `dynamics`, `keypoint_dynamics`, either, both or none."""
+        return [m for m in self.children() if isinstance(m, StateDynamics)]
 
     def dynamics_parameters(self) -> int:
         """Parameters of everything but the observation encoder when it is frozen (paper: 21.3 M)."""

@@ -15,8 +15,12 @@ import torch
 
 from cape.bench.plan import problems
 from cape.bench.predict import bench_model
+from cape.checkpoint import load_model
 from cape.dtype import TORCH_DTYPES
+from cape.images import read_frame
 from cape.plan import cem
+
+FRAMES = Path(__file__).resolve().parents[1] / "clients" / "examples"  # the README's example frame and goal
 
 
 def one_plan(model: Any, ctx: Any, goal: torch.Tensor, cfg: cem.CEMConfig) -> tuple[Any, float]:
@@ -53,6 +57,20 @@ def compare(model: Any, ctx: Any, goal: torch.Tensor, cfg: cem.CEMConfig, rounds
             "speedup": statistics.median(ratios), "rounds": rounds,
             "max_action_diff": float((plans[True][0] - plans[False][0]).abs().max()),
             "max_best_cost_diff": float((plans[True][1].costs - plans[False][1].costs).abs().max())}
+
+
+def compare_checkpoint(checkpoint: Path, bf16: bool, rounds: int, arm: Callable[[Any, bool], None],
+                       names: tuple[str, str]) -> dict[str, Any]:
+    """A trained checkpoint's default plan (space, H, N, J) from the example frames through `compare`, the frames
+    encoded once and the CEM plan alone timed; `arm(model, on)` sets each arm up."""
+    model = load_model(checkpoint, bf16=bf16)
+    cfg = cem.CEMConfig(space=cem.model_default_space(model.config))
+    frame, goal = (read_frame(FRAMES / f"{n}.png")[None] for n in ("frame", "goal"))
+    with torch.no_grad():
+        ctx, goal_ctx = model.context(frame), model.context(goal)
+        row = compare(model, ctx, cem.goal_tokens(model, goal_ctx, cfg.space), cfg, rounds,
+                      lambda on: arm(model, on), names)
+    return {"checkpoint": checkpoint.name, "dtype": "bf16" if bf16 else "fp32", "space": cfg.space, **row}
 
 
 def run_cells(doc: str, arm: Callable[[bool], None], names: tuple[str, str], extra: dict[str, Any]) -> None:

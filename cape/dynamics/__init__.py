@@ -163,9 +163,20 @@ class StateDynamics(nn.Module):
             self.register_buffer(name, torch.zeros(width) if name == "in_mean" else torch.ones(width))
 
     def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """state (..., S), action (..., A) raw -> the next state (..., S)."""
+        """state (..., S), action (..., A) raw -> the next state (..., S).
+
+        The state, the statistics and the frame's arithmetic keep the state's dtype (fp32); only the MLP runs in
+        its weights' (bf16 after `CapeModel.cast`), on standardised inputs, for the change of one step."""
         x = (self.frame.inputs(state, action) - self.in_mean) / self.in_std
-        return self.frame.apply(state, action, self._mlp(x) * self.out_std)
+        change = self._mlp(x.to(self.net[0].weight.dtype)).to(state.dtype)
+        return self.frame.apply(state, action, change * self.out_std)
+
+    def cast(self, dtype: torch.dtype) -> StateDynamics:
+        """The MLP's weights to `dtype` (bf16 rollouts: 1.3-1.4x faster plans, the same closed loop; docs/benchmarks.md,
+        "Session 22"); the statistics stay fp32, and so do the states `forward` rolls out. Returns self."""
+        self.float()
+        self.net.to(dtype)
+        return self
 
     def _mlp(self, x: torch.Tensor) -> torch.Tensor:
         """`self.net(x)`, each hidden layer's bias and GELU inside its GEMM where `cape.fused` may (inference on

@@ -377,6 +377,17 @@ def test_cast_to_bf16_keeps_action_stats_fp32_and_follows_fp32(model):
     assert cos.min() > 0.99  # the same function, in bf16
 
 
+def test_cast_to_bf16_puts_the_dynamics_mlp_in_bf16_and_keeps_its_statistics_fp32():
+    m = CapeModel(TINY.replace(state_features=("x", "y"), dynamics_frame="residual", dynamics_state=("x", "y")))
+    m.cast(torch.bfloat16)
+    assert m.dynamics_heads() == [m.dynamics] and CapeModel(TINY).dynamics_heads() == []
+    assert {p.dtype for p in m.dynamics.net.parameters()} == {torch.bfloat16}
+    assert {b.dtype for b in m.dynamics.buffers()} == {torch.float32}
+    with torch.no_grad():
+        states = m.dynamics.rollout(torch.randn(1, 2), torch.randn(1, 3, 4, 2))
+    assert states.dtype == torch.float32 and states.shape == (1, 3, 4, 2)
+
+
 def test_dinov2_model_cast_to_bf16(dino_model):
     import copy
 
