@@ -71,3 +71,12 @@ def test_an_unfitted_head_predicts_the_frames_own_guess() -> None:
     pushed = StateDynamics("pusht", STATE_NAMES, 2, hidden=16, layers=1).rollout(s, a[:, None])
     assert torch.allclose(pushed[:, 0, -1, :2], s[:, :2] + a.sum(1), atol=1e-3)
     assert torch.allclose(pushed[:, 0, -1, 2:], s[:, 2:], atol=1e-3)
+
+
+def test_residual_inputs_put_angles_as_sin_cos_and_pass_the_rest_as_they_are() -> None:
+    s, a = _states(8, 2), torch.randn(8, 2)
+    with_angle = get_frame("residual", STATE_NAMES, 2).inputs(s, a)  # STATE_NAMES ends in the block's angle
+    want = torch.cat([s[:, :4], torch.sin(s[:, 4:]), torch.cos(s[:, 4:]), a], 1)
+    assert torch.equal(with_angle, want)
+    points = get_frame("residual", ("p0_x", "p0_y", "p1_x", "p1_y"), 2).inputs(s[:, :4], a)  # no angle
+    assert torch.equal(points, torch.cat([s[:, :4], a], 1))
