@@ -3,7 +3,8 @@
 - `self`: the core of the H-token causal self-attention (scores, mask, softmax, weighted values) on a qkv
   output of (N, H, 3 d): the model's two batched matmuls against einsum, broadcast-multiply-and-sum (in the
   dtype and in fp32), the same two matmuls in fp32, and SDPA with `is_causal`.
-- `cross`: `CrossAttention` on (1, N H, d) queries and cached K/V, against the form with its projections absorbed
+- `cross`: `CrossAttention` on (1, N H, d) queries and cached K/V, against the attention written out (one
+  batched matmul for the scores, softmax, one for the values) and the form with its projections absorbed
   into the cached keys and values (scores = x (W_q K^T) + b_q K^T, out = softmax(...) (V W_o^T) + b_o): two GEMMs,
   no attention kernel, h T columns wide.
 
@@ -77,6 +78,20 @@ def absorbed(m: CrossAttention, tokens: torch.Tensor) -> Form:
     return form
 
 
+def explicit(m: CrossAttention, kv: tuple[torch.Tensor, torch.Tensor]) -> Form:
+    """`m(x, kv)` with the attention written out: scores by one batched matmul over the heads, softmax, values."""
+    k, v = kv  # (1, h, T, hd)
+    keys_t = (k * k.shape[-1] ** -0.5).transpose(-1, -2)  # scaled once, as a cache would hold them
+
+    def form(x: torch.Tensor) -> torch.Tensor:
+        B, M, d = x.shape
+        q = m.q(x).view(B, M, m.heads, d // m.heads).transpose(1, 2)  # (1, h, M, hd)
+        y = (q @ keys_t).softmax(-1) @ v
+        return m.proj(y.transpose(1, 2).reshape(B, M, d))
+
+    return form
+
+
 def cross_forms(d: int, heads: int, keys: int, dtype: torch.dtype) -> tuple[dict[str, Form], Form]:
     """(forms in `dtype`, the model's form in fp32) of cross-attention over `keys` cached tokens."""
     m = CrossAttention(d, heads).requires_grad_(False)
@@ -86,7 +101,9 @@ def cross_forms(d: int, heads: int, keys: int, dtype: torch.dtype) -> tuple[dict
     kv32 = m32.kv(tokens)
     m = m.to(dtype)
     kv, tok = m.kv(tokens.to(dtype)), tokens.to(dtype)
-    return {"model (SDPA)": lambda x: m(x, kv), "projections absorbed": absorbed(m, tok)}, lambda x: m32(x, kv32)
+    forms = {"model (SDPA)": lambda x: m(x, kv), "written out": explicit(m, kv),
+             "projections absorbed": absorbed(m, tok)}
+    return forms, lambda x: m32(x, kv32)
 
 
 def alternate(forms: dict[str, Form], x: torch.Tensor, rounds: int) -> dict[str, float]:
