@@ -10,6 +10,9 @@ Rows, all measured in one run so ratios are comparable on shared cores:
 - FLOPs of one iteration counted with `FlopCounterMode` (plus CPU SDPA, which it does not count), times J;
   the achieved GFLOP/s against a matrix product of the model's dominant shape, (N*H, d) @ (d, 4d), in the
   same dtype: `x floor` = plan time / (FLOPs at the matmul rate).
+- The same plans against a plain square matmul (`SQUARE_SIZES`, the faster side), in two ways: the plans' median
+  over the rate measured before them (`x square floor`), and round by round, each plan beside one product timed
+  right after it (`x sq. floor paired`: the median of those ratios, which a VM's drift moves less).
 - B = 8 problems in lockstep (one forward for all) vs 8 sequential plans, as throughput.
 - `--neighbours K`: K busy-spinning processes run beside the whole benchmark (a robot's computer runs other
   things), so the cost of a noisy neighbour is a number in the table; each row records K and torch's threads.
