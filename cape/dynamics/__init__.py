@@ -88,12 +88,13 @@ class Residual:
         if not state_names or action_dim < 1:
             raise CapeInputError(f"dynamics needs a state and an action, got {len(state_names)} state dimensions and "
                                  f"action_dim={action_dim}", "dynamics")
-        self.angles = torch.tensor([is_angle(n) for n in state_names], dtype=torch.bool)
-        self.any_angle = any(map(is_angle, state_names))  # from the names: a blueprint is built on the meta device
-        self.widths = (len(state_names) + sum(map(is_angle, state_names)) + action_dim, len(state_names))
+        flags = [is_angle(n) for n in state_names]
+        self.angles = torch.tensor(flags, dtype=torch.bool)
+        self.any_angle = any(flags)  # from the names, not the tensor: a blueprint is built on the meta device
+        self.widths = (len(state_names) + sum(flags) + action_dim, len(state_names))
 
     def inputs(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        if not self.any_angle:  # keypoints: the masked sin / cos would be five ops of nothing a rollout step
+        if not self.any_angle:  # keypoints: the masked sin / cos would be five ops that change nothing, each step
             return torch.cat([state, action], -1)
         a = self.angles.to(state.device)
         return torch.cat([torch.where(a, torch.sin(state), state), torch.cos(state[..., a]), action], -1)
