@@ -23,6 +23,13 @@ from cape.cli import build_parser, main
 from cape.plan.cem import CEMConfig
 
 
+@pytest.fixture(autouse=True)
+def small_square_floor(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The square products the floors are timed on, 2048 and 4096 wide, take seconds each in fp32 on two cores;
+    these tests check what the rows hold, not the rate."""
+    monkeypatch.setattr(bench_plan, "SQUARE_SIZES", (64, 128))
+
+
 def test_bench_predict(tmp_path: Path, capsys) -> None:
     out = tmp_path / "p.json"
     assert main(["bench", "predict", "--preset", "tiny", "--samples", "8", "--repeats", "1",
