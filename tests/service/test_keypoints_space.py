@@ -64,3 +64,17 @@ def test_a_real_server_plans_in_the_keypoints_space_by_default(keypoint_checkpoi
         assert np.isfinite(r.json()["plan"]).all() and len(r.json()["plan"]) == 3
     finally:
         live.stop()
+
+
+def test_a_bf16_engine_plans_in_the_keypoints_space_with_its_mlp_in_bf16(keypoint_checkpoint: Path,
+                                                                         b64: list[str]) -> None:
+    """CAPE_DTYPE=bf16 (`service.loading` casts the model): the points' dynamics MLP runs in bf16 on the fp32 points."""
+    model = load_checkpoint(keypoint_checkpoint).cast(torch.bfloat16)
+    assert model.keypoint_dynamics.net[0].weight.dtype == torch.bfloat16
+    assert model.keypoint_dynamics.in_mean.dtype == torch.float32
+    engine = Engine(model, goal_cache_size=4, metrics=Metrics())
+    job = PlanJob.build(PlanRequest(image=b64[0], goal=b64[3], seed=0), model.config,
+                        server_settings(keypoint_checkpoint))
+    with torch.inference_mode():
+        answer, = engine.run([job])
+    assert job.cfg.space == "keypoints" and np.isfinite(answer.plan).all() and np.shape(answer.plan)[1] == 2
