@@ -9,21 +9,11 @@ faster written out in bf16, and level or slower in fp32 (`scripts/attention-form
 
 from __future__ import annotations
 
-import torch
-from ab_common import run_cells
+from ab_common import run_cells, written_out
 
-from cape.model import KV, CrossAttention
+from cape.model import CrossAttention
 
 MODEL = CrossAttention.forward
-
-
-def written_out(self: CrossAttention, x: torch.Tensor, kv: KV) -> torch.Tensor:
-    """x: (B, M, d) queries, kv: (B, heads, T, hd) -> (B, M, d), as `CrossAttention.forward`."""
-    B, M, d = x.shape
-    k, v = kv
-    q = self.q(x).view(B, M, self.heads, d // self.heads).transpose(1, 2)  # (B, h, M, hd)
-    y = ((q * q.shape[-1] ** -0.5) @ k.transpose(-1, -2)).softmax(-1) @ v
-    return self.proj(y.transpose(1, 2).reshape(B, M, d))
 
 
 def arm(on: bool) -> None:

@@ -13,11 +13,13 @@ from typing import Any
 
 import torch
 
+from cape import PUSHT_CHECKPOINT
 from cape.bench.plan import problems
 from cape.bench.predict import bench_model
 from cape.checkpoint import load_model
 from cape.dtype import TORCH_DTYPES
 from cape.images import read_frame
+from cape.model import KV, CrossAttention
 from cape.plan import cem
 
 FRAMES = Path(__file__).resolve().parents[1] / "clients" / "examples"  # the README's example frame and goal
@@ -71,6 +73,30 @@ def compare_checkpoint(checkpoint: Path, bf16: bool, rounds: int, arm: Callable[
         row = compare(model, ctx, cem.goal_tokens(model, goal_ctx, cfg.space), cfg, rounds,
                       lambda on: arm(model, on), names)
     return {"checkpoint": checkpoint.name, "dtype": "bf16" if bf16 else "fp32", "space": cfg.space, **row}
+
+
+def run_checkpoint(doc: str, arm: Callable[[Any, bool], None], names: tuple[str, str], dtype: str) -> None:
+    """The checkpoint A/B scripts' command line: --checkpoint (the bundled PushT model), --dtype (default `dtype`),
+    --rounds, --threads; the row of `compare_checkpoint`, printed."""
+    p = argparse.ArgumentParser(description=doc.split("\n\n", maxsplit=1)[0])
+    p.add_argument("--checkpoint", type=Path, default=PUSHT_CHECKPOINT)
+    p.add_argument("--dtype", choices=tuple(TORCH_DTYPES), default=dtype)
+    p.add_argument("--rounds", type=int, default=9)
+    p.add_argument("--threads", type=int, default=2)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    row = compare_checkpoint(args.checkpoint, args.dtype == "bf16", args.rounds, arm, names)
+    print({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()})
+
+
+def written_out(m: CrossAttention, x: torch.Tensor, kv: KV) -> torch.Tensor:
+    """`m(x, kv)` with the attention written out (scores by one batched matmul over the heads, softmax, values by
+    another) instead of SDPA: x (B, M, d) queries, kv (B, heads, T, hd) -> (B, M, d)."""
+    B, M, d = x.shape
+    k, v = kv
+    q = m.q(x).view(B, M, m.heads, d // m.heads).transpose(1, 2)  # (B, h, M, hd)
+    y = ((q * q.shape[-1] ** -0.5) @ k.transpose(-1, -2)).softmax(-1) @ v
+    return m.proj(y.transpose(1, 2).reshape(B, M, d))
 
 
 def run_cells(doc: str, arm: Callable[[bool], None], names: tuple[str, str], extra: dict[str, Any]) -> None:

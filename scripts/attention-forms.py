@@ -22,6 +22,7 @@ import time
 from collections.abc import Callable
 
 import torch
+from ab_common import written_out
 
 from cape.model import CrossAttention
 
@@ -78,20 +79,6 @@ def absorbed(m: CrossAttention, tokens: torch.Tensor) -> Form:
     return form
 
 
-def explicit(m: CrossAttention, kv: tuple[torch.Tensor, torch.Tensor]) -> Form:
-    """`m(x, kv)` with the attention written out: scores by one batched matmul over the heads, softmax, values."""
-    k, v = kv  # (1, h, T, hd)
-    keys_t = (k * k.shape[-1] ** -0.5).transpose(-1, -2)  # scaled once, as a cache would hold them
-
-    def form(x: torch.Tensor) -> torch.Tensor:
-        B, M, d = x.shape
-        q = m.q(x).view(B, M, m.heads, d // m.heads).transpose(1, 2)  # (1, h, M, hd)
-        y = (q @ keys_t).softmax(-1) @ v
-        return m.proj(y.transpose(1, 2).reshape(B, M, d))
-
-    return form
-
-
 def cross_forms(d: int, heads: int, keys: int, dtype: torch.dtype) -> tuple[dict[str, Form], Form]:
     """(forms in `dtype`, the model's form in fp32) of cross-attention over `keys` cached tokens."""
     m = CrossAttention(d, heads).requires_grad_(False)
@@ -101,7 +88,7 @@ def cross_forms(d: int, heads: int, keys: int, dtype: torch.dtype) -> tuple[dict
     kv32 = m32.kv(tokens)
     m = m.to(dtype)
     kv, tok = m.kv(tokens.to(dtype)), tokens.to(dtype)
-    forms = {"model (SDPA)": lambda x: m(x, kv), "written out": explicit(m, kv),
+    forms = {"model (SDPA)": lambda x: m(x, kv), "written out": lambda x: written_out(m, x, kv),
              "projections absorbed": absorbed(m, tok)}
     return forms, lambda x: m32(x, kv32)
 

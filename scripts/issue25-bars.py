@@ -47,6 +47,7 @@ class Bar:
 def bench(out: Path, name: str, args: list[str], threads: int) -> dict[str, Any]:
     """`cape bench plan` with `args`, its JSON written to out/name.json (and its table to out/name.txt)."""
     path = out / f"{name}.json"
+    # the lockstep rows come only for the lockstep preset: naming one not benchmarked here leaves them out
     cmd = [sys.executable, "-m", "cape.cli", "bench", "plan", *args, "--quick", "--threads", str(threads),
            "--lockstep-preset", "tiny", "--lockstep-horizons", "1", "--json", str(path)]
     with (out / f"{name}.txt").open("w") as log:

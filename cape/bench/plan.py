@@ -135,10 +135,15 @@ def problems(model: CapeModel, batch: int, seed: int, space: str) -> tuple[Conte
     return random_context(model, batch, seed), goal_tokens(model, random_context(model, batch, seed + 1), space)
 
 
+def plan_call(model: CapeModel, ctx: Context, goal: torch.Tensor, cfg: CEMConfig) -> Callable[[], object]:
+    """One CEM plan of every problem in `ctx`, problem b seeded b: what the cells time."""
+    seeds = list(range(ctx.batch))
+    return lambda: plan(model, ctx, goal, cfg, seeds=seeds)
+
+
 def time_plan(model: CapeModel, ctx: Context, goal: torch.Tensor, cfg: CEMConfig, repeats: int,
               warmup: int = 1) -> float:
-    seeds = list(range(ctx.batch))
-    return median_ms(lambda: plan(model, ctx, goal, cfg, seeds=seeds), repeats, warmup)
+    return median_ms(plan_call(model, ctx, goal, cfg), repeats, warmup)
 
 
 def _cpu_sdpa_flops(query_shape: Any, key_shape: Any, value_shape: Any, *args: Any, **kwargs: Any) -> int:
@@ -276,7 +281,7 @@ def plan_row(opts: PlanBench, model: CapeModel, horizon: int, dtype: str,
     flops = opts.iterations * iteration_flops(model, ctx, goal, cfg)  # before compiling: counted eagerly
     if compiled is not None:
         compiled.allow(batch=1, samples=opts.samples, horizon=horizon)
-    cached = cached_timing(opts, model, lambda: plan(model, ctx, goal, cfg, seeds=[0]), flops)
+    cached = cached_timing(opts, model, plan_call(model, ctx, goal, cfg), flops)
     naive_cfg = cem_config(opts, horizon, opts.naive_iterations)
     scale = opts.iterations / opts.naive_iterations
     naive = scale * time_plan(model, ctx.uncached(), goal, naive_cfg, opts.naive_repeats, warmup=opts.naive_warmup)
