@@ -1,4 +1,4 @@
-"""The CAPE model (paper Section 3.2, Appendix A), in one file.
+"""The CAPE model (paper Section 3.2, Appendix A); its transformer blocks are in cape.blocks.
 
 Shapes: B batch, N candidates, H horizon, T context tokens, d width, A action dim.
 
@@ -27,18 +27,19 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from cape.blocks import KV, ContextBlock, DecoderBlock
 from cape.config import CapeConfig
 from cape.contract import ActionContract
 from cape.dynamics import MAX_ROLLOUT, StateDynamics
 from cape.encoders import build_encoder
 from cape.errors import CapeInputError
-from cape.fused import GeluMLP, PackedLinear, forget, linear, linear_gelu
+from cape.fused import GeluMLP, forget
 from cape.heads import FrameDecoder, PatchDecoder
 from cape.inverse import InverseDynamics
 from cape.keypoints import KeypointNet, keypoint_names
 from cape.state import state_from_features
 
-KV = tuple[torch.Tensor, torch.Tensor]
+__all__ = ["CapeModel", "Context", "keypoint_state_names"]
 
 
 @dataclass
@@ -59,6 +60,10 @@ class Context:
     @property
     def batch(self) -> int:
         return self.tokens.shape[0]
+
+    def layer_kv(self, layer: int) -> KV | None:
+        """Decoder layer `layer`'s cached keys and values, or None when they are recomputed per call."""
+        return None if self.kv is None else self.kv[layer]
 
     def uncached(self) -> Context:
         """The same context without K/V: `predict` then recomputes them for every candidate (the naive path)."""
@@ -81,153 +86,6 @@ class Context:
                   for i in range(len(parts[0].kv or []))]
         points = torch.cat([c.keypoints for c in parts]) if all(c.keypoints is not None for c in parts) else None
         return Context(torch.cat([c.tokens for c in parts]), kv, keypoints=points)
-
-
-class MLP(nn.Module):
-    def __init__(self, d: int, ratio: int, dropout: float) -> None:
-        super().__init__()
-        self.fc = nn.Linear(d, ratio * d)
-        self.proj = PackedLinear(ratio * d, d)
-        self.drop = nn.Dropout(dropout)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.drop(self.proj(linear_gelu(x, self.fc)))
-
-
-class SelfAttention(nn.Module):
-    def __init__(self, d: int, heads: int, causal: bool) -> None:
-        super().__init__()
-        self.heads, self.causal = heads, causal
-        self.qkv = PackedLinear(d, 3 * d)
-        self.proj = PackedLinear(d, d)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x: (M, L, d) -> (M, L, d)."""
-        q, k, v = self.heads_qkv(x)
-        y = F.scaled_dot_product_attention(q, k, v, is_causal=self.causal and x.shape[1] > 1)  # (M, h, L, hd)
-        return self.merge(y)
-
-    def heads_qkv(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """x: (M, L, d) -> q, k, v, each (M, heads, L, head_dim)."""
-        M, L, d = x.shape
-        q, k, v = self.qkv(x).view(M, L, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
-        return q, k, v
-
-    def merge(self, y: torch.Tensor) -> torch.Tensor:
-        """y: (M, heads, L, head_dim) -> the output projection of the heads side by side (M, L, d)."""
-        M, h, L, hd = y.shape
-        return self.proj(y.transpose(1, 2).reshape(M, L, h * hd))
-
-
-class ActionSelfAttention(SelfAttention):
-    """Causal self-attention over one candidate's H + 1 action queries, written out as two small matmuls.
-
-    With L <= 6 tokens per candidate and N * B candidates, the fused CPU kernel's per-problem overhead
-    dominates; the explicit form is ~20 % faster per predict in bf16 (docs/benchmarks.md). Same parameters
-    and (up to rounding) the same result as `SelfAttention(causal=True)`.
-    """
-
-    def __init__(self, d: int, heads: int) -> None:
-        super().__init__(d, heads, causal=True)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x: (M, L, d) -> (M, L, d)."""
-        if x.shape[1] == 1:
-            return self.single(x)
-        q, k, v = self.heads_qkv(x)
-        L = x.shape[1]
-        att = (q * q.shape[-1] ** -0.5) @ k.transpose(-1, -2)  # (M, h, L, L)
-        future = torch.ones(L, L, dtype=torch.bool, device=x.device).triu(1)
-        return self.merge(att.masked_fill(future, float("-inf")).softmax(-1) @ v)
-
-    def last(self, x: torch.Tensor) -> torch.Tensor:
-        """x: (M, L, d) -> the last query's output only (M, 1, d); it sees every key, so no mask."""
-        if x.shape[1] == 1:
-            return self.single(x)
-        q, k, v = self.heads_qkv(x)
-        att = (q[:, :, -1:] * q.shape[-1] ** -0.5) @ k.transpose(-1, -2)  # (M, h, 1, L)
-        return self.merge(att.softmax(-1) @ v)
-
-    def single(self, x: torch.Tensor) -> torch.Tensor:
-        """x: (M, 1, d) -> (M, 1, d). One query and one key: its softmax weight is 1, so the output is the
-        projected value, and q, k are not computed. Exact, and it skips a bf16 batched matmul of
-        1 x 1 products that costs ~220 us per call on CPU (docs/benchmarks.md): H = 1 plans, goal encoding.
-        """
-        d = x.shape[-1]
-        return self.proj(linear(x, self.qkv, rows=slice(2 * d, 3 * d)))  # v: heads side by side
-
-
-class CrossAttention(nn.Module):
-    """Queries attend to the context tokens; keys/values can be computed once per image (`kv`)."""
-
-    def __init__(self, d: int, heads: int) -> None:
-        super().__init__()
-        self.heads = heads
-        self.q = PackedLinear(d, d)
-        self.kv_proj = nn.Linear(d, 2 * d)
-        self.proj = PackedLinear(d, d)
-
-    def kv(self, tokens: torch.Tensor) -> KV:
-        """tokens: (B, T, d) -> keys, values (B, heads, T, head_dim)."""
-        B, T, d = tokens.shape
-        k, v = self.kv_proj(tokens).view(B, T, 2, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
-        return k, v
-
-    def forward(self, x: torch.Tensor, kv: KV) -> torch.Tensor:
-        """x: (B, M, d) queries, kv: (B, heads, T, hd) -> (B, M, d).
-
-        With shared K/V, the N candidates of one image are folded into the query length M = N * H.
-        """
-        B, M, d = x.shape
-        q = self.q(x).view(B, M, self.heads, d // self.heads).transpose(1, 2)
-        y = F.scaled_dot_product_attention(q, *kv)  # (B, h, M, hd)
-        return self.proj(y.transpose(1, 2).reshape(B, M, d))
-
-
-class ContextBlock(nn.Module):
-    """Pre-norm self-attention block of the visual context encoder enc_ctx."""
-
-    def __init__(self, cfg: CapeConfig) -> None:
-        super().__init__()
-        self.ln1, self.ln2 = nn.LayerNorm(cfg.d_model), nn.LayerNorm(cfg.d_model)
-        self.attn = SelfAttention(cfg.d_model, cfg.n_heads, causal=False)
-        self.mlp = MLP(cfg.d_model, cfg.mlp_ratio, cfg.dropout)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = x + self.attn(self.ln1(x))
-        return x + self.mlp(self.ln2(x))
-
-
-class DecoderBlock(nn.Module):
-    """Causal self-attention over the action queries, cross-attention to c_t, MLP; all pre-norm."""
-
-    def __init__(self, cfg: CapeConfig) -> None:
-        super().__init__()
-        d = cfg.d_model
-        self.ln1, self.ln2, self.ln3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
-        self.self_attn = ActionSelfAttention(d, cfg.n_heads)
-        self.cross_attn = CrossAttention(d, cfg.n_heads)
-        self.mlp = MLP(d, cfg.mlp_ratio, cfg.dropout)
-
-    def forward(self, x: torch.Tensor, ctx: Context, layer: int) -> torch.Tensor:
-        """x: (B * N, L, d) queries of B images with N candidates each -> same shape."""
-        x = x + self.self_attn(self.ln1(x))
-        x = x + self._cross(self.ln2(x), ctx, layer)
-        return x + self.mlp(self.ln3(x))
-
-    def forward_last(self, x: torch.Tensor, ctx: Context, layer: int) -> torch.Tensor:
-        """x: (B * N, L, d) -> the last query's output only (B * N, 1, d), as `forward(...)[:, -1:]`."""
-        x = x[:, -1:] + self.self_attn.last(self.ln1(x))
-        x = x + self._cross(self.ln2(x), ctx, layer)
-        return x + self.mlp(self.ln3(x))
-
-    def _cross(self, x: torch.Tensor, ctx: Context, layer: int) -> torch.Tensor:
-        BN, L, d = x.shape
-        B = ctx.batch
-        if ctx.kv is not None:  # shared K/V: fold candidates into the query length
-            return self.cross_attn(x.reshape(B, (BN // B) * L, d), ctx.kv[layer]).reshape(BN, L, d)
-        tokens = ctx.tokens.repeat_interleave(BN // B, dim=0)  # naive: (B * N, T, d)
-        return self.cross_attn(x, self.cross_attn.kv(tokens))
 
 
 class CapeModel(nn.Module):
@@ -333,7 +191,7 @@ class CapeModel(nn.Module):
         B, N, H, d = q.shape
         last = len(self.dec_blocks) - 1
         x = self._through(q.reshape(B * N, H, d), ctx, last)
-        z = self.dec_ln(self.dec_blocks[last].forward_last(x, ctx, last)).view(B, N, d)
+        z = self.dec_ln(self.dec_blocks[last].forward_last(x, ctx.tokens, ctx.layer_kv(last))).view(B, N, d)
         return z[:, 0] if actions.dim() == 3 else z
 
     def _action_queries(self, ctx: Context, actions: torch.Tensor) -> torch.Tensor:
@@ -435,7 +293,7 @@ class CapeModel(nn.Module):
     def _through(self, x: torch.Tensor, ctx: Context, layers: int) -> torch.Tensor:
         """x: (B * N, L, d) through the first `layers` decoder blocks -> same shape."""
         for i in range(layers):
-            x = self.dec_blocks[i](x, ctx, i)
+            x = self.dec_blocks[i](x, ctx.tokens, ctx.layer_kv(i))
         return x
 
     # --- action normalisation (statistics stored in the checkpoint) --------------------------------------

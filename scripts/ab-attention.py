@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from ab_common import run_cells, written_out
 
-from cape.model import CrossAttention
+from cape.blocks import CrossAttention
 
 MODEL = CrossAttention.forward
 

@@ -16,10 +16,10 @@ import torch
 from cape import PUSHT_CHECKPOINT
 from cape.bench.plan import problems
 from cape.bench.predict import bench_model
+from cape.blocks import KV, CrossAttention
 from cape.checkpoint import load_model
 from cape.dtype import TORCH_DTYPES
 from cape.images import read_frame
-from cape.model import KV, CrossAttention
 from cape.plan import cem
 
 FRAMES = Path(__file__).resolve().parents[1] / "clients" / "examples"  # the README's example frame and goal

@@ -24,7 +24,7 @@ from collections.abc import Callable
 import torch
 from ab_common import written_out
 
-from cape.model import CrossAttention
+from cape.blocks import CrossAttention
 
 Form = Callable[[torch.Tensor], torch.Tensor]
 

@@ -61,7 +61,7 @@ class FinalStep(nn.Module):
         B, N, H, d = q.shape
         last = len(m.dec_blocks) - 1
         x = m._through(q.reshape(B * N, H, d), ctx, last)
-        return m.dec_ln(m.dec_blocks[last].forward_last(x, ctx, last)).view(B, N, d).float()
+        return m.dec_ln(m.dec_blocks[last].forward_last(x, ctx.tokens, ctx.layer_kv(last))).view(B, N, d).float()
 
 
 @dataclass(frozen=True)

@@ -86,8 +86,9 @@ def _train(args: argparse.Namespace) -> int:
     import torch
 
     from cape.config import CapeConfig
+    from cape.train.config import TrainConfig
     from cape.train.run_folder import check_data, check_out, clear_run
-    from cape.train.trainer import TrainConfig, Trainer
+    from cape.train.trainer import Trainer
 
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -22,7 +22,8 @@ from cape.contract import ActionContract, dataset_contract
 from cape.data import DatasetMeta, open_dataset, write_dataset
 from cape.errors import CheckpointError
 from cape.plan import CEMConfig, default_bounds, goal_tokens, plan
-from cape.train.trainer import TrainConfig, Trainer
+from cape.train.config import TrainConfig
+from cape.train.trainer import Trainer
 
 TINY = CapeConfig.preset("tiny")
 CONTRACT = ActionContract("px", True, 5, 2.0, (-3.0, -1.0), (3.0, 1.0), (16, 16))

@@ -85,7 +85,7 @@ def test_cape_has_no_import_cycle() -> None:
 # the ones before it (docs/design.md §1). Environments sit above the model and below what runs them.
 LAYERS = (
     {"errors", "atomic", "bounds", "device", "dtype", "extras", "images", "progress", "threads", "allocator",
-     "plugins", "config", "encoders", "heads", "inverse", "keypoints", "loss", "fused"},
+     "plugins", "config", "encoders", "heads", "inverse", "keypoints", "loss", "fused", "blocks"},
     {"data", "contract", "state"},
     {"dynamics"},
     {"model"},

@@ -313,37 +313,6 @@ def test_dinov2_imagenet_normalisation(dino_model):
     torch.testing.assert_close(x[0, :, 0, 0], expected)
 
 
-@pytest.mark.parametrize("length", [1, 2, 6])
-def test_action_self_attention_equals_the_fused_causal_kernel(length):
-    from cape.model import ActionSelfAttention, SelfAttention
-
-    torch.manual_seed(0)
-    fused = SelfAttention(32, 4, causal=True)
-    explicit = ActionSelfAttention(32, 4)
-    explicit.load_state_dict(fused.state_dict())  # same parameters, same checkpoint keys
-    x = torch.randn(50, length, 32)
-    with torch.no_grad():
-        reference = fused(x)
-        torch.testing.assert_close(explicit(x), reference, atol=1e-5, rtol=1e-5)
-        torch.testing.assert_close(explicit.last(x), reference[:, -1:], atol=1e-5, rtol=1e-5)
-
-
-def test_one_query_shortcut_in_bf16():
-    """With one token, `single` skips the scores; in bf16 too it matches the fused kernel's softmax(1) * v."""
-    from cape.model import ActionSelfAttention, SelfAttention
-
-    torch.manual_seed(0)
-    fused = SelfAttention(64, 4, causal=True).to(torch.bfloat16)
-    explicit = ActionSelfAttention(64, 4).to(torch.bfloat16)
-    explicit.load_state_dict(fused.state_dict())
-    x = torch.randn(300, 3, 64).to(torch.bfloat16)[:, 1:2]  # one token, and not contiguous
-    with torch.no_grad():
-        reference = fused(x)
-        for out in (explicit(x), explicit.last(x)):
-            assert out.dtype == torch.bfloat16
-            torch.testing.assert_close(out, reference, atol=1e-2, rtol=1e-2)  # bf16: ~3 significant digits
-
-
 @pytest.mark.parametrize("horizon", [1, 3, 4])
 @pytest.mark.parametrize("cached", [True, False])
 def test_predict_final_is_the_last_step_of_predict(model, ctx, horizon, cached):

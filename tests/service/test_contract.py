@@ -28,7 +28,8 @@ def lerobot_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     pytest.importorskip("pyarrow")
     pytest.importorskip("av")
     from cape.data.lerobot import LeRobotImport, import_lerobot
-    from cape.train.trainer import TrainConfig, Trainer
+    from cape.train.config import TrainConfig
+    from cape.train.trainer import Trainer
     from tests.cape.data.test_lerobot import write_lerobot
 
     tmp = tmp_path_factory.mktemp("lerobot_model")

@@ -14,7 +14,7 @@ from cape import load_checkpoint, save_checkpoint
 from cape.cli import main
 from cape.data import open_dataset
 from cape.data.split import action_stats, split_episodes
-from cape.train.trainer import TrainConfig
+from cape.train.config import TrainConfig
 from tests.cape.train.conftest import dot_dataset
 
 FAST = ["--preset", "tiny", "--steps", "2", "--n-group", "2", "--group-size", "4", "--warmup", "1",

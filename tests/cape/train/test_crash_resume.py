@@ -24,6 +24,7 @@ from cape import CapeModel, load_checkpoint, save_checkpoint
 from cape.checkpoint import read_checkpoint_header
 from cape.config import CapeConfig
 from cape.errors import CheckpointError
+from cape.train.config import TrainConfig
 from cape.train.run_folder import LOG_FILE, MODEL_FILE, clear_run, trim_log
 from cape.train.state import (
     TRAIN_STATE,
@@ -35,7 +36,7 @@ from cape.train.state import (
     save_pair,
     save_train_state,
 )
-from cape.train.trainer import TrainConfig, Trainer
+from cape.train.trainer import Trainer
 
 TINY = CapeConfig.preset("tiny")
 ROOT = Path(__file__).resolve().parents[3]

@@ -21,8 +21,9 @@ from cape.errors import CapeInputError
 from cape.eval.policies import InversePolicy, MPCOptions
 from cape.model import CapeModel
 from cape.plan.inverse import plan_inverse
+from cape.train.config import TrainConfig
 from cape.train.inverse import InverseFitConfig, branch_pairs, encode_tokens, fit_inverse, goal_windows
-from cape.train.trainer import TrainConfig, Trainer
+from cape.train.trainer import Trainer
 
 FIT = InverseFitConfig(steps=800, batch=128, hidden=64, layers=2, lr=3e-3, val_every=100, val_pairs=500)
 

@@ -26,6 +26,7 @@ from cape.plan.costs import state_tokens
 from cape.plan.inverse import model_default_planner, plan_inverse
 from cape.state import state_features
 from cape.train import keypoints as keypoints_fit
+from cape.train.config import TrainConfig
 from cape.train.dynamics import DynamicsFitConfig, fit_dynamics, rollout_windows
 from cape.train.fine_tune import with_heads
 from cape.train.inverse import InverseFitConfig, encode_tokens, fit_inverse
@@ -38,7 +39,7 @@ from cape.train.keypoints import (
     overlap,
     point_scale,
 )
-from cape.train.trainer import TrainConfig, Trainer
+from cape.train.trainer import Trainer
 
 FIT = KeypointFitConfig(steps=300, batch=32, keypoints=2, width=16, val_every=50, lr=3e-3, sigma=0.2)
 

@@ -9,8 +9,9 @@ import pytest
 import torch
 
 from cape import CapeConfig
+from cape.train.config import TrainConfig
 from cape.train.latent_prediction import prediction_pairs, sigreg
-from cape.train.trainer import TrainConfig, Trainer
+from cape.train.trainer import Trainer
 
 TINY = CapeConfig.preset("tiny")
 

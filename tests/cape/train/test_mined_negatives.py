@@ -11,9 +11,10 @@ import torch
 from cape import CapeConfig, CapeModel
 from cape.data.format import open_dataset
 from cape.errors import CapeInputError
+from cape.train.config import TrainConfig
 from cape.train.frames import FrameSource
 from cape.train.mined_negatives import MinedConfig, MinedNegatives
-from cape.train.trainer import TrainConfig, Trainer
+from cape.train.trainer import Trainer
 
 
 def mined(dot_data: Path, cfg: MinedConfig, episodes: list[int] | None = None

@@ -11,7 +11,8 @@ import torch
 from cape import CapeConfig, CapeModel, load_checkpoint, save_checkpoint
 from cape.errors import CapeInputError
 from cape.plan.cem import CEMConfig, goal_tokens, model_spaces, plan
-from cape.train.trainer import TrainConfig, Trainer
+from cape.train.config import TrainConfig
+from cape.train.trainer import Trainer
 
 TINY = CapeConfig.preset("tiny")
 

@@ -8,9 +8,10 @@ import pytest
 
 from cape.config import CapeConfig
 from cape.data.format import open_dataset
+from cape.train.config import TrainConfig
 from cape.train.run_folder import MODEL_FILE
 from cape.train.start import StartingPoint, fit_config_to_data, resolve_start
-from cape.train.trainer import TrainConfig, Trainer
+from cape.train.trainer import Trainer
 
 TINY = CapeConfig.preset("tiny")
 

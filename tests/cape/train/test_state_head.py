@@ -14,7 +14,8 @@ from cape.config import CapeConfig
 from cape.errors import CapeInputError
 from cape.eval.probe import run_probe
 from cape.plan.cem import CEMConfig, goal_tokens, model_spaces, plan
-from cape.train.trainer import TrainConfig, Trainer
+from cape.train.config import TrainConfig
+from cape.train.trainer import Trainer
 
 TINY = CapeConfig.preset("tiny")
 

@@ -17,8 +17,9 @@ from cape import CapeModel, load_checkpoint, save_checkpoint
 from cape.cli import main
 from cape.config import CapeConfig
 from cape.errors import CapeInputError
+from cape.train.config import TrainConfig
 from cape.train.frames import FrameSource
-from cape.train.trainer import TrainConfig, Trainer
+from cape.train.trainer import Trainer
 
 TINY = CapeConfig.preset("tiny")
 ROOT = Path(__file__).resolve().parents[3]

@@ -14,7 +14,8 @@ from cape.config import CapeConfig
 from cape.data import open_dataset
 from cape.envs.pusht.hard_negatives import PushTHardNegatives
 from cape.envs.recording import GeneratorConfig, generate_dataset
-from cape.train.trainer import TrainConfig, Trainer
+from cape.train.config import TrainConfig
+from cape.train.trainer import Trainer
 
 pytestmark = pytest.mark.integration
 
