@@ -11,6 +11,12 @@ eagerly, with the same result up to float rounding.
 
     step = compile_predictor(model)          # model.predict_final now goes through it
     step.allow(batch=1, samples=300, horizon=5)
+
+The graphs are compiled with inductor's freezing: the weights become constants of the graph, laid out once for
+oneDNN's linear with the bias and GELU inside it, as `cape.fused` does eagerly. Without it a compiled plan loses
+those and was no faster than eager on an AVX512-BF16 CPU; with it, 1.26-1.35x faster in bf16 at the demo's width
+(docs/benchmarks.md, "Session 23"). So compile after the last change to the weights (`cast`, a load): the laid-out
+copies would not see a later write.
 """
 
 from __future__ import annotations
@@ -44,6 +50,7 @@ def cache_dir() -> Path:
 
 Step = Callable[[Context, torch.Tensor], torch.Tensor]
 NAME = "predict_final"  # the one forward compiled (`predict`, which a cost over every step calls, stays eager)
+OPTIONS = {"freezing": True}  # inductor's options for it (see the module)
 
 
 def _plan_shapes(batch: int, samples: int, horizon: int) -> set[tuple[int, int, int]]:
@@ -91,7 +98,7 @@ class CompiledPredictor:
     """`model.predict_final` through inductor for the shapes `allow` names (`predict`, which a cost over every
     step calls, stays eager).
 
-    Compile after `CapeModel.cast` (the graphs are specialised to the weights' dtype). `seconds` records what
+    Compile after `CapeModel.cast` and any load (the graphs hold the weights as constants). `seconds` records what
     each shape's first call took, compilation included, for the log.
     """
 
@@ -104,7 +111,7 @@ class CompiledPredictor:
         # the kernels follow torch.set_num_threads (CAPE_THREADS=auto changes it) instead of the count at compile
         torch._inductor.config.cpp.dynamic_threads = True
         self.model = model
-        self.forward = _Shapes(model.predict_final, torch.compile(model.predict_final, dynamic=False))
+        self.forward = _Shapes(model.predict_final, torch.compile(model.predict_final, dynamic=False, options=OPTIONS))
         setattr(model, NAME, self.forward)  # an instance attribute: the class's method is what it calls eagerly
 
     def remove(self) -> None:

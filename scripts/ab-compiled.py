@@ -7,8 +7,11 @@ which compiles, is the untimed warm-up.
 the GEMM) becomes an op inductor does not trace into (a `torch.library` custom op, defined here, not in the
 package), so inductor fuses what lies between the GEMMs and the GEMMs keep their packed weights.
 
+`--freezing` compiles with inductor's freezing: the weights become constants of the graph, which inductor lays out
+once for oneDNN's linear and folds the bias and GELU into, beside its own fusion of the norms, adds and softmax.
+
     PYTHONPATH=. python scripts/ab-compiled.py --cells paper:projected:bf16:1 paper:projected:bf16:5 \\
-        demo:latent:bf16:5 --rounds 9 --threads 2 [--packed-op]
+        demo:latent:bf16:5 --rounds 9 --threads 2 [--packed-op | --freezing]
 """
 
 from __future__ import annotations
@@ -66,12 +69,20 @@ def use(compiled: bool) -> None:
     CapeModel.predict_final = COMPILED if compiled else EAGER  # type: ignore[method-assign]
 
 
+def flag(name: str) -> bool:
+    """Whether `name` is on the command line (taken off it, for run_cells' parser)."""
+    given = name in sys.argv
+    if given:
+        sys.argv.remove(name)
+    return given
+
+
 def main() -> None:
-    packed_op = "--packed-op" in sys.argv
+    packed_op, freezing = flag("--packed-op"), flag("--freezing")
     if packed_op:
-        sys.argv.remove("--packed-op")
         install_packed_op()
-    run_cells(__doc__, use, ("eager", "compiled"), {"mode": "default", "packed_op": packed_op})
+    torch._inductor.config.freezing = freezing
+    run_cells(__doc__, use, ("eager", "compiled"), {"mode": "default", "packed_op": packed_op, "freezing": freezing})
 
 
 if __name__ == "__main__":

@@ -41,6 +41,19 @@ def test_allowed_shapes_compile_once_and_plan_as_eager(inductor_cache: Path) -> 
     assert any(inductor_cache.iterdir())  # the graphs persist for the next start
 
 
+def test_the_graphs_are_compiled_frozen(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Freezing is the lever that pays (docs/benchmarks.md, "Session 23"): the weights laid out once for oneDNN."""
+    given: dict[str, object] = {}
+
+    def compile_spy(fn: object, **kwargs: object) -> object:
+        given.update(kwargs)
+        return fn
+
+    monkeypatch.setattr(torch, "compile", compile_spy)
+    compile_predictor(CapeModel(TINY).eval())
+    assert given == {"dynamic": False, "options": {"freezing": True}}
+
+
 def test_what_is_not_allowed_never_reaches_the_compiled_graph() -> None:
     model = CapeModel(TINY).eval()
     ctx, _ = _problem(model)
