@@ -14,8 +14,8 @@ eagerly, with the same result up to float rounding.
 
 The graphs are compiled with inductor's freezing: the weights become constants of the graph, laid out once for
 oneDNN's linear with the bias and GELU inside it, as `cape.fused` does eagerly. Without it a compiled plan loses
-those and was no faster than eager on an AVX512-BF16 CPU; with it, 1.26-1.35x faster in bf16 at the demo's width
-(docs/benchmarks.md, "Session 23"). So compile after the last change to the weights (`cast`, a load): the laid-out
+those and was 0.97-1.07x eager's speed on an AVX512-BF16 CPU; with it, 1.06-1.22x, the most in bf16 at the demo's
+width (docs/benchmarks.md, "Session 23"). So compile after the last change to the weights (`cast`, a load): the laid-out
 copies would not see a later write.
 """
 
