@@ -2,12 +2,12 @@
 
 A CEM plan with a cost on the final step (the default; `latent` and `projected` spaces) calls `predict_final`
 on (B, N, H, A) candidates once per iteration and on (B, 1, H, A) for the final mean. Inductor fuses the norms,
-adds, softmax and GELU around the GEMMs: 1.4-1.6x faster plans at H = 5, none at H = 1 (docs/benchmarks.md,
-"Lever 1"). Compiling costs 20-45 s per shape on two cores, ~6 s when inductor's on-disk cache (`cache_dir`)
-already holds it. So only the shapes named in `allow` are compiled, the first time each is called; every other
-shape, and anything that needs a gradient, runs eager. A server allows its default plan's shapes and compiles
-them while it warms up; a batch of several robots' requests, or a request with other samples or horizon, plans
-eagerly, with the same result up to float rounding.
+adds and softmax around the GEMMs (before `cape.fused`'s eager GEMMs, that alone made plans 1.4-1.6x faster at
+H = 5: docs/benchmarks.md, "Lever 1"). Compiling costs 20-65 s per model on two cores, 6-14 s when inductor's
+on-disk cache (`cache_dir`) already holds it. So only the shapes named in `allow` are compiled, the first time
+each is called; every other shape, and anything that needs a gradient, runs eager. A server allows its default
+plan's shapes and compiles them while it warms up; a batch of several robots' requests, or a request with other
+samples or horizon, plans eagerly, with the same result up to float rounding.
 
     step = compile_predictor(model)          # model.predict_final now goes through it
     step.allow(batch=1, samples=300, horizon=5)

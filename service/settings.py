@@ -50,10 +50,11 @@ class Settings(BaseSettings):
     # busy neighbour on a shared CPU does not stall every OpenMP barrier (cape/threads.py, docs/benchmarks.md);
     # a number fixes it (bit-exact replays across runs); None = torch's default.
     threads: ThreadSetting | None = DEFAULT_THREADS
-    # The predictor's forward through inductor for each model's default plan shapes (cape/compiled.py): latent and
-    # projected plans 1.4-1.6x faster at H = 5 once compiled; the first start compiles for 20-45 s a model on two
-    # cores, later ones load its graphs in ~6 s (~/.cache/cape/inductor). Off: the bundled models' default plans
-    # (the dynamics space, the inverse planner) do not run the predictor, and a fresh container pays the compile.
+    # The predictor's forward through inductor, frozen, for each model's default plan shapes (cape/compiled.py):
+    # latent and projected plans 1.06-1.22x faster by A/B on two EPYC cores; the first start compiles for about a
+    # minute a model, later ones load its graphs in 9-14 s (~/.cache/cape/inductor; docs/benchmarks.md, "Session
+    # 23"). Off: the bundled models' default plans (keypoints, the inverse planner) do not run the predictor, and a
+    # fresh container pays the compile.
     compile: bool = False
     # Loopback by default: exposing the server is a deliberate choice (--host 0.0.0.0).
     host: str = "127.0.0.1"
