@@ -50,7 +50,7 @@ def cache_dir() -> Path:
 
 Step = Callable[[Context, torch.Tensor], torch.Tensor]
 NAME = "predict_final"  # the one forward compiled (`predict`, which a cost over every step calls, stays eager)
-OPTIONS = {"freezing": True}  # inductor's options for it (see the module)
+OPTIONS = {"freezing": True}  # inductor's options for it by default (see the module)
 
 
 def _plan_shapes(batch: int, samples: int, horizon: int) -> set[tuple[int, int, int]]:
@@ -102,7 +102,7 @@ class CompiledPredictor:
     each shape's first call took, compilation included, for the log.
     """
 
-    def __init__(self, model: CapeModel) -> None:
+    def __init__(self, model: CapeModel, options: dict[str, object] | None = None) -> None:
         if model.training:
             raise ValueError("compile_predictor: call model.eval() first; training runs eager")
         if NAME in vars(model):
@@ -111,7 +111,8 @@ class CompiledPredictor:
         # the kernels follow torch.set_num_threads (CAPE_THREADS=auto changes it) instead of the count at compile
         torch._inductor.config.cpp.dynamic_threads = True
         self.model = model
-        self.forward = _Shapes(model.predict_final, torch.compile(model.predict_final, dynamic=False, options=OPTIONS))
+        compiled = torch.compile(model.predict_final, dynamic=False, options=OPTIONS if options is None else options)
+        self.forward = _Shapes(model.predict_final, compiled)
         setattr(model, NAME, self.forward)  # an instance attribute: the class's method is what it calls eagerly
 
     def remove(self) -> None:
@@ -149,6 +150,7 @@ class CompiledPredictor:
         return {f"{NAME} {'x'.join(map(str, key))}": s for key, s in self.forward.seconds.items()}
 
 
-def compile_predictor(model: CapeModel) -> CompiledPredictor:
-    """Route `model.predict_final` through inductor for the shapes later allowed (see the module)."""
-    return CompiledPredictor(model)
+def compile_predictor(model: CapeModel, options: dict[str, object] | None = None) -> CompiledPredictor:
+    """Route `model.predict_final` through inductor for the shapes later allowed (see the module); `options`:
+    inductor's, instead of `OPTIONS` (`{}`: its defaults, no freezing)."""
+    return CompiledPredictor(model, options)

@@ -22,7 +22,7 @@ from collections.abc import Callable
 import torch
 import torch.nn.functional as F
 
-from cape.bench.plan import square_matmul_gflops
+from cape.bench.plan import fastest_square
 
 PAPER_GFLOP = {1: 120.4, 5: 560.4}  # one plan's FLOPs (`cape bench plan`'s GFLOP column)
 CALLS_PER_PLAN = 15 * 6  # CEM iterations x decoder layers
@@ -72,7 +72,7 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=15)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    rate = square_matmul_gflops(torch.bfloat16, torch.device("cpu"), 5)
+    _, rate = fastest_square(torch.bfloat16, torch.device("cpu"), 5)
     print(f"square bf16 matmul: {rate:.0f} GFLOP/s")
     for horizon, queries in ((1, 300), (5, 1500)):
         ms = attention(queries, args.rounds)

@@ -180,14 +180,9 @@ def matmul_gflops(model: CapeModel, rows: int, repeats: int) -> float:
                            max(repeats, 10) * 4, warmup=3)
 
 
-def square_matmul_gflops(dtype: torch.dtype, device: torch.device, repeats: int) -> float:
-    """Rate of a plain square `a @ b` in GFLOP/s, the faster of `SQUARE_SIZES`: a floor that owes nothing to
-    the model's shapes (the `x floor` column's matmul is the model's own MLP shape)."""
-    return fastest_square(dtype, device, repeats)[1]
-
-
 def fastest_square(dtype: torch.dtype, device: torch.device, repeats: int) -> tuple[int, float]:
-    """(side, GFLOP/s) of the faster of `SQUARE_SIZES`' square products."""
+    """(side, GFLOP/s) of the faster of `SQUARE_SIZES`' plain square `a @ b`: a floor that owes nothing to the
+    model's shapes (the `x floor` column's matmul is the model's own MLP shape)."""
     rates = {n: _product_gflops((n, n, n), dtype, device, max(repeats, 3), warmup=2) for n in SQUARE_SIZES}
     side = max(rates, key=rates.__getitem__)
     return side, rates[side]
