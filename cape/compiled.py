@@ -1,7 +1,8 @@
 """The predictor's forward compiled by inductor (torch.compile) for the few shapes a planner repeats.
 
 A CEM plan with a cost on the final step (the default; `latent` and `projected` spaces) calls `predict_final`
-on (B, N, H, A) candidates once per iteration and on (B, 1, H, A) for the final mean. Inductor fuses the norms,
+on (B, N, H, A) candidates once per iteration and on (B, 1, H, A) for the final mean. What is compiled is its
+forward, `decode_final`, after the input checks, so that each call is one graph. Inductor fuses the norms,
 adds and softmax around the GEMMs (before `cape.fused`'s eager GEMMs, that alone made plans 1.4-1.6x faster at
 H = 5: docs/benchmarks.md, "Lever 1"). Compiling costs 20-65 s per model on two cores, 6-14 s when inductor's
 on-disk cache (`cache_dir`) already holds it. So only the shapes named in `allow` are compiled, the first time
@@ -9,11 +10,14 @@ each is called; every other shape, and anything that needs a gradient, runs eage
 plan's shapes and compiles them while it warms up; a batch of several robots' requests, or a request with other
 samples or horizon, plans eagerly, with the same result up to float rounding.
 
-    step = compile_predictor(model)          # model.predict_final now goes through it
+    step = compile_predictor(model)          # model.predict_final's forward now goes through it
     step.allow(batch=1, samples=300, horizon=5)
 
 The graphs are compiled with inductor's freezing: the weights become constants of the graph, laid out once for
-oneDNN's linear with the bias and GELU inside it, as `cape.fused` does eagerly. Without it a compiled plan loses
+oneDNN's linear with the bias, GELU and residual add inside it, as `cape.fused` does eagerly. Dynamo decides
+whether to keep the parameters as constants from inductor's global `freezing` flag, not from the options given
+to `torch.compile` (pytorch/pytorch#139272), so `compile_predictor` sets the flag for the process; it applies only
+to graphs compiled without a gradient. Without it a compiled plan loses
 those and was 0.97-1.07x eager's speed on an AVX512-BF16 CPU; with it, 1.06-1.22x, the most in bf16 at the demo's
 width (docs/benchmarks.md, "Session 23"). So compile after the last change to the weights (`cast`, a load): the laid-out
 copies would not see a later write.
@@ -49,8 +53,7 @@ def cache_dir() -> Path:
 
 
 Step = Callable[[Context, torch.Tensor], torch.Tensor]
-NAME = "predict_final"  # the one forward compiled (`predict`, which a cost over every step calls, stays eager)
-OPTIONS = {"freezing": True}  # inductor's options for it by default (see the module)
+NAME = "decode_final"  # the one forward compiled (`predict`, which a cost over every step calls, stays eager)
 
 
 def _plan_shapes(batch: int, samples: int, horizon: int) -> set[tuple[int, int, int]]:
@@ -90,19 +93,19 @@ def _make_room(graphs: int) -> None:
 
 
 def _key(ctx: Context, actions: torch.Tensor) -> tuple[int, ...] | None:
-    """(B, N, H) of candidates (B, N, H, A), as CEM passes them; None for (B, H, A), another graph: eager."""
-    return tuple(actions.shape[:3]) if actions.dim() == 4 else None
+    """(B, N, H) of checked candidates (B, N, H, A)."""
+    return tuple(actions.shape[:3])
 
 
 class CompiledPredictor:
-    """`model.predict_final` through inductor for the shapes `allow` names (`predict`, which a cost over every
-    step calls, stays eager).
+    """`model.predict_final`'s forward (`decode_final`) through inductor for the shapes `allow` names (`predict`,
+    which a cost over every step calls, stays eager).
 
     Compile after `CapeModel.cast` and any load (the graphs hold the weights as constants). `seconds` records what
     each shape's first call took, compilation included, for the log.
     """
 
-    def __init__(self, model: CapeModel, options: dict[str, object] | None = None) -> None:
+    def __init__(self, model: CapeModel, freezing: bool = True) -> None:
         if model.training:
             raise ValueError("compile_predictor: call model.eval() first; training runs eager")
         if NAME in vars(model):
@@ -110,9 +113,9 @@ class CompiledPredictor:
         os.environ.setdefault(CACHE_ENV, str(cache_dir()))  # before inductor's first use, which fixes its own
         # the kernels follow torch.set_num_threads (CAPE_THREADS=auto changes it) instead of the count at compile
         torch._inductor.config.cpp.dynamic_threads = True
+        torch._inductor.config.freezing = freezing  # read by dynamo itself (see the module)
         self.model = model
-        compiled = torch.compile(model.predict_final, dynamic=False, options=OPTIONS if options is None else options)
-        self.forward = _Shapes(model.predict_final, compiled)
+        self.forward = _Shapes(model.decode_final, torch.compile(model.decode_final, dynamic=False))
         setattr(model, NAME, self.forward)  # an instance attribute: the class's method is what it calls eagerly
 
     def remove(self) -> None:
@@ -146,11 +149,11 @@ class CompiledPredictor:
 
     @property
     def seconds(self) -> dict[str, float]:
-        """'predict_final B x N x H' -> seconds its first call took (compiling it, or loading it from `cache_dir`)."""
+        """'decode_final B x N x H' -> seconds its first call took (compiling it, or loading it from `cache_dir`)."""
         return {f"{NAME} {'x'.join(map(str, key))}": s for key, s in self.forward.seconds.items()}
 
 
-def compile_predictor(model: CapeModel, options: dict[str, object] | None = None) -> CompiledPredictor:
-    """Route `model.predict_final` through inductor for the shapes later allowed (see the module); `options`:
-    inductor's, instead of `OPTIONS` (`{}`: its defaults, no freezing)."""
-    return CompiledPredictor(model, options)
+def compile_predictor(model: CapeModel, freezing: bool = True) -> CompiledPredictor:
+    """Route `model.predict_final`'s forward through inductor for the shapes later allowed (see the module);
+    `freezing=False` compiles the weights as graph inputs instead (for an A/B; it sets the process's flag too)."""
+    return CompiledPredictor(model, freezing)

@@ -176,7 +176,7 @@ class CapeModel(nn.Module):
 
     def predict(self, ctx: Context, actions: torch.Tensor) -> torch.Tensor:
         """Normalised actions (B, H, A) or (B, N, H, A) -> z_hat (B, [N,] H, d), all H steps in one pass."""
-        q = self._action_queries(ctx, actions)  # (B, N, H, d)
+        q = self._action_queries(self._check_actions(ctx, actions))  # (B, N, H, d)
         B, N, H, d = q.shape
         z = self._decode(q.reshape(B * N, H, d), ctx).view(B, N, H, d)
         return z[:, 0] if actions.dim() == 3 else z
@@ -187,17 +187,22 @@ class CapeModel(nn.Module):
         Equals `predict(ctx, actions)[..., -1, :]`; the last decoder layer computes the final query alone
         (the causal earlier steps never read it), ~10 % less work for a cost on the final step.
         """
-        q = self._action_queries(ctx, actions)
+        z = self.decode_final(ctx, self._check_actions(ctx, actions))
+        return z[:, 0] if actions.dim() == 3 else z
+
+    def decode_final(self, ctx: Context, actions: torch.Tensor) -> torch.Tensor:
+        """`predict_final` on actions already checked, (B, N, H, A) -> (B, N, d). The forward alone, which
+        torch.compile and the exporters trace: the checks' data-dependent `isfinite(...).all()` would break
+        the graph in two."""
+        q = self._action_queries(actions)
         B, N, H, d = q.shape
         last = len(self.dec_blocks) - 1
         x = self._through(q.reshape(B * N, H, d), ctx, last)
-        z = self.dec_ln(self.dec_blocks[last].forward_last(x, ctx.tokens, ctx.layer_kv(last))).view(B, N, d)
-        return z[:, 0] if actions.dim() == 3 else z
+        return self.dec_ln(self.dec_blocks[last].forward_last(x, ctx.tokens, ctx.layer_kv(last))).view(B, N, d)
 
-    def _action_queries(self, ctx: Context, actions: torch.Tensor) -> torch.Tensor:
-        """Validated normalised actions (B, [N,] H, A) -> action queries plus temporal position (B, N, H, d)."""
-        acts = self._check_actions(ctx, actions)
-        return self.action_proj(acts.to(self.dtype)) + self.pos[1 : acts.shape[2] + 1]
+    def _action_queries(self, actions: torch.Tensor) -> torch.Tensor:
+        """Checked normalised actions (B, N, H, A) -> action queries plus temporal position (B, N, H, d)."""
+        return self.action_proj(actions.to(self.dtype)) + self.pos[1 : actions.shape[2] + 1]
 
     def encode_state(self, ctx: Context) -> torch.Tensor:
         """The empty-action query decoded against c_t: the state token (B, d)."""

@@ -1,7 +1,7 @@
-"""Issue 25 lever 1 A/B, alternating: the CEM plan with `CapeModel.predict_final` eager and compiled by inductor
-(default mode, `dynamic=False`, as CAPE_COMPILE does), one plan of each in turn for --rounds rounds, so the VM's
-drifting speed slows both alike (scripts/ab-compile.py times eager, then compiled). The first compiled plan,
-which compiles, is the untimed warm-up.
+"""Issue 25 lever 1 A/B, alternating: the CEM plan with `CapeModel.decode_final` (`predict_final`'s forward) eager
+and compiled by inductor (default mode, `dynamic=False`, as CAPE_COMPILE does), one plan of each in turn for
+--rounds rounds, so the VM's drifting speed slows both alike (scripts/ab-compile.py times eager, then compiled).
+The first compiled plan, which compiles, is the untimed warm-up.
 
 `--packed-op` tries the two levers together: under compile, `cape.fused`'s packed oneDNN linear (bias and GELU in
 the GEMM) becomes an op inductor does not trace into (a `torch.library` custom op, defined here, not in the
@@ -25,7 +25,7 @@ from torch import nn
 from cape import fused
 from cape.model import CapeModel
 
-EAGER = CapeModel.predict_final
+EAGER = CapeModel.decode_final
 COMPILED = torch.compile(EAGER, dynamic=False)
 _BY_WEIGHT: dict[tuple, tuple[torch.Tensor, int, torch.Tensor]] = {}
 
@@ -66,7 +66,7 @@ def install_packed_op() -> None:
 
 
 def use(compiled: bool) -> None:
-    CapeModel.predict_final = COMPILED if compiled else EAGER  # type: ignore[method-assign]
+    CapeModel.decode_final = COMPILED if compiled else EAGER  # type: ignore[method-assign]
 
 
 def flag(name: str) -> bool:

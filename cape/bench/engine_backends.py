@@ -42,9 +42,8 @@ MAX_CANDIDATES = 1 << 16  # the dynamic N's upper bound for torch.export
 
 
 class FinalStep(nn.Module):
-    """`predict_final` as a function of tensors (exporters take no Context), without the input checks:
-    their data-dependent `isfinite(...).all()` cannot be traced. The action-query line restates
-    `CapeModel._action_queries`; tests/cape/bench/test_engines.py checks the two agree exactly.
+    """`CapeModel.decode_final` as a function of tensors (exporters take no Context): the forward without the
+    input checks, whose data-dependent `isfinite(...).all()` cannot be traced.
 
     kv: per decoder layer k, v flattened, fp32 (cast here to the weights' dtype); output fp32.
     """
@@ -54,14 +53,9 @@ class FinalStep(nn.Module):
         self.model = model
 
     def forward(self, actions: torch.Tensor, kv: list[torch.Tensor]) -> torch.Tensor:
-        m = self.model
-        kv = [t.to(m.dtype) for t in kv]
+        kv = [t.to(self.model.dtype) for t in kv]
         ctx = Context(kv[0], list(zip(kv[0::2], kv[1::2], strict=True)))  # K/V given: tokens only give B
-        q = m.action_proj(actions.to(m.dtype)) + m.pos[1 : actions.shape[2] + 1]
-        B, N, H, d = q.shape
-        last = len(m.dec_blocks) - 1
-        x = m._through(q.reshape(B * N, H, d), ctx, last)
-        return m.dec_ln(m.dec_blocks[last].forward_last(x, ctx.tokens, ctx.layer_kv(last))).view(B, N, d).float()
+        return self.model.decode_final(ctx, actions).float()
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,5 @@
-"""The transformer blocks (cape.blocks): the decoder's written-out causal self-attention against the fused kernel."""
+"""The transformer blocks (cape.blocks): the decoder's written-out causal self-attention against the fused kernel,
+eager and as inductor traces it."""
 
 import pytest
 import torch
@@ -31,3 +32,19 @@ def test_one_query_shortcut_in_bf16():
         for out in (explicit(x), explicit.last(x)):
             assert out.dtype == torch.bfloat16
             torch.testing.assert_close(out, reference, atol=1e-2, rtol=1e-2)  # bf16: ~3 significant digits
+
+
+@pytest.mark.parametrize("length", [2, 6])
+def test_the_form_inductor_traces_equals_the_fused_causal_kernel(length, inductor_cache):
+    """Under torch.compile the scores and the weighted values are broadcast products and sums, not matmuls."""
+    torch.manual_seed(0)
+    fused = SelfAttention(32, 4, causal=True)
+    explicit = ActionSelfAttention(32, 4)
+    explicit.load_state_dict(fused.state_dict())
+    x = torch.randn(50, length, 32)
+    traced = torch.compile(lambda x: (explicit(x), explicit.last(x)), dynamic=False)
+    with torch.no_grad():
+        reference = fused(x)
+        full, last = traced(x)
+    torch.testing.assert_close(full, reference, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(last, reference[:, -1:], atol=1e-5, rtol=1e-5)

@@ -35,23 +35,28 @@ def test_allowed_shapes_compile_once_and_plan_as_eager(inductor_cache: Path) -> 
         first = dict(step.seconds)
         plan(model, ctx, goal, cfg, seeds=[0])
         unlisted, _ = plan(model, ctx, goal, other, seeds=[0])
-    assert set(first) == {"predict_final 1x16x3", "predict_final 1x1x3"} and step.seconds == first
+    assert set(first) == {"decode_final 1x16x3", "decode_final 1x1x3"} and step.seconds == first
     assert torch.allclose(actions, eager, atol=1e-5) and torch.allclose(info.costs, eager_info.costs, atol=1e-5)
     assert torch.equal(unlisted, eager_other)  # a shape not allowed runs the eager method itself
     assert any(inductor_cache.iterdir())  # the graphs persist for the next start
 
 
-def test_the_graphs_are_compiled_frozen(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Freezing is the lever that pays (docs/benchmarks.md, "Session 23"): the weights laid out once for oneDNN."""
-    given: dict[str, object] = {}
-
-    def compile_spy(fn: object, **kwargs: object) -> object:
-        given.update(kwargs)
-        return fn
-
-    monkeypatch.setattr(torch, "compile", compile_spy)
-    compile_predictor(CapeModel(TINY).eval())
-    assert given == {"dynamic": False, "options": {"freezing": True}}
+def test_the_graphs_are_compiled_frozen(inductor_cache: Path) -> None:
+    """Freezing is the lever that pays (docs/benchmarks.md, "Session 24"): the weights become constants of the
+    graph, so a later write to them reaches the eager forward and not the compiled one."""
+    torch.manual_seed(0)
+    model = CapeModel(TINY).eval()
+    ctx, _ = _problem(model)
+    cand = torch.randn(1, 16, 3, TINY.action_dim)
+    step = compile_predictor(model)
+    step.allow(batch=1, samples=16, horizon=3)
+    with torch.no_grad():
+        before = model.predict_final(ctx, cand)
+        model.dec_blocks[0].mlp.fc.weight.neg_()
+        compiled, eager = model.predict_final(ctx, cand), type(model).decode_final(model, ctx, cand)
+    step.remove()
+    assert torch.equal(compiled, before)  # the frozen copy
+    assert not torch.allclose(eager, before, atol=1e-3)  # the write itself changed the forward
 
 
 def test_what_is_not_allowed_never_reaches_the_compiled_graph() -> None:
@@ -70,7 +75,6 @@ def test_what_is_not_allowed_never_reaches_the_compiled_graph() -> None:
     assert model.predict_final(ctx, grad).requires_grad  # a gradient: eager
     with torch.no_grad():
         model.predict_final(ctx, torch.zeros(1, 8, 3, TINY.action_dim))  # a shape not allowed
-        model.predict_final(ctx, torch.zeros(1, 3, TINY.action_dim))  # (B, H, A): another graph
         model.predict_final(ctx.uncached(), torch.zeros(1, 16, 3, TINY.action_dim))  # no K/V: the naive path
         with pytest.raises(AssertionError, match="compiled graph ran"):
             model.predict_final(ctx, torch.zeros(1, 16, 3, TINY.action_dim))
@@ -84,9 +88,9 @@ def test_bad_use_is_refused_with_the_fix(inductor_cache: Path) -> None:
         compile_predictor(model).allow(batch=1, samples=0, horizon=3)
     with pytest.raises(ValueError, match="compiled already"):
         compile_predictor(model).remove()  # the first call's wrapper stays; this one never exists
-    vars(model).pop("predict_final")
+    vars(model).pop("decode_final")
     compile_predictor(model).remove()
-    assert "predict_final" not in vars(model)  # back to the class's method
+    assert "decode_final" not in vars(model)  # back to the class's method
 
 
 def test_cache_dir_outlives_a_reboot_unless_set(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:

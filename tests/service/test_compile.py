@@ -36,7 +36,7 @@ def test_a_compiled_server_plans_as_the_eager_one(tiny_checkpoint, server, b64, 
 
 def _plans_as(live: LiveServer, server: LiveServer, b64: list[str], caplog: pytest.LogCaptureFixture) -> None:
     compiled = [r for r in caplog.records if r.getMessage() == "predictor compiled"]
-    assert compiled and set(compiled[0].compile_s) == {"predict_final 1x16x3", "predict_final 1x1x3"}  # type: ignore[attr-defined]
+    assert compiled and set(compiled[0].compile_s) == {"decode_final 1x16x3", "decode_final 1x1x3"}  # type: ignore[attr-defined]
     req = {"image": b64[0], "goal": b64[3], "seed": 3, "horizon": 3, "samples": 16}  # the compiled shape
     fast, eager = (s.client.post("/v1/plan", json=req).json() for s in (live, server))
     assert np.allclose(fast["plan"], eager["plan"], atol=1e-3) and abs(fast["cost"] - eager["cost"]) < 1e-4
@@ -65,6 +65,6 @@ def test_a_failed_compile_serves_eagerly_and_says_why(b64, caplog, tmp_path: Pat
 def _serves_eagerly(live: LiveServer, b64: list[str], caplog: pytest.LogCaptureFixture) -> None:
     assert live.client.get("/v1/info").json()["default_planner"] == "inverse"
     assert any("planning eagerly" in r.getMessage() and "g++" in r.getMessage() for r in caplog.records)
-    assert "predict_final" not in vars(live.worker.engine.model)  # the class's own method again
+    assert "decode_final" not in vars(live.worker.engine.model)  # the class's own method again
     r = live.client.post("/v1/plan", json={"image": b64[0], "goal": b64[3], "seed": 3, "horizon": 3})
     assert r.status_code == 200, r.text
