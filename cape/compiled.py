@@ -3,24 +3,24 @@
 A CEM plan with a cost on the final step (the default; `latent` and `projected` spaces) calls `predict_final`
 on (B, N, H, A) candidates once per iteration and on (B, 1, H, A) for the final mean. What is compiled is its
 forward, `decode_final`, after the input checks, so that each call is one graph. Inductor fuses the norms,
-adds and softmax around the GEMMs (before `cape.fused`'s eager GEMMs, that alone made plans 1.4-1.6x faster at
-H = 5: docs/benchmarks.md, "Lever 1"). Compiling costs 20-65 s per model on two cores, 6-14 s when inductor's
-on-disk cache (`cache_dir`) already holds it. So only the shapes named in `allow` are compiled, the first time
-each is called; every other shape, and anything that needs a gradient, runs eager. A server allows its default
-plan's shapes and compiles them while it warms up; a batch of several robots' requests, or a request with other
-samples or horizon, plans eagerly, with the same result up to float rounding.
+adds, softmax and the decoder's few-token attention (`cape.blocks._attend`) into loops of its own around the GEMMs.
+Compiling costs 20-65 s per model on two cores, 6-18 s when inductor's on-disk cache (`cache_dir`) already holds
+it. So only the shapes named in `allow` are compiled, the first time each is called; every other shape, and
+anything that needs a gradient, runs eager. A server allows its default plan's shapes and compiles them while it
+warms up; a batch of several robots' requests, or a request with other samples or horizon, plans eagerly, with the
+same result up to float rounding.
 
     step = compile_predictor(model)          # model.predict_final's forward now goes through it
     step.allow(batch=1, samples=300, horizon=5)
 
 The graphs are compiled with inductor's freezing: the weights become constants of the graph, laid out once for
-oneDNN's linear with the bias, GELU and residual add inside it, as `cape.fused` does eagerly. Dynamo decides
+oneDNN's linear with the bias and GELU inside it (as `cape.fused` does eagerly) and the residual add too. Dynamo decides
 whether to keep the parameters as constants from inductor's global `freezing` flag, not from the options given
 to `torch.compile` (pytorch/pytorch#139272), so `compile_predictor` sets the flag for the process; it applies only
-to graphs compiled without a gradient. Without it a compiled plan loses
-those and was 0.97-1.07x eager's speed on an AVX512-BF16 CPU; with it, 1.06-1.22x, the most in bf16 at the demo's
-width (docs/benchmarks.md, "Session 23"). So compile after the last change to the weights (`cast`, a load): the laid-out
-copies would not see a later write.
+to graphs compiled without a gradient. By A/B on a 2-core AVX512-BF16 CPU, compiled plans are 1.33x faster than
+eager at the demo's width in bf16, 1.03-1.10x at paper scale in bf16 and 1.05x in fp32; unfrozen (as before
+session 24), the demo's bf16 plan was 0.96x eager's (docs/benchmarks.md, "Session 24"). So compile after the last
+change to the weights (`cast`, a load): the frozen copies would not see a later write.
 """
 
 from __future__ import annotations

@@ -10,6 +10,7 @@ against its limit, on the paired square floor (`x_square_floor_paired`, docs/ben
 
     python scripts/issue25-bars.py --threads 2 --out runs/issue25-bars        # runs the benches (~10 minutes)
     python scripts/issue25-bars.py --out runs/issue25-bars --reuse             # reads the JSONs a run left there
+    python scripts/issue25-bars.py --threads 2 --out runs/issue25-compiled --compile   # as CAPE_COMPILE=1 plans
 
 Pause anything else running (SIGSTOP) first: every figure is a ratio to a matmul timed beside it, but two torch
 jobs on two cores slow each other unevenly.
@@ -80,6 +81,7 @@ def main() -> None:
     p.add_argument("--out", type=Path, required=True, help="folder for the bench JSONs and tables, and bars.json")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--reuse", action="store_true", help="read paper.json and demo_latent.json from --out")
+    p.add_argument("--compile", action="store_true", help="the benches' --compile: plans as CAPE_COMPILE=1 runs them")
     args = p.parse_args()
     cpu = read_cpu_info()
     amx, default = "amx_bf16" in cpu.flags, choose_dtype("auto", "cpu", cpu.flags).dtype
@@ -87,16 +89,18 @@ def main() -> None:
     if args.reuse:
         paper, demo = (json.loads((args.out / f"{n}.json").read_text()) for n in ("paper", "demo_latent"))
     else:
-        dtypes = sorted({default, "fp32"})
-        paper = bench(args.out, "paper", ["--preset", "paper", "--horizons", "1", "5", "--dtypes", *dtypes],
-                      args.threads)
+        dtypes, compiled = sorted({default, "fp32"}), ["--compile"] if args.compile else []
+        paper = bench(args.out, "paper", ["--preset", "paper", "--horizons", "1", "5", "--dtypes", *dtypes,
+                                          *compiled], args.threads)
         demo = bench(args.out, "demo_latent", ["--preset", "demo", "--horizons", str(DEMO_HORIZON), "--dtypes",
-                                               default, "--space", "latent"], args.threads)
+                                               default, "--space", "latent", *compiled], args.threads)
     found = bars(paper, demo, amx, default)
-    print(f"{cpu.model}: AMX-BF16 {'yes' if amx else 'no'}, default dtype {default}")
+    print(f"{cpu.model}: AMX-BF16 {'yes' if amx else 'no'}, default dtype {default}"
+          f"{', compiled (CAPE_COMPILE=1)' if demo['options'].get('compile') else ''}")
     for b in found:
         print(f"  {b.what:44s} {b.figure:9.2f} {b.unit:2s} (bar <= {b.limit:g})  {'met' if b.met else 'NOT met'}")
     (args.out / "bars.json").write_text(json.dumps({"cpu": cpu.summary(), "amx_bf16": amx, "default_dtype": default,
+                                                    "compiled": demo["options"].get("compile", False),
                                                     "bars": [asdict(b) | {"met": b.met} for b in found]}, indent=2))
 
 

@@ -51,10 +51,10 @@ class Settings(BaseSettings):
     # a number fixes it (bit-exact replays across runs); None = torch's default.
     threads: ThreadSetting | None = DEFAULT_THREADS
     # The predictor's forward through inductor, frozen, for each model's default plan shapes (cape/compiled.py):
-    # latent and projected plans 1.06-1.22x faster by A/B on two EPYC cores; the first start compiles for about a
-    # minute a model, later ones load its graphs in 9-14 s (~/.cache/cape/inductor; docs/benchmarks.md, "Session
-    # 23"). Off: the bundled models' default plans (keypoints, the inverse planner) do not run the predictor, and a
-    # fresh container pays the compile.
+    # latent and projected plans 1.03-1.33x faster by A/B on two EPYC cores (the demo width's bf16 the most); the
+    # first start compiles for about 40 s a model, later ones load its graphs in about 18 s (~/.cache/cape/inductor;
+    # docs/benchmarks.md, "Session 24"). Off: the bundled models' default plans (keypoints, the inverse planner) do
+    # not run the predictor, and a fresh container pays the compile.
     compile: bool = False
     # Loopback by default: exposing the server is a deliberate choice (--host 0.0.0.0).
     host: str = "127.0.0.1"
