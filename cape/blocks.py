@@ -95,8 +95,8 @@ def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, future: torch.Ten
 
     Eager, two batched matmuls. Traced by inductor, products broadcast over the tokens and summed instead, which
     it fuses with the mask and softmax into a few loops of its own, where two batched matmuls stay two calls of
-    M * h problems of 5 x 5: 1.2x faster compiled plans at the demo's width (docs/benchmarks.md, "Session 24"),
-    but in eager the same form is slower than the matmuls."""
+    M * h problems of 5 x 5: compiled plans at the demo's width 1.36x faster in bf16, 1.06x in fp32
+    (docs/benchmarks.md, "Session 24"). In eager the same form is slower than the matmuls."""
     q = q * q.shape[-1] ** -0.5
     compiling = torch.compiler.is_compiling()
     att = (q[:, :, :, None] * k[:, :, None]).sum(-1) if compiling else q @ k.transpose(-1, -2)  # (M, h, Lq, L)

@@ -92,7 +92,7 @@ def _make_room(graphs: int) -> None:
     torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, _GRAPHS[0] + 8)
 
 
-def _key(ctx: Context, actions: torch.Tensor) -> tuple[int, ...] | None:
+def _key(ctx: Context, actions: torch.Tensor) -> tuple[int, ...]:
     """(B, N, H) of checked candidates (B, N, H, A)."""
     return tuple(actions.shape[:3])
 
