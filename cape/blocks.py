@@ -54,6 +54,23 @@ class SelfAttention(nn.Module):
         return self.proj(y.transpose(1, 2).reshape(M, L, h * hd))
 
 
+def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, future: torch.Tensor | None) -> torch.Tensor:
+    """softmax(q k^T / sqrt(hd), `future` (Lq, L) masked out) v: q (M, h, Lq, hd), k, v (M, h, L, hd) ->
+    (M, h, Lq, hd), for a few tokens.
+
+    Eager, two batched matmuls. Traced by inductor, products broadcast over the tokens and summed instead, which
+    it fuses with the mask and softmax into a few loops of its own, where two batched matmuls stay two calls of
+    M * h problems of 5 x 5: compiled plans at the demo's width 1.09-1.36x faster in bf16, 1.02-1.06x in fp32
+    (docs/benchmarks.md, "Session 24"). In eager the same form is slower than the matmuls."""
+    q = q * q.shape[-1] ** -0.5
+    compiling = torch.compiler.is_compiling()
+    att = (q[:, :, :, None] * k[:, :, None]).sum(-1) if compiling else q @ k.transpose(-1, -2)  # (M, h, Lq, L)
+    if future is not None:
+        att = att.masked_fill(future, float("-inf"))
+    p = att.softmax(-1)
+    return (p[..., None] * v[:, :, None]).sum(-2) if compiling else p @ v
+
+
 class ActionSelfAttention(SelfAttention):
     """Causal self-attention over one candidate's H + 1 action queries, written out as two small matmuls.
 
@@ -61,6 +78,8 @@ class ActionSelfAttention(SelfAttention):
     dominates; the explicit form is ~20 % faster per predict in bf16 (docs/benchmarks.md). Same parameters
     and (up to rounding) the same result as `SelfAttention(causal=True)`.
     """
+
+    attend = staticmethod(_attend)  # the core; a subclass may swap it (scripts/ab-attend-compiled.py)
 
     def __init__(self, d: int, heads: int) -> None:
         super().__init__(d, heads, causal=True)
@@ -71,14 +90,14 @@ class ActionSelfAttention(SelfAttention):
             return self.single(x)
         q, k, v = self.heads_qkv(x)
         L = x.shape[1]
-        return self.merge(_attend(q, k, v, torch.ones(L, L, dtype=torch.bool, device=x.device).triu(1)))
+        return self.merge(self.attend(q, k, v, torch.ones(L, L, dtype=torch.bool, device=x.device).triu(1)))
 
     def last(self, x: torch.Tensor) -> torch.Tensor:
         """x: (M, L, d) -> the last query's output only (M, 1, d); it sees every key, so no mask."""
         if x.shape[1] == 1:
             return self.single(x)
         q, k, v = self.heads_qkv(x)
-        return self.merge(_attend(q[:, :, -1:], k, v, None))
+        return self.merge(self.attend(q[:, :, -1:], k, v, None))
 
     def single(self, x: torch.Tensor) -> torch.Tensor:
         """x: (M, 1, d) -> (M, 1, d). One query and one key: its softmax weight is 1, so the output is the
@@ -87,23 +106,6 @@ class ActionSelfAttention(SelfAttention):
         """
         d = x.shape[-1]
         return self.proj(linear(x, self.qkv, rows=slice(2 * d, 3 * d)))  # v: heads side by side
-
-
-def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, future: torch.Tensor | None) -> torch.Tensor:
-    """softmax(q k^T / sqrt(hd), `future` (Lq, L) masked out) v: q (M, h, Lq, hd), k, v (M, h, L, hd) ->
-    (M, h, Lq, hd), for a few tokens.
-
-    Eager, two batched matmuls. Traced by inductor, products broadcast over the tokens and summed instead, which
-    it fuses with the mask and softmax into a few loops of its own, where two batched matmuls stay two calls of
-    M * h problems of 5 x 5: compiled plans at the demo's width 1.36x faster in bf16, 1.06x in fp32
-    (docs/benchmarks.md, "Session 24"). In eager the same form is slower than the matmuls."""
-    q = q * q.shape[-1] ** -0.5
-    compiling = torch.compiler.is_compiling()
-    att = (q[:, :, :, None] * k[:, :, None]).sum(-1) if compiling else q @ k.transpose(-1, -2)  # (M, h, Lq, L)
-    if future is not None:
-        att = att.masked_fill(future, float("-inf"))
-    p = att.softmax(-1)
-    return (p[..., None] * v[:, :, None]).sum(-2) if compiling else p @ v
 
 
 class CrossAttention(nn.Module):

@@ -1,5 +1,5 @@
 """Issue 25, session 24 A/B, alternating: CAPE_COMPILE's plan with the decoder's few-token self-attention traced
-as broadcast products and sums (`cape.blocks._attend`, what inductor now sees) against the two batched matmuls
+as broadcast products and sums (`ActionSelfAttention.attend`, what inductor now sees) against the two batched matmuls
 that eager runs, both compiled with freezing.
 
 Two copies of one random-weight model are compiled, one with its `ActionSelfAttention` modules swapped for a
@@ -34,18 +34,7 @@ def matmuls(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, future: torch.Ten
 
 
 class MatmulAttention(ActionSelfAttention):
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.shape[1] == 1:
-            return self.single(x)
-        q, k, v = self.heads_qkv(x)
-        L = x.shape[1]
-        return self.merge(matmuls(q, k, v, torch.ones(L, L, dtype=torch.bool, device=x.device).triu(1)))
-
-    def last(self, x: torch.Tensor) -> torch.Tensor:
-        if x.shape[1] == 1:
-            return self.single(x)
-        q, k, v = self.heads_qkv(x)
-        return self.merge(matmuls(q[:, :, -1:], k, v, None))
+    attend = staticmethod(matmuls)
 
 
 def compiled_model(preset: str, dtype: str, cfg: cem.CEMConfig, keep_matmuls: bool) -> torch.nn.Module:
