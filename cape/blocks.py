@@ -58,12 +58,13 @@ def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, future: torch.Ten
     """softmax(q k^T / sqrt(hd), `future` (Lq, L) masked out) v: q (M, h, Lq, hd), k, v (M, h, L, hd) ->
     (M, h, Lq, hd), for a few tokens.
 
-    Eager, two batched matmuls. Traced by inductor, products broadcast over the tokens and summed instead, which
-    it fuses with the mask and softmax into a few loops of its own, where two batched matmuls stay two calls of
-    M * h problems of 5 x 5: compiled plans at the demo's width 1.09-1.36x faster in bf16, 1.02-1.06x in fp32
-    (docs/benchmarks.md, "Session 24"). In eager the same form is slower than the matmuls."""
+    Eager and exported, two batched matmuls. Traced by torch.compile (inductor), products broadcast over the tokens
+    and summed instead, which it fuses with the mask and softmax into a few loops of its own, where two batched
+    matmuls stay two calls of M * h problems of 5 x 5: compiled plans at the demo's width 1.09-1.36x faster in
+    bf16, 1.02-1.06x in fp32 (docs/benchmarks.md, "Session 24"). In eager the same form is slower than the
+    matmuls."""
     q = q * q.shape[-1] ** -0.5
-    compiling = torch.compiler.is_compiling()
+    compiling = torch.compiler.is_compiling() and not torch.compiler.is_exporting()  # ONNX keeps its MatMuls
     att = (q[:, :, :, None] * k[:, :, None]).sum(-1) if compiling else q @ k.transpose(-1, -2)  # (M, h, Lq, L)
     if future is not None:
         att = att.masked_fill(future, float("-inf"))

@@ -48,3 +48,12 @@ def test_the_form_inductor_traces_equals_the_fused_causal_kernel(length, inducto
         full, last = traced(x)
     torch.testing.assert_close(full, reference, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(last, reference[:, -1:], atol=1e-5, rtol=1e-5)
+
+
+def test_an_export_keeps_the_matmuls():
+    """torch.export (the ONNX engines' path) traces the eager form: ONNX runtimes get MatMuls, not broadcast sums."""
+    explicit = ActionSelfAttention(32, 4).eval()
+    graph = torch.export.export(explicit, (torch.randn(8, 5, 32),)).graph
+    ops = {str(n.target) for n in graph.nodes if n.op == "call_function"}
+    assert any("bmm" in op or "matmul" in op for op in ops), ops
+    assert not any("sum" in op for op in ops), ops
