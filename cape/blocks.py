@@ -63,13 +63,23 @@ def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, future: torch.Ten
     matmuls stay two calls of M * h problems of 5 x 5: compiled plans at the demo's width 1.09-1.36x faster in
     bf16, 1.02-1.06x in fp32 (docs/benchmarks.md, "Session 24"). In eager the same form is slower than the
     matmuls."""
-    q = q * q.shape[-1] ** -0.5
-    compiling = torch.compiler.is_compiling() and not torch.compiler.is_exporting()  # ONNX keeps its MatMuls
-    att = (q[:, :, :, None] * k[:, :, None]).sum(-1) if compiling else q @ k.transpose(-1, -2)  # (M, h, Lq, L)
-    if future is not None:
-        att = att.masked_fill(future, float("-inf"))
-    p = att.softmax(-1)
-    return (p[..., None] * v[:, :, None]).sum(-2) if compiling else p @ v
+    traced = torch.compiler.is_compiling() and not torch.compiler.is_exporting()  # ONNX keeps its MatMuls
+    return (_attend_broadcast if traced else _attend_matmuls)(q, k, v, future)
+
+
+def _attend_matmuls(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, future: torch.Tensor | None) -> torch.Tensor:
+    att = (q * q.shape[-1] ** -0.5) @ k.transpose(-1, -2)  # (M, h, Lq, L)
+    return _weights(att, future) @ v
+
+
+def _attend_broadcast(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, future: torch.Tensor | None) -> torch.Tensor:
+    att = ((q * q.shape[-1] ** -0.5)[:, :, :, None] * k[:, :, None]).sum(-1)  # (M, h, Lq, L)
+    return (_weights(att, future)[..., None] * v[:, :, None]).sum(-2)
+
+
+def _weights(att: torch.Tensor, future: torch.Tensor | None) -> torch.Tensor:
+    """Scores (M, h, Lq, L) -> attention weights, `future` (Lq, L) masked out."""
+    return (att if future is None else att.masked_fill(future, float("-inf"))).softmax(-1)
 
 
 class ActionSelfAttention(SelfAttention):

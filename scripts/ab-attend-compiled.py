@@ -19,22 +19,14 @@ from ab_common import one_plan
 
 from cape.bench.plan import problems
 from cape.bench.predict import bench_model
-from cape.blocks import ActionSelfAttention
+from cape.blocks import ActionSelfAttention, _attend_matmuls
 from cape.compiled import compile_predictor
 from cape.dtype import TORCH_DTYPES
 from cape.plan import cem
 
 
-def matmuls(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, future: torch.Tensor | None) -> torch.Tensor:
-    """`_attend`'s eager form, whatever traces it: q (M, h, Lq, hd), k, v (M, h, L, hd) -> (M, h, Lq, hd)."""
-    att = (q * q.shape[-1] ** -0.5) @ k.transpose(-1, -2)
-    if future is not None:
-        att = att.masked_fill(future, float("-inf"))
-    return att.softmax(-1) @ v
-
-
 class MatmulAttention(ActionSelfAttention):
-    attend = staticmethod(matmuls)
+    attend = staticmethod(_attend_matmuls)  # eager's form, even when traced
 
 
 def compiled_model(preset: str, dtype: str, cfg: cem.CEMConfig, keep_matmuls: bool) -> torch.nn.Module:

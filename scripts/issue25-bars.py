@@ -94,13 +94,13 @@ def main() -> None:
                                           *compiled], args.threads)
         demo = bench(args.out, "demo_latent", ["--preset", "demo", "--horizons", str(DEMO_HORIZON), "--dtypes",
                                                default, "--space", "latent", *compiled], args.threads)
-    found = bars(paper, demo, amx, default)
+    found, compiled_run = bars(paper, demo, amx, default), demo["options"].get("compile", False)
     print(f"{cpu.model}: AMX-BF16 {'yes' if amx else 'no'}, default dtype {default}"
-          f"{', compiled (CAPE_COMPILE=1)' if demo['options'].get('compile') else ''}")
+          f"{', compiled (CAPE_COMPILE=1)' if compiled_run else ''}")
     for b in found:
         print(f"  {b.what:44s} {b.figure:9.2f} {b.unit:2s} (bar <= {b.limit:g})  {'met' if b.met else 'NOT met'}")
     (args.out / "bars.json").write_text(json.dumps({"cpu": cpu.summary(), "amx_bf16": amx, "default_dtype": default,
-                                                    "compiled": demo["options"].get("compile", False),
+                                                    "compiled": compiled_run,
                                                     "bars": [asdict(b) | {"met": b.met} for b in found]}, indent=2))
 
 
